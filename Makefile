@@ -1,0 +1,45 @@
+# kinfuse: `make demo` sets everything up and runs the pipeline on sample_data/; `make test` tests.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+KINFUSE := $(VENV)/bin/kinfuse
+STAMP := $(VENV)/.installed
+DEMO_OUT := demo_output
+
+.PHONY: demo test bench lint sample-data system-deps clean
+
+# open3d's wheel links against libusb-1.0; install it when we can, else say what to install.
+system-deps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing libusb-1.0-0 (needed by open3d)"; \
+	    (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null; \
+	  else \
+	    echo "open3d needs the system library libusb-1.0: install it (Debian/Ubuntu: sudo apt-get install libusb-1.0-0) and run make again"; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml | system-deps
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check kinfuse tests benchmarks
+	$(VENV)/bin/lint-imports
+
+bench: $(STAMP)
+	$(PY) -m benchmarks.run
+
+sample-data: $(STAMP)
+	$(PY) -m benchmarks.make_sample_data
+
+demo: $(STAMP)
+	@bash benchmarks/demo.sh $(KINFUSE) $(DEMO_OUT)
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache

@@ -1,0 +1,3 @@
+from kinfuse.cli.app import main
+
+main()

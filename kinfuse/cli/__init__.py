@@ -1,0 +1,1 @@
+"""The command line: typer app, one module per subcommand; nothing else prints or exits."""

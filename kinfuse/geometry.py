@@ -1,0 +1,150 @@
+"""Rigid transforms, quaternions (w, x, y, z), Kabsch/Umeyama and rotation averaging.
+
+Everything is vectorised over leading axes; transforms are 4x4 with translation in mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_transform(rotation: np.ndarray, translation) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rotation
+    T[:3, 3] = translation
+    return T
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return make_transform(R.T, -R.T @ t)
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to points of shape (..., 3)."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return (
+        np.allclose(R @ R.T, np.eye(3), atol=tol)
+        and abs(np.linalg.det(R) - 1.0) < tol
+        and np.allclose(T[3], [0, 0, 0, 1], atol=tol)
+    )
+
+
+# --- quaternions, (..., 4) arrays in w, x, y, z order -------------------------------------------
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.divide(q, n, out=np.tile([1.0, 0, 0, 0], q.shape[:-1] + (1,)), where=n > 0)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) to unit quaternions (..., 4) with w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=float)
+    xyzw = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
+    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def quat_slerp(a: np.ndarray, b: np.ndarray, t) -> np.ndarray:
+    """Spherical interpolation from a (t=0) to b (t=1), shortest path, vectorised."""
+    t = np.asarray(t, dtype=float)[..., None]
+    dot = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(dot < 0, -b, b)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1, 1))
+    sin = np.sin(theta)
+    small = sin < 1e-6
+    wa = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, sin))
+    wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1, sin))
+    return quat_normalize(wa * a + wb * b)
+
+
+def quat_weighted_mean(q: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted mean of quaternions over axis 0: sign-aligned to the heaviest, then normalised.
+
+    q: (K, ..., 4), weights: (K, ...). Always a valid rotation; where every weight is 0 the
+    first quaternion is returned. For rotations within ~30 degrees this is within 0.1 degree of
+    the eigenvector (chordal) mean, at a fraction of the cost.
+    """
+    heaviest = np.take_along_axis(q, np.argmax(weights, axis=0)[None, ..., None], axis=0)[0]
+    sign = np.where(np.sum(q * heaviest, axis=-1) < 0, -1.0, 1.0)
+    acc = np.sum(q * (sign * weights)[..., None], axis=0)
+    acc = np.where(np.sum(weights, axis=0)[..., None] > 0, acc, q[0])
+    return quat_normalize(acc)
+
+
+# --- rigid alignment and rotation averaging ------------------------------------------------------
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Weighted least-squares rigid transform T (4x4) with dst ~ T(src). src, dst: (K, 3)."""
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
+    H = (src - mu_s).T @ ((dst - mu_d) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return make_transform(R, mu_d - R @ mu_s)
+
+
+def project_to_rotation(M: np.ndarray) -> np.ndarray:
+    """The nearest rotation (Frobenius norm) to a 3x3 matrix."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def rotation_chordal_mean(Rs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Chordal L2 mean of rotations (K, 3, 3) (Hartley et al. 2013): project the mean matrix."""
+    w = np.ones(len(Rs)) if weights is None else np.asarray(weights, dtype=float)
+    return project_to_rotation(np.tensordot(w / w.sum(), Rs, axes=1))
+
+
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angle of (..., 3, 3) matrices in degrees."""
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+
+def transform_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in mm) between two poses."""
+    D = invert_transform(T_true) @ T_est
+    return float(rotation_angle_deg(D[:3, :3])), float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))

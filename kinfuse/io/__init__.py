@@ -1,0 +1,86 @@
+"""Readers and writers, one module per format. `open_stream` picks the body-stream reader."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from kinfuse.errors import FormatError
+from kinfuse.io.base import BodyStream, StreamInfo
+
+BODY_STREAM_KINDS = ("bodies_jsonl", "k4abt_json", "ntu", "mcap")
+
+
+def detect_kind(path) -> str:
+    """The format of a file, by suffix and then content: one of bodies_jsonl, k4abt_json, ntu,
+    mcap, mkv, extrinsics, fused_jsonl, truth."""
+    p = str(path)
+    if p == "-":
+        return "bodies_jsonl"
+    suffix = Path(p).suffix.lower()
+    if suffix == ".mkv":
+        return "mkv"
+    if suffix == ".mcap":
+        return "mcap"
+    if suffix == ".skeleton":
+        return "ntu"
+    try:
+        with open(p, "rb") as f:
+            head = f.read(4096)
+    except FileNotFoundError:
+        raise FormatError(p, None, "file not found") from None
+    except IsADirectoryError:
+        raise FormatError(p, None, "is a directory, expected a file") from None
+    if head.startswith(b"\x89MCAP"):
+        return "mcap"
+    if head.startswith(b"\x1a\x45\xdf\xa3"):
+        return "mkv"
+    text = head.lstrip()
+    for key, kind in ((b'"bodies"', "bodies_jsonl"), (b'"fused"', "fused_jsonl"),
+                      (b'"extrinsics"', "extrinsics"), (b'"truth"', "truth")):
+        if text.startswith(b"{") and b'"kinfuse"' in text.split(b"\n", 1)[0] and key in text.split(b"\n", 1)[0]:
+            return kind
+    if b"k4abt_sdk_version" in head or b'"frames"' in head:
+        return "k4abt_json"
+    if suffix in (".jsonl", ".json"):
+        raise FormatError(p, "line 1", "not a kinfuse file or offline_processor JSON")
+    raise FormatError(p, None, "unknown file type (expected .bodies.jsonl, .json, .skeleton, .mkv or .mcap)")
+
+
+def open_stream(path, sensor: str | None = None, **options) -> BodyStream:
+    """Open one sensor's body stream from any supported format; use as a context manager.
+
+    `sensor` picks a sensor inside a multi-sensor MCAP, or names the sensor of a format that
+    has none (offline_processor JSON, NTU).
+    """
+    kind = detect_kind(path)
+    if kind == "bodies_jsonl":
+        from kinfuse.io.bodies_jsonl import BodiesJsonlReader
+
+        return BodiesJsonlReader(path, **options)
+    if kind == "k4abt_json":
+        from kinfuse.io.k4abt_json import K4abtJsonReader
+
+        return K4abtJsonReader(path, sensor=sensor)
+    if kind == "ntu":
+        from kinfuse.io.ntu import NtuReader
+
+        return NtuReader(path, sensor=sensor)
+    if kind == "mcap":
+        from kinfuse.io.mcap import McapBodyReader
+
+        return McapBodyReader(path, sensor=sensor)
+    raise FormatError(path, None, f"is a {kind} file, not a body stream")
+
+
+def stream_sensors(path) -> list[str]:
+    """The sensors whose body streams a file holds (several for a capture MCAP)."""
+    kind = detect_kind(path)
+    if kind == "mcap":
+        from kinfuse.io.mcap import mcap_sensors
+
+        return mcap_sensors(path)
+    with open_stream(path) as s:
+        return [s.info.sensor]
+
+
+__all__ = ["BodyStream", "StreamInfo", "detect_kind", "open_stream", "stream_sensors"]
