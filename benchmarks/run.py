@@ -15,6 +15,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 HERE = Path(__file__).parent
+RESULTS_DIR = HERE / "results"
 
 
 def machine() -> str:
@@ -36,6 +37,7 @@ def main(argv: list[str]) -> int:
     modules = sorted(p.stem for p in HERE.glob("bench_*.py"))
     if only:
         modules = [m for m in modules if any(o in m for o in only)]
+    RESULTS_DIR.mkdir(exist_ok=True)
     sections, failed = [], 0
     for name in modules:
         t0 = time.perf_counter()
@@ -46,26 +48,24 @@ def main(argv: list[str]) -> int:
             print(f"  {r['name']}: {r['value']} {r['unit']}  {r.get('target', '')}"
                   f"{'' if r.get('ok', True) else '  FAIL'}", flush=True)
         sections.append((name, rows, time.perf_counter() - t0))
-    out = [
-        "# Benchmark results",
-        "",
-        f"Written by `make bench` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC.",
-        f"Machine: {machine()}. Figures are medians of repeated runs in one session; the machine is shared and noisy.",
-        "",
-    ]
+    stamp = f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC on {machine()}"
     for name, rows, seconds in sections:
-        out += [f"## {name.removeprefix('bench_')} ({seconds:.0f} s)", "",
-                "| measure | value | unit | target | pass |", "|---|---|---|---|---|"]
+        out = [f"## {name.removeprefix('bench_')}", "",
+               f"Measured {stamp}; took {seconds:.0f} s.", "",
+               "| measure | value | unit | target | pass |", "|---|---|---|---|---|"]
         for r in rows:
             ok = r.get("ok")
             out.append(f"| {r['name']} | {r['value']} | {r['unit']} | {r.get('target', '')} | "
                        f"{'' if ok is None else ('yes' if ok else 'NO')} |")
-        out.append("")
-        notes = [r["note"] for r in rows if r.get("note")]
-        out += [f"- {n}" for n in notes] + ([""] if notes else [])
-    if not only:
-        (HERE / "RESULTS.md").write_text("\n".join(out))
-        print(f"wrote {HERE / 'RESULTS.md'}")
+        out += [""] + [f"- {r['note']}" for r in rows if r.get("note")]
+        (RESULTS_DIR / f"{name}.md").write_text("\n".join(out).rstrip() + "\n")
+    parts = ["# Benchmark results", "",
+             "Written by `make bench` (one section per benchmarks/bench_*.py; `python -m benchmarks.run NAME` "
+             "re-runs one). Figures are medians of repeated runs within one run of that section; "
+             "the machines are shared and noisy, so compare ratios measured together.", ""]
+    parts += [p.read_text() for p in sorted(RESULTS_DIR.glob("bench_*.md"))]
+    (HERE / "RESULTS.md").write_text("\n".join(parts))
+    print(f"wrote {HERE / 'RESULTS.md'}")
     return 1 if failed else 0
 
 
