@@ -1,10 +1,114 @@
-"""`kinfuse inspect` (work in progress)."""
+"""`kinfuse inspect`: what is in a capture, body stream, extrinsics or fused file."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
+from rich.table import Table
+
+from kinfuse.cli import console
+from kinfuse.errors import UsageError
+
+# Shown first, in this order; everything else follows alphabetically.
+_LEAD = ("kind", "sensor", "serial", "joint_set", "frames", "duration_s", "mean_fps", "gaps",
+         "dropped_frames", "out_of_order", "duplicate_timestamps")
+
+
+def _fmt(value) -> str:
+    if isinstance(value, dict):
+        return ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items())
+    if isinstance(value, list):
+        if value and isinstance(value[0], dict):
+            return "; ".join(_fmt(v) for v in value)
+        if len(value) > 12:
+            return f"{', '.join(map(str, value[:12]))}, ... ({len(value)} in all)"
+        return ", ".join(map(str, value))
+    return "-" if value is None else str(value)
+
+
+def _table(summary: dict) -> Table:
+    table = Table(title=summary["path"], title_justify="left", show_header=False, box=None,
+                  padding=(0, 2))
+    table.add_column(style="bold cyan", no_wrap=True)
+    table.add_column(overflow="fold")
+    keys = [k for k in _LEAD if k in summary] + sorted(
+        k for k in summary if k not in _LEAD and k not in ("path", "warnings", "sensors", "pairs")
+        and not k.startswith("_"))
+    for k in keys:
+        table.add_row(k, _fmt(summary[k]))
+    if isinstance(summary.get("sensors"), dict):  # extrinsics
+        for s, d in summary["sensors"].items():
+            table.add_row(f"sensor {s}", _fmt(d))
+        for p in summary.get("pairs", []):
+            table.add_row(" - ".join(p["sensors"]), f"{p['distance_mm']} mm apart, {p['angle_deg']} deg")
+    elif "sensors" in summary:
+        table.add_row("sensors", _fmt(summary["sensors"]))
+    return table
+
+
+def _score_table(path: str, figures: dict) -> Table:
+    table = Table(title=f"{path} against ground truth", title_justify="left")
+    table.add_column("figure", style="bold cyan")
+    table.add_column("value", justify="right")
+    for k, v in figures.items():
+        table.add_row(k, f"{v:.4g}" if isinstance(v, float) else _fmt(v))
+    return table
 
 
 def register(app: typer.Typer) -> None:
     @app.command("inspect")
-    def _cmd():
-        """Not available yet."""
-        raise typer.Exit(1)
+    def inspect_cmd(
+        paths: list[Path] = typer.Argument(..., help="Files or session directories: body streams "
+                                           "(.bodies.jsonl, offline_processor .json, NTU .skeleton), "
+                                           ".mkv, .mcap, extrinsics .json, fused .jsonl."),
+        as_json: bool = typer.Option(False, "--json", help="One JSON object per input per line on stdout."),
+        plot: Path = typer.Option(None, "--plot", help="Write a top-view PNG: sensors with fields of "
+                                  "view, body trajectories per sensor or person."),
+        truth: Path = typer.Option(None, "--truth", help="A simulated session directory: score the "
+                                   "fused file(s) against its ground truth."),
+        fail_if: list[str] = typer.Option([], "--fail-if", help="With --truth: exit 1 when a figure "
+                                          "crosses a bound, e.g. 'duplicate_rate>0.005'. Repeatable."),
+    ):
+        """Summarise files before trusting them: timing, gaps, bodies, confidences, modes, poses.
+
+        Examples: [bold]kinfuse inspect session/[/bold] · [bold]kinfuse inspect a.mkv --json | jq .serial[/bold]
+        · [bold]kinfuse inspect fused.jsonl --truth session/ --fail-if 'duplicate_rate>0.005'[/bold]
+        """
+        from kinfuse.inspect import inspect_path, plot_top_view
+
+        if fail_if and truth is None:
+            raise UsageError("--fail-if needs --truth SESSION_DIR")
+        summaries = []
+        with console.progress("reading") as update:
+            for p in paths:
+                summaries += inspect_path(p, progress=lambda i, *a, **k: update(i, note=str(p)))
+        for s in summaries:
+            for w in s.get("warnings", []):
+                console.warn(w)
+            if as_json:
+                console.write_json_line(s)
+            else:
+                console.out.print(_table(s))
+                console.out.print()
+        failed = []
+        if truth is not None:
+            from kinfuse.score import check_gates, score_fused
+
+            fused = [s["path"] for s in summaries if s["kind"] == "fused"]
+            if not fused:
+                raise UsageError("--truth needs a fused .jsonl among the inputs")
+            for path in fused:
+                figures = score_fused(path, truth)
+                if as_json:
+                    console.write_json_line({"path": path, "kind": "score", **figures})
+                else:
+                    console.out.print(_score_table(path, figures))
+                failed += [f"{path}: {g}" for g in check_gates(figures, fail_if)]
+        if plot is not None:
+            written = plot_top_view(paths, plot)
+            console.info(f"wrote {written}")
+        for f in failed:
+            console.error(f"quality gate failed: {f}")
+        if failed:
+            raise typer.Exit(1)

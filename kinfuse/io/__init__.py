@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from kinfuse.errors import FormatError
 from kinfuse.io.base import BodyStream, StreamInfo
 
 BODY_STREAM_KINDS = ("bodies_jsonl", "k4abt_json", "ntu", "mcap")
+_KINFUSE_KIND = re.compile(rb'"kinfuse"\s*:\s*"(\w+)"')
+_KINDS = {"bodies": "bodies_jsonl", "fused": "fused_jsonl", "extrinsics": "extrinsics", "truth": "truth"}
 
 
 def detect_kind(path) -> str:
@@ -16,6 +19,8 @@ def detect_kind(path) -> str:
     p = str(path)
     if p == "-":
         return "bodies_jsonl"
+    if not Path(p).exists():
+        raise FormatError(p, None, "file not found")
     suffix = Path(p).suffix.lower()
     if suffix == ".mkv":
         return "mkv"
@@ -34,11 +39,9 @@ def detect_kind(path) -> str:
         return "mcap"
     if head.startswith(b"\x1a\x45\xdf\xa3"):
         return "mkv"
-    text = head.lstrip()
-    for key, kind in ((b'"bodies"', "bodies_jsonl"), (b'"fused"', "fused_jsonl"),
-                      (b'"extrinsics"', "extrinsics"), (b'"truth"', "truth")):
-        if text.startswith(b"{") and b'"kinfuse"' in text.split(b"\n", 1)[0] and key in text.split(b"\n", 1)[0]:
-            return kind
+    match = _KINFUSE_KIND.search(head[:512]) if head.lstrip().startswith(b"{") else None
+    if match and match.group(1).decode() in _KINDS:
+        return _KINDS[match.group(1).decode()]
     if b"k4abt_sdk_version" in head or b'"frames"' in head:
         return "k4abt_json"
     if suffix in (".jsonl", ".json"):
