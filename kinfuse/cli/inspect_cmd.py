@@ -82,7 +82,7 @@ def register(app: typer.Typer) -> None:
         summaries = []
         with console.progress("reading") as update:
             for p in paths:
-                summaries += inspect_path(p, progress=lambda i, *a, **k: update(i, note=str(p)))
+                summaries += inspect_path(p, progress=lambda i, *a, p=p, **k: update(i, note=str(p)))
         for s in summaries:
             for w in s.get("warnings", []):
                 console.warn(w)
