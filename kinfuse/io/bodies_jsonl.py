@@ -1,9 +1,17 @@
-"""Body stream JSONL (`*.bodies.jsonl`): a header line, then one body-tracking frame per line."""
+"""Body stream JSONL (`*.bodies.jsonl`): a header line, then one body-tracking frame per line.
+
+Header: {"kinfuse": "bodies", "version": 1, "sensor": "<id>", "joint_set": "k4abt32",
+"units": "mm", "frame": "depth_camera"} (optional "time_offset_usec"). Frame lines use the field
+names of Microsoft's offline_processor: {"timestamp_usec", "frame_id", "bodies": [{"body_id",
+"joint_positions", "joint_orientations", "joint_confidences"}]}; orientations and confidences are
+optional (identity and MEDIUM). NaN joints are written as null and read back as dropped joints.
+"""
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
 
 import orjson
 
@@ -12,6 +20,7 @@ from kinfuse.io.base import AtomicOutput, BodyStream, StreamInfo, frame_from_bod
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 VERSION = 1
+_BUFFER_BYTES = 1 << 20  # big reads: line iteration is ~3x faster than with the 8 KiB default
 
 
 def _parse_header(path: str, line: bytes) -> dict:
@@ -22,16 +31,28 @@ def _parse_header(path: str, line: bytes) -> dict:
     if not isinstance(header, dict) or header.get("kinfuse") != "bodies":
         raise FormatError(path, "line 1", 'expected a header {"kinfuse": "bodies", ...}')
     if header.get("version") != VERSION:
-        raise FormatError(path, "line 1", f"unsupported body stream version {header.get('version')!r}")
+        raise FormatError(
+            path, "line 1", f"unsupported body stream version {header.get('version')!r} "
+            f"(this kinfuse reads version {VERSION})"
+        )
     if header.get("units", "mm") != "mm":
         raise FormatError(path, "line 1", f"units must be mm, got {header.get('units')!r}")
+    types = (("sensor", str), ("frame", str), ("joint_set", str), ("time_offset_usec", int))
+    for key, kind in types:
+        if key in header and not isinstance(header[key], kind):
+            raise FormatError(path, "line 1", f"header {key} must be a {kind.__name__}, "
+                              f"got {header[key]!r}")
     return header
 
 
 def read_header(path) -> StreamInfo:
     """Read only the header of a body stream file."""
-    with open(path, "rb") as f:
-        return _info_from_header(str(path), _parse_header(str(path), f.readline()))
+    path = str(path)
+    try:
+        with open(path, "rb") as f:
+            return _info_from_header(path, _parse_header(path, f.readline()))
+    except FileNotFoundError:
+        raise FormatError(path, None, "file not found") from None
 
 
 def _info_from_header(path: str, header: dict) -> StreamInfo:
@@ -51,46 +72,57 @@ def _stem(path: str) -> str:
 
 
 class BodiesJsonlReader(BodyStream):
-    """Stream frames from a body stream JSONL file (or stdin for "-").
+    """Stream frames from a body stream JSONL file (or stdin for "-"); a context manager.
 
-    A cut last line (no newline, not JSON) is counted as lost with a warning; a bad line before
-    the end is a FormatError naming the line. With `follow`, waits for a growing file until
-    `idle_timeout_s` passes without new data.
+    A cut last line (no newline, not JSON) is counted in `lines_lost` with a warning; a bad
+    line before the end is a FormatError naming the line. With `follow`, waits for a growing
+    file until `idle_timeout_s` passes without new data.
     """
 
-    def __init__(self, path, follow: bool = False, idle_timeout_s: float = 2.0, poll_s: float = 0.05):
+    def __init__(self, path, follow: bool = False, idle_timeout_s: float = 2.0,
+                 poll_s: float = 0.05):
         super().__init__()
         self.path = str(path)
         self.follow = follow
         self.idle_timeout_s = idle_timeout_s
         self.poll_s = poll_s
-        self.file = sys.stdin.buffer if self.path == "-" else open(self.path, "rb")
-        first = self.file.readline()
-        if not first:
-            raise FormatError(self.path, "line 1", "empty file, expected a body stream header")
-        self.header = _parse_header(self.path, first)
-        self.info = _info_from_header(self.path, self.header)
         self.lines_lost = 0
+        if self.path == "-":
+            self.file = sys.stdin.buffer
+        else:
+            try:
+                self.file = open(self.path, "rb", buffering=_BUFFER_BYTES)
+            except FileNotFoundError:
+                raise FormatError(self.path, None, "file not found") from None
+            except IsADirectoryError:
+                raise FormatError(self.path, None, "is a directory, expected a file") from None
+        try:
+            first = self.file.readline()
+            if not first.strip():
+                raise FormatError(self.path, "line 1", "empty file, expected a body stream header")
+            self.header = _parse_header(self.path, first)
+            self.info = _info_from_header(self.path, self.header)
+        except BaseException:
+            self.close()
+            raise
 
     def close(self):
         if self.file is not sys.stdin.buffer:
             self.file.close()
 
-    def _lines(self):
+    def _follow_lines(self) -> Iterator[bytes]:
+        """Complete lines of a file that is still being written; a last partial line at the
+        end (no newline after the idle timeout) is yielded as is."""
         readline = self.file.readline
         pending = b""
         idle_since = None
         while True:
             line = readline()
             if not line:
-                if not self.follow:
-                    if pending:
-                        yield pending, False
-                    return
                 idle_since = idle_since or time.monotonic()
                 if time.monotonic() - idle_since > self.idle_timeout_s:
                     if pending:
-                        yield pending, False
+                        yield pending
                     return
                 time.sleep(self.poll_s)
                 continue
@@ -98,39 +130,45 @@ class BodiesJsonlReader(BodyStream):
             if pending:
                 line, pending = pending + line, b""
             if not line.endswith(b"\n"):
-                if self.follow:
-                    pending = line  # the writer has not finished this line yet
-                    continue
-                yield line, False
-                return
-            yield line, True
-
-    def __iter__(self):
-        J = self.info.joint_set.n_joints
-        lineno = 1
-        for line, complete in self._lines():
-            lineno += 1
-            if not line.strip():
+                pending = line  # the writer has not finished this line yet
                 continue
+            yield line
+
+    def __iter__(self) -> Iterator[BodyFrame]:
+        J = self.info.joint_set.n_joints
+        path = self.path
+        loads = orjson.loads
+        lineno = 1
+        for line in self._follow_lines() if self.follow else self.file:
+            lineno += 1
             try:
-                rec = orjson.loads(line)
+                rec = loads(line)
             except orjson.JSONDecodeError as e:
-                if not complete:
+                if not line.strip():
+                    continue
+                if not line.endswith(b"\n"):  # only the last line can lack one: a cut write
                     self.lines_lost += 1
                     self.warnings.append(
-                        f"{self.path}:line {lineno}: cut last line ignored (1 frame lost)"
-                    )
+                        f"{path}:line {lineno}: cut last line ignored (1 frame lost)")
                     break
-                raise FormatError(self.path, f"line {lineno}", f"not valid JSON ({e})") from None
-            where = f"line {lineno}"
+                raise FormatError(path, f"line {lineno}", f"not valid JSON ({e})") from None
             try:
-                ts, fid, bodies = rec["timestamp_usec"], rec.get("frame_id", lineno - 2), rec["bodies"]
-            except (KeyError, TypeError):
-                raise FormatError(self.path, where, "a frame needs timestamp_usec and bodies") from None
-            if not isinstance(ts, int):
-                raise FormatError(self.path, where, f"timestamp_usec must be an integer, got {ts!r}")
+                ts = rec["timestamp_usec"]
+                bodies = rec["bodies"]
+                fid = rec.get("frame_id", lineno - 2)
+            except (KeyError, TypeError, AttributeError):
+                raise FormatError(path, f"line {lineno}",
+                                  "expected a frame with timestamp_usec and bodies") from None
+            if not isinstance(ts, int) or not isinstance(fid, int):
+                raise FormatError(path, f"line {lineno}", "timestamp_usec and frame_id must be "
+                                  f"integers, got {ts!r}, {fid!r}")
+            if not isinstance(bodies, list):
+                raise FormatError(path, f"line {lineno}", "bodies must be a list")
             self.frames_read += 1
-            yield frame_from_bodies(self, bodies, ts, fid, where) if bodies else BodyFrame.empty(J, ts, fid)
+            if bodies:
+                yield frame_from_bodies(self, bodies, ts, fid, f"line {lineno}")
+            else:
+                yield BodyFrame.empty(J, ts, fid)
         self.finish_warnings()
 
 
@@ -144,22 +182,29 @@ def header_record(sensor: str, joint_set_: JointSet = K4ABT32, frame: str = "dep
     return header
 
 
+def frame_line(frame: BodyFrame) -> bytes:
+    """One frame as its JSONL line, without the newline (also the MCAP bodies payload)."""
+    return orjson.dumps(frame_to_record(frame), option=orjson.OPT_SERIALIZE_NUMPY)
+
+
 class BodiesJsonlWriter:
-    """Write a body stream JSONL atomically (see AtomicOutput), flushing after every frame."""
+    """Write a body stream JSONL atomically (see AtomicOutput), flushing after every frame so
+    that a crash loses at most the frame being written."""
 
     def __init__(self, path, sensor: str, joint_set_: JointSet = K4ABT32,
                  frame: str = "depth_camera", time_offset_usec: int | None = None, **extra):
+        self.joint_set = joint_set_
         self.out = AtomicOutput(path)
         self.file = self.out.file
         self.frames_written = 0
-        self._write(header_record(sensor, joint_set_, frame, time_offset_usec, **extra))
-
-    def _write(self, obj):
-        self.file.write(orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY))
-        self.file.write(b"\n")
+        self.file.write(orjson.dumps(header_record(sensor, joint_set_, frame, time_offset_usec,
+                                                   **extra)) + b"\n")
 
     def write(self, frame: BodyFrame):
-        self._write(frame_to_record(frame))
+        if frame.positions_mm.shape[1:] != (self.joint_set.n_joints, 3):
+            raise ValueError(f"frame has {frame.positions_mm.shape[1:]} joints, this stream is "
+                             f"{self.joint_set.name} ({self.joint_set.n_joints} joints)")
+        self.file.write(frame_line(frame) + b"\n")
         self.file.flush()
         self.frames_written += 1
 
