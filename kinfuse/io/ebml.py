@@ -67,7 +67,8 @@ def encode_size(n: int, length: int | None = None) -> bytes:
 
 
 def unknown_size(length: int = 8) -> bytes:
-    return ((1 << (8 * length)) - 1).to_bytes(length, "big")
+    """The reserved all-ones size of `length` bytes (its marker bit included)."""
+    return ((1 << (7 * length + 1)) - 1).to_bytes(length, "big")
 
 
 def element(element_id: int, payload: bytes) -> bytes:

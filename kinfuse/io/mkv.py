@@ -65,6 +65,8 @@ class Structure:
     duration: float | None = None  # in TimecodeScale units
     tracks: dict[int, TrackInfo] = field(default_factory=dict)
     top_level: list[tuple[int, int]] = field(default_factory=list)  # (id, offset)
+    tags: list[tuple[str, int, str, str]] = field(default_factory=list)  # target, uid, name, value
+    attachments: list[tuple[str, str, int]] = field(default_factory=list)  # name, mime, bytes
     clusters: int = 0
     has_cues: bool = False
     cut_at: int | None = None  # byte offset of the element the file ends inside
@@ -129,6 +131,10 @@ def _scan_segment(f, st: Structure, start: int, end: int) -> None:
             _scan_cluster(f, st, data_start, data_end, end)
         elif eid == E.CUES:
             st.has_cues = True
+        elif eid == E.TAGS:
+            _scan_tags(f, st, data_start, data_end)
+        elif eid == E.ATTACHMENTS:
+            _scan_attachments(f, st, data_start, data_end)
         pos = data_end
 
 
@@ -145,6 +151,45 @@ def _scan_info(f, st: Structure, start: int, end: int) -> None:
             st.timecode_scale_ns = E.decode_uint(E.read_payload(f, off, size)) or 1_000_000
         elif eid == E.DURATION:
             st.duration = E.decode_float(E.read_payload(f, off, size))
+
+
+def _scan_tags(f, st: Structure, start: int, end: int) -> None:
+    for eid, off, size in _children(f, start, end):
+        if eid != E.TAG:
+            continue
+        target, uid, simple = "", 0, []
+        for cid, coff, csize in _children(f, off, off + size):
+            if cid == E.TARGETS:
+                for tid, toff, tsize in _children(f, coff, coff + csize):
+                    data = E.read_payload(f, toff, tsize)
+                    if tid == E.TARGET_TYPE:
+                        target = data.decode("utf-8", "replace")
+                    elif tid in (E.TAG_TRACK_UID, E.TAG_ATTACHMENT_UID):
+                        uid = E.decode_uint(data)
+            elif cid == E.SIMPLE_TAG:
+                name = value = ""
+                for tid, toff, tsize in _children(f, coff, coff + csize):
+                    if tid in (E.TAG_NAME, E.TAG_STRING):
+                        text = E.read_payload(f, toff, tsize).decode("utf-8", "replace")
+                        name, value = (text, value) if tid == E.TAG_NAME else (name, text)
+                simple.append((name, value))
+        st.tags += [(target, uid, name, value) for name, value in simple]
+
+
+def _scan_attachments(f, st: Structure, start: int, end: int) -> None:
+    for eid, off, size in _children(f, start, end):
+        if eid != E.ATTACHED_FILE:
+            continue
+        name = mime = ""
+        nbytes = 0
+        for cid, coff, csize in _children(f, off, off + size):
+            if cid == E.FILE_NAME:
+                name = E.read_payload(f, coff, csize).decode("utf-8", "replace")
+            elif cid == E.FILE_MIME_TYPE:
+                mime = E.read_payload(f, coff, csize).decode("utf-8", "replace")
+            elif cid == E.FILE_DATA:
+                nbytes = csize
+        st.attachments.append((name, mime, nbytes))
 
 
 def _scan_tracks(f, st: Structure, start: int, end: int) -> None:
