@@ -1,0 +1,384 @@
+"""`calibrate()`: inputs -> per-pair estimates -> pose graph -> world frame -> extrinsics."""
+
+from __future__ import annotations
+
+import itertools
+import re
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinfuse.calibrate import graph
+from kinfuse.calibrate.associate import associate
+from kinfuse.calibrate.icp import (
+    CROP_RADIUS_MM,
+    SensorCloud,
+    crop_frame,
+    pair_clouds,
+    refine_icp,
+    relative_pose,
+    skeleton_consistent,
+)
+from kinfuse.calibrate.skeleton import PairEstimate, estimate_skeleton, estimate_skeleton_average
+from kinfuse.calibrate.sources import SensorInput, group_inputs
+from kinfuse.calibrate.world import find_floor, spine_up, world_from_reference
+from kinfuse.errors import CalibrationError, UsageError
+from kinfuse.geometry import invert_transform
+from kinfuse.io.extrinsics import Extrinsics, write_extrinsics
+from kinfuse.skeleton import Confidence
+
+METHODS = ("auto", "skeleton", "skeleton-average", "icp", "checkerboard", "manual")
+WORLDS = ("floor", "sensor")
+DEPTH_STRIDE = 2  # every other row and column: 4x fewer points, still ~5 mm spacing at 3 m
+MAX_DEPTH_FRAMES = 40  # per sensor; spread over the recording
+MIN_DEPTH_GAP_USEC = 200_000
+FLOOR_FRAMES = 3
+
+
+@dataclass
+class CalibrationResult:
+    """What calibrate() found: the extrinsics (with per-sensor diagnostics) and how it got there."""
+
+    extrinsics: Extrinsics
+    reference: str
+    method: str
+    pairs: list[dict] = field(default_factory=list)
+    loop_closure: list[dict] = field(default_factory=list)
+    floor: dict | None = None
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    output: str | None = None
+    report: str | None = None
+    # for the report picture: per sensor, cropped clouds in the sensor frame and the skeleton
+    # start poses; the final poses are in `extrinsics`.
+    clouds: dict = field(default_factory=dict, repr=False)
+    start_poses: dict = field(default_factory=dict, repr=False)
+    skeletons: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def sensors(self) -> list[str]:
+        return self.extrinsics.sensors
+
+    def write(self, path) -> None:
+        write_extrinsics(path, self.extrinsics)
+        self.output = str(path)
+
+
+def calibrate(inputs, method: str = "auto", reference: str | None = None, world: str = "floor",
+              body=None, report=None, progress=None, output=None, board=(9, 6),
+              square_mm: float | None = None, icp_backend: str = "open3d") -> CalibrationResult:
+    """Calibrate every sensor of `inputs` into one world frame.
+
+    inputs: paths (body streams, MKV recordings, capture MCAPs; grouped by sensor, see
+    kinfuse.calibrate.sources) or already built SensorInput objects; for `manual`, one poses file.
+    method: auto (icp when every sensor has depth, else skeleton) | skeleton | skeleton-average |
+    icp | checkerboard | manual. reference: the sensor whose frame anchors the world (default:
+    the first sensor given). world: floor (z up, origin on the floor under the reference) or
+    sensor (the reference's frame). body: the reference person's body id in the reference
+    sensor, or {sensor: body id}. report: a PNG path for the calibration picture. output: where
+    to write the extrinsics JSON (only when calibration succeeded). progress(done, total, note).
+    """
+    t0 = time.perf_counter()
+    if method not in METHODS:
+        raise UsageError(f"unknown method {method!r} (expected one of {', '.join(METHODS)})")
+    if world not in WORLDS:
+        raise UsageError(f"unknown world frame {world!r} (expected floor or sensor)")
+    progress = progress or (lambda *a, **k: None)
+    if method == "manual":
+        from kinfuse.calibrate.manual import calibrate_manual
+
+        result = calibrate_manual(inputs, reference)
+    elif method == "checkerboard":
+        from kinfuse.calibrate.checkerboard import calibrate_checkerboard
+
+        result = calibrate_checkerboard(inputs, reference, board, square_mm, world, progress)
+    else:
+        result = _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
+                                   want_report=report is not None)
+    result.seconds = time.perf_counter() - t0
+    if report is not None:
+        from kinfuse.calibrate.report import draw_report
+
+        draw_report(result, report)
+        result.report = str(report)
+    if output is not None:
+        result.write(output)
+    return result
+
+
+def _inputs(inputs, progress) -> dict[str, SensorInput]:
+    items = list(inputs)
+    if items and all(isinstance(i, SensorInput) for i in items):
+        return {i.sensor: i for i in items}
+    if not items:
+        raise UsageError("no inputs: give the body streams (and MKVs for ICP) of two or more sensors")
+    return group_inputs(items, progress)
+
+
+def _body_filter(body, reference: str) -> dict[str, int]:
+    if body is None:
+        return {}
+    if isinstance(body, dict):
+        return {str(k): int(v) for k, v in body.items()}
+    return {reference: int(body)}
+
+
+def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
+                      want_report) -> CalibrationResult:
+    sensors_in = _inputs(inputs, progress)
+    names = list(sensors_in)
+    if len(names) < 2:
+        raise CalibrationError(f"only one sensor in the inputs ({', '.join(names) or 'none'}); "
+                               "calibration needs the streams of two or more sensors")
+    reference = reference or names[0]
+    if reference not in sensors_in:
+        raise UsageError(f"reference sensor {reference!r} is not among the inputs "
+                         f"({', '.join(names)})")
+    for s in sensors_in.values():
+        if s.bodies is None:
+            raise CalibrationError(
+                f"sensor {s.sensor}: no body stream given (only {s.depth.path if s.depth else '?'})"
+                f"; add its .bodies.jsonl (skeleton and ICP calibration start from the skeletons)")
+    has_depth = all(s.depth is not None for s in sensors_in.values())
+    if method == "auto":
+        method = "icp" if has_depth else "skeleton"
+    if method == "icp" and not has_depth:
+        missing = [s for s, v in sensors_in.items() if v.depth is None]
+        raise CalibrationError(
+            f"depth missing for ICP: no MKV or depth for sensor(s) {', '.join(missing)}; record "
+            "with depth (kinfuse record writes <sensor>.mkv) or use --method skeleton")
+    warnings = [w for s in sensors_in.values() for w in s.warnings]
+    bodies = {s: v.bodies for s, v in sensors_in.items()}
+    wanted = _body_filter(body, reference)
+
+    # 1. pairwise skeleton estimates (the later sensor of each pair is the source)
+    order = [reference] + [n for n in names if n != reference]
+    pairs = list(itertools.combinations(order, 2))
+    edges: list[PairEstimate] = []
+    corrs = {}
+    reasons: dict[str, list[str]] = {n: [] for n in names}
+    errors = []
+    estimator = estimate_skeleton_average if method == "skeleton-average" else estimate_skeleton
+    for k, (dst, src) in enumerate(pairs):
+        progress(k, len(pairs), f"skeletons {src}->{dst}")
+        try:
+            if method == "skeleton-average" and not (bodies[src].has_orientations
+                                                     and bodies[dst].has_orientations):
+                raise CalibrationError(
+                    f"sensors {src} and {dst}: skeleton-average needs joint orientations, which "
+                    "the body streams do not carry; use --method skeleton")
+            corr = associate(bodies[src], bodies[dst], wanted.get(src), wanted.get(dst))
+            est = estimator(corr, bodies[dst].joint_set)
+        except CalibrationError as e:
+            errors.append(str(e))
+            reasons[src].append(str(e))
+            reasons[dst].append(str(e))
+            continue
+        corrs[(src, dst)] = corr
+        edges.append(est)
+    progress(len(pairs), len(pairs), "pose graph")
+    if not edges and len(names) == 2:
+        raise CalibrationError(errors[0])
+    reason_text = {n: "; ".join(dict.fromkeys(r)) for n, r in reasons.items() if r}
+    sol = graph.solve(order, reference, edges, reason_text)
+    start_poses = dict(sol.sensor_to_ref)
+    final_edges = edges
+    icp_results = {}
+    clouds = {}
+    if method == "icp":
+        clouds = _load_clouds(sensors_in, corrs, progress)
+        final_edges = []
+        for k, e in enumerate(edges):
+            progress(k, len(edges), f"ICP {e.src}->{e.dst}")
+            start = relative_pose(sol.sensor_to_ref, e.src, e.dst)
+            sp, dp, frames, synced = pair_clouds(clouds[e.src], clouds[e.dst])
+            res = refine_icp(sp, dp, start, backend=icp_backend)
+            res.frames, res.synchronised = frames, synced
+            corr = corrs[(e.src, e.dst)]
+            if res.accepted:
+                ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
+                if not ok:
+                    res.accepted = False
+                    res.reason = (f"ICP result contradicts the skeletons (median joint residual "
+                                  f"{ri:.0f} mm vs {rs:.0f} mm at the start)")
+                    res.T = start
+            icp_results[(e.src, e.dst)] = res
+            if res.accepted:
+                n = max(res.src_points, 1)
+                rmse = res.inlier_rmse_mm
+                final_edges.append(PairEstimate(
+                    e.src, e.dst, res.T, "icp", frames_used=frames, points_used=res.src_points,
+                    residual_rms_mm=e.residual_rms_mm,
+                    rot_sigma_deg=float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50))),
+                    trans_sigma_mm=float(rmse / np.sqrt(n / 50)), info=dict(e.info)))
+            else:
+                warnings.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
+                final_edges.append(e)
+        sol = graph.solve(order, reference, final_edges, reason_text)
+
+    # 2. world frame
+    floor_info = None
+    world_from_ref = np.eye(4)
+    world_doc = {"frame": "sensor", "reference": reference, "units": "mm"}
+    if world == "floor":
+        floor = _floor(sensors_in[reference])
+        world_from_ref = world_from_reference(floor)
+        warnings += floor.warnings
+        floor_info = {"source": floor.source, "inliers": floor.inliers, "rms_mm": floor.rms_mm,
+                      "height_of_reference_mm": float(floor.d_mm)}
+        world_doc = {"frame": "floor", "reference": reference, "units": "mm", "up": "+z",
+                     "origin": "floor below the reference sensor",
+                     "x": "reference view direction on the floor", "floor": floor.source}
+    poses = {s: world_from_ref @ sol.sensor_to_ref[s] for s in order}
+
+    # 3. diagnostics per sensor, from the edge that places it (its tree parent)
+    by_pair = {frozenset((e.src, e.dst)): e for e in final_edges}
+    parent = {child: par for par, child in sol.tree_edges}
+    diagnostics = {}
+    pair_rows = []
+    for e in final_edges:
+        skel = next(x for x in edges if {x.src, x.dst} == {e.src, e.dst})
+        icp = icp_results.get((e.src, e.dst))
+        row = {"src": e.src, "dst": e.dst, "method": e.method, "frames": skel.frames_used,
+               "points": skel.points_used, "residual_rms_mm": skel.residual_rms_mm,
+               "in_tree": frozenset((e.src, e.dst)) in {frozenset(t) for t in sol.tree_edges}}
+        if icp is not None:
+            row.update(icp_fitness=icp.fitness, icp_inlier_rmse_mm=icp.inlier_rmse_mm,
+                       icp_accepted=icp.accepted, icp_moved_deg=icp.moved_deg,
+                       icp_moved_mm=icp.moved_mm, icp_points=icp.src_points,
+                       icp_frames=icp.frames, icp_reason=icp.reason)
+        pair_rows.append(row)
+    for s in order:
+        if s == reference:
+            diagnostics[s] = {"method": "reference", "frames": bodies[s].frames}
+            continue
+        e = by_pair[frozenset((s, parent[s]))]
+        row = next(r for r in pair_rows if {r["src"], r["dst"]} == {e.src, e.dst})
+        d = {"method": e.method, "relative_to": parent[s], "frames_used": row["frames"],
+             "points_used": row["points"], "residual_rms_mm": round(row["residual_rms_mm"], 2)}
+        if "icp_fitness" in row:
+            d.update(icp_fitness=round(row["icp_fitness"], 4),
+                     icp_inlier_rmse_mm=round(row["icp_inlier_rmse_mm"], 3)
+                     if np.isfinite(row["icp_inlier_rmse_mm"]) else None,
+                     icp_points=row["icp_points"], icp_frames=row["icp_frames"])
+        d["warnings"] = [w for w in warnings if re.search(rf"(^|[^\w-]){re.escape(s)}([^\w-]|$)", w)]
+        info = next(x for x in edges if {x.src, x.dst} == {e.src, e.dst}).info
+        if "flipped_frames" in info:
+            d["flipped_frames"] = info["flipped_frames"]
+        diagnostics[s] = d
+    used = {"skeleton": "skeleton", "skeleton-average": "skeleton-average", "icp": "icp"}[method]
+    result = CalibrationResult(
+        Extrinsics(poses, world_doc, diagnostics), reference, used, pair_rows,
+        sol.loop_closure, floor_info, list(dict.fromkeys(warnings)),
+        clouds={s: c for s, c in clouds.items()},
+        start_poses={s: world_from_ref @ start_poses[s] for s in order},
+        skeletons=_skeleton_samples(bodies, corrs) if want_report else {},
+    )
+    return result
+
+
+def _chosen_ids(corrs, sensor: str) -> set[int]:
+    ids = set()
+    for (src, dst), c in corrs.items():
+        for a, b, _n in c.track_pairs:
+            if src == sensor:
+                ids.add(a)
+            if dst == sensor:
+                ids.add(b)
+    return ids
+
+
+def _load_clouds(sensors_in, corrs, progress) -> dict[str, SensorCloud]:
+    """Per sensor: depth frames turned into points, cropped around the reference person."""
+    from kinfuse.camera import depth_to_points
+
+    out = {}
+    for k, (name, s) in enumerate(sensors_in.items()):
+        progress(k, len(sensors_in), f"depth {name}")
+        b = s.bodies
+        ids = _chosen_ids(corrs, name)
+        rows = np.isin(b.body_id, list(ids)) if ids else np.zeros(b.n_rows, bool)
+        t_rows = b.t_usec[rows]
+        pel = b.positions_mm[rows][:, b.joint_set.pelvis_index]
+        joints = b.positions_mm[rows]
+        order = np.argsort(t_rows, kind="stable")
+        t_rows, pel, joints = t_rows[order], pel[order], joints[order]
+        intr = s.depth.intrinsics()
+        times, pts, bodies_at = [], [], []
+        last = None
+        for t, depth in s.depth.frames():
+            if last is not None and t - last < MIN_DEPTH_GAP_USEC:
+                continue
+            if len(t_rows) == 0:
+                break
+            i = np.searchsorted(t_rows, t)
+            near = [j for j in (i - 1, i) if 0 <= j < len(t_rows) and abs(t_rows[j] - t) <= 70_000]
+            if not near:
+                continue
+            # every chosen body at (about) this instant: several when two people were used
+            j0 = near[0]
+            same = np.abs(t_rows - t_rows[j0]) <= 0
+            centres = pel[same]
+            last = t
+            p = depth_to_points(depth, intr, stride=DEPTH_STRIDE)
+            times.append(t)
+            pts.append(crop_frame(p, centres, CROP_RADIUS_MM).astype(np.float32))
+            bodies_at.append(joints[same].reshape(-1, 3))
+        if len(times) > MAX_DEPTH_FRAMES:
+            keep = np.linspace(0, len(times) - 1, MAX_DEPTH_FRAMES).round().astype(int)
+            times = [times[i] for i in keep]
+            pts = [pts[i] for i in keep]
+            bodies_at = [bodies_at[i] for i in keep]
+        out[name] = SensorCloud(name, np.array(times, dtype=np.int64), pts, bodies_at)
+    return out
+
+
+def _floor(ref: SensorInput):
+    """The floor in the reference sensor's frame from its depth, IMU and skeletons."""
+    from kinfuse.camera import depth_to_points
+
+    b = ref.bodies
+    js = b.joint_set
+    feet_idx = [i for i, n in enumerate(js.joint_names) if n.upper().startswith("FOOT")]
+    conf_ok = b.confidence[:, feet_idx] >= Confidence.MEDIUM
+    feet = b.positions_mm[:, feet_idx][conf_ok]
+    spine = spine_up(b.positions_mm, b.confidence, js)
+    gravity_up = None
+    points = None
+    if ref.depth is not None:
+        g = ref.depth.gravity_down()
+        if g is not None:
+            gravity_up = -np.asarray(g, dtype=float)
+        intr = ref.depth.intrinsics()
+        chunks = []
+        for _, depth in ref.depth.frames():
+            chunks.append(depth_to_points(depth, intr, stride=4))
+            if len(chunks) >= FLOOR_FRAMES:
+                break
+        if chunks:
+            points = np.concatenate(chunks)
+    floor = find_floor(points, gravity_up, spine, feet)
+    if gravity_up is not None and spine is not None and float(gravity_up @ spine) < 0.5:
+        floor.warnings.append(
+            f"sensor {ref.sensor}: the IMU's up and the people's spines disagree by "
+            f"{np.degrees(np.arccos(np.clip(gravity_up @ spine, -1, 1))):.0f} deg")
+    return floor
+
+
+def _skeleton_samples(bodies, corrs, n: int = 6) -> dict[str, np.ndarray]:
+    """A few frames of the reference person per sensor, in that sensor's frame (for the report)."""
+    out = {}
+    for name, b in bodies.items():
+        ids = _chosen_ids(corrs, name)
+        rows = np.nonzero(np.isin(b.body_id, list(ids)))[0]
+        if len(rows):
+            pick = rows[np.linspace(0, len(rows) - 1, min(n, len(rows))).round().astype(int)]
+            out[name] = b.positions_mm[pick]
+    return out
+
+
+def relative_to_reference(result: CalibrationResult, sensor: str) -> np.ndarray:
+    """reference <- sensor from a result (handy for comparing against ground truth)."""
+    ext = result.extrinsics
+    return invert_transform(ext.pose(result.reference)) @ ext.pose(sensor)

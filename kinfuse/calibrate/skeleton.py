@@ -1,0 +1,179 @@
+"""Skeleton-based pair calibration: robust weighted Kabsch over co-visible joints, and the paper's
+per-joint transform averaging kept for comparison.
+
+Left/right swaps (a body seen from behind reported as facing the sensor) do not move the joints
+on the body's centre line, so the first fit uses only those; each frame is then relabelled where
+the mirrored labelling fits better, and the final fit uses every confident joint with per-joint
+weights from their residual spread (hands and feet are noisier than the spine), trimming outlier
+joints and frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinfuse.errors import CalibrationError
+from kinfuse.geometry import (
+    apply_transform,
+    kabsch,
+    quat_to_matrix,
+    rotation_chordal_mean,
+)
+from kinfuse.skeleton import Confidence, JointSet
+
+TRIM_FACTOR = 2.5  # x median residual norm: ~3.8 sigma for isotropic 3-D noise
+MIN_TRIM_MM = 10.0
+FLIP_MARGIN = 0.8  # mirrored labelling must cut the frame's residual by 20% to be taken
+
+
+@dataclass
+class PairEstimate:
+    """dst <- src rigid transform from one method, with what it was based on."""
+
+    src: str
+    dst: str
+    T: np.ndarray  # 4x4, mm: p_dst = T @ p_src
+    method: str
+    frames_used: int = 0
+    points_used: int = 0
+    residual_rms_mm: float = float("nan")
+    rot_sigma_deg: float = float("nan")  # rough 1-sigma uncertainty, for pose-graph weights
+    trans_sigma_mm: float = float("nan")
+    info: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def centre_joints(js: JointSet) -> np.ndarray:
+    """Joints that a left/right swap leaves in place (spine, neck, head, nose)."""
+    return np.nonzero(js.mirror == np.arange(js.n_joints))[0]
+
+
+def residuals_mm(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(apply_transform(T, src_mm) - dst_mm, axis=-1)
+
+
+def fit_rigid(src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray, iterations: int = 8,
+              joint_weights: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted Kabsch with iterative trimming of outlier joints and frames.
+
+    src_mm, dst_mm: (F, J, 3); weights: (F, J), 0 for unusable joints. With `joint_weights`,
+    each joint column is weighted by the inverse of its residual variance. Returns
+    (T dst <- src, inlier mask (F, J)).
+    """
+    usable = weights > 0
+    if usable.sum() < 3:
+        raise CalibrationError("fewer than 3 usable joints to fit a transform")
+    inl = usable.copy()
+    w = weights.astype(float)
+    T = np.eye(4)
+    for _ in range(iterations):
+        if inl.sum() < 3:
+            break
+        T = kabsch(src_mm[inl], dst_mm[inl], w[inl])
+        r = residuals_mm(T, src_mm, dst_mm)
+        med = np.median(r[inl])
+        thr = max(TRIM_FACTOR * med, MIN_TRIM_MM)
+        # A frame whose typical joint is off (flip, wrong person, time glitch) goes whole.
+        rf = np.where(usable, r, np.nan)
+        with np.errstate(all="ignore"):
+            frame_med = np.nanmedian(rf, axis=1) if rf.shape[1] else np.zeros(len(rf))
+        frame_ok = np.nan_to_num(frame_med, nan=np.inf) <= thr
+        new = usable & (r <= thr) & frame_ok[:, None]
+        if joint_weights:
+            ss = np.where(new, r * r, 0.0).sum(axis=0)
+            cnt = new.sum(axis=0)
+            var = np.where(cnt > 0, ss / np.maximum(cnt, 1), np.inf)
+            floor = np.nanmedian(var[np.isfinite(var)]) * 0.05 if np.isfinite(var).any() else 1
+            w = weights / np.maximum(var, floor)[None, :]
+        if np.array_equal(new, inl) and not joint_weights:
+            break
+        inl = new
+    return T, inl
+
+
+def resolve_flips(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray,
+                  mirror: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Relabel src frames left/right where that fits `T` better. Returns (src, weights, flipped)."""
+    r0 = residuals_mm(T, src_mm, dst_mm)
+    r1 = residuals_mm(T, src_mm[:, mirror], dst_mm)
+    w1 = weights[:, mirror] * (weights > 0)
+    w0 = weights * (weights[:, mirror] > 0)  # compare both labellings on the same joints
+    with np.errstate(invalid="ignore"):
+        e0 = (w0 * r0 * r0).sum(1) / w0.sum(1)
+        e1 = (w1 * r1 * r1).sum(1) / w1.sum(1)
+    flipped = np.nan_to_num(e1, nan=np.inf) < FLIP_MARGIN**2 * np.nan_to_num(e0, nan=np.inf)
+    src = np.where(flipped[:, None, None], src_mm[:, mirror], src_mm)
+    w = np.where(flipped[:, None], weights[:, mirror], weights)
+    return src, w, flipped
+
+
+def _sigmas(src_mm: np.ndarray, inl: np.ndarray, rms: float) -> tuple[float, float]:
+    """Rough 1-sigma rotation (deg) and translation (mm) of a Kabsch fit on the inliers.
+
+    Frames are not independent (slow per-track bias), so count frames at most once per 10.
+    """
+    pts = src_mm[inl]
+    n_eff = max(1.0, inl.sum() / 10.0)
+    lever = np.sqrt(np.mean(np.sum((pts - pts.mean(0)) ** 2, axis=1))) if len(pts) else 1.0
+    rot = np.degrees(rms / (max(lever, 1.0) * np.sqrt(n_eff)))
+    return float(rot), float(rms / np.sqrt(n_eff))
+
+
+def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDIUM,
+                      ) -> PairEstimate:
+    """Robust weighted Kabsch on a Correspondence (see the module docstring)."""
+    from kinfuse.skeleton import DEFAULT_WEIGHTS
+
+    both = (corr.src_conf >= min_conf) & (corr.dst_conf >= min_conf)
+    conf_w = np.minimum(DEFAULT_WEIGHTS[corr.src_conf], DEFAULT_WEIGHTS[corr.dst_conf]) * both
+    centre = centre_joints(joint_set)
+    T0, _ = fit_rigid(corr.src_mm[:, centre], corr.dst_mm[:, centre], conf_w[:, centre])
+    src, w, flipped = resolve_flips(T0, corr.src_mm, corr.dst_mm, conf_w, joint_set.mirror)
+    T, inl = fit_rigid(src, corr.dst_mm, w, iterations=10, joint_weights=True)
+    r = residuals_mm(T, src, corr.dst_mm)
+    rms = float(np.sqrt(np.mean(r[inl] ** 2)))
+    frames = int(inl.any(axis=1).sum())
+    rot_s, trans_s = _sigmas(src, inl, rms)
+    est = PairEstimate(
+        corr.src, corr.dst, T, "skeleton", frames_used=frames, points_used=int(inl.sum()),
+        residual_rms_mm=rms, rot_sigma_deg=rot_s, trans_sigma_mm=trans_s,
+        info={"flipped_frames": int(flipped.sum()), "frames_paired": corr.n_frames,
+              "joints_trimmed": int((w > 0).sum() - inl.sum()),
+              "body_pairs": [list(p) for p in corr.track_pairs]},
+    )
+    if frames < 0.5 * corr.n_frames:
+        est.warnings.append(f"{corr.src}->{corr.dst}: only {frames} of {corr.n_frames} paired "
+                            "frames survived trimming")
+    return est
+
+
+def estimate_skeleton_average(corr, joint_set: JointSet, min_conf: int = Confidence.MEDIUM,
+                              ) -> PairEstimate:
+    """The paper's variant: every joint at `min_conf` or better in both sensors gives a full
+    transform from its orientation and position; rotations by the chordal L2 mean (Hartley et
+    al. 2013), translations by their plain mean. No trimming, by design."""
+    w = (corr.src_conf >= min_conf) & (corr.dst_conf >= min_conf)
+    if w.sum() < 3:
+        raise CalibrationError(f"sensors {corr.src} and {corr.dst}: no joint seen at MEDIUM "
+                               "confidence or better by both")
+    Ra = quat_to_matrix(corr.src_quat[w])  # joint -> src
+    Rb = quat_to_matrix(corr.dst_quat[w])  # joint -> dst
+    Rj = Rb @ np.swapaxes(Ra, -1, -2)  # src -> dst, one per joint sample
+    R = rotation_chordal_mean(Rj)
+    tj = corr.dst_mm[w] - np.einsum("kij,kj->ki", Rj, corr.src_mm[w])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = tj.mean(axis=0)
+    r = residuals_mm(T, corr.src_mm, corr.dst_mm)[w]
+    rms = float(np.sqrt(np.mean(r**2)))
+    n = int(w.sum())
+    return PairEstimate(
+        corr.src, corr.dst, T, "skeleton-average", frames_used=int(w.any(axis=1).sum()),
+        points_used=n, residual_rms_mm=rms,
+        rot_sigma_deg=float(np.degrees(np.sqrt(np.mean(np.sum(
+            (Rj - R) ** 2, axis=(1, 2))) / 2) / np.sqrt(max(n / 10, 1)))),
+        trans_sigma_mm=float(np.std(tj, axis=0).mean() / np.sqrt(max(n / 10, 1))),
+        info={"frames_paired": corr.n_frames, "body_pairs": [list(p) for p in corr.track_pairs]},
+    )

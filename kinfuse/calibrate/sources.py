@@ -1,0 +1,257 @@
+"""Calibration inputs grouped by sensor: body streams, depth (MKV or capture MCAP), IMU gravity.
+
+Grouping rules (first that applies):
+- a body stream's sensor is its header `sensor` (JSONL), or what its reader reports (file stem
+  for offline_processor JSON / NTU); a capture MCAP contributes every sensor it holds;
+- an MKV is matched to a sensor by, in order: `session.json` in the same folder (the recorder's
+  map of sensor ids to serials), its serial when that equals a body stream's sensor id, its file
+  stem (`<sensor>.mkv` beside `<sensor>.bodies.jsonl`, as `kinfuse record` writes), else its
+  serial (or the stem when it has none).
+Two body streams or two depth sources for one sensor are an error naming both files.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kinfuse.calibrate.bodies import SensorBodies
+from kinfuse.errors import CalibrationError, FormatError
+
+
+class DepthSource:
+    """One sensor's depth frames; opened lazily, streamed."""
+
+    sensor: str
+    path: str
+
+    def intrinsics(self):
+        raise NotImplementedError
+
+    def frames(self) -> Iterator[tuple[int, np.ndarray]]:
+        """(timestamp usec, depth uint16 (H, W) mm)."""
+        raise NotImplementedError
+
+    def gravity_down(self) -> np.ndarray | None:
+        """Unit vector of gravity (down) in the depth camera frame, or None without an IMU."""
+        return None
+
+
+class MkvDepthSource(DepthSource):
+    def __init__(self, path: str, sensor: str, time_offset_usec: int = 0):
+        self.path, self.sensor, self.time_offset_usec = str(path), sensor, time_offset_usec
+        self._intr = None
+
+    def _reader(self):
+        from kinfuse.io.mkv import MkvReader
+
+        return MkvReader(self.path)
+
+    def intrinsics(self):
+        if self._intr is None:
+            with self._reader() as r:
+                if r.depth_mode in ("OFF", "PASSIVE_IR"):
+                    raise CalibrationError(f"{self.path}: recorded without depth (depth mode "
+                                           f"{r.depth_mode}); record with a depth mode for ICP")
+                self._intr = r.calibration.depth
+        return self._intr
+
+    def frames(self):
+        with self._reader() as r:
+            for t, d in r.depth_frames():
+                yield t + self.time_offset_usec, d
+
+    def gravity_down(self):
+        with self._reader() as r:
+            if r.imu_mode == "OFF" and not any(t["name"] == "IMU" for t in r.tracks):
+                return None
+            try:
+                return r.gravity_in_depth_frame()
+            except FormatError:
+                return None
+
+
+class McapDepthSource(DepthSource):
+    """Depth of one sensor in a capture MCAP (`/<sensor>/depth`, foxglove.RawImage 16UC1)."""
+
+    def __init__(self, path: str, sensor: str, time_offset_usec: int = 0):
+        self.path, self.sensor, self.time_offset_usec = str(path), sensor, time_offset_usec
+        self._intr = None
+
+    def _reader(self):
+        from kinfuse.io.mcap import McapCaptureReader
+
+        return McapCaptureReader(self.path)
+
+    def intrinsics(self):
+        if self._intr is None:
+            from kinfuse.camera import CameraCalibration
+
+            with self._reader() as r:
+                raw = r.calibration_json(self.sensor)
+            if raw is None:
+                raise CalibrationError(f"{self.path}: no /{self.sensor}/calibration to turn its "
+                                       "depth into points")
+            self._intr = CameraCalibration.from_json(raw, path=f"{self.path}:/{self.sensor}").depth
+        return self._intr
+
+    def frames(self):
+        with self._reader() as r:
+            for t, d in r.depth_frames(self.sensor):
+                yield t + self.time_offset_usec, d
+
+
+class ArrayDepthSource(DepthSource):
+    """In-memory depth (simulator captures, tests)."""
+
+    def __init__(self, sensor: str, frames: list, intrinsics, gravity_down=None,
+                 path: str = "<memory>"):
+        self.sensor, self.path = sensor, path
+        self._frames, self._intr, self._g = frames, intrinsics, gravity_down
+
+    def intrinsics(self):
+        return self._intr
+
+    def frames(self):
+        yield from self._frames
+
+    def gravity_down(self):
+        return None if self._g is None else np.asarray(self._g, dtype=float)
+
+
+@dataclass
+class SensorInput:
+    """Everything given for one sensor."""
+
+    sensor: str
+    bodies: SensorBodies | None = None
+    bodies_path: str | None = None
+    depth: DepthSource | None = None
+    serial: str | None = None
+    other_paths: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _session_serials(folder: Path) -> dict[str, str]:
+    """serial -> sensor id from a recorder's session.json, if there is one we can read."""
+    path = folder / "session.json"
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    sensors = doc.get("sensors") if isinstance(doc, dict) else None
+    items = []
+    if isinstance(sensors, dict):
+        items = [(k, v) for k, v in sensors.items() if isinstance(v, dict)]
+    elif isinstance(sensors, list):
+        items = [(v.get("id") or v.get("sensor"), v) for v in sensors if isinstance(v, dict)]
+    return {str(v["serial"]): str(k) for k, v in items if k and v.get("serial")}
+
+
+def _load_bodies(path: str, sensor: str | None = None) -> SensorBodies:
+    from kinfuse.io import open_stream
+
+    with open_stream(path, sensor=sensor) as s:
+        bodies = SensorBodies.from_frames(s.info.sensor, s.info.joint_set, iter(s),
+                                          s.info.time_offset_usec)
+        bodies.warnings = list(s.warnings)
+    return bodies
+
+
+def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
+    """Read the body streams and open the depth sources of every input, grouped by sensor."""
+    from kinfuse.io import detect_kind
+
+    out: dict[str, SensorInput] = {}
+    mkvs: list[str] = []
+    paths = [str(p) for p in paths]
+
+    def slot(sensor: str) -> SensorInput:
+        return out.setdefault(sensor, SensorInput(sensor))
+
+    def add_bodies(b: SensorBodies, path: str):
+        s = slot(b.sensor)
+        if s.bodies is not None:
+            raise CalibrationError(f"two body streams for sensor {b.sensor}: {s.bodies_path} and "
+                                   f"{path}; give one per sensor")
+        s.bodies, s.bodies_path = b, path
+        s.warnings += b.warnings
+
+    for i, p in enumerate(paths):
+        if progress:
+            progress(i, len(paths), Path(p).name)
+        kind = detect_kind(p)
+        if kind == "mkv":
+            mkvs.append(p)
+        elif kind == "mcap":
+            from kinfuse.io.mcap import McapCaptureReader
+
+            with McapCaptureReader(p) as r:
+                sensors = list(r.sensors)
+                with_depth = {s for s in sensors if _mcap_has_depth(r, s)}
+            if not sensors:
+                raise FormatError(p, None, "capture MCAP without any /<sensor>/bodies channel")
+            for sensor in sensors:
+                try:
+                    add_bodies(_load_bodies(p, sensor), p)
+                except FormatError:
+                    if sensor not in with_depth:
+                        raise
+                if sensor in with_depth:
+                    _set_depth(slot(sensor), McapDepthSource(p, sensor))
+        elif kind in ("bodies_jsonl", "k4abt_json", "ntu"):
+            add_bodies(_load_bodies(p), p)
+        else:
+            raise FormatError(p, None, f"is a {kind} file; calibrate takes body streams, MKV "
+                                       "recordings and capture MCAPs")
+    known = set(out)
+    for p in mkvs:
+        from kinfuse.io.mkv import MkvReader
+
+        with MkvReader(p) as r:
+            serial = r.serial
+        sensor = mkv_sensor(p, serial, known)
+        s = slot(sensor)
+        s.serial = serial
+        offset = s.bodies.time_offset_usec if s.bodies is not None else 0
+        _set_depth(s, MkvDepthSource(p, sensor, offset))
+    if progress:
+        progress(len(paths), len(paths), "inputs read")
+    return out
+
+
+def _mcap_has_depth(reader, sensor: str) -> bool:
+    has = getattr(reader, "has_depth", None)
+    if callable(has):
+        return bool(has(sensor))
+    topics = getattr(reader, "topics", None)
+    if topics is not None:
+        return f"/{sensor}/depth" in set(topics)
+    return True
+
+
+def _set_depth(s: SensorInput, src: DepthSource) -> None:
+    if s.depth is not None:
+        raise CalibrationError(f"two depth sources for sensor {s.sensor}: {s.depth.path} and "
+                               f"{src.path}; give one per sensor")
+    s.depth = src
+
+
+def mkv_sensor(path: str, serial: str | None, known: set[str]) -> str:
+    """The sensor id of an MKV (see the module docstring for the order of the rules)."""
+    p = Path(path)
+    by_serial = _session_serials(p.parent)
+    if serial and serial in by_serial:
+        return by_serial[serial]
+    if serial and serial in known:
+        return serial
+    stem = p.name.split(".", 1)[0]
+    if stem in known:
+        return stem
+    return serial or stem
