@@ -415,6 +415,8 @@ def depth_to_points(depth, intrinsics: Intrinsics, stride: int = 1) -> np.ndarra
     """Depth image (H, W) uint16 mm -> (M, 3) float64 mm points of the valid (non-zero) pixels,
     row-major order, every `stride`-th row and column."""
     d = np.asarray(depth)
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
     if d.shape != (intrinsics.height, intrinsics.width):
         raise ValueError(f"depth image is {d.shape[1]}x{d.shape[0]}, intrinsics are for "
                          f"{intrinsics.width}x{intrinsics.height}")

@@ -77,6 +77,10 @@ def test_round_trip_with_kinfuse_reader(written):
         np.testing.assert_array_equal(imu, np.concatenate([_imu(t) for t in ts]))
         assert r.calibration_json == CAL
         assert r.calibration.depth.fx == pytest.approx(504.6076, abs=1e-3)
+        caps = list(r.captures())
+        assert [c[0] for c in caps] == ts
+        np.testing.assert_array_equal(caps[2][1], depth[2])
+        np.testing.assert_array_equal(caps[2][2], ir[2])
         tracks = {t["name"]: t for t in r.tracks}
         assert tracks["DEPTH"]["frames"] == 6 and tracks["IMU"]["frames"] == 48
         assert tracks["DEPTH"]["fps"] == pytest.approx(30.0, abs=1e-3)
@@ -192,6 +196,7 @@ def test_other_modes_and_options(tmp_path):
         assert r.calibration.depth.width == 320
         assert [t for t, _ in r.depth_frames()] == [10_000, 76_667]
         assert list(r.ir_frames()) == [] and r.imu_samples().shape == (0, 8)
+        assert [(t, i) for t, _, i in r.captures()] == [(10_000, None), (76_667, None)]
         assert "K4A_SUBORDINATE_DELAY_NS" not in r.tags
         assert json.loads(r.calibration_json)["CalibrationInformation"]
 

@@ -469,6 +469,23 @@ class MkvReader:
         if bad:
             self.warnings.append(f"{self.path}: skipped {bad} {name} frame(s) of the wrong size")
 
+    def captures(self) -> Iterator[tuple[int, np.ndarray | None, np.ndarray | None]]:
+        """(device timestamp usec, depth or None, IR or None) per capture: the DEPTH and IR
+        streams merged by timestamp (a capture's blocks share one)."""
+        depth = self.depth_frames()
+        ir = self.ir_frames()
+        d, i = next(depth, None), next(ir, None)
+        while d is not None or i is not None:
+            if i is None or (d is not None and d[0] < i[0]):
+                yield d[0], d[1], None
+                d = next(depth, None)
+            elif d is None or i[0] < d[0]:
+                yield i[0], None, i[1]
+                i = next(ir, None)
+            else:
+                yield d[0], d[1], i[1]
+                d, i = next(depth, None), next(ir, None)
+
     def depth_frames(self) -> Iterator[tuple[int, np.ndarray]]:
         """(device timestamp usec, depth mm as uint16 (H, W)) per capture, streaming."""
         return self._image_frames("DEPTH")
