@@ -76,3 +76,15 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path):
     assert "line 2" in result.output and "Traceback" not in result.output
     missing = runner.invoke(app, ["inspect", str(tmp_path / "nope.mkv")])
     assert missing.exit_code == 2
+
+
+def test_cli_inspects_the_real_recording(data_dir):
+    result = runner.invoke(app, ["inspect", str(data_dir / "recording.mkv"), "--json"])
+    assert result.exit_code == 0, result.output
+    s = orjson.loads(result.stdout)
+    assert s["serial"] == "001514394512" and s["depth_mode"] == "NFOV_UNBINNED"
+    assert s["wired_sync_mode"] == "STANDALONE" and s["start_offset_usec"] == 336277
+    assert s["depth_intrinsics"]["fx"] == 504.6076 and s["depth_intrinsics"]["cy"] == 348.8297
+    assert [t["name"] for t in s["tracks"]] == ["COLOR", "DEPTH", "IR", "IMU"]
+    table = runner.invoke(app, ["inspect", str(data_dir / "recording.mkv")])
+    assert "track DEPTH" in table.stdout and "b16g 640x576" in table.stdout

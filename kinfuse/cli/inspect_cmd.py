@@ -36,7 +36,13 @@ def _table(summary: dict) -> Table:
         k for k in summary if k not in _LEAD and k not in ("path", "warnings", "sensors", "pairs")
         and not k.startswith("_"))
     for k in keys:
-        table.add_row(k, _fmt(summary[k]))
+        if k == "tracks":
+            for t in summary[k]:
+                size = f" {t['width']}x{t['height']}" if t.get("width") else ""
+                table.add_row(f"track {t['name']}", f"{t.get('fourcc') or t['codec']}{size}, "
+                              f"{t.get('mode') or '-'}, {t.get('frames', '?')} frames")
+        else:
+            table.add_row(k, _fmt(summary[k]))
     if isinstance(summary.get("sensors"), dict):  # extrinsics
         for s, d in summary["sensors"].items():
             table.add_row(f"sensor {s}", _fmt(d))
