@@ -1,0 +1,225 @@
+"""What a body tracker reports, given the truth: visibility, track life, errors, confidences.
+
+Per sensor a `SensorTracker` keeps one track slot per simulated person. Each frame:
+- visibility (`joint_visibility`): a joint is in view when it projects into a measured pixel,
+  in range when its depth is within the camera's range, occluded when the ray from the sensor to
+  it hits something clearly in front of it (the room, another person, or its own body when the
+  hit is deeper than the joint sits inside its own mesh, e.g. the far arm behind the torso);
+- track life: a person becomes a body (new body_id) after `acquire_frames` frames with at least
+  `acquire_score` of their joints visible, and is lost after `lose_frames` frames below
+  `lose_score`; a re-acquired person always gets a new id, as the SDK does;
+- errors, in the sensor frame: white jitter growing towards the extremities and with distance
+  (larger along the depth axis), a per-track body bias (Ornstein-Uhlenbeck, tens of mm) plus a
+  smaller per-joint one, and extra drift on joints the tracker cannot see;
+- confidence: MEDIUM when visible, LOW when occluded or out of view, NONE out of depth range
+  (the SDK never reports HIGH);
+- front/back confusion: while a person faces away from the sensor, stretches of frames come out
+  mirrored (left/right labels swapped, the body taken to face the sensor).
+All random draws have the same shapes every frame, so a stream depends only on the seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinfuse.geometry import matrix_to_quat
+from kinfuse.skeleton import K4ABT32, BodyFrame, Confidence
+
+J = K4ABT32.n_joints
+
+# How far from the trunk each joint is, for jitter and bias scaling (1 = pelvis).
+_EXTREMITY = {
+    "PELVIS": 1.0, "SPINE_NAVEL": 1.0, "SPINE_CHEST": 1.0, "NECK": 1.2, "CLAVICLE": 1.2,
+    "HIP": 1.2, "SHOULDER": 1.4, "HEAD": 1.4, "ELBOW": 1.8, "KNEE": 1.8, "NOSE": 1.8,
+    "EYE": 1.8, "EAR": 1.8, "WRIST": 2.4, "ANKLE": 2.4, "HAND": 3.0, "FOOT": 3.0,
+    "HANDTIP": 4.0, "THUMB": 4.0,
+}  # fmt: skip
+EXTREMITY = np.array([_EXTREMITY[n.removesuffix("_LEFT").removesuffix("_RIGHT")]
+                      for n in K4ABT32.joint_names])
+
+
+@dataclass(frozen=True)
+class TrackingModel:
+    """Parameters of the simulated body tracker (mm, seconds, degrees)."""
+
+    jitter_mm: float = 4.0  # per axis, pelvis at 2 m; x EXTREMITY, x (0.5 + 0.25 * depth_m)
+    depth_axis_factor: float = 1.5  # jitter along the camera z axis is larger
+    body_bias_mm: float = 20.0  # per axis, stationary sigma of the per-track offset
+    body_bias_tau_s: float = 4.0
+    joint_bias_mm: float = 5.0  # per axis, x EXTREMITY
+    joint_bias_tau_s: float = 1.5
+    hidden_mm: float = 30.0  # per axis, extra drift of joints the tracker cannot see
+    hidden_tau_s: float = 1.0
+    orientation_deg: float = 3.0  # x EXTREMITY
+    min_depth_mm: float = 500.0
+    max_depth_mm: float = 3860.0
+    self_margin_mm: float = 60.0  # own-body hits this much deeper than the joint's depth in it
+    other_margin_mm: float = 40.0  # anything else this much in front of the joint occludes it
+    acquire_score: float = 0.6
+    acquire_frames: int = 5
+    lose_score: float = 0.3
+    lose_frames: int = 8
+    facing_away_deg: float = 110.0
+    flip_onset_s: float = 1.5  # mean wait before a mirrored stretch while facing away
+    flip_mean_s: float = 2.0
+    flip_min_s: float = 0.5
+    flip_at_acquire: float = 0.5  # chance a body first seen from behind starts mirrored
+
+    def jitter_sigma_mm(self, depth_mm) -> np.ndarray:
+        """(..., J) per-axis white jitter (the depth axis gets `depth_axis_factor` more)."""
+        z = np.asarray(depth_mm, float)[..., None] / 1000.0
+        return self.jitter_mm * EXTREMITY * (0.5 + 0.25 * np.maximum(z, 0.0))
+
+    def bound_mm(self, depth_mm, hidden) -> np.ndarray:
+        """(..., J) a distance every reported joint stays within of the truth: 6 sigma of the
+        combined errors on the worst (depth) axis, so a 3D miss is a < 1e-7 event; `hidden`
+        (..., J) joints include their extra drift."""
+        var = (self.body_bias_mm ** 2 + (self.joint_bias_mm * EXTREMITY) ** 2
+               + (self.jitter_sigma_mm(depth_mm) * self.depth_axis_factor) ** 2)
+        var = var + np.where(hidden, 2.0 * self.hidden_mm ** 2, 0.0)
+        return 6.0 * np.sqrt(var)
+
+
+def joint_visibility(scene, origin_mm: np.ndarray, joints_world: np.ndarray,
+                     own_depth_mm: np.ndarray, model: TrackingModel) -> np.ndarray:
+    """(P, J) True where the line of sight from `origin_mm` to a joint is blocked.
+
+    Person p is geometry p + 1 in `scene` (see scene.raycaster); `own_depth_mm` (P, J) is how
+    deep each joint sits inside its own mesh.
+    """
+    import open3d as o3d
+
+    P = len(joints_world)
+    d = joints_world - origin_mm
+    rays = np.concatenate([np.broadcast_to(origin_mm, d.shape), d], axis=2).reshape(-1, 6)
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    t = hit["t_hit"].numpy().reshape(P, J)
+    gid = hit["geometry_ids"].numpy().reshape(P, J).astype(np.int64)
+    gap = (1.0 - t) * np.linalg.norm(d, axis=2)  # how far in front of the joint the hit is
+    own = gid == (np.arange(P) + 1)[:, None]
+    margin = np.where(own, own_depth_mm + model.self_margin_mm, model.other_margin_mm)
+    return np.isfinite(t) & (t < 1.0) & (gap > margin)
+
+
+@dataclass
+class Report:
+    """One sensor's body frame and which person each reported body is."""
+
+    frame: BodyFrame
+    person_index: np.ndarray  # (N,) index into the simulated people
+    flipped: np.ndarray  # (N,) bool, reported mirrored
+
+
+@dataclass
+class SensorTracker:
+    """Track slots of all P people for one sensor; `step` once per body frame."""
+
+    n_people: int
+    rng: np.random.Generator
+    model: TrackingModel = field(default_factory=TrackingModel)
+    dt_s: float = 1 / 30
+
+    def __post_init__(self):
+        P = self.n_people
+        self.tracked = np.zeros(P, bool)
+        self.body_id = np.zeros(P, np.int64)
+        self.good = np.zeros(P, np.int64)
+        self.bad = np.zeros(P, np.int64)
+        self.flipped = np.zeros(P, bool)
+        self.flip_left_s = np.zeros(P)
+        self.bias_body = np.zeros((P, 3))
+        self.bias_joint = np.zeros((P, J, 3))
+        self.bias_hidden = np.zeros((P, J, 3))
+        self.next_id = 1
+
+    def _ou(self, x: np.ndarray, sigma, tau_s: float, noise: np.ndarray) -> np.ndarray:
+        a = np.exp(-self.dt_s / tau_s)
+        return x * a + np.asarray(sigma) * np.sqrt(1 - a * a) * noise
+
+    def step(self, timestamp_usec: int, frame_id: int, joints: np.ndarray, frames: np.ndarray,
+             mirror_joints: np.ndarray, mirror_frames: np.ndarray, in_view: np.ndarray,
+             occluded: np.ndarray, facing_cos: np.ndarray) -> Report:
+        """joints (P, J, 3) and frames (P, J, 3, 3) in this sensor's frame, their mirrored
+        versions (see body.mirrored), in_view/occluded (P, J), facing_cos (P,): cosine between
+        where each person faces and the direction to the sensor."""
+        m, rng, P = self.model, self.rng, self.n_people
+        # Fixed-shape draws every frame (see the module docstring).
+        n_body, n_joint, n_hidden = (rng.standard_normal((P, 3)), rng.standard_normal((P, J, 3)),
+                                     rng.standard_normal((P, J, 3)))
+        n_jitter, n_rot = rng.standard_normal((P, J, 3)), rng.standard_normal((P, J, 3))
+        u_flip, u_dur = rng.random(P), rng.random(P)
+        n_init = rng.standard_normal((P, 3)), rng.standard_normal((P, J, 3))
+
+        depth = joints[..., 2]
+        in_range = (depth >= m.min_depth_mm) & (depth <= m.max_depth_mm)
+        visible = in_view & in_range & ~occluded
+        score = visible.mean(axis=1)
+
+        # Track life, with hysteresis both ways.
+        self.good = np.where(~self.tracked & (score >= m.acquire_score), self.good + 1, 0)
+        self.bad = np.where(self.tracked & (score < m.lose_score), self.bad + 1, 0)
+        lost = self.tracked & (self.bad >= m.lose_frames)
+        new = ~self.tracked & (self.good >= m.acquire_frames)
+        self.tracked = (self.tracked & ~lost) | new
+        self.good[new] = 0
+        self.flipped[lost] = False
+        for i in np.flatnonzero(new):
+            self.body_id[i] = self.next_id
+            self.next_id += 1
+        self.bias_body[new] = m.body_bias_mm * n_init[0][new]
+        self.bias_joint[new] = (m.joint_bias_mm * EXTREMITY[:, None]) * n_init[1][new]
+        self.bias_hidden[new] = 0.0
+
+        self.bias_body = self._ou(self.bias_body, m.body_bias_mm, m.body_bias_tau_s, n_body)
+        self.bias_joint = self._ou(self.bias_joint, m.joint_bias_mm * EXTREMITY[:, None],
+                                   m.joint_bias_tau_s, n_joint)
+        self.bias_hidden = self._ou(self.bias_hidden, m.hidden_mm, m.hidden_tau_s, n_hidden)
+
+        self._flip(new, facing_cos, u_flip, u_dur)
+
+        idx = np.flatnonzero(self.tracked)
+        flip = self.flipped[idx]
+        pos = np.where(flip[:, None, None], mirror_joints[idx], joints[idx])
+        rot = np.where(flip[:, None, None, None], mirror_frames[idx], frames[idx])
+        # Visibility follows the labels: a mirrored label shows its true counterpart.
+        vis_lab = np.where(flip[:, None], visible[idx][:, K4ABT32.mirror], visible[idx])
+        rng_lab = np.where(flip[:, None], in_range[idx][:, K4ABT32.mirror], in_range[idx])
+        depth_lab = pos[..., 2]
+        sigma = m.jitter_sigma_mm(depth_lab)[..., None] * np.array([1.0, 1.0,
+                                                                    m.depth_axis_factor])
+        err = self.bias_body[idx][:, None] + self.bias_joint[idx] + sigma * n_jitter[idx]
+        err += np.where(vis_lab[..., None], 0.0,
+                        self.bias_hidden[idx] + m.hidden_mm * n_hidden[idx])
+        conf = np.where(vis_lab, Confidence.MEDIUM, Confidence.LOW)
+        conf = np.where(rng_lab, conf, Confidence.NONE).astype(np.uint8)
+        quat = matrix_to_quat(_small_rotations(n_rot[idx] * np.radians(m.orientation_deg)
+                                               * EXTREMITY[:, None]) @ rot)
+        frame = BodyFrame(int(timestamp_usec), int(frame_id), self.body_id[idx].copy(),
+                          pos + err, quat, conf)
+        return Report(frame, idx, flip.copy())
+
+    def _flip(self, new, facing_cos, u_flip, u_dur):
+        m = self.model
+        away = facing_cos < np.cos(np.radians(m.facing_away_deg))
+        duration = m.flip_min_s - m.flip_mean_s * np.log1p(-u_dur)  # min + exponential
+        self.flip_left_s -= self.dt_s
+        end = self.flipped & ((self.flip_left_s <= 0) | (facing_cos > 0))
+        self.flipped &= ~end
+        start_new = new & away & (u_flip < m.flip_at_acquire)
+        p_start = self.dt_s / m.flip_onset_s
+        start = (self.tracked & ~new & ~self.flipped & away & (u_flip < p_start)) | start_new
+        self.flipped |= start
+        self.flip_left_s = np.where(start, duration, self.flip_left_s)
+
+
+def _small_rotations(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (Rodrigues)."""
+    theta = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    k = rotvec / np.maximum(theta, 1e-12)
+    K = np.zeros(rotvec.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
+    s, c = np.sin(theta)[..., None], np.cos(theta)[..., None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)

@@ -1,0 +1,187 @@
+"""People moving on the floor: waypoints, pauses, a social-force model to avoid each other.
+
+Each person follows a `PersonSpec`: wander between random free waypoints for `wander_s` seconds,
+then walk the scripted `route`, then stand at its last point. A `Crowd` steps everyone at the
+body-stream rate and exposes floor position, velocity, heading and gait phase as arrays over
+people; the body model (body.py) turns that into joints. Units: mm, seconds, radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinfuse.record.sim.scene import Room
+
+RADIUS_MM = 260.0  # a person's footprint for avoidance
+ARRIVE_MM = 250.0  # a waypoint counts as reached within this distance
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """Walk to (x, y), stay `pause_s` there (inf: for good) facing `face_xy` when given."""
+
+    x: float
+    y: float
+    pause_s: float = 0.0
+    face_xy: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class PersonSpec:
+    """How one person moves. `height_mm` None draws one from the seed."""
+
+    start_xy: tuple[float, float]
+    route: tuple[Waypoint, ...] = ()
+    wander_s: float = float("inf")  # random waypoints for this long before the route
+    speed_mm_s: float = 1200.0
+    height_mm: float | None = None
+    start_heading_deg: float = 0.0
+    pause_range_s: tuple[float, float] = (0.5, 3.0)  # pauses at random waypoints
+    wander_region: tuple[float, float, float, float] | None = None  # x0, y0, x1, y1 mm
+
+
+@dataclass
+class CrowdState:
+    """Everyone at one instant (arrays over P people)."""
+
+    xy_mm: np.ndarray  # (P, 2)
+    velocity_mm_s: np.ndarray  # (P, 2)
+    heading_rad: np.ndarray  # (P,) direction the body faces, from +x towards +y
+    phase_rad: np.ndarray  # (P,) gait cycle phase
+    gait_amp: np.ndarray  # (P,) 0 standing .. 1 walking at full speed
+
+
+@dataclass
+class _Goal:
+    target: np.ndarray
+    pause_s: float
+    face_xy: tuple[float, float] | None
+    random: bool
+    waited_s: float = 0.0
+    walking_s: float = 0.0
+    arrived: bool = False
+
+
+@dataclass
+class Crowd:
+    """The social-force crowd. Deterministic given `rng`; call `step()` once per frame."""
+
+    room: Room
+    people: list[PersonSpec]
+    rng: np.random.Generator
+    dt_s: float = 1 / 30
+    stride_mm: np.ndarray | None = None  # (P,) full gait cycle length, set by the body model
+    t_s: float = 0.0
+    _goals: list[_Goal] = field(default_factory=list, init=False)
+    _route_pos: list[int] = field(default_factory=list, init=False)
+
+    def __post_init__(self):
+        P = len(self.people)
+        self.xy = np.array([p.start_xy for p in self.people], dtype=float).reshape(P, 2)
+        self.vel = np.zeros((P, 2))
+        self.heading = np.radians([p.start_heading_deg for p in self.people]).astype(float)
+        self.phase = self.rng.uniform(0, 2 * np.pi, P)
+        self.amp = np.zeros(P)
+        self.v0 = np.array([p.speed_mm_s for p in self.people], dtype=float)
+        if self.stride_mm is None:
+            self.stride_mm = np.full(P, 1400.0)
+        self._route_pos = [0] * P
+        self._goals = [self._next_goal(i) for i in range(P)]
+
+    def state(self) -> CrowdState:
+        return CrowdState(self.xy.copy(), self.vel.copy(), self.heading.copy(),
+                          self.phase.copy(), self.amp.copy())
+
+    # -- goals -----------------------------------------------------------------------------------
+
+    def _next_goal(self, i: int) -> _Goal:
+        spec = self.people[i]
+        if self.t_s < spec.wander_s:
+            p = self.room.random_free_point(self.rng, 600.0, spec.wander_region)
+            return _Goal(p, float(self.rng.uniform(*spec.pause_range_s)), None, True)
+        k = self._route_pos[i]
+        if k < len(spec.route):
+            self._route_pos[i] = k + 1
+            wp = spec.route[k]
+            return _Goal(np.array([wp.x, wp.y], float), wp.pause_s, wp.face_xy, False)
+        # Route finished (or empty and no wandering): stand where we are.
+        return _Goal(self.xy[i].copy(), float("inf"), None, False, arrived=True)
+
+    def _update_goals(self):
+        for i, g in enumerate(self._goals):
+            spec = self.people[i]
+            if not g.arrived:
+                g.walking_s += self.dt_s
+                close = np.linalg.norm(g.target - self.xy[i]) < ARRIVE_MM
+                # A random waypoint blocked by others for long is given up.
+                if close or (g.random and g.walking_s > 20.0):
+                    g.arrived = True
+                continue
+            g.waited_s += self.dt_s
+            wander_over = g.random and self.t_s >= spec.wander_s
+            if g.waited_s >= g.pause_s or wander_over:
+                self._goals[i] = self._next_goal(i)
+
+    # -- dynamics --------------------------------------------------------------------------------
+
+    def step(self) -> CrowdState:
+        """Advance one frame and return the new state."""
+        dt = self.dt_s
+        self._update_goals()
+        targets = np.array([g.target for g in self._goals])
+        moving = np.array([not g.arrived for g in self._goals])
+        to_goal = targets - self.xy
+        dist = np.linalg.norm(to_goal, axis=1)
+        e = to_goal / np.maximum(dist, 1e-9)[:, None]
+        # Slow down over the last metre so people stop at their waypoint instead of overshooting.
+        v_des = e * (self.v0 * np.clip(dist / 1000.0, 0.3, 1.0))[:, None] * moving[:, None]
+        # Standing people hold their ground: only walkers are pushed by others and by walls.
+        push = (self._people_force() + self._obstacle_force()) * moving[:, None]
+        force = (v_des - self.vel) / 0.5 + push
+        self.vel = self.vel + force * dt
+        speed = np.linalg.norm(self.vel, axis=1)
+        vmax = 1.3 * self.v0
+        self.vel *= np.minimum(1.0, vmax / np.maximum(speed, 1e-9))[:, None]
+        self.xy = self.xy + self.vel * dt
+        speed = np.linalg.norm(self.vel, axis=1)
+        self._turn(speed, moving)
+        self.amp += (np.clip(speed / 1200.0, 0.0, 1.0) - self.amp) * min(1.0, dt / 0.3)
+        self.phase = (self.phase + 2 * np.pi * speed * dt / self.stride_mm) % (2 * np.pi)
+        self.t_s += dt
+        return self.state()
+
+    def _turn(self, speed: np.ndarray, moving: np.ndarray):
+        """Face along the velocity when walking, towards `face_xy` (if any) when standing."""
+        desired = self.heading.copy()
+        walking = speed > 250.0
+        desired[walking] = np.arctan2(self.vel[walking, 1], self.vel[walking, 0])
+        for i, g in enumerate(self._goals):
+            if not walking[i] and g.arrived and g.face_xy is not None:
+                d = np.asarray(g.face_xy) - self.xy[i]
+                desired[i] = np.arctan2(d[1], d[0])
+        diff = (desired - self.heading + np.pi) % (2 * np.pi) - np.pi
+        max_turn = np.radians(200.0) * self.dt_s
+        self.heading = self.heading + np.clip(diff * 0.25, -max_turn, max_turn)
+
+    def _people_force(self) -> np.ndarray:
+        P = len(self.xy)
+        if P < 2:
+            return np.zeros((P, 2))
+        d = self.xy[:, None, :] - self.xy[None, :, :]  # (P, P, 2) from j to i
+        dist = np.linalg.norm(d, axis=2)
+        np.fill_diagonal(dist, np.inf)
+        n = d / np.where(np.isfinite(dist), dist, 1.0)[..., None]
+        mag = 2500.0 * np.exp((2 * RADIUS_MM - dist) / 350.0)
+        # People react mostly to whoever is ahead of them.
+        speed = np.linalg.norm(self.vel, axis=1)
+        fwd = self.vel / np.maximum(speed, 1e-9)[:, None]
+        cos = -np.einsum("ijk,ik->ij", n, fwd)
+        weight = np.where(speed[:, None] > 1e-6, 0.4 + 0.6 * (1 + cos) / 2, 1.0)
+        return np.sum((mag * weight)[..., None] * n, axis=1)
+
+    def _obstacle_force(self) -> np.ndarray:
+        clear, dirs = self.room.obstacle_push(self.xy, RADIUS_MM)
+        mag = 3000.0 * np.exp(-np.maximum(clear, -200.0) / 200.0)
+        return np.sum(mag[..., None] * dirs, axis=1)
