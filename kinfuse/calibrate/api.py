@@ -218,18 +218,9 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
         sol = graph.solve(order, reference, final_edges, reason_text)
 
     # 2. world frame
-    floor_info = None
-    world_from_ref = np.eye(4)
-    world_doc = {"frame": "sensor", "reference": reference, "units": "mm"}
-    if world == "floor":
-        floor = _floor(sensors_in[reference])
-        world_from_ref = world_from_reference(floor)
-        warnings += floor.warnings
-        floor_info = {"source": floor.source, "inliers": floor.inliers, "rms_mm": floor.rms_mm,
-                      "height_of_reference_mm": float(floor.d_mm)}
-        world_doc = {"frame": "floor", "reference": reference, "units": "mm", "up": "+z",
-                     "origin": "floor below the reference sensor",
-                     "x": "reference view direction on the floor", "floor": floor.source}
+    world_from_ref, world_doc, floor_info, floor_warnings = world_transform(
+        sensors_in[reference], world)
+    warnings += floor_warnings
     poses = {s: world_from_ref @ sol.sensor_to_ref[s] for s in order}
 
     # 3. diagnostics per sensor, from the edge that places it (its tree parent)
@@ -273,7 +264,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
         sol.loop_closure, floor_info, list(dict.fromkeys(warnings)),
         clouds={s: c for s, c in clouds.items()},
         start_poses={s: world_from_ref @ start_poses[s] for s in order},
-        skeletons=_skeleton_samples(bodies, corrs) if want_report else {},
+        skeletons=_skeleton_samples(bodies, corrs, reference) if want_report else {},
     )
     return result
 
@@ -334,16 +325,31 @@ def _load_clouds(sensors_in, corrs, progress) -> dict[str, SensorCloud]:
     return out
 
 
+def world_transform(ref: SensorInput, world: str):
+    """(world <- reference, world description, floor info, warnings) for --world."""
+    if world == "sensor":
+        return np.eye(4), {"frame": "sensor", "reference": ref.sensor, "units": "mm"}, None, []
+    floor = _floor(ref)
+    info = {"source": floor.source, "inliers": floor.inliers, "rms_mm": floor.rms_mm,
+            "height_of_reference_mm": float(floor.d_mm)}
+    doc = {"frame": "floor", "reference": ref.sensor, "units": "mm", "up": "+z",
+           "origin": "floor below the reference sensor",
+           "x": "reference view direction on the floor", "floor": floor.source}
+    return world_from_reference(floor), doc, info, list(floor.warnings)
+
+
 def _floor(ref: SensorInput):
     """The floor in the reference sensor's frame from its depth, IMU and skeletons."""
     from kinfuse.camera import depth_to_points
 
     b = ref.bodies
-    js = b.joint_set
-    feet_idx = [i for i, n in enumerate(js.joint_names) if n.upper().startswith("FOOT")]
-    conf_ok = b.confidence[:, feet_idx] >= Confidence.MEDIUM
-    feet = b.positions_mm[:, feet_idx][conf_ok]
-    spine = spine_up(b.positions_mm, b.confidence, js)
+    feet, spine = None, None
+    if b is not None and b.n_rows:
+        js = b.joint_set
+        feet_idx = [i for i, n in enumerate(js.joint_names) if n.upper().startswith("FOOT")]
+        conf_ok = b.confidence[:, feet_idx] >= Confidence.MEDIUM
+        feet = b.positions_mm[:, feet_idx][conf_ok]
+        spine = spine_up(b.positions_mm, b.confidence, js)
     gravity_up = None
     points = None
     if ref.depth is not None:
@@ -366,15 +372,29 @@ def _floor(ref: SensorInput):
     return floor
 
 
-def _skeleton_samples(bodies, corrs, n: int = 6) -> dict[str, np.ndarray]:
-    """A few frames of the reference person per sensor, in that sensor's frame (for the report)."""
+def _skeleton_samples(bodies, corrs, reference: str, n: int = 6) -> dict[str, np.ndarray]:
+    """The reference person at a few common instants per sensor, in that sensor's frame (for
+    the report: overlaid skeletons show the alignment)."""
+    rows = {}
+    for name, b in bodies.items():
+        ids = list(_chosen_ids(corrs, name))
+        r = np.nonzero(np.isin(b.body_id, ids))[0]
+        rows[name] = r[np.argsort(b.t_usec[r], kind="stable")]
+    ref_rows = rows.get(reference, np.zeros(0, int))
+    if not len(ref_rows):
+        return {}
+    t_ref = bodies[reference].t_usec[ref_rows]
+    times = t_ref[np.linspace(0, len(t_ref) - 1, min(n, len(t_ref))).round().astype(int)]
     out = {}
     for name, b in bodies.items():
-        ids = _chosen_ids(corrs, name)
-        rows = np.nonzero(np.isin(b.body_id, list(ids)))[0]
-        if len(rows):
-            pick = rows[np.linspace(0, len(rows) - 1, min(n, len(rows))).round().astype(int)]
-            out[name] = b.positions_mm[pick]
+        r = rows[name]
+        if not len(r):
+            continue
+        t = b.t_usec[r]
+        k = np.clip(np.searchsorted(t, times), 0, len(t) - 1)
+        ok = np.abs(t[k] - times) <= 50_000
+        if ok.any():
+            out[name] = b.positions_mm[r[k[ok]]]
     return out
 
 

@@ -65,6 +65,11 @@ class MkvDepthSource(DepthSource):
             for t, d in r.depth_frames():
                 yield t + self.time_offset_usec, d
 
+    def ir_frames(self):
+        with self._reader() as r:
+            for t, ir in r.ir_frames():
+                yield t + self.time_offset_usec, ir
+
     def gravity_down(self):
         with self._reader() as r:
             if r.imu_mode == "OFF" and not any(t["name"] == "IMU" for t in r.tracks):
@@ -109,9 +114,12 @@ class ArrayDepthSource(DepthSource):
     """In-memory depth (simulator captures, tests)."""
 
     def __init__(self, sensor: str, frames: list, intrinsics, gravity_down=None,
-                 path: str = "<memory>"):
+                 path: str = "<memory>", ir: list | None = None):
         self.sensor, self.path = sensor, path
-        self._frames, self._intr, self._g = frames, intrinsics, gravity_down
+        self._frames, self._intr, self._g, self._ir = frames, intrinsics, gravity_down, ir or []
+
+    def ir_frames(self):
+        yield from self._ir
 
     def intrinsics(self):
         return self._intr

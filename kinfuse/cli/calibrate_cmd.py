@@ -1,10 +1,100 @@
-"""`kinfuse calibrate` (work in progress)."""
+"""`kinfuse calibrate`: extrinsics for N sensors from skeletons, depth (ICP), a checkerboard or
+measured poses; a summary table of how good the result is."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
+
+from kinfuse.cli import console
+
+
+def _board(text: str) -> tuple[int, int]:
+    try:
+        cols, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected COLSxROWS inner corners like 9x6, got {text!r}") from None
+    return cols, rows
+
+
+def _fmt(v, digits=1) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return "-" if v != v else f"{v:.{digits}f}"
+    return str(v)
+
+
+def render(result) -> None:
+    """The summary table (stdout) and the warnings (stderr)."""
+    from rich import box
+    from rich.table import Table
+
+    ext = result.extrinsics
+    table = Table(title=f"calibration ({result.method}, reference {result.reference}, "
+                        f"world {ext.world.get('frame')})", title_justify="left",
+                  box=box.SIMPLE_HEAD, pad_edge=False)
+    icp = any("icp_fitness" in d for d in ext.diagnostics.values())
+    # Short headers and no ICP columns without ICP: the table must fit 80 columns when piped.
+    cols = ["sensor", "method", "from", "frames", "rms mm"] + (["ICP fit", "ICP mm"] if icp else [])
+    for col in cols + ["x mm", "y mm", "z mm", "warn"]:
+        table.add_column(col, justify="left" if col in ("sensor", "method", "from") else "right",
+                         no_wrap=True)
+    for s in ext.sensors:
+        d = ext.diagnostics.get(s, {})
+        x, y, z = (int(round(v)) for v in ext.pose(s)[:3, 3])
+        row = [s, d.get("method", "-"), d.get("relative_to", "-"),
+               _fmt(d.get("frames_used", d.get("frames"))), _fmt(d.get("residual_rms_mm"))]
+        if icp:
+            row += [_fmt(d.get("icp_fitness"), 2), _fmt(d.get("icp_inlier_rmse_mm"), 1)]
+        table.add_row(*row, str(x + 0), str(y + 0), str(z + 0), str(len(d.get("warnings", []))))
+    console.out.print(table)
+    if result.loop_closure:
+        worst = max(result.loop_closure, key=lambda e: e["rot_deg"])
+        console.info(f"loop closure: worst {worst['rot_deg']:.2f} deg / "
+                     f"{max(e['trans_mm'] for e in result.loop_closure):.1f} mm over "
+                     f"{len(result.loop_closure)} redundant pair(s)")
+    if result.floor:
+        f = result.floor
+        console.info(f"floor from {f['source']}; reference sensor {f['height_of_reference_mm']:.0f}"
+                     " mm above it")
+    for w in result.warnings:
+        console.warn(w)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("calibrate")
-    def _cmd():
-        """Not available yet."""
-        raise typer.Exit(1)
+    def calibrate_cmd(
+        inputs: list[Path] = typer.Argument(
+            ..., help="Body streams, MKV recordings and capture MCAPs of two or more sensors "
+            "(grouped by sensor id: stream header, session.json serial map, file stem); for "
+            "--method manual, one poses file (JSON/YAML)."),
+        output: Path = typer.Option(..., "--output", "-o", help="Extrinsics JSON to write."),
+        method: str = typer.Option(
+            "auto", "--method", "-m",
+            help="auto (icp when every sensor has depth, else skeleton) | skeleton | "
+            "skeleton-average | icp | checkerboard | manual."),
+        reference: str = typer.Option(None, "--reference", "-r",
+                                      help="Sensor that anchors the world (default: the first)."),
+        world: str = typer.Option("floor", "--world",
+                                  help="floor (z up, origin on the floor under the reference) or "
+                                  "sensor (the reference sensor's frame)."),
+        body: int = typer.Option(None, "--body",
+                                 help="Body id of the reference person in the reference sensor."),
+        report: Path = typer.Option(None, "--report", help="Write the calibration picture (PNG)."),
+        board: str = typer.Option("9x6", "--board", help="Checkerboard inner corners COLSxROWS."),
+        square_mm: float = typer.Option(None, "--square-mm", help="Checkerboard square size."),
+        icp_backend: str = typer.Option("open3d", "--icp-backend", hidden=True),
+    ):
+        """Calibrate the sensors into one world frame and write extrinsics.json."""
+        from kinfuse.calibrate import calibrate
+
+        with console.progress("calibrating") as update:
+            result = calibrate(inputs, method=method, reference=reference, world=world,
+                               body=body, report=report, progress=update, output=output,
+                               board=_board(board), square_mm=square_mm,
+                               icp_backend=icp_backend)
+        render(result)
+        console.info(f"wrote {output}" + (f" and {report}" if report else "")
+                     + f" in {result.seconds:.1f} s")
