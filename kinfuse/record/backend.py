@@ -83,3 +83,4 @@ class SessionSummary:
     sensors: dict[str, dict] = field(default_factory=dict)
     truth: dict = field(default_factory=dict)
     interrupted: bool = False
+    notes: list[str] = field(default_factory=list)  # what the backend could not do, e.g. no body tracking
