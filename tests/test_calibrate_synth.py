@@ -6,6 +6,8 @@ right (so a failing calibration test points at the calibration, not at the data)
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from kinfuse.geometry import invert_transform, make_transform, matrix_to_quat
@@ -29,6 +31,7 @@ _TEMPLATE = {
 }  # fmt: skip
 TEMPLATE_MM = np.array([_TEMPLATE[n] for n in K4ABT32.joint_names], dtype=float)
 J = K4ABT32.n_joints
+DATA = Path(__file__).parent / "data"
 
 
 def look_at(position_mm, target_mm, up=(0, 0, 1)) -> np.ndarray:
@@ -103,6 +106,8 @@ def sensor_bodies(world_pos, body_R, sensor_to_world, rng, noise_mm=12.0, bias_m
     pos = pos + drift[:, None, :]
     R = np.einsum("ij,fjk->fik", W2S[:3, :3], body_R)
     q = np.broadcast_to(matrix_to_quat(R)[:, None, :], (F, J, 4)).copy()
+    q = q + rng.normal(0, 0.03, q.shape)  # a few degrees of orientation noise, like the SDK's
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
     # The person faces away when their forward (+y body) points away from the sensor.
     to_sensor = sensor_to_world[:3, 3] - world_pos[:, K4ABT32.pelvis_index]
     forward = body_R[:, :, 1]
@@ -114,8 +119,10 @@ def sensor_bodies(world_pos, body_R, sensor_to_world, rng, noise_mm=12.0, bias_m
 
 
 def make_session(seconds=20.0, angle_deg=90.0, seed=0, still=False, noise_mm=12.0,
-                 bias_mm=15.0, n_sensors=2, poses=None, time_shift_usec=None):
-    """Synthetic bodies for every sensor: {sensor: (t_usec, pos, quat, conf)}, true poses."""
+                 bias_mm=15.0, n_sensors=2, poses=None, time_shift_usec=None, flips=None):
+    """Synthetic bodies for every sensor: {sensor: (t_usec, pos, quat, conf)}, true poses.
+
+    `flips`, when a dict, receives each sensor's (F,) flipped-frame flags."""
     rng = np.random.default_rng(seed)
     if poses is None:
         if n_sensors == 2:
@@ -127,7 +134,9 @@ def make_session(seconds=20.0, angle_deg=90.0, seed=0, still=False, noise_mm=12.
     world_pos, body_R = world_joints(xy, heading, t_usec / 1e6)
     out = {}
     for i, (name, T) in enumerate(poses.items()):
-        pos, q, conf, _ = sensor_bodies(world_pos, body_R, T, rng, noise_mm, bias_mm)
+        pos, q, conf, flipped = sensor_bodies(world_pos, body_R, T, rng, noise_mm, bias_mm)
+        if flips is not None:
+            flips[name] = flipped
         shift = 0 if time_shift_usec is None else time_shift_usec * i
         out[name] = (t_usec + shift, pos, q, conf)
     return out, poses
@@ -161,3 +170,90 @@ def test_synthetic_bodies_are_the_world_joints_in_each_sensor_frame():
     w1 = p1 @ poses["k1"][:3, :3].T + poses["k1"][:3, 3]
     centre = K4ABT32.mirror == np.arange(J)
     np.testing.assert_allclose(w0[:, centre], w1[:, centre], atol=1e-6)
+
+
+# --- depth: ray-cast a floor, calibration boxes and the person (a capsule-ish cylinder) ----------
+
+BOXES_MM = [  # (centre x, y, size x, y, z, yaw deg): objects in line 2.5-3 m from both sensors
+    (600, -700, 400, 400, 700, 30), (1000, 0, 500, 300, 900, -20), (600, 700, 350, 450, 500, 50),
+]
+
+
+def depth_intrinsics():
+    from kinfuse.camera import CameraCalibration
+
+    return CameraCalibration.from_file(DATA / "calibration.json", depth_mode="NFOV_UNBINNED").depth
+
+
+def _box_mesh(cx, cy, sx, sy, sz, yaw):
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_box(sx, sy, sz)
+    m.translate((-sx / 2, -sy / 2, 0))
+    m.rotate(o3d.geometry.get_rotation_matrix_from_xyz((0, 0, np.radians(yaw))), center=(0, 0, 0))
+    m.translate((cx, cy, 0))
+    return m
+
+
+def render_depth(sensor_to_world, intrinsics, person_xy=None, boxes=BOXES_MM, floor=True,
+                 noise_mm=0.0, rng=None, stride=1):
+    """A depth image (H, W) uint16 mm of the synthetic room seen from `sensor_to_world`."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    meshes = [_box_mesh(*b) for b in boxes]
+    if floor:
+        meshes.append(_box_mesh(0, 0, 12000, 12000, 1, 0).translate((0, 0, -1)))
+    if person_xy is not None:
+        body = o3d.geometry.TriangleMesh.create_cylinder(radius=180, height=1700, resolution=24)
+        meshes.append(body.translate((person_xy[0], person_xy[1], 850)))
+    for m in meshes:
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    rays = intrinsics.ray_table()
+    valid = ~np.isnan(rays[..., 0])
+    r = np.where(valid[..., None], rays, 0.0)
+    R, t = sensor_to_world[:3, :3], sensor_to_world[:3, 3]
+    d = r @ R.T
+    o = np.broadcast_to(t, d.shape)
+    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))
+    z = hit["t_hit"].numpy().astype(float)  # rays have z = 1 in the camera: t is the depth
+    z[~np.isfinite(z) | ~valid | (z > 5500)] = 0
+    if noise_mm:
+        z = np.where(z > 0, z + (rng or np.random.default_rng(0)).normal(0, noise_mm, z.shape), 0)
+    return np.clip(z, 0, 65535).astype(np.uint16)
+
+
+def sensor_inputs(session, poses, depth_every=15, noise_mm=1.5, with_depth=True, seed=1):
+    """SensorInput objects with bodies and ray-cast depth (2 fps) for every synthetic sensor."""
+    from kinfuse.calibrate.bodies import SensorBodies
+    from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+    from kinfuse.skeleton import BodyFrame
+
+    rng = np.random.default_rng(seed)
+    intr = depth_intrinsics() if with_depth else None
+    t0, _, _, _ = next(iter(session.values()))
+    _, xy, _ = walk_path(len(t0) / 30.0)
+    out = []
+    for name, (t, pos, q, conf) in session.items():
+        frames = (BodyFrame(int(t[k]), k, np.array([1]), pos[k:k + 1], q[k:k + 1], conf[k:k + 1])
+                  for k in range(len(t)))
+        inp = SensorInput(name, SensorBodies.from_frames(name, K4ABT32, frames))
+        if with_depth:
+            depth = [(int(t[k]), render_depth(poses[name], intr, xy[k], noise_mm=noise_mm,
+                                               rng=rng)) for k in range(0, len(t), depth_every)]
+            g = -poses[name][:3, :3].T @ np.array([0, 0, 1.0])  # gravity (down) in the sensor
+            inp.depth = ArrayDepthSource(name, depth, intr, gravity_down=g)
+        out.append(inp)
+    return out
+
+
+def test_rendered_depth_sees_the_floor_at_the_right_distance():
+    from kinfuse.camera import depth_to_points
+
+    intr = depth_intrinsics()
+    T = look_at((-3000, 0, 1500), (0, 0, 0))
+    depth = render_depth(T, intr, boxes=[])
+    pts = depth_to_points(depth, intr, stride=4)
+    world = pts @ T[:3, :3].T + T[:3, 3]
+    assert len(pts) > 1000
+    np.testing.assert_allclose(world[:, 2], 0.0, atol=1.0)  # every hit is on the floor plane

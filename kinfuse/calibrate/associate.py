@@ -158,6 +158,11 @@ def associate(src: SensorBodies, dst: SensorBodies, src_body: int | None = None,
         raise CalibrationError(
             f"{pair}: no person is seen by both at the same time; record one person walking "
             "for 30-40 s through the area both sensors see (check the streams' time offsets)")
+    total = sum(c.n for c in cands)
+    if total < min_frames:
+        raise CalibrationError(
+            f"{pair}: only {total} frames with a person seen by both (need {min_frames}); "
+            "record longer, 30-40 s of one person walking in the shared area")
     pel = js.pelvis_index
     scored = []
     for c in cands:
