@@ -1,0 +1,115 @@
+"""MKV playback through the session writer: the real recording, synthetic recordings with the
+fake body tracking library, time-merging of several files, stops and bad input."""
+
+import numpy as np
+import orjson
+import pytest
+from fake_pyk4a import build_fake_k4abt
+
+from kinfuse.errors import FormatError, UsageError
+from kinfuse.io.bodies_jsonl import BodiesJsonlReader
+from kinfuse.io.mkv import MkvReader
+from kinfuse.io.mkv_writer import MkvWriter
+from kinfuse.record.k4abt import K4abtSdk
+from kinfuse.record.playback import PlaybackBackend
+from kinfuse.record.session import record_session
+
+SHAPE = (288, 320)
+
+
+@pytest.fixture(autouse=True)
+def no_real_sdk(monkeypatch, tmp_path):
+    monkeypatch.setenv("KINFUSE_K4ABT_LIB", str(tmp_path / "missing.so"))
+
+
+@pytest.fixture(scope="module")
+def sdk(tmp_path_factory):
+    lib = build_fake_k4abt(tmp_path_factory.mktemp("k4abt"))
+    if lib is None:
+        pytest.skip("no C compiler to build the fake body tracking library")
+    return K4abtSdk(str(lib), str(lib))
+
+
+def make_recording(path, calibration, serial, n=6, start_usec=500_000, sync="STANDALONE", step=33_333):
+    with MkvWriter(path, calibration, serial, depth_mode="NFOV_2X2BINNED", fps=30, ir=True, imu=True,
+                   wired_sync_mode=sync, start_offset_ns=start_usec * 1000) as w:
+        for k in range(n):
+            ts = start_usec + k * step
+            depth = np.full(SHAPE, 1200, np.uint16)
+            depth[0, :3] = (k % 4, 7, 40 + k)
+            w.write_capture(ts, depth, np.full(SHAPE, 100 + k, np.uint16))
+            w.write_imu(np.array([[ts * 1000.0, 0, 0, -9.8, ts * 1000.0, 0, 0, 0],
+                                  [(ts + 600) * 1000.0, 0, 0, -9.8, (ts + 600) * 1000.0, 0, 0, 0]]))
+    return path
+
+
+def test_real_recording_replays_depth_ir_imu(tmp_path, data_dir):
+    src = data_dir / "recording.mkv"
+    out = tmp_path / "s"
+    summary = record_session(PlaybackBackend([src]), out)
+    sid = "001514394512"
+    assert summary.sensors[sid]["frames"] == 1
+    assert any("no body tracking" in n for n in summary.notes)
+    assert any("colour track (MJPG_720P) not copied" in n for n in summary.notes)
+    with MkvReader(src) as a, MkvReader(out / f"{sid}.mkv") as b:
+        (ta, da, ia), = list(a.captures())
+        (tb, db, ib), = list(b.captures())
+        assert ta == tb and (da == db).all() and (ia == ib).all()
+        assert b.calibration_json == a.calibration_json and b.serial == a.serial
+        assert b.start_offset_usec == a.start_offset_usec
+        np.testing.assert_allclose(b.imu_samples(), a.imu_samples(), rtol=1e-6)
+    doc = orjson.loads((out / "session.json").read_bytes())
+    assert doc["device_backend"] == "playback" and doc["recordings"] == [str(src)]
+    assert doc["sensors"][0]["fps"] == 5 and doc["sensors"][0]["bodies"] is None
+
+
+def test_offline_body_tracking_over_two_files(tmp_path, data_dir, sdk):
+    calib = (data_dir / "calibration.json").read_bytes()
+    a = make_recording(tmp_path / "a.mkv", calib, "SA", n=6, start_usec=500_000, sync="MASTER")
+    b = make_recording(tmp_path / "b.mkv", calib, "SB", n=5, start_usec=9_000_000, sync="SUBORDINATE")
+    backend = PlaybackBackend([a, b], k4abt_sdk=sdk)
+    order = []
+    with backend:
+        for cap in backend.captures(lambda: False):
+            if cap.depth is not None:
+                order.append((cap.sensor, cap.timestamp_usec))
+    # merged by time since each file's own start, not by raw device time
+    assert order[:4] == [("SA", 500_000), ("SB", 9_000_000), ("SA", 533_333), ("SB", 9_033_333)]
+
+    out = tmp_path / "s"
+    summary = record_session(PlaybackBackend([a, b], k4abt_sdk=sdk), out)
+    for sid, n in (("SA", 6), ("SB", 5)):
+        with BodiesJsonlReader(out / f"{sid}.bodies.jsonl") as r:
+            frames = list(r)
+        assert len(frames) == n  # offline: every capture tracked
+        assert [f.n_bodies for f in frames] == [k % 4 for k in range(n)]
+        assert frames[3].positions_mm[2, 4, 0] == 2004.0  # body 2, joint 4 by the fake's formula
+        assert summary.sensors[sid]["imu_samples"] == 2 * n
+    doc = orjson.loads((out / "session.json").read_bytes())
+    assert [s["wired_sync_mode"] for s in doc["sensors"]] == ["MASTER", "SUBORDINATE"]
+    assert doc["body_tracking"] is True
+
+
+def test_stop_flag_and_dropped_frames(tmp_path, data_dir):
+    calib = (data_dir / "calibration.json").read_bytes()
+    a = make_recording(tmp_path / "a.mkv", calib, "SA", n=10, step=66_666)  # every other frame lost
+    count = {"n": 0}
+
+    def stop():
+        count["n"] += 1
+        return count["n"] > 4
+
+    summary = record_session(PlaybackBackend([a]), tmp_path / "s", stop=stop)
+    assert summary.interrupted and summary.sensors["SA"]["frames"] == 4
+    assert summary.sensors["SA"]["dropped"] == 3
+
+
+def test_bad_input(tmp_path, data_dir):
+    with pytest.raises(UsageError, match="at least one"):
+        PlaybackBackend([])
+    with pytest.raises(FormatError, match="file not found"):
+        with PlaybackBackend([tmp_path / "nope.mkv"]):
+            pass
+    src = data_dir / "recording.mkv"
+    with pytest.raises(UsageError, match="twice"):
+        PlaybackBackend([src, src])
