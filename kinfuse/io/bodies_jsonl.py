@@ -152,24 +152,29 @@ class BodiesJsonlReader(BodyStream):
                         f"{path}:line {lineno}: cut last line ignored (1 frame lost)")
                     break
                 raise FormatError(path, f"line {lineno}", f"not valid JSON ({e})") from None
-            try:
-                ts = rec["timestamp_usec"]
-                bodies = rec["bodies"]
-                fid = rec.get("frame_id", lineno - 2)
-            except (KeyError, TypeError, AttributeError):
-                raise FormatError(path, f"line {lineno}",
-                                  "expected a frame with timestamp_usec and bodies") from None
-            if not isinstance(ts, int) or not isinstance(fid, int):
-                raise FormatError(path, f"line {lineno}", "timestamp_usec and frame_id must be "
-                                  f"integers, got {ts!r}, {fid!r}")
-            if not isinstance(bodies, list):
-                raise FormatError(path, f"line {lineno}", "bodies must be a list")
             self.frames_read += 1
-            if bodies:
-                yield frame_from_bodies(self, bodies, ts, fid, f"line {lineno}")
-            else:
-                yield BodyFrame.empty(J, ts, fid)
+            yield frame_from_record(self, rec, f"line {lineno}", lineno - 2, J)
         self.finish_warnings()
+
+
+def frame_from_record(stream: BodyStream, rec, where: str, default_frame_id: int,
+                      n_joints: int) -> BodyFrame:
+    """One parsed body-stream frame record (a JSONL line, an MCAP bodies message) as a frame."""
+    try:
+        ts = rec["timestamp_usec"]
+        bodies = rec["bodies"]
+        fid = rec.get("frame_id", default_frame_id)
+    except (KeyError, TypeError, AttributeError):
+        raise FormatError(stream.info.path, where,
+                          "expected a frame with timestamp_usec and bodies") from None
+    if not isinstance(ts, int) or not isinstance(fid, int):
+        raise FormatError(stream.info.path, where, "timestamp_usec and frame_id must be "
+                          f"integers, got {ts!r}, {fid!r}")
+    if not isinstance(bodies, list):
+        raise FormatError(stream.info.path, where, "bodies must be a list")
+    if bodies:
+        return frame_from_bodies(stream, bodies, ts, fid, where)
+    return BodyFrame.empty(n_joints, ts, fid)
 
 
 def header_record(sensor: str, joint_set_: JointSet = K4ABT32, frame: str = "depth_camera",
