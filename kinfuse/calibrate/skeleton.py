@@ -54,12 +54,33 @@ def residuals_mm(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray) -> np.nd
     return np.linalg.norm(apply_transform(T, src_mm) - dst_mm, axis=-1)
 
 
+def _centred_kabsch(src, dst, w):
+    """Kabsch on per-frame centred joints: rotation from body shape only, translation from the
+    weighted mean of per-frame centroid offsets. A per-frame offset common to all joints (the
+    tracker's slowly drifting body bias) then cannot tilt the rotation."""
+    W = w.sum(axis=1)
+    ok = W > 0
+    cs = np.where(ok[:, None], (w[..., None] * src).sum(1) / np.where(ok, W, 1)[:, None], 0)
+    cd = np.where(ok[:, None], (w[..., None] * dst).sum(1) / np.where(ok, W, 1)[:, None], 0)
+    H = np.einsum("fj,fja,fjb->ab", w, src - cs[:, None], dst - cd[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    t = (W[ok, None] * (cd[ok] - cs[ok] @ R.T)).sum(0) / W[ok].sum()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T, cs, cd
+
+
 def fit_rigid(src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray, iterations: int = 8,
-              joint_weights: bool = False) -> tuple[np.ndarray, np.ndarray]:
+              joint_weights: bool = False, centre_frames: bool = False,
+              ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted Kabsch with iterative trimming of outlier joints and frames.
 
     src_mm, dst_mm: (F, J, 3); weights: (F, J), 0 for unusable joints. With `joint_weights`,
-    each joint column is weighted by the inverse of its residual variance. Returns
+    each joint column is weighted by the inverse of its residual variance. With
+    `centre_frames`, the rotation comes from per-frame centred joints (see _centred_kabsch) and
+    joints are trimmed on their shape residual, frames on their centroid offset. Returns
     (T dst <- src, inlier mask (F, J)).
     """
     usable = weights > 0
@@ -71,15 +92,31 @@ def fit_rigid(src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray, itera
     for _ in range(iterations):
         if inl.sum() < 3:
             break
-        T = kabsch(src_mm[inl], dst_mm[inl], w[inl])
-        r = residuals_mm(T, src_mm, dst_mm)
-        med = np.median(r[inl])
-        thr = max(TRIM_FACTOR * med, MIN_TRIM_MM)
-        # A frame whose typical joint is off (flip, wrong person, time glitch) goes whole.
-        rf = np.where(usable, r, np.nan)
-        with np.errstate(all="ignore"):
-            frame_med = np.nanmedian(rf, axis=1) if rf.shape[1] else np.zeros(len(rf))
-        frame_ok = np.nan_to_num(frame_med, nan=np.inf) <= thr
+        if centre_frames:
+            T, cs, cd = _centred_kabsch(src_mm, dst_mm, np.where(inl, w, 0.0))
+            R = T[:3, :3]
+            shape = np.linalg.norm((src_mm - cs[:, None]) @ R.T - (dst_mm - cd[:, None]), axis=-1)
+            offset = np.linalg.norm(cs @ R.T + T[:3, 3] - cd, axis=-1)
+            has = inl.any(axis=1)
+            med = np.median(shape[inl])
+            thr = max(TRIM_FACTOR * med, MIN_TRIM_MM)
+            off_thr = max(TRIM_FACTOR * np.median(offset[has]), 3 * MIN_TRIM_MM) if has.any() \
+                else np.inf
+            rf = np.where(usable, shape, np.nan)
+            with np.errstate(all="ignore"):
+                frame_med = np.nanmedian(rf, axis=1)
+            frame_ok = (np.nan_to_num(frame_med, nan=np.inf) <= thr) & (offset <= off_thr)
+            r = shape
+        else:
+            T = kabsch(src_mm[inl], dst_mm[inl], w[inl])
+            r = residuals_mm(T, src_mm, dst_mm)
+            med = np.median(r[inl])
+            thr = max(TRIM_FACTOR * med, MIN_TRIM_MM)
+            # A frame whose typical joint is off (flip, wrong person, time glitch) goes whole.
+            rf = np.where(usable, r, np.nan)
+            with np.errstate(all="ignore"):
+                frame_med = np.nanmedian(rf, axis=1)
+            frame_ok = np.nan_to_num(frame_med, nan=np.inf) <= thr
         new = usable & (r <= thr) & frame_ok[:, None]
         if joint_weights:
             ss = np.where(new, r * r, 0.0).sum(axis=0)
@@ -131,7 +168,8 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
     centre = centre_joints(joint_set)
     T0, _ = fit_rigid(corr.src_mm[:, centre], corr.dst_mm[:, centre], conf_w[:, centre])
     src, w, flipped = resolve_flips(T0, corr.src_mm, corr.dst_mm, conf_w, joint_set.mirror)
-    T, inl = fit_rigid(src, corr.dst_mm, w, iterations=10, joint_weights=True)
+    T, inl = fit_rigid(src, corr.dst_mm, w, iterations=10, joint_weights=True,
+                       centre_frames=True)
     r = residuals_mm(T, src, corr.dst_mm)
     rms = float(np.sqrt(np.mean(r[inl] ** 2)))
     frames = int(inl.any(axis=1).sum())
