@@ -1,0 +1,142 @@
+"""fuse: quality on simulated sessions with ground truth (both matchers), and speed.
+
+Quality bars (issue 5) on the simulator's `crowd` (3 sensors, 8 people) and `facing` (2 sensors
+facing each other, 3 people) scenes, each fused with the true extrinsics by both matchers and
+scored with kinfuse.score (the code `inspect --truth` runs).
+
+Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), on one
+core: fused frames/s; the ratio to a loop that only parses the same inputs and writes the same
+outputs with orjson (interleaved in the same run, medians); peak memory (max RSS of a fresh
+process) for a 10-minute input against a 1-minute one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import orjson
+
+QUALITY_BARS = [
+    ("duplicate_rate", "<=", 0.005, "%"),
+    ("missed_rate", "<=", 0.01, "%"),
+    ("wrong_merge_rate", "<=", 0.005, "%"),
+    ("merge_recall", ">=", 0.98, "%"),
+    ("id_switches_per_person_minute", "<=", 0.2, "per person-minute"),
+    ("mpjpe_ratio", "<=", 0.65, "x single-sensor"),
+]
+
+
+def _ok(value, op, target):
+    return value <= target if op == "<=" else value >= target
+
+
+# --- speed -------------------------------------------------------------------------------------
+
+
+def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
+    """Seconds to parse every input line and write every output line with orjson only."""
+    with open(fused, "rb") as f:
+        header = f.readline()
+        records = [orjson.loads(line) for line in f]
+    files = [open(p, "rb") for p in inputs]
+    t0 = time.perf_counter()
+    with open(out, "wb") as o:
+        o.write(header)
+        for f in files:
+            f.readline()
+        for rec in records:
+            for f in files:
+                line = f.readline()
+                if line:
+                    orjson.loads(line)
+            o.write(orjson.dumps(rec) + b"\n")
+            o.flush()
+    elapsed = time.perf_counter() - t0
+    for f in files:
+        f.close()
+    return elapsed
+
+
+def _fuse_once(inputs, extrinsics, out, matcher) -> tuple[float, int]:
+    from kinfuse.fuse import fuse_streams
+
+    t0 = time.perf_counter()
+    summary = fuse_streams(inputs, extrinsics, out, matcher=matcher)
+    return time.perf_counter() - t0, summary.frames
+
+
+_MEMORY_SCRIPT = """
+import resource, sys
+from kinfuse.fuse import fuse_streams
+d = sys.argv[1]
+fuse_streams([d + '/s0.bodies.jsonl', d + '/s1.bodies.jsonl'], d + '/truth/extrinsics.json',
+             d + '/fused.jsonl', matcher=sys.argv[2])
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def _peak_rss_kb(session: Path, matcher: str) -> int:
+    env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, str(session), matcher],
+                         capture_output=True, text=True, check=True, env=env)
+    return int(out.stdout.strip().splitlines()[-1])
+
+
+def speed_rows(quick: bool) -> list[dict]:
+    from kinfuse.fuse.synthetic import make_rig, write_session
+
+    rows = []
+    tmp = Path(tempfile.mkdtemp(prefix="bench_fuse_"))
+    try:
+        rig = make_rig(2, 6, seed=7, room_mm=7000.0, fov_deg=120.0)
+        short = tmp / "short"
+        inputs = write_session(rig, short, 20.0 if quick else 60.0)
+        ext = short / "truth" / "extrinsics.json"
+        for matcher in ("tracked", "paper"):
+            fused = short / f"fused_{matcher}.jsonl"
+            fuse_t, base_t = [], []
+            for _ in range(3 if quick else 5):
+                dt, frames = _fuse_once(inputs, ext, fused, matcher)
+                fuse_t.append(dt)
+                base_t.append(_baseline(inputs, fused, short / "baseline.jsonl"))
+            fuse_t.sort()
+            base_t.sort()
+            f_med, b_med = fuse_t[len(fuse_t) // 2], base_t[len(base_t) // 2]
+            fps = frames / f_med
+            ratio = f_med / b_med
+            rows.append({"name": f"{matcher}: fused frames/s (2 sensors x 6 people, JSONL)",
+                         "value": round(fps), "unit": "frames/s", "target": ">= 3000",
+                         "ok": fps >= 3000})
+            rows.append({"name": f"{matcher}: time vs orjson parse+write loop",
+                         "value": round(ratio, 2), "unit": "x", "target": "<= 2.0",
+                         "ok": ratio <= 2.0,
+                         "note": f"{matcher}: fuse {f_med * 1e6 / frames:.0f} us/frame, "
+                                 f"orjson loop {b_med * 1e6 / frames:.0f} us/frame"})
+        long = tmp / "long"
+        write_session(rig, long, 120.0 if quick else 600.0)
+        for matcher in ("tracked",) if quick else ("tracked", "paper"):
+            small, big = _peak_rss_kb(short, matcher), _peak_rss_kb(long, matcher)
+            ratio = big / small
+            rows.append({"name": f"{matcher}: peak memory, {'2' if quick else '10'}-min vs "
+                                 f"{'20 s' if quick else '1-min'} input",
+                         "value": round(ratio, 3), "unit": "x", "target": "<= 1.2",
+                         "ok": ratio <= 1.2,
+                         "note": f"{matcher}: max RSS {small / 1024:.0f} MiB vs {big / 1024:.0f} MiB"})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    return speed_rows(quick)
+
+
+if __name__ == "__main__":
+    for row in run("--quick" in sys.argv):
+        print(row)

@@ -1,0 +1,169 @@
+"""The `paper` matcher: Coppens & Maquil's four matching steps, generalised to N sensors.
+
+Sensors are taken in order; the first one's bodies start one group each, and every further
+sensor's bodies are matched to the groups so far by their pelvis distance to the group's mean
+pelvis: (1) pairs that are each other's only candidate under the threshold; (2) a first pass
+over the remaining ambiguities, with matched bodies and groups removed; (3) a second pass where
+the previous frame's matchings choose among candidates; (4) the rest by the assignment that
+minimises the worst inter-pelvis distance. Unmatched bodies start groups of their own (the
+paper's isolated skeletons). Output ids follow (sensor, body_id) from one frame to the next.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from kinfuse.fuse.world import Group, Observations
+from kinfuse.skeleton import JointSet
+
+_BIG = 1e9
+
+
+def match_steps(D: np.ndarray, threshold: float, previous: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs (body, group) from a distance matrix D (B, G) by the paper's four steps;
+    previous (B, G) marks pairs matched in the previous frame."""
+    cand = D < threshold
+    B, G = D.shape
+    pairs: dict[int, int] = {}
+    used: set[int] = set()
+
+    def unique_pass(reduced: bool, among=None):
+        for b in range(B):
+            if b in pairs:
+                continue
+            gs = [g for g in np.nonzero(cand[b])[0].tolist() if not (reduced and g in used)]
+            if among is not None:
+                gs = [g for g in gs if among[b, g]]
+            if len(gs) != 1 or gs[0] in used:
+                continue
+            g = gs[0]
+            bs = [x for x in np.nonzero(cand[:, g])[0].tolist() if not (reduced and x in pairs)]
+            if among is not None:
+                bs = [x for x in bs if among[x, g]]
+            if bs == [b]:
+                pairs[b] = g
+                used.add(g)
+
+    unique_pass(reduced=False)  # (1) the easy cases
+    unique_pass(reduced=True)  # (2) ambiguities lifted by (1)
+    unique_pass(reduced=True, among=previous)  # (3) previous matchings choose
+    unique_pass(reduced=True)
+    rb = [b for b in range(B) if b not in pairs]  # (4) minimise the worst distance
+    rg = [g for g in range(G) if g not in used]
+    if rb and rg:
+        sub = D[np.ix_(rb, rg)]
+        mask = cand[np.ix_(rb, rg)]
+        if mask.any():
+            for b, g in bottleneck_assignment(sub, mask):
+                pairs[rb[b]] = rg[g]
+    return sorted(pairs.items())
+
+
+def bottleneck_assignment(D: np.ndarray, allowed: np.ndarray) -> list[tuple[int, int]]:
+    """A largest matching over allowed pairs whose worst distance is smallest (ties broken by
+    the total distance)."""
+    def solve(edges):
+        A = np.where(edges, D, _BIG)
+        r, c = linear_sum_assignment(A)
+        keep = A[r, c] < _BIG
+        return list(zip(r[keep].tolist(), c[keep].tolist(), strict=True))
+
+    size = len(solve(allowed))
+    for th in np.unique(D[allowed]):
+        pairs = solve(allowed & (D <= th))
+        if len(pairs) == size:
+            return pairs
+    return solve(allowed)
+
+
+class PaperMatcher:
+    name = "paper"
+
+    def __init__(self, joint_set: JointSet, n_sensors: int, isolated: str = "confirm",
+                 threshold_mm: float = 400.0, confirm_evidence: int = 3):
+        self.js = joint_set
+        self.n_sensors = n_sensors
+        self.isolated = isolated
+        self.threshold_mm = threshold_mm
+        self.confirm_evidence = 1 if isolated == "include" else confirm_evidence
+        self.prev_label: dict[tuple[int, int], int] = {}
+        self.evidence: dict[int, int] = {}
+        self.memory: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.next_label = 1
+
+    def step(self, t: int, obs: Observations) -> list[Group]:
+        if not obs.n:
+            self.prev_label, self.evidence = {}, {}
+            return []
+        pelvis = obs.positions_mm[:, self.js.pelvis_index]
+        keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
+        bounds = np.searchsorted(obs.sensor, np.arange(self.n_sensors + 1)).tolist()
+        groups: list[list[int]] = []
+        for s in range(self.n_sensors):
+            bodies = list(range(bounds[s], bounds[s + 1]))
+            if not bodies:
+                continue
+            if groups:
+                centres = np.stack([pelvis[g].mean(0) for g in groups])
+                D = np.sqrt(((pelvis[bodies][:, None] - centres[None]) ** 2).sum(-1))
+                previous = np.zeros(D.shape, bool)
+                for i, n in enumerate(bodies):
+                    label = self.prev_label.get(keys[n])
+                    if label is not None:
+                        for j, g in enumerate(groups):
+                            previous[i, j] = any(self.prev_label.get(keys[m]) == label for m in g)
+                taken = set()
+                for i, j in match_steps(D, self.threshold_mm, previous):
+                    groups[j].append(bodies[i])
+                    taken.add(i)
+                groups += [[n] for i, n in enumerate(bodies) if i not in taken]
+            else:
+                groups = [[n] for n in bodies]
+        return self._label(groups, keys)
+
+    def _label(self, groups: list[list[int]], keys) -> list[Group]:
+        """Each group keeps the id most of its bodies had in the previous frame."""
+        labels: dict[int, int] = {}
+        claimed: set[int] = set()
+        for gi in sorted(range(len(groups)), key=lambda i: -len(groups[i])):
+            votes = Counter(self.prev_label[keys[m]] for m in groups[gi] if keys[m] in self.prev_label)
+            for label, _ in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0])):
+                if label not in claimed:
+                    labels[gi] = label
+                    claimed.add(label)
+                    break
+            else:
+                labels[gi] = self.next_label
+                claimed.add(self.next_label)
+                self.next_label += 1
+        evidence = {}
+        out = []
+        self.prev_label = {}
+        for gi, g in enumerate(groups):
+            label = labels[gi]
+            evidence[label] = self.evidence.get(label, 0) + len(g)
+            for m in g:
+                self.prev_label[keys[m]] = label
+            output = evidence[label] >= self.confirm_evidence and not (
+                self.isolated == "drop" and len(g) == 1)
+            out.append(Group(label, g, label, output))
+        self.evidence = evidence
+        return out
+
+    def references(self, t: int, groups: list[Group]):
+        J = self.js.n_joints
+        ref = np.zeros((len(groups), J, 3))
+        has = np.zeros(len(groups), bool)
+        for i, g in enumerate(groups):
+            m = self.memory.get(g.person)
+            if m is not None:
+                ref[i] = m[0]
+                has[i] = True
+        return ref, has
+
+    def update(self, t: int, groups: list[Group], obs: Observations, pos: np.ndarray,
+               conf: np.ndarray) -> None:
+        self.memory = {g.person: (pos[i], conf[i]) for i, g in enumerate(groups)}

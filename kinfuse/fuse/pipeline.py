@@ -1,0 +1,250 @@
+"""fuse_streams: every sensor's body stream in, one list of people per instant out, streamed.
+
+time-align (sync) -> to world -> filter -> match (paper | tracked) -> flip repair -> merge ->
+write. Frames are written as they are fused; only the current and neighbouring frames of each
+stream are in memory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kinfuse.errors import UsageError
+from kinfuse.fuse.filters import BodyFilter, as_polygon, read_area
+from kinfuse.fuse.flip import FlipDetector
+from kinfuse.fuse.match_paper import PaperMatcher
+from kinfuse.fuse.match_tracked import TrackedMatcher
+from kinfuse.fuse.merge import Merger
+from kinfuse.fuse.sync import Clock, SensorTimeline
+from kinfuse.fuse.world import Observations, SensorPose, member_matrix
+from kinfuse.io import detect_kind, open_stream, stream_sensors
+from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
+from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter
+from kinfuse.skeleton import BodyFrame
+
+MATCHERS = {"tracked": TrackedMatcher, "paper": PaperMatcher}
+ISOLATED = ("include", "confirm", "drop")
+EARLY_STOP_USEC = 1_000_000  # a stream ending this much before the others is worth a warning
+
+
+@dataclass
+class FuseSummary:
+    """What a fuse run did: counts per sensor and overall, and the warnings it recovered from."""
+
+    output: str
+    matcher: str
+    frames: int = 0
+    people: int = 0  # distinct output ids
+    person_frames: int = 0
+    multi_source_person_frames: int = 0
+    relabelled_bodies: int = 0
+    held_bodies: int = 0
+    first_usec: int | None = None
+    last_usec: int | None = None
+    sensors: dict[str, dict] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        if self.first_usec is None:
+            return 0.0
+        return (self.last_usec - self.first_usec) / 1e6
+
+
+def _open_streams(paths, stack: contextlib.ExitStack, follow: bool):
+    streams = []
+    for entry in paths:
+        path, sensor = (entry if isinstance(entry, tuple) else (entry, None))
+        path = str(path)
+        if sensor is None and path != "-" and detect_kind(path) == "mcap":
+            for s in stream_sensors(path):
+                streams.append(stack.enter_context(open_stream(path, sensor=s)))
+        else:
+            streams.append(stack.enter_context(open_stream(path, sensor=sensor, follow=follow)))
+    return streams
+
+
+def fuse_streams(
+    streams,
+    extrinsics,
+    output="-",
+    matcher: str = "tracked",
+    rate_hz: float | None = None,
+    area=None,
+    min_distance_mm: float = 500.0,
+    max_range_mm: float | None = 6000.0,
+    isolated: str = "confirm",
+    time_offsets: dict[str, int] | None = None,
+    follow: bool = False,
+    with_inputs: bool = False,
+    weights=None,
+    progress: Callable | None = None,
+    reference: str | None = None,
+    max_gap_ms: float = 50.0,
+    min_confident_joints: int = 5,
+    matcher_options: dict | None = None,
+) -> FuseSummary:
+    """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
+    with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
+    stdout, or a .mcap). Returns a FuseSummary; raises FuseError/FormatError/UsageError."""
+    if matcher not in MATCHERS:
+        raise UsageError(f"unknown matcher {matcher!r} (choose {', '.join(MATCHERS)})")
+    if isolated not in ISOLATED:
+        raise UsageError(f"--isolated must be one of {', '.join(ISOLATED)}, got {isolated!r}")
+    if rate_hz is not None and not rate_hz > 0:
+        raise UsageError(f"--rate must be positive, got {rate_hz}")
+    if not streams:
+        raise UsageError("no body streams given")
+    ext_path = None
+    if not isinstance(extrinsics, Extrinsics):
+        ext_path = str(extrinsics)
+        extrinsics = read_extrinsics(extrinsics)
+    if area is not None:
+        area = read_area(area) if isinstance(area, (str, Path)) else as_polygon(area)
+    time_offsets = dict(time_offsets or {})
+    summary = FuseSummary(output=str(output), matcher=matcher)
+    with contextlib.ExitStack() as stack:
+        opened = _open_streams(streams, stack, follow)
+        sensors = [s.info.sensor for s in opened]
+        seen = set()
+        for s in opened:
+            if s.info.sensor in seen:
+                raise UsageError(f"{s.info.path}: sensor {s.info.sensor!r} is given twice")
+            seen.add(s.info.sensor)
+            if s.info.sensor not in extrinsics.sensor_to_world:
+                raise UsageError(
+                    f"{s.info.path}: sensor {s.info.sensor!r} is not in the extrinsics"
+                    f"{' ' + ext_path if ext_path else ''} (it has {', '.join(extrinsics.sensors)})")
+        unknown = sorted(set(time_offsets) - seen)
+        if unknown:
+            raise UsageError(f"--time-offset names unknown sensor(s) {', '.join(unknown)} "
+                             f"(streams have {', '.join(sensors)})")
+        js = opened[0].info.joint_set
+        for s in opened[1:]:
+            if s.info.joint_set is not js:
+                raise UsageError(f"{s.info.path}: joint set {s.info.joint_set.name} differs from "
+                                f"{opened[0].info.path} ({js.name}); fuse streams of one joint set")
+        if reference is not None and reference not in sensors:
+            raise UsageError(f"reference sensor {reference!r} is not among {', '.join(sensors)}")
+        timelines = [
+            SensorTimeline(s, time_offsets.get(s.info.sensor, s.info.time_offset_usec),
+                           max_gap_usec=int(max_gap_ms * 1000))
+            for s in opened
+        ]
+        poses = [SensorPose(extrinsics.sensor_to_world[s]) for s in sensors]
+        filters = [BodyFilter(js.pelvis_index, min_distance_mm, max_range_mm, area,
+                              min_confident_joints) for _ in sensors]
+        m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **(matcher_options or {}))
+        flipper = FlipDetector(js)
+        merger = Merger(weights)
+        header = {"matcher": matcher}
+        if str(output).lower().endswith(".mcap"):
+            writer = FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
+                                                           for s in sensors}, with_inputs, **header)
+        else:
+            writer = FusedJsonlWriter(output, js, sensors, **header)
+        try:
+            _run(timelines, Clock(timelines, sensors.index(reference) if reference else 0, rate_hz),
+                 poses, filters, m, flipper, merger, writer, sensors, js, summary, progress,
+                 with_inputs)
+        except BaseException:
+            writer.abandon()
+            raise
+        _finish(summary, timelines, opened, filters, sensors, m)
+        writer.commit()
+    return summary
+
+
+def _run(timelines, clock, poses, filters, m, flipper, merger, writer, sensors, js, summary,
+         progress, with_inputs):
+    J = js.n_joints
+    S = len(sensors)
+    used = np.zeros(S, np.int64)
+    ids_seen: set[int] = set()
+    for t in clock:
+        parts = []
+        for k, tl in enumerate(timelines):
+            f = tl.at(t)
+            if f is None or not f.n_bodies:
+                continue
+            pos = poses[k].positions(f.positions_mm)
+            keep = filters[k].keep(f.positions_mm, pos, f.confidence)
+            quat = poses[k].orientations(f.quat_wxyz)
+            if keep.all():
+                parts.append((k, BodyFrame(t, f.frame_id, f.ids, pos, quat, f.confidence.copy())))
+            elif keep.any():
+                parts.append((k, BodyFrame(t, f.frame_id, f.ids[keep], pos[keep], quat[keep],
+                                           f.confidence[keep])))
+        obs = Observations.concatenate(parts, J)
+        groups = m.step(t, obs)
+        if groups:
+            members = member_matrix(groups)
+            ref, has_ref = m.references(t, groups)
+            flipped = flipper.detect(obs, members, ref, has_ref)
+            if flipped.any():
+                flipper.relabel(obs, members[flipped])
+            pos, quat, conf = merger.merge(obs, members, ref, has_ref)
+        else:
+            pos = quat = conf = None
+        m.update(t, groups, obs, pos, conf)
+        used += np.bincount(obs.sensor, minlength=S)
+        out = [i for i, g in enumerate(groups) if g.output]
+        if out:
+            sensor_of = obs.sensor.tolist()
+            body_of = obs.body_id.tolist()
+            relabelled = obs.relabelled.tolist()
+            sources = [[(sensors[sensor_of[n]], body_of[n], relabelled[n])
+                        for n in groups[i].members] for i in out]
+            n_src = np.array([len(s) for s in sources])
+            frame = FusedFrame(t, np.array([groups[i].id for i in out], np.int64),
+                               pos[out], quat[out], conf[out], sources, n_src == 1,
+                               np.array([any(r for _, _, r in s) for s in sources]))
+            ids_seen.update(frame.ids.tolist())
+            summary.person_frames += len(out)
+            summary.multi_source_person_frames += int((n_src > 1).sum())
+            summary.relabelled_bodies += int(frame.relabelled.sum())
+        else:
+            frame = FusedFrame(t, np.zeros(0, np.int64), np.zeros((0, J, 3)),
+                               np.zeros((0, J, 4)), np.zeros((0, J), np.uint8), [],
+                               np.zeros(0, bool), np.zeros(0, bool))
+        writer.write(frame, {sensors[k]: f for k, f in parts} if with_inputs else None)
+        summary.frames += 1
+        if summary.first_usec is None:
+            summary.first_usec = t
+        summary.last_usec = t
+        if progress is not None and summary.frames % 30 == 0:
+            progress(summary.frames, None, f"{len(out)} people")
+    summary.people = len(ids_seen)
+    for k, s in enumerate(sensors):
+        summary.sensors[s] = {"bodies_used": int(used[k])}
+
+
+def _finish(summary: FuseSummary, timelines, opened, filters, sensors, m):
+    end = max((tl.last_usec for tl in timelines if tl.last_usec is not None), default=None)
+    summary.held_bodies = getattr(m, "held", 0)
+    for tl, stream, filt, s in zip(timelines, opened, filters, sensors, strict=True):
+        info = summary.sensors.setdefault(s, {"bodies_used": 0})
+        info.update(path=stream.info.path, frames=tl.frames, interpolated=tl.interpolated,
+                    out_of_order=tl.out_of_order, duplicates=tl.duplicates,
+                    first_usec=tl.first_usec, last_usec=tl.last_usec,
+                    dropped=dict(filt.dropped))
+        where = f"{stream.info.path} (sensor {s})"
+        if tl.out_of_order:
+            summary.warnings.append(f"{where}: dropped {tl.out_of_order} frames whose timestamp "
+                                    "went backwards")
+        if tl.duplicates:
+            summary.warnings.append(f"{where}: dropped {tl.duplicates} frames with a duplicated "
+                                    "timestamp")
+        if tl.frames == 0:
+            summary.warnings.append(f"{where}: no frames")
+        elif end is not None and end - tl.last_usec > EARLY_STOP_USEC:
+            summary.warnings.append(
+                f"{where}: stream stops {(end - tl.last_usec) / 1e6:.1f} s before the others")
+        summary.warnings.extend(stream.warnings)
+    if summary.frames == 0:
+        summary.warnings.append("no output frames: the streams hold no frames")

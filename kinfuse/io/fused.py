@@ -1,0 +1,390 @@
+"""Fused people: JSONL (write + read) and a Foxglove-viewable MCAP (write; its /fused/bodies read).
+
+JSONL: line 1 `{"kinfuse": "fused", "version": 1, "joint_set", "units": "mm", "frame": "world",
+"sensors": [...]}` (plus "matcher"), then one line per frame: `{"timestamp_usec": int (master
+clock), "bodies": [{"id": int, "joint_positions": [[x, y, z] x J] (world mm),
+"joint_orientations": [[w, x, y, z] x J], "joint_confidences": [0..3 x J], "sources":
+[{"sensor": str, "body_id": int, "relabelled": true (only when so)}], "isolated": bool,
+"relabelled": bool}]}`.
+
+MCAP: /fused/bodies (json, the same frame objects), /fused/scene (foxglove.SceneUpdate: a sphere
+per joint and a line list of bones per person, metres, one colour per id), /world/sensors
+(foxglove.FrameTransforms, the sensor poses) and, optionally, /inputs/<sensor>/bodies and
+/inputs/<sensor>/scene: each sensor's own bodies in the world frame, for comparison.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+from kinfuse.errors import FormatError
+from kinfuse.geometry import matrix_to_quat
+from kinfuse.io.base import AtomicOutput
+from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
+
+VERSION = 1
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
+
+
+@dataclass
+class FusedFrame:
+    """One output instant: P people as arrays, plus their sources and flags."""
+
+    timestamp_usec: int
+    ids: np.ndarray  # (P,)
+    positions_mm: np.ndarray  # (P, J, 3) world
+    quat_wxyz: np.ndarray  # (P, J, 4) world
+    confidence: np.ndarray  # (P, J) uint8
+    sources: list[list[tuple[str, int, bool]]]  # per person: (sensor, body_id, relabelled)
+    isolated: np.ndarray  # (P,) bool
+    relabelled: np.ndarray  # (P,) bool
+
+    @property
+    def n_people(self) -> int:
+        return len(self.ids)
+
+
+def header_record(joint_set_: JointSet, sensors: list[str], **extra) -> dict:
+    header = {"kinfuse": "fused", "version": VERSION, "joint_set": joint_set_.name,
+              "units": "mm", "frame": "world", "sensors": list(sensors)}
+    header.update(extra)
+    return header
+
+
+def frame_record(frame: FusedFrame) -> dict:
+    """A FusedFrame as its JSON-ready object (numpy arrays serialised by orjson)."""
+    pos = np.round(frame.positions_mm, 1)
+    quat = np.round(frame.quat_wxyz, 5)
+    conf = frame.confidence.astype(np.int64)
+    isolated = frame.isolated.tolist()
+    relabelled = frame.relabelled.tolist()
+    bodies = []
+    for i, pid in enumerate(frame.ids.tolist()):
+        sources = [{"sensor": s, "body_id": b, "relabelled": True} if r
+                   else {"sensor": s, "body_id": b} for s, b, r in frame.sources[i]]
+        bodies.append({"id": pid, "joint_positions": pos[i], "joint_orientations": quat[i],
+                       "joint_confidences": conf[i], "sources": sources,
+                       "isolated": isolated[i], "relabelled": relabelled[i]})
+    return {"timestamp_usec": int(frame.timestamp_usec), "bodies": bodies}
+
+
+class FusedJsonlWriter:
+    """Fused JSONL to a file (atomically, see AtomicOutput) or "-" for stdout; flushed per frame
+    so a consumer (jq, a follower) sees each frame as it is fused."""
+
+    def __init__(self, path, joint_set_: JointSet, sensors: list[str], **header_extra):
+        self.out = AtomicOutput(path)
+        self.file = self.out.file
+        self.frames_written = 0
+        self.file.write(orjson.dumps(header_record(joint_set_, sensors, **header_extra)) + b"\n")
+
+    def write(self, frame: FusedFrame, inputs=None) -> None:
+        self.file.write(orjson.dumps(frame_record(frame), option=_NUMPY) + b"\n")
+        self.file.flush()
+        self.frames_written += 1
+
+    def commit(self):
+        self.out.commit()
+
+    def abandon(self):
+        self.out.abandon()
+
+
+# --- reading ---------------------------------------------------------------------------------
+
+
+@dataclass
+class FusedInfo:
+    path: str
+    joint_set: JointSet
+    sensors: list[str]
+    header: dict = field(default_factory=dict)
+
+
+def _frame_from_record(rec, J: int, path: str, where: str) -> FusedFrame:
+    try:
+        bodies = rec["bodies"]
+        ts = int(rec["timestamp_usec"])
+        P = len(bodies)
+        ids = np.array([b["id"] for b in bodies], dtype=np.int64)
+        pos = np.array([b["joint_positions"] for b in bodies], dtype=float).reshape(P, J, 3)
+        quat = np.array([b["joint_orientations"] for b in bodies], dtype=float).reshape(P, J, 4)
+        conf = np.array([b["joint_confidences"] for b in bodies], dtype=np.uint8).reshape(P, J)
+        sources = [[(str(s["sensor"]), int(s["body_id"]), bool(s.get("relabelled", False)))
+                    for s in b["sources"]] for b in bodies]
+        isolated = np.array([bool(b.get("isolated", False)) for b in bodies], dtype=bool)
+        relabelled = np.array([bool(b.get("relabelled", False)) for b in bodies], dtype=bool)
+    except (KeyError, TypeError, ValueError) as e:
+        raise FormatError(path, where, f"not a fused frame ({e})") from None
+    return FusedFrame(ts, ids, pos, quat, conf, sources, isolated, relabelled)
+
+
+def _check_header(path: str, header, where: str) -> FusedInfo:
+    if not isinstance(header, dict) or header.get("kinfuse") != "fused":
+        raise FormatError(path, where, 'expected a header {"kinfuse": "fused", ...}')
+    if header.get("version") != VERSION:
+        raise FormatError(path, where, f"unsupported fused version {header.get('version')!r}")
+    js = joint_set(header.get("joint_set", "k4abt32"), path, where)
+    return FusedInfo(path, js, list(header.get("sensors", [])), header)
+
+
+class FusedReader:
+    """Stream FusedFrames from a fused JSONL file or the /fused/bodies topic of a fused MCAP.
+
+    A cut last JSONL line is skipped and noted in `warnings`."""
+
+    def __init__(self, path):
+        self.path = str(path)
+        self.warnings: list[str] = []
+        self.mcap = Path(self.path).suffix.lower() == ".mcap"
+        try:
+            self.file = open(self.path, "rb")
+        except FileNotFoundError:
+            raise FormatError(self.path, None, "file not found") from None
+        if self.mcap:
+            self.info = self._mcap_header()
+        else:
+            line = self.file.readline()
+            try:
+                header = orjson.loads(line)
+            except orjson.JSONDecodeError:
+                raise FormatError(self.path, "line 1", "header is not JSON") from None
+            self.info = _check_header(self.path, header, "line 1")
+
+    def _mcap_header(self) -> FusedInfo:
+        from mcap.reader import make_reader
+
+        try:
+            reader = make_reader(self.file)
+            summary = reader.get_summary()
+        except Exception as e:  # noqa: BLE001 - the mcap library raises many kinds
+            raise FormatError(self.path, None, f"not a readable MCAP ({e})") from None
+        meta = {}
+        if summary is not None:
+            for ch in summary.channels.values():
+                if ch.topic == "/fused/bodies":
+                    meta = dict(ch.metadata)
+        if "header" not in meta:
+            raise FormatError(self.path, "/fused/bodies", "no fused bodies channel with a header")
+        self.file.seek(0)
+        return _check_header(self.path, orjson.loads(meta["header"]), "/fused/bodies")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.file.close()
+
+    def __iter__(self):
+        J = self.info.joint_set.n_joints
+        if self.mcap:
+            from mcap.reader import make_reader
+
+            for _, _, msg in make_reader(self.file).iter_messages(topics=["/fused/bodies"]):
+                yield _frame_from_record(orjson.loads(msg.data), J, self.path,
+                                         f"/fused/bodies at {msg.log_time} ns")
+            return
+        for lineno, line in enumerate(self.file, start=2):
+            if not line.strip():
+                continue
+            try:
+                rec = orjson.loads(line)
+            except orjson.JSONDecodeError:
+                if not line.endswith(b"\n"):
+                    self.warnings.append(f"{self.path}:line {lineno}: cut last line ignored")
+                    return
+                raise FormatError(self.path, f"line {lineno}", "not valid JSON") from None
+            yield _frame_from_record(rec, J, self.path, f"line {lineno}")
+
+
+# --- MCAP ------------------------------------------------------------------------------------
+
+_PALETTE = np.array([
+    (0.90, 0.10, 0.10), (0.10, 0.45, 0.90), (0.10, 0.70, 0.20), (0.95, 0.60, 0.05),
+    (0.60, 0.20, 0.80), (0.05, 0.75, 0.75), (0.90, 0.30, 0.60), (0.55, 0.40, 0.15),
+    (0.40, 0.40, 0.40), (0.70, 0.80, 0.10),
+])
+
+
+def _schema(title: str, properties: dict) -> bytes:
+    return orjson.dumps({"title": title, "type": "object", "properties": properties})
+
+
+_VEC = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+_POSE = {"type": "object", "properties": {"position": _VEC, "orientation": _QUAT}}
+_SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
+    "deletions": {"type": "array", "items": {"type": "object", "properties": {
+        "timestamp": _TIME, "type": {"type": "integer"}, "id": {"type": "string"}}}},
+    "entities": {"type": "array", "items": {"type": "object", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
+        "lifetime": _TIME, "frame_locked": {"type": "boolean"},
+        "spheres": {"type": "array", "items": {"type": "object", "properties": {
+            "pose": _POSE, "size": _VEC, "color": _COLOR}}},
+        "lines": {"type": "array", "items": {"type": "object", "properties": {
+            "type": {"type": "integer"}, "pose": _POSE, "thickness": {"type": "number"},
+            "scale_invariant": {"type": "boolean"},
+            "points": {"type": "array", "items": _VEC}, "color": _COLOR}}},
+        "texts": {"type": "array", "items": {"type": "object", "properties": {
+            "pose": _POSE, "billboard": {"type": "boolean"}, "font_size": {"type": "number"},
+            "scale_invariant": {"type": "boolean"}, "color": _COLOR,
+            "text": {"type": "string"}}}},
+    }}},
+})
+_TRANSFORMS_SCHEMA = _schema("foxglove.FrameTransforms", {
+    "transforms": {"type": "array", "items": {"type": "object", "properties": {
+        "timestamp": _TIME, "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"}, "translation": _VEC, "rotation": _QUAT}}},
+})
+_FUSED_SCHEMA = _schema("kinfuse.FusedFrame", {
+    "timestamp_usec": {"type": "integer"}, "bodies": {"type": "array", "items": {"type": "object"}},
+})
+_BODIES_SCHEMA = _schema("kinfuse.BodyFrame", {
+    "timestamp_usec": {"type": "integer"}, "frame_id": {"type": "integer"},
+    "bodies": {"type": "array", "items": {"type": "object"}},
+})
+_IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                  "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+
+def _time(usec: int) -> dict:
+    return {"sec": int(usec // 1_000_000), "nsec": int(usec % 1_000_000) * 1000}
+
+
+def _color(rgb, a: float = 1.0) -> dict:
+    return {"r": float(rgb[0]), "g": float(rgb[1]), "b": float(rgb[2]), "a": a}
+
+
+def scene_entities(t_usec: int, prefix: str, ids, positions_mm: np.ndarray,
+                   confidence: np.ndarray, joint_set_: JointSet, colors, joint_size_m=0.05,
+                   thickness_m=0.015, alpha=1.0, labels=True) -> list[dict]:
+    """foxglove.SceneEntity dicts: one per skeleton, joints as spheres, bones as a line list."""
+    pos_m = np.round(positions_mm / 1000.0, 4)
+    bones = joint_set_.bones
+    ts = _time(t_usec)
+    life = {"sec": 0, "nsec": 200_000_000}  # a person nobody sees any more fades out
+    head = joint_set_.index("HEAD") if "HEAD" in joint_set_.joint_names else 0
+    entities = []
+    for i, pid in enumerate(ids):
+        seen = confidence[i] > Confidence.NONE
+        pts = pos_m[i].tolist()
+        xyz = [{"x": p[0], "y": p[1], "z": p[2]} for p in pts]
+        color = _color(colors[i], alpha)
+        size = {"x": joint_size_m, "y": joint_size_m, "z": joint_size_m}
+        spheres = [{"pose": {"position": xyz[j], "orientation": _IDENTITY_POSE["orientation"]},
+                    "size": size, "color": color} for j in np.nonzero(seen)[0].tolist()]
+        ok = seen[bones].all(1)
+        points = [xyz[j] for j in bones[ok].ravel().tolist()]
+        entity = {"timestamp": ts, "frame_id": "world", "id": f"{prefix}{pid}", "lifetime": life,
+                  "frame_locked": False, "metadata": [], "arrows": [], "cubes": [],
+                  "spheres": spheres, "cylinders": [],
+                  "lines": [{"type": 2, "pose": _IDENTITY_POSE, "thickness": thickness_m,
+                             "scale_invariant": False, "points": points, "color": color,
+                             "colors": [], "indices": []}],
+                  "triangles": [], "texts": [], "models": []}
+        if labels:
+            top = dict(xyz[head])
+            top["z"] = top["z"] + 0.25
+            entity["texts"] = [{"pose": {"position": top, "orientation": _IDENTITY_POSE["orientation"]},
+                                "billboard": True, "font_size": 14.0, "scale_invariant": True,
+                                "color": color, "text": f"{pid}"}]
+        entities.append(entity)
+    return entities
+
+
+class FusedMcapWriter:
+    """A fused MCAP, written atomically; `write(frame, inputs)` takes the fused frame and,
+    with `with_inputs`, {sensor: BodyFrame in world} of the same instant."""
+
+    def __init__(self, path, joint_set_: JointSet, sensors: list[str],
+                 sensor_to_world: dict[str, np.ndarray], with_inputs: bool = False,
+                 **header_extra):
+        from mcap.writer import Writer
+
+        if str(path) == "-":
+            raise FormatError(path, None, "MCAP cannot go to stdout; give an .mcap file name")
+        self.out = AtomicOutput(path)
+        self.js = joint_set_
+        self.sensors = list(sensors)
+        self.poses = sensor_to_world
+        self.with_inputs = with_inputs
+        self.frames_written = 0
+        self.writer = Writer(self.out.file)
+        self.writer.start(profile="", library="kinfuse")
+        header = orjson.dumps(header_record(joint_set_, sensors, **header_extra)).decode()
+
+        def channel(topic, name, data, **meta):
+            sid = self.writer.register_schema(name=name, encoding="jsonschema", data=data)
+            return self.writer.register_channel(topic=topic, message_encoding="json",
+                                                schema_id=sid, metadata=meta)
+
+        self.ch_bodies = channel("/fused/bodies", "kinfuse.FusedFrame", _FUSED_SCHEMA,
+                                 header=header)
+        self.ch_scene = channel("/fused/scene", "foxglove.SceneUpdate", _SCENE_SCHEMA)
+        self.ch_tf = channel("/world/sensors", "foxglove.FrameTransforms", _TRANSFORMS_SCHEMA)
+        self.ch_inputs = {}
+        if with_inputs:
+            for s in self.sensors:
+                self.ch_inputs[s] = (
+                    channel(f"/inputs/{s}/bodies", "kinfuse.BodyFrame", _BODIES_SCHEMA,
+                            sensor=s, frame="world"),
+                    channel(f"/inputs/{s}/scene", "foxglove.SceneUpdate", _SCENE_SCHEMA),
+                )
+        self._tf_written = False
+
+    def _add(self, channel: int, t_usec: int, obj) -> None:
+        ns = int(t_usec) * 1000
+        self.writer.add_message(channel, log_time=ns, publish_time=ns,
+                                data=orjson.dumps(obj, option=_NUMPY))
+
+    def _transforms(self, t_usec: int) -> dict:
+        tfs = []
+        for s in self.sensors:
+            T = self.poses[s]
+            w, x, y, z = matrix_to_quat(T[:3, :3]).tolist()
+            tx, ty, tz = (T[:3, 3] / 1000.0).tolist()
+            tfs.append({"timestamp": _time(t_usec), "parent_frame_id": "world",
+                        "child_frame_id": s, "translation": {"x": tx, "y": ty, "z": tz},
+                        "rotation": {"x": x, "y": y, "z": z, "w": w}})
+        return {"transforms": tfs}
+
+    def write(self, frame: FusedFrame, inputs: dict[str, BodyFrame] | None = None) -> None:
+        t = frame.timestamp_usec
+        if not self._tf_written:
+            self._add(self.ch_tf, t, self._transforms(t))
+            self._tf_written = True
+        self._add(self.ch_bodies, t, frame_record(frame))
+        colors = _PALETTE[frame.ids % len(_PALETTE)]
+        self._add(self.ch_scene, t, {"deletions": [], "entities": scene_entities(
+            t, "person/", frame.ids.tolist(), frame.positions_mm, frame.confidence, self.js,
+            colors)})
+        if self.with_inputs and inputs:
+            for k, s in enumerate(self.sensors):
+                f = inputs.get(s)
+                if f is None:
+                    continue
+                ch_b, ch_s = self.ch_inputs[s]
+                rec = {"timestamp_usec": int(t), "frame_id": int(f.frame_id), "bodies": [
+                    {"body_id": int(b), "joint_positions": np.round(f.positions_mm[i], 1),
+                     "joint_orientations": np.round(f.quat_wxyz[i], 5),
+                     "joint_confidences": f.confidence[i].astype(np.int64)}
+                    for i, b in enumerate(f.ids.tolist())]}
+                self._add(ch_b, t, rec)
+                grey = np.tile(0.5 + 0.4 * _PALETTE[k % len(_PALETTE)] * 0.5, (f.n_bodies, 1))
+                self._add(ch_s, t, {"deletions": [], "entities": scene_entities(
+                    t, f"{s}/", f.ids.tolist(), f.positions_mm, f.confidence, self.js, grey,
+                    joint_size_m=0.03, thickness_m=0.008, alpha=0.6, labels=False)})
+        self.frames_written += 1
+
+    def commit(self):
+        self.writer.finish()
+        self.out.commit()
+
+    def abandon(self):
+        self.out.abandon()

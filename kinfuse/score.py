@@ -1,0 +1,287 @@
+"""Score fused output against a simulated session's ground truth; gates for CI.
+
+Fused bodies are tied to true people through their sources: the truth says which (sensor,
+body_id) shows which person at each instant. Per fused frame (matched to the nearest truth
+instant) and per person seen by at least one sensor:
+- duplicate: the person appears in two or more fused bodies;
+- missed: in none;
+- wrong merge: their fused body also holds another person's source;
+- merge recall: for people seen by two or more sensors, one fused body holds all their sources;
+- id switch: the fused id that carries the person changes (per person-minute seen);
+- MPJPE: mean joint error of the fused body against the true joints, over joints with
+  confidence above NONE, next to the same figure for every sensor's own bodies (placed in the
+  world with the true extrinsics, so calibration error is not held against a single sensor);
+- flips: of the sources the truth marks as mirrored, how many fuse relabelled (recall), and how
+  many relabellings were right (precision); mirrored_rate: fused bodies closer to the mirrored
+  truth than to the truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import operator
+import re
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from kinfuse.errors import FormatError, UsageError
+from kinfuse.geometry import apply_transform
+from kinfuse.io import open_stream
+from kinfuse.io.extrinsics import read_extrinsics
+from kinfuse.io.fused import FusedReader
+from kinfuse.io.truth import TruthReader
+from kinfuse.skeleton import Confidence
+
+TIME_TOLERANCE_USEC = 17_000  # half a 30 Hz frame
+
+
+def session_files(session_dir) -> dict:
+    """Paths of a simulated session: truth people and extrinsics, and body streams per sensor."""
+    d = Path(session_dir)
+    if not d.is_dir():
+        raise FormatError(d, None, "not a session directory")
+    doc = {}
+    if (d / "session.json").exists():
+        try:
+            doc = json.loads((d / "session.json").read_text())
+        except ValueError as e:
+            raise FormatError(d / "session.json", None, f"not valid JSON ({e})") from None
+    truth = doc.get("truth") or {}
+    people = d / truth.get("people", "truth/people.jsonl")
+    extrinsics = d / truth.get("extrinsics", "truth/extrinsics.json")
+    if not people.exists():
+        raise FormatError(d, None, f"no ground truth ({people.relative_to(d)} missing): "
+                                   "is this a simulated session?")
+    streams = {}
+    bodies = doc.get("bodies")
+    if isinstance(bodies, dict):
+        streams = {s: d / p for s, p in bodies.items()}
+    else:
+        for sensor in doc.get("sensors", []):
+            if isinstance(sensor, dict) and sensor.get("bodies"):
+                streams[str(sensor.get("id"))] = d / sensor["bodies"]
+    if not streams:
+        streams = {p.name.split(".", 1)[0]: p for p in sorted(d.glob("*.bodies.jsonl"))}
+    return {"people": people, "extrinsics": extrinsics, "streams": streams}
+
+
+def _nearest(truth_iter, items, key, tol_usec):
+    """Pair each item (time-sorted) with the nearest truth frame within tol; yields (item, tf)."""
+    prev = cur = None
+    it = iter(truth_iter)
+    cur = next(it, None)
+    for item in items:
+        t = key(item)
+        while cur is not None and cur.timestamp_usec < t:
+            prev, cur = cur, next(it, None)
+        best = None
+        for cand in (prev, cur):
+            if cand is not None and abs(cand.timestamp_usec - t) <= tol_usec and (
+                    best is None or abs(cand.timestamp_usec - t) < abs(best.timestamp_usec - t)):
+                best = cand
+        yield item, best
+
+
+def _joint_error(pos: np.ndarray, conf: np.ndarray, truth: np.ndarray) -> float:
+    ok = conf > Confidence.NONE
+    if not ok.any():
+        return math.nan
+    return float(np.linalg.norm(pos[ok] - truth[ok], axis=1).mean())
+
+
+def score_fused(fused_path, session_dir, streams: dict | None = None,
+                tolerance_usec: int = TIME_TOLERANCE_USEC) -> dict:
+    """The quality figures of a fused file against the session's truth (see module doc)."""
+    files = session_files(session_dir)
+    if streams is not None:
+        files["streams"] = {s: Path(p) for s, p in streams.items()}
+    c = Counter()
+    err_fused: list[float] = []
+    last_id: dict[int, int] = {}
+    period = []
+    t_first = t_last = None
+    with FusedReader(fused_path) as fused, TruthReader(files["people"]) as truth:
+        mirror = truth.joint_set.mirror
+        if fused.info.joint_set is not truth.joint_set:
+            raise FormatError(fused_path, "line 1", f"joint set {fused.info.joint_set.name} "
+                              f"differs from the truth's {truth.joint_set.name}")
+        prev_t = None
+        for frame, tf in _nearest(truth, fused, lambda f: f.timestamp_usec, tolerance_usec):
+            c["frames"] += 1
+            if tf is None:
+                c["frames_without_truth"] += 1
+                continue
+            if prev_t is not None:
+                period.append(tf.timestamp_usec - prev_t)
+            prev_t = tf.timestamp_usec
+            t_first = tf.timestamp_usec if t_first is None else t_first
+            t_last = tf.timestamp_usec
+            _score_frame(frame, tf, mirror, c, err_fused, last_id)
+    frame_s = (float(np.median(period)) if period else 33_333) / 1e6
+    single = _single_sensor_errors(files, t_first, t_last, tolerance_usec)
+    seen = c["person_frames"]
+    multi = c["multi_person_frames"]
+    person_minutes = seen * frame_s / 60
+    all_single = [e for errs in single.values() for e in errs]
+    fused_mm = float(np.nanmean(err_fused)) if err_fused else math.nan
+    single_mm = float(np.nanmean(all_single)) if all_single else math.nan
+
+    def rate(n, d):
+        return n / d if d else 0.0
+
+    return {
+        "frames": c["frames"],
+        "frames_without_truth": c["frames_without_truth"],
+        "person_frames": seen,
+        "multi_sensor_person_frames": multi,
+        "person_minutes": round(person_minutes, 3),
+        "duplicate_rate": rate(c["duplicates"], seen),
+        "missed_rate": rate(c["missed"], seen),
+        "wrong_merge_rate": rate(c["wrong_merges"], seen),
+        "merge_recall": rate(c["fully_merged"], multi) if multi else 1.0,
+        "id_switches": c["id_switches"],
+        "id_switches_per_person_minute": rate(c["id_switches"], person_minutes),
+        "mpjpe_fused_mm": round(fused_mm, 2),
+        "mpjpe_single_mm": round(single_mm, 2),
+        "mpjpe_ratio": round(fused_mm / single_mm, 4) if single_mm and single_mm > 0 else math.nan,
+        "mpjpe_single_per_sensor_mm": {s: round(float(np.nanmean(e)), 2) if e else math.nan
+                                       for s, e in single.items()},
+        "flipped_sources": c["flipped_sources"],
+        "flip_recall": rate(c["flips_repaired"], c["flipped_sources"]) if c["flipped_sources"] else 1.0,
+        "flip_precision": rate(c["flips_repaired"], c["relabelled_sources"])
+        if c["relabelled_sources"] else 1.0,
+        "mirrored_rate": rate(c["mirrored"], c["scored_bodies"]),
+        "unknown_sources": c["unknown_sources"],
+    }
+
+
+def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict):
+    owner_of: dict[tuple[str, int], int] = {}
+    truth_sources: dict[int, set] = {}
+    flipped: set[tuple[str, int]] = set()
+    row_of = {}
+    for i, pid in enumerate(tf.person_ids.tolist()):
+        row_of[pid] = i
+        srcs = {(s, b) for s, b in tf.sources[i].items()}
+        truth_sources[pid] = srcs
+        for key in srcs:
+            owner_of[key] = pid
+        if tf.flipped and tf.flipped[i]:
+            flipped.update((s, tf.sources[i][s]) for s in tf.flipped[i] if s in tf.sources[i])
+    carriers: dict[int, list[tuple[int, int]]] = {}  # person -> [(body index, sources of them)]
+    for b, sources in enumerate(frame.sources):
+        people = Counter()
+        for s, bid, relabelled in sources:
+            pid = owner_of.get((s, bid))
+            if pid is None:
+                c["unknown_sources"] += 1
+                continue
+            people[pid] += 1
+            if relabelled:
+                c["relabelled_sources"] += 1
+            if (s, bid) in flipped:
+                c["flipped_sources"] += 1
+                c["flips_repaired"] += relabelled
+        for pid, n in people.items():
+            carriers.setdefault(pid, []).append((b, n))
+        if len(people) > 1:
+            c["wrong_merge_bodies"] += 1
+        if people:
+            owner = people.most_common(1)[0][0]
+            truth_pos = tf.positions_mm[row_of[owner]]
+            e = _joint_error(frame.positions_mm[b], frame.confidence[b], truth_pos)
+            em = _joint_error(frame.positions_mm[b], frame.confidence[b], truth_pos[mirror])
+            err_fused.append(e)
+            c["scored_bodies"] += 1
+            c["mirrored"] += em < e
+    for pid, srcs in truth_sources.items():
+        if not srcs:
+            continue
+        c["person_frames"] += 1
+        mine = carriers.get(pid, [])
+        if not mine:
+            c["missed"] += 1
+            continue
+        if len(mine) > 1:
+            c["duplicates"] += 1
+        if any(len(_people_of(frame.sources[b], owner_of)) > 1 for b, _ in mine):
+            c["wrong_merges"] += 1
+        if len(srcs) > 1:
+            c["multi_person_frames"] += 1
+            if any({(s, bid) for s, bid, _ in frame.sources[b]} >= srcs for b, _ in mine):
+                c["fully_merged"] += 1
+        best = max(mine, key=lambda bn: bn[1])[0]
+        fid = int(frame.ids[best])
+        if pid in last_id and last_id[pid] != fid:
+            c["id_switches"] += 1
+        last_id[pid] = fid
+
+
+def _people_of(sources, owner_of) -> set:
+    return {owner_of[(s, b)] for s, b, _ in sources if (s, b) in owner_of}
+
+
+def _frames_between(stream, lo_usec: int, hi_usec: int):
+    """(master time, frame) of a body stream's frames between two master times."""
+    offset = stream.info.time_offset_usec
+    for f in stream:
+        t = f.timestamp_usec + offset
+        if t > hi_usec:
+            return
+        if t >= lo_usec:
+            yield t, f
+
+
+def _single_sensor_errors(files, t_first, t_last, tol) -> dict[str, list[float]]:
+    """Per sensor, the joint error of each of its bodies the truth ties to a person."""
+    out: dict[str, list[float]] = {}
+    if t_first is None or not files["extrinsics"].exists():
+        return out
+    ext = read_extrinsics(files["extrinsics"])
+    for sensor, path in files["streams"].items():
+        if sensor not in ext.sensor_to_world or not Path(path).exists():
+            continue
+        T = ext.sensor_to_world[sensor]
+        errs = out.setdefault(sensor, [])
+        with open_stream(path, sensor=sensor) as stream, TruthReader(files["people"]) as truth:
+            frames = _frames_between(stream, t_first - tol, t_last + tol)
+            for (_, f), tf in _nearest(truth, frames, lambda x: x[0], tol):
+                if tf is None or not f.n_bodies:
+                    continue
+                person_of = {tf.sources[i].get(sensor): i for i in range(len(tf.person_ids))}
+                world = apply_transform(T, f.positions_mm)
+                for k, bid in enumerate(f.ids.tolist()):
+                    row = person_of.get(bid)
+                    if row is not None:
+                        errs.append(_joint_error(world[k], f.confidence[k], tf.positions_mm[row]))
+    return out
+
+
+_GATE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=|==|!=|<|>)\s*([-+0-9.eE]+)\s*$")
+_OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge,
+        "==": operator.eq, "!=": operator.ne}
+
+
+def check_gates(figures: dict, gates: list[str]) -> list[str]:
+    """The gates (like "duplicate_rate>0.005", meaning fail if so) that hold for `figures`,
+    each as "gate (name = value)". A malformed gate or unknown figure is a UsageError."""
+    failed = []
+    for gate in gates:
+        m = _GATE.match(gate)
+        if not m:
+            raise UsageError(f"bad gate {gate!r}: expected NAME OP NUMBER, like duplicate_rate>0.005")
+        name, op, value = m.groups()
+        if name not in figures or not isinstance(figures[name], (int, float)):
+            numeric = [k for k, v in figures.items() if isinstance(v, (int, float))]
+            raise UsageError(f"bad gate {gate!r}: unknown figure {name!r} (known: {', '.join(numeric)})")
+        try:
+            threshold = float(value)
+        except ValueError:
+            raise UsageError(f"bad gate {gate!r}: {value!r} is not a number") from None
+        actual = figures[name]
+        if isinstance(actual, float) and math.isnan(actual) or _OPS[op](actual, threshold):
+            failed.append(f"{gate.strip()} ({name} = {actual:.6g})")
+    return failed
