@@ -146,7 +146,7 @@ def test_option_validation():
 
 def test_without_pyk4a_says_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyk4a", None)
-    with pytest.raises(DependencyError, match="pip install 'kinfuse\\[kinect\\]'"):
+    with pytest.raises(DependencyError, match="pip install pyk4a"):
         with K4aBackend():
             pass
 

@@ -1,10 +1,205 @@
-"""`kinfuse record` (work in progress)."""
+"""`kinfuse record`: live Azure Kinects, MKV playback or the simulated rig -> a session directory."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
 
 import typer
+from rich import box
+from rich.live import Live
+from rich.markup import escape
+from rich.table import Table
+
+from kinfuse.cli import console
+from kinfuse.errors import UsageError
+
+DEVICES = ("k4a", "playback", "sim")
+LIVE_PANEL = "Live devices (--device k4a)"
+SIM_PANEL = "Simulated rig (--device sim)"
+
+
+def _stats_table(stats: dict, roles: dict, title: str | None = None, final: bool = False) -> Table:
+    """Per sensor: sync role, fps, frames written and dropped, bodies (now / distinct ids while
+    recording, distinct ids at the end), body frames, seconds of device time, MB on disk."""
+    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1))
+    for name, justify in (("sensor", "left"), ("sync", "left"), ("fps", "right"), ("frames", "right"),
+                          ("drop", "right"), ("bodies", "right"), ("body fr", "right"),
+                          ("s", "right"), ("MB", "right")):
+        table.add_column(name, justify=justify, no_wrap=True,
+                         style="bold cyan" if name == "sensor" else None)
+    for sid, s in stats.items():
+        get = s.get if isinstance(s, dict) else lambda k, s=s: getattr(s, k)
+        seen = get("bodies_seen") if final else f"{get('bodies')} / {len(get('body_ids'))}"
+        tracked = get("body_tracking")
+        mkv = get("mkv_bytes") or 0
+        body = get("bodies_bytes") or 0
+        duration = get("duration_s")
+        fps = get("frames") / duration if final and duration > 0 else (0.0 if final else get("fps"))
+        table.add_row(
+            sid, roles.get(sid, ""), f"{fps:.1f}", str(get("frames")),
+            str(get("dropped")), str(seen) if tracked else "off",
+            str(get("body_frames")) if tracked else "-",
+            f"{duration:.1f}", f"{(mkv + body) / 1e6:.1f}")
+    return table
+
+
+def _role(mode: str, delay_usec: int) -> str:
+    return f"sub +{delay_usec}us" if mode == "SUBORDINATE" else mode.lower()
+
+
+class _Signals:
+    """SIGINT/SIGTERM set a stop flag so that the recorder finishes its files; a second SIGINT
+    raises KeyboardInterrupt (the recorder still closes what it can)."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self._old = {}
+
+    def _handle(self, signum, frame):
+        if self.event.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.event.set()
+        console.console.print(f"[yellow]{signal.Signals(signum).name}: stopping, finishing the files "
+                      "(Ctrl-C again to abort)[/yellow]")
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+
+
+def _parse_devices(text: str | None) -> list[int] | None:
+    if not text:
+        return None
+    try:
+        return [int(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise UsageError(f"--devices {text!r}: expected device indices like 0,2") from None
+
+
+def _backend(device, devices, recordings, scene, seed, sensors, people, seconds, depth_mode,
+             color, color_format, fps, no_sync, master, sync_delay, body_tracking, processing_mode,
+             no_depth, depth_fps):
+    if device == "k4a":
+        from kinfuse.record.k4a import K4aBackend
+
+        return K4aBackend(devices=_parse_devices(devices), depth_mode=depth_mode or "NFOV_UNBINNED",
+                          color_resolution=color, color_format=color_format, fps=fps or 30,
+                          sync="off" if no_sync else "auto", master=master,
+                          sync_delay_step_usec=sync_delay, body_tracking=body_tracking,
+                          processing_mode=processing_mode)
+    if device == "playback":
+        from kinfuse.record.playback import PlaybackBackend
+
+        if not recordings:
+            raise UsageError("--device playback needs recordings: --from FILE.mkv (repeatable)")
+        return PlaybackBackend(recordings, body_tracking=body_tracking, processing_mode=processing_mode)
+    from kinfuse.record.sim import SimBackend
+
+    return SimBackend(scene=scene or "paper", seed=seed, sensors=sensors, people=people,
+                      seconds=seconds, depth=not no_depth, depth_fps=depth_fps)
 
 
 def register(app: typer.Typer) -> None:
     @app.command("record")
-    def _cmd():
-        """Not available yet."""
-        raise typer.Exit(1)
+    def record_cmd(
+        out: Path = typer.Option(..., "--out", "-o", help="Session directory to create."),
+        seconds: float = typer.Option(None, "--seconds", "-s", min=0.0,
+                                      help="Stop after this many seconds of device time (default: until "
+                                      "Ctrl-C, the end of the recordings, or the scene's length)."),
+        device: str = typer.Option(None, "--device", "-d", help="k4a (live), playback or sim. Default: "
+                                   "playback with --from, sim with --scene, else k4a."),
+        force: bool = typer.Option(False, "--force", help="Replace an existing session in --out."),
+        recordings: list[Path] = typer.Argument(None, show_default=False, metavar="[FILE.mkv]...",
+                                                help="More recordings to replay (like --from)."),
+        from_: list[Path] = typer.Option([], "--from", help="An MKV recording to replay; repeatable.",
+                                         rich_help_panel="Playback (--device playback)"),
+        body_tracking: bool = typer.Option(True, "--body-tracking/--no-body-tracking",
+                                           help="Track bodies with the Azure Kinect Body Tracking SDK "
+                                           "when it is installed (live and playback)."),
+        processing_mode: str = typer.Option("gpu", "--processing-mode",
+                                            help="Body tracking on gpu, cuda, tensorrt, directml or cpu."),
+        devices: str = typer.Option(None, "--devices", help="Device indices to record, e.g. 0,2 "
+                                    "(default: all connected).", rich_help_panel=LIVE_PANEL),
+        depth_mode: str = typer.Option(None, "--depth-mode", help="NFOV_UNBINNED (default), "
+                                       "NFOV_2X2BINNED, WFOV_2X2BINNED, WFOV_UNBINNED, PASSIVE_IR, OFF.",
+                                       rich_help_panel=LIVE_PANEL),
+        color: str = typer.Option("OFF", "--color", help="Colour resolution: OFF, 720P, 1080P, 1440P, "
+                                  "1536P, 2160P, 3072P.", rich_help_panel=LIVE_PANEL),
+        color_format: str = typer.Option("MJPG", "--color-format", help="MJPG, BGRA32, NV12 or YUY2.",
+                                         rich_help_panel=LIVE_PANEL),
+        fps: int = typer.Option(None, "--fps", help="5, 15 or 30 (default 30).", rich_help_panel=LIVE_PANEL),
+        no_sync: bool = typer.Option(False, "--no-sync", help="Record every device standalone, "
+                                     "ignoring sync cables.", rich_help_panel=LIVE_PANEL),
+        master: int = typer.Option(None, "--master", help="Device index of the sync master, for "
+                                   "hardware that does not report its sync jacks (the others become "
+                                   "subordinates).", rich_help_panel=LIVE_PANEL),
+        sync_delay: int = typer.Option(160, "--sync-delay", help="Subordinate delay step in us "
+                                       "(a multiple of 160).", rich_help_panel=LIVE_PANEL),
+        scene: str = typer.Option(None, "--scene", help="paper (2 sensors, 1 person, calibration "
+                                  "objects), crowd, facing, room4, walk.", rich_help_panel=SIM_PANEL),
+        seed: int = typer.Option(0, "--seed", help="Random seed; a seed gives identical files.",
+                                 rich_help_panel=SIM_PANEL),
+        sensors: int = typer.Option(None, "--sensors", min=1, help="Number of virtual sensors.",
+                                    rich_help_panel=SIM_PANEL),
+        people: int = typer.Option(None, "--people", min=0, help="Number of people walking.",
+                                   rich_help_panel=SIM_PANEL),
+        no_depth: bool = typer.Option(False, "--no-depth", help="Body streams only, no depth "
+                                      "rendering (fast).", rich_help_panel=SIM_PANEL),
+        depth_fps: float = typer.Option(2.0, "--depth-fps", help="Depth frames rendered per second.",
+                                        rich_help_panel=SIM_PANEL),
+    ):
+        """Record a session: per sensor an MKV and a body stream, plus session.json.
+
+        Ctrl-C (or SIGTERM) stops cleanly: every file is finished and kept. Simulated sessions
+        also get ground truth in truth/.
+        """
+        from kinfuse.record.session import record_session
+
+        recordings = list(from_) + list(recordings or [])
+        if device is None:
+            device = "playback" if recordings else ("sim" if scene else "k4a")
+        device = device.lower()
+        if device not in DEVICES:
+            raise UsageError(f"--device {device!r}: one of {', '.join(DEVICES)}")
+        if recordings and device != "playback":
+            raise UsageError("recordings to replay need --device playback")
+        backend = _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
+                           depth_mode, color, color_format, fps, no_sync, master, sync_delay,
+                           body_tracking, processing_mode, no_depth, depth_fps)
+        show = console.console.is_terminal and not console.state["quiet"]
+        roles: dict[str, str] = {}
+        live = Live(console=console.console, refresh_per_second=4, transient=True) if show else None
+
+        def monitor(stats):
+            if live is not None:
+                if not roles:
+                    roles.update({s.id: _role(s.wired_sync_mode, s.subordinate_delay_usec)
+                                  for s in backend.sensors})
+                live.update(_stats_table(stats, roles, f"recording {out}  (Ctrl-C to stop)"))
+
+        with _Signals() as signals:
+            if live is not None:
+                live.start()
+            try:
+                summary = record_session(backend, out, seconds=seconds, force=force,
+                                         stop=signals.event.is_set, monitor=monitor)
+            finally:
+                if live is not None:
+                    live.stop()
+        roles = {sid: _role(s["wired_sync_mode"], s["subordinate_delay_usec"])
+                 for sid, s in summary.sensors.items()}
+        console.out.print(_stats_table(summary.sensors, roles, f"session {summary.session_dir}", final=True))
+        for note in summary.notes:
+            console.warn(escape(note))
+        if summary.truth:
+            console.info(f"ground truth: {', '.join(str(v) for v in summary.truth.values())}")
+        if summary.interrupted:
+            console.info("stopped by signal; everything recorded until then is kept")

@@ -118,7 +118,7 @@ def import_pyk4a():
         raise DependencyError(
             f"live capture needs pyk4a and the Azure Kinect Sensor SDK ({e}): install the SDK "
             "(libk4a1.4 + libk4a1.4-dev on Linux, the Sensor SDK installer on Windows), then "
-            "`pip install 'kinfuse[kinect]'`") from None
+            "pyk4a (kinfuse's kinect extra: pip install pyk4a)") from None
     return pyk4a
 
 
