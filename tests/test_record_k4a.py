@@ -96,6 +96,7 @@ def test_roles_order_and_start_order(no_sdk):
         assert [(s.wired_sync_mode, s.subordinate_delay_usec) for s in b.sensors] == [
             ("MASTER", 0), ("SUBORDINATE", 160), ("SUBORDINATE", 320)]
         assert b.sensors[0].calibration_json.startswith(b"{")
+        assert b.sensors[0].color_mode == "OFF"  # colour runs for the pulses, kinfuse's writer skips it
         caps = []
         for cap in b.captures(lambda: len(caps) >= 6):
             caps.append(cap)
@@ -187,6 +188,8 @@ def test_sdk_recorder_when_colour_is_on(tmp_path, no_sdk):
         assert len(list(r.depth_frames())) == 5
     assert summary.sensors["ONE"]["frames"] == 5 and summary.sensors["ONE"]["mkv_bytes"] > 0
     assert summary.sensors["ONE"]["bodies"] is None
+    doc = orjson.loads((out / "session.json").read_bytes())
+    assert doc["recorder"] == "sdk" and doc["sensors"][0]["color_mode"] == "MJPG_720P"
     assert any("no body tracking" in n for n in summary.notes)
 
 

@@ -223,7 +223,9 @@ class K4aBackend(Backend):
             self.sensors.append(SensorSpec(
                 id=sid, serial=role.serial, calibration_json=calibration_json,
                 depth_mode=self.depth_mode,
-                color_mode=f"{self.color_format}_{color_on}" if color_on != "OFF" else "OFF",
+                # colour is in the file only through the SDK's recorder
+                color_mode=f"{self.color_format}_{color_on}" if color_on != "OFF" and self.records_mkv
+                else "OFF",
                 fps=self.fps, wired_sync_mode=role.mode, subordinate_delay_usec=role.delay_usec,
                 body_tracking=tracking))
 
@@ -382,7 +384,10 @@ class K4aBackend(Backend):
             except Exception as e:  # a full disk here must not leave devices running
                 first = first or RecordError(f"closing {sid}'s recording failed ({e})")
         self._records.clear()
-        for tracker in self._trackers.values():
+        for sid, tracker in self._trackers.items():
+            if tracker.skipped:
+                self.notes.append(f"{sid}: {tracker.skipped} captures not body-tracked (the tracker "
+                                  "fell behind; try --processing-mode cuda or a lower fps)")
             tracker.close()
         self._trackers.clear()
         for sid in reversed(self._started):  # the master stops first
