@@ -45,31 +45,34 @@ def render(scene, sensor: VirtualSensor, rng: np.random.Generator,
 
     K = sensor.intrinsics
     mask = sensor.fov_mask
-    rays = sensor.pixel_rays_world
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
-    t = hit["t_hit"].numpy().astype(np.float64)  # = depth, the rays have camera z = 1
-    normals = hit["primitive_normals"].numpy().astype(np.float64)
-    gid = hit["geometry_ids"].numpy()
-    d = rays[:, 3:].astype(np.float64)
-    cos_inc = np.abs(np.sum(normals * d, axis=1)) / np.linalg.norm(d, axis=1)
+    hit = scene.cast_rays(o3d.core.Tensor(sensor.pixel_rays_world))
+    t = hit["t_hit"].numpy()  # = depth, the rays have camera z = 1 (float32, inf on a miss)
+    d = sensor.pixel_rays_world[:, 3:]
+    cos_inc = np.abs(np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), d))
+    cos_inc *= sensor.pixel_ray_inv_norm
     found = np.isfinite(t)
 
-    z = np.full((K.height, K.width), np.inf)
+    z = np.full((K.height, K.width), np.inf, np.float32)
     z[mask] = t
     flying = _far_side_of_edges(z, model)[mask]
     valid = (found & (t >= model.min_mm) & (t <= model.max_mm) & ~flying
-             & (cos_inc >= np.cos(np.radians(model.max_incidence_deg))))
-    noise = rng.standard_normal(t.shape)
-    noisy = np.where(valid, np.rint(t + model.sigma_mm(np.where(found, t, 0.0)) * noise), 0.0)
+             & (cos_inc >= np.float32(np.cos(np.radians(model.max_incidence_deg)))))
+    noise = rng.standard_normal(t.shape, dtype=np.float32)
+    tv = np.where(valid, t, np.float32(0.0))
+    z_m = tv * np.float32(1e-3)
+    sigma = np.float32(model.sigma0_mm) + np.float32(model.sigma_per_m2_mm) * z_m * z_m
+    noisy = np.rint(tv + sigma * noise)
     depth = np.zeros((K.height, K.width), np.uint16)
-    depth[mask] = np.clip(noisy, 0, 65535).astype(np.uint16)
+    depth[mask] = np.where(valid, np.clip(noisy, 1, 65535), 0).astype(np.uint16)
 
     if not ir:
         return depth, None
-    albedo = np.where(gid == 0, model.albedo_room, model.albedo_people)
-    dist_m = np.where(found, t * np.linalg.norm(d, axis=1), np.inf) / 1000.0
-    bright = np.where(found, model.ir_gain * albedo * cos_inc / np.maximum(dist_m, 0.3) ** 2, 0.0)
-    bright = bright + np.sqrt(bright) * rng.standard_normal(t.shape)
+    albedo = np.where(hit["geometry_ids"].numpy() == 0, np.float32(model.albedo_room),
+                      np.float32(model.albedo_people))
+    dist_m = np.where(found, t, np.float32(np.inf)) / (sensor.pixel_ray_inv_norm * 1000.0)
+    bright = np.float32(model.ir_gain) * albedo * cos_inc / np.maximum(dist_m, 0.3) ** 2
+    bright = np.where(found, bright, np.float32(0.0))
+    bright += np.sqrt(bright) * rng.standard_normal(t.shape, dtype=np.float32)
     image = np.zeros((K.height, K.width), np.uint16)
     image[mask] = np.clip(np.rint(bright), 0, 65535).astype(np.uint16)
     return depth, image
@@ -82,7 +85,7 @@ def _far_side_of_edges(z: np.ndarray, model: DepthModel) -> np.ndarray:
     near[:-1] = np.minimum(near[:-1], z[1:])
     near[:, 1:] = np.minimum(near[:, 1:], z[:, :-1])
     near[:, :-1] = np.minimum(near[:, :-1], z[:, 1:])
-    finite = np.isfinite(z)
-    zf = np.where(finite, z, 0.0)
-    thr = np.maximum(model.edge_rel * zf, model.edge_abs_mm)
-    return finite & np.isfinite(near) & (zf - near > thr)
+    with np.errstate(invalid="ignore"):  # inf - inf where nothing is hit: not an edge
+        jump = z - near
+        return (jump > np.maximum(np.float32(model.edge_rel) * z, np.float32(model.edge_abs_mm))) \
+            & np.isfinite(jump)

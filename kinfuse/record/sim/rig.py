@@ -54,9 +54,10 @@ def look_at(position_mm, target_mm, roll_deg: float = 0.0) -> np.ndarray:
 
 def wall_mounts(room: Room, angles_deg, center_xy, rng: np.random.Generator,
                 height_mm: float = 1800.0, target_z_mm: float = 900.0, inset_mm: float = 250.0,
-                jitter: bool = True) -> list[np.ndarray]:
+                jitter: bool = True, aim_xy=None) -> list[np.ndarray]:
     """Sensors on the walls: for each angle, where a ray from `center_xy` meets the walls (inset),
-    looking back at the centre. With `jitter`, heights vary +-100 mm, aim +-150 mm, roll +-1 deg."""
+    looking at `aim_xy` (default the centre) at `target_z_mm`. With `jitter`, heights vary
+    +-100 mm, the aim point +-150 mm, roll +-1 degree."""
     cx, cy = center_xy
     poses = []
     for ang in np.radians(np.asarray(angles_deg, float)):
@@ -69,7 +70,8 @@ def wall_mounts(room: Room, angles_deg, center_xy, rng: np.random.Generator,
                           np.where(d[1] < 0, -cy / d[1], np.inf))
         xy = np.array([cx, cy]) + d * min(float(tx), float(ty))
         xy = np.clip(xy, inset_mm, [room.width_mm - inset_mm, room.depth_mm - inset_mm])
-        h, aim, roll = height_mm, np.array([cx, cy, target_z_mm]), 0.0
+        ax, ay = (cx, cy) if aim_xy is None else aim_xy
+        h, aim, roll = height_mm, np.array([ax, ay, target_z_mm]), 0.0
         if jitter:
             h += rng.uniform(-100.0, 100.0)
             aim = aim + np.r_[rng.uniform(-150.0, 150.0, 2), rng.uniform(-100.0, 100.0)]
@@ -141,6 +143,12 @@ class VirtualSensor:
         dirs = rays @ R.T
         origin = np.broadcast_to(self.position_mm, dirs.shape)
         return np.ascontiguousarray(np.concatenate([origin, dirs], axis=1), dtype=np.float32)
+
+    @cached_property
+    def pixel_ray_inv_norm(self) -> np.ndarray:
+        """(M,) float32 1 / length of each pixel ray (depth -> distance along the ray)."""
+        return (1.0 / np.linalg.norm(self.pixel_rays_world[:, 3:].astype(np.float64), axis=1)
+                ).astype(np.float32)
 
     def to_sensor(self, points_world_mm: np.ndarray) -> np.ndarray:
         T = self.world_to_sensor

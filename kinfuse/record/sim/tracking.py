@@ -62,20 +62,21 @@ class TrackingModel:
     lose_score: float = 0.3
     lose_frames: int = 8
     facing_away_deg: float = 110.0
-    flip_onset_s: float = 1.5  # mean wait before a mirrored stretch while facing away
-    flip_mean_s: float = 2.0
+    flip_onset_s: float = 4.0  # mean wait before a mirrored stretch while facing away
+    flip_mean_s: float = 1.5
     flip_min_s: float = 0.5
-    flip_at_acquire: float = 0.5  # chance a body first seen from behind starts mirrored
+    flip_at_acquire: float = 0.3  # chance a body first seen from behind starts mirrored
 
     def jitter_sigma_mm(self, depth_mm) -> np.ndarray:
-        """(..., J) per-axis white jitter (the depth axis gets `depth_axis_factor` more)."""
-        z = np.asarray(depth_mm, float)[..., None] / 1000.0
+        """(..., J) per-axis white jitter of joints at depths (..., J) mm (the depth axis gets
+        `depth_axis_factor` more)."""
+        z = np.asarray(depth_mm, float) / 1000.0
         return self.jitter_mm * EXTREMITY * (0.5 + 0.25 * np.maximum(z, 0.0))
 
     def bound_mm(self, depth_mm, hidden) -> np.ndarray:
         """(..., J) a distance every reported joint stays within of the truth: 6 sigma of the
-        combined errors on the worst (depth) axis, so a 3D miss is a < 1e-7 event; `hidden`
-        (..., J) joints include their extra drift."""
+        combined errors on the worst (depth) axis, so a 3D miss is a < 1e-7 event. depth_mm and
+        `hidden` are (..., J); hidden joints include their extra drift."""
         var = (self.body_bias_mm ** 2 + (self.joint_bias_mm * EXTREMITY) ** 2
                + (self.jitter_sigma_mm(depth_mm) * self.depth_axis_factor) ** 2)
         var = var + np.where(hidden, 2.0 * self.hidden_mm ** 2, 0.0)
@@ -181,6 +182,8 @@ class SensorTracker:
 
         idx = np.flatnonzero(self.tracked)
         flip = self.flipped[idx]
+        if not len(idx):
+            return Report(BodyFrame.empty(J, int(timestamp_usec), int(frame_id)), idx, flip)
         pos = np.where(flip[:, None, None], mirror_joints[idx], joints[idx])
         rot = np.where(flip[:, None, None, None], mirror_frames[idx], frames[idx])
         # Visibility follows the labels: a mirrored label shows its true counterpart.

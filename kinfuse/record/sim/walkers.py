@@ -15,7 +15,7 @@ import numpy as np
 from kinfuse.record.sim.scene import Room
 
 RADIUS_MM = 260.0  # a person's footprint for avoidance
-ARRIVE_MM = 250.0  # a waypoint counts as reached within this distance
+ARRIVE_MM = 200.0  # a waypoint counts as reached within this distance
 
 
 @dataclass(frozen=True)
@@ -135,11 +135,12 @@ class Crowd:
         to_goal = targets - self.xy
         dist = np.linalg.norm(to_goal, axis=1)
         e = to_goal / np.maximum(dist, 1e-9)[:, None]
-        # Slow down over the last metre so people stop at their waypoint instead of overshooting.
-        v_des = e * (self.v0 * np.clip(dist / 1000.0, 0.3, 1.0))[:, None] * moving[:, None]
+        # Slow down over the last 800 mm and brake hard on arrival, to stop at the waypoint.
+        v_des = e * (self.v0 * np.clip(dist / 800.0, 0.15, 1.0))[:, None] * moving[:, None]
         # Standing people hold their ground: only walkers are pushed by others and by walls.
-        push = (self._people_force() + self._obstacle_force()) * moving[:, None]
-        force = (v_des - self.vel) / 0.5 + push
+        push = (self._people_force() + self._obstacle_force(e, dist)) * moving[:, None]
+        tau = np.where(moving, 0.5, 0.25)[:, None]
+        force = (v_des - self.vel) / tau + push
         self.vel = self.vel + force * dt
         speed = np.linalg.norm(self.vel, axis=1)
         vmax = 1.3 * self.v0
@@ -181,7 +182,15 @@ class Crowd:
         weight = np.where(speed[:, None] > 1e-6, 0.4 + 0.6 * (1 + cos) / 2, 1.0)
         return np.sum((mag * weight)[..., None] * n, axis=1)
 
-    def _obstacle_force(self) -> np.ndarray:
+    def _obstacle_force(self, goal_dir: np.ndarray, goal_dist: np.ndarray) -> np.ndarray:
+        """Repulsion from walls and boxes, plus a push around a box standing between a walker
+        and their goal (plain repulsion traps them in front of it). Walkers always pass boxes
+        anticlockwise, so the push never flips sides and they cannot dither."""
         clear, dirs = self.room.obstacle_push(self.xy, RADIUS_MM)
-        mag = 3000.0 * np.exp(-np.maximum(clear, -200.0) / 200.0)
-        return np.sum(mag[..., None] * dirs, axis=1)
+        mag = 2000.0 * np.exp(-np.maximum(clear, -200.0) / 150.0)
+        tangent = np.stack([-dirs[..., 1], dirs[..., 0]], axis=2)
+        blocking = np.maximum(0.0, -np.einsum("pkc,pc->pk", dirs, goal_dir))
+        blocking *= goal_dist[:, None] > clear + RADIUS_MM  # the box is before the goal
+        blocking[:, :4] = 0.0  # walls: goals are never behind them
+        slide = 2.0 * mag * blocking
+        return np.sum(mag[..., None] * dirs + slide[..., None] * tangent, axis=1)

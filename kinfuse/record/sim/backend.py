@@ -1,0 +1,176 @@
+"""SimBackend: the simulated rig behind the record Backend interface, plus ground truth.
+
+Per master-clock frame (30 Hz): the crowd steps, bodies are posed, their meshes and the room go
+into one ray-casting scene; then for every sensor (at its subordinate delay) the tracker model
+turns the true joints into a body frame, and on depth frames the sensor's depth and IR images
+are rendered. Every random stream is spawned from the seed, one per purpose and sensor, so the
+body streams do not change when depth is switched off or its rate changed.
+"""
+
+from __future__ import annotations
+
+import pickle
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from kinfuse.errors import UsageError
+from kinfuse.io.extrinsics import Extrinsics, write_extrinsics
+from kinfuse.io.truth import TruthFrame, TruthWriter
+from kinfuse.record.backend import Backend, Capture
+from kinfuse.record.sim.body import BodyShapes, body_axes, joint_frames, meshes, mirrored, pose
+from kinfuse.record.sim.depth import DepthModel, render
+from kinfuse.record.sim.rig import FPS, VirtualSensor, factory_calibration, frame_time_usec
+from kinfuse.record.sim.scene import raycaster
+from kinfuse.record.sim.scenes import build_scene
+from kinfuse.record.sim.tracking import SensorTracker, TrackingModel, joint_visibility
+from kinfuse.record.sim.walkers import Crowd, PersonSpec
+from kinfuse.skeleton import K4ABT32
+
+WORLD = {"frame": "floor", "up": "z", "units": "mm"}
+_STREAMS_PER_SENSOR = 3  # tracking, depth, imu
+_STREAMS_SHARED = 3  # scene, crowd, bodies
+
+
+class SimBackend(Backend):
+    """A simulated multi-Kinect rig. See kinfuse.record.sim for the scenes and the models.
+
+    depth: render depth (and IR when `ir`) every `30 / depth_fps`-th frame, starting with frame
+    0; body frames and an IMU sample come with every capture.
+    """
+
+    name = "sim"
+
+    def __init__(self, scene: str = "paper", seed: int = 0,
+                 sensors: int | Sequence[np.ndarray] | None = None,
+                 people: int | Sequence[PersonSpec] | None = None, seconds: float | None = None,
+                 depth: bool = True, depth_fps: float = 2.0, ir: bool = True,
+                 tracking: TrackingModel | None = None, depth_model: DepthModel | None = None):
+        if depth and not 0 < depth_fps <= FPS:
+            raise UsageError(f"depth_fps must be in (0, {FPS}], got {depth_fps}")
+        self.scene_name, self.seed = scene, int(seed)
+        self.depth, self.depth_fps, self.ir = bool(depth), float(depth_fps), bool(ir)
+        self.tracking = tracking or TrackingModel()
+        self.depth_model = depth_model or DepthModel()
+        self._seeds = np.random.SeedSequence(self.seed)
+        rng_scene = self._rng(0)
+        self.setup = build_scene(scene, rng_scene, sensors, people, seconds)
+        raw, cal = factory_calibration()
+        self.rig = [VirtualSensor(i, T, cal, raw, self.seed)
+                    for i, T in enumerate(self.setup.sensor_poses)]
+        self.sensors = [s.spec() for s in self.rig]
+        self.person_ids = list(range(1, len(self.setup.people) + 1))
+        self.n_frames = int(round(self.setup.seconds * FPS))
+        self.depth_every = max(1, int(round(FPS / self.depth_fps)))
+        self._truth_tmp = None
+        self._truth_frames = 0
+
+    def _rng(self, k: int) -> np.random.Generator:
+        # SeedSequence children are keyed by index, so stream k never depends on how many exist.
+        return np.random.default_rng(np.random.SeedSequence(self._seeds.entropy, spawn_key=(k,)))
+
+    def _sensor_rng(self, i: int, purpose: int) -> np.random.Generator:
+        return self._rng(_STREAMS_SHARED + _STREAMS_PER_SENSOR * i + purpose)
+
+    @property
+    def sensor_to_world(self) -> dict[str, np.ndarray]:
+        return {s.id: s.sensor_to_world.copy() for s in self.rig}
+
+    def session_info(self) -> dict:
+        return {"scene": self.scene_name, "seed": self.seed, "people": len(self.person_ids),
+                "seconds": self.setup.seconds, "depth_fps": self.depth_fps if self.depth else 0}
+
+    # -- the simulation --------------------------------------------------------------------------
+
+    def frames(self, stop: Callable[[], bool] = lambda: False) -> Iterator[
+            tuple[list[Capture], TruthFrame]]:
+        """Per master frame: every sensor's capture (in time order) and the ground truth."""
+        setup, rig, P = self.setup, self.rig, len(self.setup.people)
+        shapes = BodyShapes.draw([p.height_mm for p in setup.people], self._rng(2))
+        crowd = Crowd(setup.room, setup.people, self._rng(1), dt_s=1 / FPS,
+                      stride_mm=shapes.stride_mm)
+        trackers = [SensorTracker(P, self._sensor_rng(i, 0), self.tracking, 1 / FPS)
+                    for i in range(len(rig))]
+        depth_rngs = [self._sensor_rng(i, 1) for i in range(len(rig))]
+        imu_rngs = [self._sensor_rng(i, 2) for i in range(len(rig))]
+        static = setup.room.mesh()
+        own_depth = shapes.joint_radius_mm
+        ids = np.array(self.person_ids, np.int64)
+        prev = None
+        for k in range(self.n_frames):
+            if stop():
+                return
+            state = crowd.step()
+            joints = pose(state, shapes)
+            vel = np.zeros_like(joints) if prev is None else (joints - prev) * FPS
+            prev = joints
+            rot_w = joint_frames(joints, state.heading_rad)
+            mirror_w, mirror_rot_w = mirrored(joints, state.heading_rad)
+            verts, tris = meshes(joints, state.heading_rad, shapes)
+            scene = raycaster(static, verts, tris)
+            fwd, _ = body_axes(state.heading_rad)
+            t_master = frame_time_usec(k)
+            render_depth = self.depth and k % self.depth_every == 0
+            captures = []
+            sources: list[dict[str, int]] = [{} for _ in range(P)]
+            flipped: list[list[str]] = [[] for _ in range(P)]
+            for i, s in enumerate(rig):
+                ts = t_master + s.delay_usec
+                lead = vel * (s.delay_usec * 1e-6)  # where everyone is at this sensor's instant
+                jw = joints + lead
+                R = s.world_to_sensor[:3, :3]
+                if P:
+                    occluded = joint_visibility(scene, s.position_mm, jw, own_depth, self.tracking)
+                else:
+                    occluded = np.zeros((0, K4ABT32.n_joints), bool)
+                js = s.to_sensor(jw)
+                to_sensor = s.position_mm[:2] - state.xy_mm
+                to_sensor /= np.maximum(np.linalg.norm(to_sensor, axis=1, keepdims=True), 1e-9)
+                facing = np.sum(fwd[:, :2] * to_sensor, axis=1)
+                report = trackers[i].step(
+                    ts, k, js, R @ rot_w, s.to_sensor(mirror_w + lead[:, K4ABT32.mirror]),
+                    R @ mirror_rot_w, s.in_view(js), occluded, facing)
+                for n, p in enumerate(report.person_index):
+                    sources[p][s.id] = int(report.frame.ids[n])
+                    if report.flipped[n]:
+                        flipped[p].append(s.id)
+                depth = ir = None
+                if render_depth:
+                    depth, ir = render(scene, s, depth_rngs[i], self.depth_model, self.ir)
+                captures.append(Capture(s.id, ts, depth, ir, report.frame,
+                                        s.imu_sample(ts, imu_rngs[i])))
+            yield captures, TruthFrame(t_master, ids, joints, sources, flipped)
+
+    # -- Backend ---------------------------------------------------------------------------------
+
+    def captures(self, stop: Callable[[], bool]) -> Iterator[Capture]:
+        """Captures in time order; the truth of each frame is kept (in an anonymous temporary
+        file, so memory stays flat) until `finish` writes it next to the session."""
+        if self._truth_tmp is not None:
+            self._truth_tmp.close()
+        self._truth_tmp = tempfile.TemporaryFile()
+        self._truth_frames = 0
+        for captures, truth in self.frames(stop):
+            pickle.dump(truth, self._truth_tmp, protocol=pickle.HIGHEST_PROTOCOL)
+            self._truth_frames += 1
+            yield from captures
+
+    def finish(self, session_dir) -> dict:
+        """Write truth/extrinsics.json and truth/people.jsonl; return their session paths."""
+        out = Path(session_dir)
+        write_extrinsics(out / "truth" / "extrinsics.json", self.extrinsics())
+        with TruthWriter(out / "truth" / "people.jsonl", [s.id for s in self.rig],
+                         self.person_ids) as writer:
+            if self._truth_tmp is not None:
+                tmp, self._truth_tmp = self._truth_tmp, None
+                tmp.seek(0)
+                for _ in range(self._truth_frames):
+                    writer.write(pickle.load(tmp))
+                tmp.close()
+        return {"extrinsics": "truth/extrinsics.json", "people": "truth/people.jsonl"}
+
+    def extrinsics(self) -> Extrinsics:
+        return Extrinsics(self.sensor_to_world, dict(WORLD),
+                          {s.id: {"serial": s.serial} for s in self.rig})
