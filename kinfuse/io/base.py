@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from itertools import chain
+from math import isfinite
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +87,7 @@ def frame_from_bodies(
     pos, quat, conf = frame.positions_mm, frame.quat_wxyz, frame.confidence
     # One sum is much cheaper than isfinite per joint, and is finite iff every value is
     # (barring overflow, which only costs the exact check).
-    if not np.isfinite(pos.sum() + quat.sum()):
+    if not isfinite(pos.sum() + quat.sum()):
         bad = ~np.isfinite(pos).all(axis=2) | ~np.isfinite(quat).all(axis=2)
         if bad.any():
             stream.dropped_joints += int(bad.sum())
@@ -130,7 +131,7 @@ def _fast_frame(bodies, J, timestamp_usec, frame_id, positions_scale) -> BodyFra
         quat = np.broadcast_to(IDENTITY_QUAT, (n, J, 4)).copy()
     if "joint_confidences" in first:
         conf = _flat_joints([b["joint_confidences"] for b in bodies], J, 1, np.uint8)
-        if conf is None or (conf > _HIGH).any():
+        if conf is None or conf.max() > _HIGH:
             return None
     else:
         conf = np.full((n, J), _MEDIUM, np.uint8)

@@ -1,0 +1,183 @@
+"""Body-stream IO: JSONL read rate (2 and 6 bodies per frame, one core), write rate, the other
+readers' rates, and peak memory reading 1-minute vs 10-minute streams (must not grow).
+
+Read rates are medians of repeated full reads of a file written by BodiesJsonlWriter (so the
+numbers include orjson parsing, validation and building the frame arrays). Peak memory is the
+ru_maxrss of a fresh subprocess that only opens and reads the stream.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter
+from kinfuse.io.k4abt_json import K4abtJsonReader
+from kinfuse.io.mcap import McapBodyReader, McapCaptureWriter
+from kinfuse.skeleton import K4ABT32, BodyFrame
+
+FPS = 30
+TARGET_FPS = 20_000  # 2 bodies per frame, one core
+MEMORY_GROWTH_MB = 5.0  # 10 min may not need more than this over 1 min
+
+
+def _pool(n_bodies: int, size: int = 64) -> list[BodyFrame]:
+    """Frames shaped like real tracking output: people ~2.5 m away, unit quaternions."""
+    rng = np.random.default_rng(n_bodies)
+    frames = []
+    for i in range(size):
+        pos = rng.normal(0, 400, (n_bodies, 32, 3)) + [0, 0, 2500]
+        q = rng.normal(size=(n_bodies, 32, 4))
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        conf = rng.choice([1, 2, 2, 2], (n_bodies, 32)).astype(np.uint8)
+        frames.append(BodyFrame(0, i, np.arange(n_bodies), pos, q, conf))
+    return frames
+
+
+def _frames(n_bodies: int, n_frames: int):
+    pool = _pool(n_bodies)
+    for i in range(n_frames):
+        f = pool[i % len(pool)]
+        yield BodyFrame(1_000_000 + i * 33_333, i, f.ids, f.positions_mm, f.quat_wxyz, f.confidence)
+
+
+def write_jsonl(path: Path, n_bodies: int, n_frames: int) -> float:
+    """Write a stream; returns frames/s."""
+    t0 = time.perf_counter()
+    with BodiesJsonlWriter(path, "bench") as w:
+        for f in _frames(n_bodies, n_frames):
+            w.write(f)
+    return n_frames / (time.perf_counter() - t0)
+
+
+def write_offline_processor(path: Path, n_bodies: int, n_frames: int) -> None:
+    """offline_processor layout (keys sorted, frames before joint_names), written frame by frame."""
+    with open(path, "w") as out:
+        out.write('{"bone_list": [], "frames": [')
+        for i, f in enumerate(_frames(n_bodies, n_frames)):
+            bodies = [{"body_id": int(b), "joint_orientations": f.quat_wxyz[k].tolist(),
+                       "joint_positions": f.positions_mm[k].tolist()} for k, b in enumerate(f.ids)]
+            out.write(("," if i else "") + json.dumps(
+                {"bodies": bodies, "frame_id": i, "num_bodies": len(bodies),
+                 "timestamp_usec": f.timestamp_usec}))
+        out.write('], "joint_names": ' + json.dumps(list(K4ABT32.joint_names))
+                  + ', "k4abt_sdk_version": "1.1.2", "source_file": "bench.mkv"}\n')
+
+
+def write_mcap(path: Path, n_bodies: int, n_frames: int) -> None:
+    with McapCaptureWriter(path) as w:
+        w.add_sensor("bench", None)
+        for f in _frames(n_bodies, n_frames):
+            w.write_bodies("bench", f)
+
+
+def read_rate(reader_cls, path: Path, repeats: int) -> tuple[float, float]:
+    """Median frames/s of full reads: (per CPU second of this process, per wall second).
+
+    The CPU-time rate is what one core delivers; the wall-clock rate also counts the time other
+    processes on this shared machine took the core away.
+    """
+    cpu, wall = [], []
+    for _ in range(repeats):
+        c0, w0 = time.process_time(), time.perf_counter()
+        n = 0
+        with reader_cls(path) as r:
+            for _frame in r:
+                n += 1
+        cpu.append(n / (time.process_time() - c0))
+        wall.append(n / (time.perf_counter() - w0))
+    return float(np.median(cpu)), float(np.median(wall))
+
+
+_PEAK = """
+import resource, sys
+from {module} import {cls}
+with {cls}(sys.argv[1]) as r:
+    n = sum(1 for _ in r)
+print(n, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def peak_rss_mb(module: str, cls: str, path: Path) -> tuple[int, float]:
+    """(frames read, peak RSS in MB) of a fresh interpreter reading the whole stream."""
+    out = subprocess.run([sys.executable, "-c", _PEAK.format(module=module, cls=cls), str(path)],
+                         check=True, capture_output=True, text=True).stdout.split()
+    return int(out[0]), int(out[1]) / 1024.0
+
+
+def run(quick: bool = False) -> list[dict]:
+    rows: list[dict] = []
+    repeats = 3 if quick else 5
+    with tempfile.TemporaryDirectory(prefix="kinfuse-bench-io-") as tmp:
+        tmp = Path(tmp)
+        for n_bodies, n_frames in ((2, 3000 if quick else 10_000), (6, 1000 if quick else 3000)):
+            path = tmp / f"b{n_bodies}.bodies.jsonl"
+            write_fps = write_jsonl(path, n_bodies, n_frames)
+            fps, wall_fps = read_rate(BodiesJsonlReader, path, repeats)
+            row = {"name": f"JSONL read, {n_bodies} bodies/frame (CPU time)", "value": round(fps),
+                   "unit": "frames/s"}
+            if n_bodies == 2:
+                row.update(target=f">= {TARGET_FPS}", ok=fps >= TARGET_FPS,
+                           note=f"JSONL read: {path.stat().st_size / n_frames / 1024:.1f} KiB per "
+                                f"2-body frame, {n_frames} frames, median of {repeats} reads in "
+                                "one thread; frames per CPU second of the reading process (one "
+                                "core), and per wall second, which on this shared machine also "
+                                "counts other engineers' jobs")
+            rows.append(row)
+            rows.append({"name": f"JSONL read, {n_bodies} bodies/frame (wall clock)",
+                         "value": round(wall_fps), "unit": "frames/s"})
+            rows.append({"name": f"JSONL write, {n_bodies} bodies/frame", "value": round(write_fps),
+                         "unit": "frames/s"})
+
+        n = 1000 if quick else 3000
+        offline = tmp / "offline.json"
+        write_offline_processor(offline, 2, n)
+        rows.append({"name": "offline_processor JSON read, 2 bodies/frame (CPU time)",
+                     "value": round(read_rate(K4abtJsonReader, offline, repeats)[0]),
+                     "unit": "frames/s",
+                     "note": "offline_processor JSON: the rate includes the structure pass "
+                             "the reader makes before the first frame"})
+        capture = tmp / "capture.mcap"
+        write_mcap(capture, 2, n)
+        rows.append({"name": "MCAP bodies read, 2 bodies/frame (CPU time)",
+                     "value": round(read_rate(lambda p: McapBodyReader(p, "bench"), capture,
+                                              repeats)[0]),
+                     "unit": "frames/s"})
+
+        # Peak memory: 1-minute vs 10-minute streams must need the same memory.
+        peaks = {}
+        for minutes in (1, 10):
+            path = tmp / f"m{minutes}.bodies.jsonl"
+            write_jsonl(path, 2, minutes * 60 * FPS)
+            frames, peaks[minutes] = peak_rss_mb("kinfuse.io.bodies_jsonl", "BodiesJsonlReader",
+                                                 path)
+            assert frames == minutes * 60 * FPS
+            rows.append({"name": f"JSONL peak RSS reading {minutes} min (2 bodies)",
+                         "value": round(peaks[minutes], 1), "unit": "MB"})
+            path.unlink()
+        growth = peaks[10] - peaks[1]
+        rows.append({"name": "JSONL peak RSS growth, 10 min vs 1 min", "value": round(growth, 1),
+                     "unit": "MB", "target": f"< {MEMORY_GROWTH_MB}",
+                     "ok": growth < MEMORY_GROWTH_MB,
+                     "note": "peak RSS: ru_maxrss of a fresh interpreter (numpy + orjson loaded) "
+                             "that reads the whole stream; the 10-minute file is ~"
+                             f"{10 * 60 * FPS * 4.4 / 1024:.0f} MB"})
+        if not quick:
+            offline_peaks = {}
+            for minutes in (1, 10):
+                path = tmp / f"m{minutes}.json"
+                write_offline_processor(path, 2, minutes * 60 * FPS)
+                _, offline_peaks[minutes] = peak_rss_mb("kinfuse.io.k4abt_json", "K4abtJsonReader",
+                                                        path)
+                path.unlink()
+            growth = offline_peaks[10] - offline_peaks[1]
+            rows.append({"name": "offline_processor JSON peak RSS growth, 10 min vs 1 min",
+                         "value": round(growth, 1), "unit": "MB",
+                         "target": f"< {MEMORY_GROWTH_MB}", "ok": growth < MEMORY_GROWTH_MB})
+    return rows
