@@ -178,3 +178,16 @@ def test_many_frames_stream_with_small_chunks(tmp_path, doc, monkeypatch):
             seen.append(f.frame_id)
     assert seen == list(range(300))
     assert len(orjson.dumps(doc)) > 100 * 8192  # the file is far bigger than what is kept
+
+
+def test_null_joints_are_dropped_and_counted(tmp_path, doc):
+    # nlohmann::json writes a NaN float as null
+    doc["frames"][1]["bodies"][1]["joint_positions"][7] = [None, None, None]
+    doc["frames"][3]["bodies"][0]["joint_orientations"][2][0] = None
+    reader, frames = read_all(write(tmp_path, doc))
+    assert reader.dropped_joints == 2
+    assert any("dropped 2 NaN" in w for w in reader.warnings)
+    assert frames[1].confidence[1, 7] == Confidence.NONE
+    np.testing.assert_array_equal(frames[1].positions_mm[1, 7], 0.0)
+    assert frames[3].confidence[0, 2] == Confidence.NONE
+    assert frames[1].confidence[1, 6] == Confidence.MEDIUM

@@ -275,3 +275,17 @@ def test_no_body_topic(tmp_path):
     with pytest.raises(FormatError, match="no /<sensor>/bodies topic"):
         McapBodyReader(path)
     assert mcap_sensors(path) == []
+
+
+def test_nan_joints_survive_as_dropped_joints(tmp_path):
+    rng = np.random.default_rng(4)
+    f = body_frame(rng, 0, 100)
+    f.positions_mm[1, 3] = np.nan
+    path = tmp_path / "nan.mcap"
+    with McapCaptureWriter(path) as w:
+        w.add_sensor("cam", None)
+        w.write_bodies("cam", f)
+    with McapBodyReader(path) as r:
+        (back,) = list(r)
+        assert r.dropped_joints == 1 and any("dropped 1 NaN" in x for x in r.warnings)
+    assert back.confidence[1, 3] == 0 and np.isfinite(back.positions_mm).all()

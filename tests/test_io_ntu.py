@@ -151,3 +151,12 @@ def test_crlf_line_endings(data_dir, tmp_path):
     path.write_bytes((data_dir / FIXTURE).read_bytes().replace(b"\n", b"\r\n"))
     _, frames = read_all(path)
     assert [f.n_bodies for f in frames] == [1, 2, 0]
+
+
+def test_nan_joints_are_dropped_and_counted(data_dir, tmp_path):
+    path = corrupt(data_dir, tmp_path, 9, "nan 0.2 3.1 1 1 1 1 0 0 0 0 2")  # frame 0, joint 4
+    reader, frames = read_all(path)
+    assert reader.dropped_joints == 1
+    assert any("dropped 1 NaN" in w for w in reader.warnings)
+    assert frames[0].confidence[0, 4] == Confidence.NONE
+    np.testing.assert_array_equal(frames[0].positions_mm[0, 4], 0.0)
