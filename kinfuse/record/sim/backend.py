@@ -23,7 +23,7 @@ from kinfuse.record.backend import Backend, Capture
 from kinfuse.record.sim.body import BodyShapes, body_axes, joint_frames, meshes, mirrored, pose
 from kinfuse.record.sim.depth import DepthModel, render
 from kinfuse.record.sim.rig import FPS, VirtualSensor, factory_calibration, frame_time_usec
-from kinfuse.record.sim.scene import raycaster
+from kinfuse.record.sim.scene import Room, raycaster
 from kinfuse.record.sim.scenes import build_scene
 from kinfuse.record.sim.tracking import SensorTracker, TrackingModel, joint_visibility
 from kinfuse.record.sim.walkers import Crowd, PersonSpec
@@ -38,7 +38,8 @@ class SimBackend(Backend):
     """A simulated multi-Kinect rig. See kinfuse.record.sim for the scenes and the models.
 
     depth: render depth (and IR when `ir`) every `30 / depth_fps`-th frame, starting with frame
-    0; body frames and an IMU sample come with every capture.
+    0; body frames and an IMU sample come with every capture. `tracking` and `depth_model`
+    replace the error models' parameters, `room` the scene's room.
     """
 
     name = "sim"
@@ -47,7 +48,8 @@ class SimBackend(Backend):
                  sensors: int | Sequence[np.ndarray] | None = None,
                  people: int | Sequence[PersonSpec] | None = None, seconds: float | None = None,
                  depth: bool = True, depth_fps: float = 2.0, ir: bool = True,
-                 tracking: TrackingModel | None = None, depth_model: DepthModel | None = None):
+                 tracking: TrackingModel | None = None, depth_model: DepthModel | None = None,
+                 room: Room | None = None):
         if depth and not 0 < depth_fps <= FPS:
             raise UsageError(f"depth_fps must be in (0, {FPS}], got {depth_fps}")
         self.scene_name, self.seed = scene, int(seed)
@@ -56,7 +58,7 @@ class SimBackend(Backend):
         self.depth_model = depth_model or DepthModel()
         self._seeds = np.random.SeedSequence(self.seed)
         rng_scene = self._rng(0)
-        self.setup = build_scene(scene, rng_scene, sensors, people, seconds)
+        self.setup = build_scene(scene, rng_scene, sensors, people, seconds, room)
         raw, cal = factory_calibration()
         self.rig = [VirtualSensor(i, T, cal, raw, self.seed)
                     for i, T in enumerate(self.setup.sensor_poses)]

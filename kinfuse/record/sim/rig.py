@@ -10,7 +10,7 @@ captures with the master's clock (capture time = master frame time + delay).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,9 @@ START_USEC = 200_000  # device time of the first capture, as a device a moment a
 GRAVITY_M_S2 = 9.80665
 
 
+@lru_cache(maxsize=1)
 def factory_calibration() -> tuple[bytes, CameraCalibration]:
+    """The shipped calibration (bytes) and its model; shared, so its ray table is built once."""
     raw = CALIBRATION_PATH.read_bytes()
     return raw, CameraCalibration.from_json(raw, depth_mode=DEPTH_MODE)
 

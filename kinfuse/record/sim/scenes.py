@@ -8,13 +8,13 @@
 - room4:  4 sensors in the corners of a room, 1 person walking (multi-sensor calibration).
 - walk:   2 sensors ~90 degrees apart, 1 person walking 36 s (skeleton-based calibration).
 `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
-or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs.
+or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs; `room` replaces the room.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -123,11 +123,14 @@ SCENES: dict[str, _Scene] = {
 def build_scene(name: str, rng: np.random.Generator,
                 sensors: int | Sequence[np.ndarray] | None = None,
                 people: int | Sequence[PersonSpec] | None = None,
-                seconds: float | None = None) -> SceneSetup:
-    """The set-up of scene `name` with optional overrides (see the module docstring)."""
+                seconds: float | None = None, room: Room | None = None) -> SceneSetup:
+    """The set-up of scene `name` with optional overrides (see the module docstring); `room`
+    replaces the scene's room (sensor placement and walkers then use it)."""
     if name not in SCENES:
         raise UsageError(f"unknown scene {name!r} (known: {', '.join(SCENES)})")
     sc = SCENES[name]
+    if room is not None:
+        sc = replace(sc, room=room)
     seconds = float(sc.seconds if seconds is None else seconds)
     if seconds <= 0:
         raise UsageError(f"seconds must be positive, got {seconds}")

@@ -43,7 +43,7 @@ def simulate(scene: str = "paper", seed: int = 0, *, progress: Callable | None =
     """Run SimBackend(scene, seed, **options) to the end and keep everything in memory.
 
     options are SimBackend's: sensors, people, seconds, depth, depth_fps, ir, tracking,
-    depth_model. `progress(done, total)` is called once per master frame.
+    depth_model, room. `progress(done, total)` is called once per master frame.
     """
     backend = SimBackend(scene, seed, **options)
     captures: list[Capture] = []
