@@ -41,6 +41,51 @@ _MATCH = {_CLOSE: _OPEN, _RBRACKET: _LBRACKET}
 _SPACE = re.compile(rb"\s*")
 
 
+def _structure(chunk: bytes, in_string: int, carry_backslashes: int, depth: int):
+    """The structural characters of one chunk that lie outside strings, vectorised.
+
+    Returns (offsets in the chunk, characters, depth after each, offset of the first closer
+    that takes the depth below zero or None, (in_string, carry_backslashes, depth) for the
+    next chunk). A quote is escaped by an odd run of backslashes before it, which may start in
+    the previous chunk.
+    """
+    a = np.frombuffer(chunk, np.uint8)
+    q = np.flatnonzero(a == 34)
+    if q.size:
+        prev = np.zeros(q.size, bool)
+        inner = q > 0
+        prev[inner] = a[q[inner] - 1] == 92
+        prev[0] |= bool(q[0] == 0 and carry_backslashes)
+        if prev.any():  # rare: only strings with escaped characters
+            keep = np.ones(q.size, bool)
+            for k in np.flatnonzero(prev).tolist():
+                p = int(q[k])
+                run = 0
+                while p - run - 1 >= 0 and a[p - run - 1] == 92:
+                    run += 1
+                if p - run == 0:
+                    run += carry_backslashes
+                keep[k] = run % 2 == 0
+            q = q[keep]
+    cand = np.flatnonzero(_STRUCTURAL[a])
+    cand = cand[((np.searchsorted(q, cand) + in_string) & 1) == 0]
+    chars = a[cand]
+    delta = _DELTA[chars]
+    after = np.cumsum(delta) + depth
+    unbalanced = None
+    if after.size and after.min() < 0:
+        # Stop there: the events before it are checked first (a mismatched bracket says more).
+        bad = int(np.argmax(after < 0))
+        unbalanced = int(cand[bad])
+        cand, chars, after = cand[:bad], chars[:bad], after[:bad]
+    run = 0  # trailing backslashes may escape a quote at the next chunk's start
+    while run < a.size and a[a.size - 1 - run] == 92:
+        run += 1
+    carry = run + (carry_backslashes if run == a.size else 0)
+    new_depth = int(after[-1]) if after.size else depth
+    return cand, chars, after, unbalanced, ((in_string + q.size) & 1, carry, new_depth)
+
+
 class _Scanner:
     """Walk the top-level object of a JSON file in chunks.
 
@@ -100,44 +145,11 @@ class _Scanner:
                 drop = min(max(0, keep_from - buf_base), len(buf))
                 buf = buf[drop:] + chunk
                 buf_base += drop
-                a = np.frombuffer(chunk, np.uint8)
-                # Quotes that open or close strings: not those escaped by an odd backslash run.
-                q = np.flatnonzero(a == 34)
-                if q.size:
-                    prev = np.zeros(q.size, bool)
-                    inner = q > 0
-                    prev[inner] = a[q[inner] - 1] == 92
-                    prev[0] |= bool(q[0] == 0 and carry_backslashes)
-                    if prev.any():
-                        keep = np.ones(q.size, bool)
-                        for k in np.flatnonzero(prev).tolist():
-                            p = int(q[k])
-                            run = 0
-                            while p - run - 1 >= 0 and a[p - run - 1] == 92:
-                                run += 1
-                            if p - run == 0:
-                                run += carry_backslashes
-                            keep[k] = run % 2 == 0
-                        q = q[keep]
-                cand = np.flatnonzero(_STRUCTURAL[a])
-                cand = cand[((np.searchsorted(q, cand) + in_string) & 1) == 0]
-                chars = a[cand]
-                delta = _DELTA[chars]
-                after = np.cumsum(delta) + depth
-                unbalanced = None
-                if after.size and after.min() < 0:
-                    # Look at the events before it first: a mismatched bracket says more.
-                    bad = int(np.argmax(after < 0))
-                    unbalanced = base + int(cand[bad])
-                    cand, chars, delta, after = cand[:bad], chars[:bad], delta[:bad], after[:bad]
-                sel = np.flatnonzero(np.minimum(after - delta, after) <= 2)
-                run = 0  # trailing backslashes may escape a quote at the next chunk's start
-                while run < a.size and a[a.size - 1 - run] == 92:
-                    run += 1
-                carry_backslashes = run + (carry_backslashes if run == a.size else 0)
-                in_string = (in_string + q.size) & 1
-                if after.size:
-                    depth = int(after[-1])
+                cand, chars, after, unbalanced, (in_string, carry_backslashes, depth) = \
+                    _structure(chunk, in_string, carry_backslashes, depth)
+                if unbalanced is not None:
+                    unbalanced += base
+                sel = np.flatnonzero(np.minimum(after - _DELTA[chars], after) <= 2)
                 for p, c, d in zip((cand[sel] + base).tolist(), chars[sel].tolist(),
                                    after[sel].tolist(), strict=True):
                     if c == _OPEN or c == _LBRACKET:
