@@ -106,6 +106,8 @@ class McapCaptureWriter:
         from kinfuse import __version__
 
         self.path = str(path)
+        if self.path == "-":
+            raise ValueError("an MCAP capture needs a seekable file, not stdout")
         self.out = AtomicOutput(self.path)
         self.writer = Writer(self.out.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library=f"kinfuse {__version__}")
