@@ -45,7 +45,7 @@ def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
         header = f.readline()
         records = [orjson.loads(line) for line in f]
     files = [open(p, "rb") for p in inputs]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     with open(out, "wb") as o:
         o.write(header)
         for f in files:
@@ -57,7 +57,7 @@ def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
                     orjson.loads(line)
             o.write(orjson.dumps(rec) + b"\n")
             o.flush()
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     for f in files:
         f.close()
     return elapsed
@@ -66,9 +66,9 @@ def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
 def _fuse_once(inputs, extrinsics, out, matcher) -> tuple[float, int]:
     from kinfuse.fuse import fuse_streams
 
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     summary = fuse_streams(inputs, extrinsics, out, matcher=matcher)
-    return time.perf_counter() - t0, summary.frames
+    return time.process_time() - t0, summary.frames
 
 
 _MEMORY_SCRIPT = """

@@ -7,13 +7,10 @@ floor in world x, y (the calibrated world has z up); a bare list of [x, y] point
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import orjson
 
 from kinfuse.errors import FormatError
-from kinfuse.skeleton import Confidence
 
 
 def read_area(path) -> np.ndarray:
@@ -51,32 +48,46 @@ def inside_polygon(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return np.count_nonzero(crosses & (x < x_at), axis=1) % 2 == 1
 
 
-@dataclass
 class BodyFilter:
-    """Thresholds; `keep` returns a mask over a frame's bodies and counts what it dropped."""
+    """Thresholds; `keep` returns a mask over one instant's bodies (all sensors) and counts what
+    it dropped per sensor in `dropped[reason]` (arrays indexed by sensor)."""
 
-    pelvis: int
-    min_distance_mm: float = 500.0
-    max_range_mm: float | None = 6000.0
-    area: np.ndarray | None = None
-    min_confident_joints: int = 5
+    REASONS = ("near", "far", "area", "weak")
 
-    def __post_init__(self):
-        self.dropped = {"near": 0, "far": 0, "area": 0, "weak": 0}
+    def __init__(self, pelvis: int, n_sensors: int, min_distance_mm: float = 500.0,
+                 max_range_mm: float | None = 6000.0, area: np.ndarray | None = None,
+                 min_confident_joints: int = 5):
+        self.pelvis = pelvis
+        self.n_sensors = n_sensors
+        self.min_d2 = float(min_distance_mm) ** 2
+        self.max_d2 = float(max_range_mm) ** 2 if max_range_mm else np.inf
+        self.area = area
+        self.min_confident_joints = min_confident_joints
+        self.dropped = {r: np.zeros(n_sensors, np.int64) for r in self.REASONS}
 
-    def keep(self, pos_sensor_mm: np.ndarray, pos_world_mm: np.ndarray,
+    def keep(self, sensor: np.ndarray, pos_sensor_mm: np.ndarray, pos_world_mm: np.ndarray,
              confidence: np.ndarray) -> np.ndarray:
-        """pos_*: (N, J, 3) in the sensor's and the world frame; confidence (N, J)."""
-        rng = np.linalg.norm(pos_sensor_mm[:, self.pelvis], axis=1)
-        near = rng < self.min_distance_mm
-        far = rng > self.max_range_mm if self.max_range_mm else np.zeros_like(near)
-        weak = np.count_nonzero(confidence >= Confidence.MEDIUM, axis=1) < self.min_confident_joints
+        """sensor (N,); pos_*: (N, J, 3) in each body's sensor frame and the world; (N, J)."""
+        p = pos_sensor_mm[:, self.pelvis]
+        d2 = np.einsum("ni,ni->n", p, p)
+        near = d2 < self.min_d2
+        far = d2 > self.max_d2
+        weak = np.count_nonzero(confidence, axis=1) < self.min_confident_joints
+        out = (inside_polygon(pos_world_mm[:, self.pelvis, :2], self.area) == 0
+               if self.area is not None else None)
         bad = near | far | weak
-        if self.area is not None:
-            out = ~inside_polygon(pos_world_mm[:, self.pelvis, :2], self.area)
-            self.dropped["area"] += int(np.count_nonzero(out & ~bad))
+        if out is not None:
             bad |= out
-        self.dropped["near"] += int(near.sum())
-        self.dropped["far"] += int((far & ~near).sum())
-        self.dropped["weak"] += int((weak & ~near & ~far).sum())
-        return ~bad
+        if bad.any():
+            seen = np.zeros(len(sensor), bool)
+            for reason, mask in (("near", near), ("far", far), ("area", out), ("weak", weak)):
+                if mask is None:
+                    continue
+                first = mask & ~seen  # count each body once, under its first reason
+                self.dropped[reason] += np.bincount(sensor[first], minlength=self.n_sensors)
+                seen |= mask
+            return ~bad
+        return None  # keep all
+
+    def counts(self, k: int) -> dict:
+        return {r: int(v[k]) for r, v in self.dropped.items()}

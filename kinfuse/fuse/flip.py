@@ -44,15 +44,22 @@ class FlipDetector:
         valid = members >= 0
         flipped = np.zeros(members.shape, bool)
         if has_ref.any():
-            idx = np.where(valid, members, 0)
-            X, Xm, ok = self._sides(obs, idx)  # (P, S, L, 3), (P, S, L)
+            lat = obs.positions_mm[:, self.lateral]  # (N, L, 3), then gathered per member
+            lat_m = obs.positions_mm[:, self.lateral_mirrored]
+            c = obs.confidence[:, self.lateral]
+            ok = np.minimum(c, obs.confidence[:, self.lateral_mirrored]) >= Confidence.LOW
+            okm = ok[members].astype(float)  # padding (-1) rows are masked by `valid` below
             R = ref_mm[:, None, self.lateral]
-            n = np.maximum(ok.sum(-1), 1)
-            d_norm = (np.sqrt(((X - R) ** 2).sum(-1)) * ok).sum(-1) / n
-            d_mirr = (np.sqrt(((Xm - R) ** 2).sum(-1)) * ok).sum(-1) / n
-            flipped = self._decide(d_norm, d_mirr) & valid & has_ref[:, None]
-        for p in np.nonzero(~has_ref & (valid.sum(1) >= 2))[0]:
-            flipped[p, : valid[p].sum()] = self._vote(obs, members[p][valid[p]])
+            d = lat[members] - R
+            dm = lat_m[members] - R
+            d_norm = (np.sqrt(np.einsum("psli,psli->psl", d, d)) * okm).sum(-1)
+            d_mirr = (np.sqrt(np.einsum("psli,psli->psl", dm, dm)) * okm).sum(-1)
+            n = np.maximum(okm.sum(-1), 1.0)
+            flipped = self._decide(d_norm / n, d_mirr / n) & valid & has_ref[:, None]
+        todo = ~has_ref & (valid.sum(1) >= 2)
+        if todo.any():
+            for p in np.nonzero(todo)[0].tolist():
+                flipped[p, : valid[p].sum()] = self._vote(obs, members[p][valid[p]])
         return flipped
 
     def _vote(self, obs: Observations, idx: np.ndarray) -> np.ndarray:
@@ -82,21 +89,58 @@ class FlipDetector:
         obs.relabelled[which] = True
 
 
+def _facing_joints(joint_set: JointSet) -> tuple[list[int], list[int], int]:
+    names = joint_set.joint_names
+    i = joint_set.index
+    if "HIP_LEFT" in names:
+        return ([i("HIP_LEFT"), i("SHOULDER_LEFT")], [i("HIP_RIGHT"), i("SHOULDER_RIGHT")],
+                i("NECK"))
+    return [i("HipLeft"), i("ShoulderLeft")], [i("HipRight"), i("ShoulderRight")], i("Neck")
+
+
 def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
     """Horizontal facing directions (P, 2) of skeletons (P, J, 3) in a z-up world: the cross
     product of the right-to-left hip and shoulder axis with the spine's up direction."""
-    i = joint_set.index
-    names = joint_set.joint_names
-    if "HIP_LEFT" in names:
-        left = [i("HIP_LEFT"), i("SHOULDER_LEFT")]
-        right = [i("HIP_RIGHT"), i("SHOULDER_RIGHT")]
-        top = i("NECK")
-    else:
-        left = [i("HipLeft"), i("ShoulderLeft")]
-        right = [i("HipRight"), i("ShoulderRight")]
-        top = i("Neck")
-    lateral = (pos_mm[:, left] - pos_mm[:, right]).sum(1)
-    up = pos_mm[:, top] - pos_mm[:, joint_set.pelvis_index]
-    f = np.cross(lateral, up)[:, :2]
-    n = np.linalg.norm(f, axis=1, keepdims=True)
-    return np.divide(f, n, out=np.zeros_like(f), where=n > 0)
+    left, right, top = _facing_joints(joint_set)
+    lx, ly, lz = np.moveaxis((pos_mm[:, left] - pos_mm[:, right]).sum(1), -1, 0)
+    ux, uy, uz = np.moveaxis(pos_mm[:, top] - pos_mm[:, joint_set.pelvis_index], -1, 0)
+    f = np.stack([ly * uz - lz * uy, lz * ux - lx * uz], axis=1)
+    n = np.sqrt((f * f).sum(1, keepdims=True))
+    return f / np.maximum(n, 1e-9)
+
+
+class FacingCheck:
+    """People walk forwards: a person whose fused skeleton keeps facing against the direction
+    they walk (`bad_checks` checks in a row, one every `every` frames, while faster than
+    `min_speed_mm_s`) has the labelling of their whole track mirrored; `check` names them so
+    the matcher can turn their reference around (flip repair then relabels their bodies)."""
+
+    def __init__(self, joint_set: JointSet, min_speed_mm_s: float = 400.0, bad_checks: int = 3,
+                 every: int = 5):
+        self.js = joint_set
+        self.min_speed = min_speed_mm_s
+        self.bad_checks = bad_checks
+        self.every = every
+        self.bad: dict = {}
+        self.turned = 0
+
+    def check(self, frame: int, persons: list, pos_mm: np.ndarray, vel_mm_s: np.ndarray) -> list[int]:
+        """Indices of `persons` (handles) to turn around; pos (P, J, 3), vel (P, 2 or 3)."""
+        if frame % self.every or not persons:
+            return []
+        v = vel_mm_s[:, :2]
+        speed = np.sqrt((v * v).sum(1))
+        dot = (facing_xy(pos_mm, self.js) * v).sum(1) / np.maximum(speed, 1e-9)
+        bad, turn = {}, []
+        for i, (p, moving, d) in enumerate(zip(persons, (speed > self.min_speed).tolist(),
+                                               dot.tolist(), strict=True)):
+            n = self.bad.get(p, 0)
+            if moving:
+                n = n + 1 if d < -0.5 else 0
+            if n >= self.bad_checks:
+                turn.append(i)
+                n = 0
+            bad[p] = n
+        self.bad = bad
+        self.turned += len(turn)
+        return turn

@@ -16,6 +16,7 @@ from collections import Counter
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from kinfuse.fuse.flip import FacingCheck
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import JointSet
 
@@ -83,7 +84,8 @@ class PaperMatcher:
     name = "paper"
 
     def __init__(self, joint_set: JointSet, n_sensors: int, isolated: str = "confirm",
-                 threshold_mm: float = 400.0, confirm_evidence: int = 3):
+                 threshold_mm: float = 400.0, confirm_evidence: int = 3,
+                 facing_check: bool = True):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -91,8 +93,10 @@ class PaperMatcher:
         self.confirm_evidence = 1 if isolated == "include" else confirm_evidence
         self.prev_label: dict[tuple[int, int], int] = {}
         self.evidence: dict[int, int] = {}
-        self.memory: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.memory: dict[int, tuple] = {}  # label -> (fused skeleton, time, velocity mm/s)
         self.next_label = 1
+        self.frame = 0
+        self.facing = FacingCheck(joint_set) if facing_check else None
 
     def step(self, t: int, obs: Observations) -> list[Group]:
         if not obs.n:
@@ -164,6 +168,25 @@ class PaperMatcher:
                 has[i] = True
         return ref, has
 
+    def flips(self, obs: Observations, members: np.ndarray, ref_mm: np.ndarray,
+              has_ref: np.ndarray, detector) -> np.ndarray:
+        return detector.detect(obs, members, ref_mm, has_ref)
+
     def update(self, t: int, groups: list[Group], obs: Observations, pos: np.ndarray,
                conf: np.ndarray) -> None:
-        self.memory = {g.person: (pos[i], conf[i]) for i, g in enumerate(groups)}
+        self.frame += 1
+        pelvis = self.js.pelvis_index
+        memory = {}
+        for i, g in enumerate(groups):
+            prev = self.memory.get(g.person)
+            vel = np.zeros(3)
+            if prev is not None and t > prev[1]:
+                v = (pos[i, pelvis] - prev[0][pelvis]) * (1e6 / (t - prev[1]))
+                vel = 0.7 * prev[2] + 0.3 * v
+            memory[g.person] = (pos[i], t, vel)
+        self.memory = memory
+        if self.facing is not None and groups:
+            vel = np.stack([memory[g.person][2] for g in groups])
+            for i in self.facing.check(self.frame, [g.person for g in groups], pos, vel):
+                skel, t_, v = memory[groups[i].person]
+                memory[groups[i].person] = (skel[self.js.mirror], t_, v)

@@ -1,15 +1,19 @@
 """The `tracked` matcher: persistent people, each sensor's bodies assigned to them every frame.
 
 Per sensor, bodies go to tracks by optimal assignment (Hungarian) on a multi-joint cost, the mean
-distance over joints of the torso confident in both (the smaller of the body as reported and
+distance over the torso joints confident in both (the smaller of the body as reported and
 mirrored, so a left/right swap does not break the match), gated. A (sensor, body_id) keeps the
 track it was assigned before: the pair gets a bonus and a looser gate, and the association is
 dropped only after several frames of disagreement (meanwhile the body is held out of the merge).
-Bodies no track takes start a new, tentative track; it is reported once it has enough evidence
-(sources x frames). Tracks seen by no sensor coast on their velocity for a while with a growing
-gate, so a person hidden for a moment keeps their id. Two tracks that turn out to be one person
-(close torsos, no sensor in common) are merged. A walking person whose fused skeleton keeps
-facing backwards has its labelling turned around (the flip repair then follows it).
+Bodies that no track seen just now takes are offered to the tracks nobody has seen for a while
+(a person hidden behind others keeps their id; the gate grows with the time hidden), and only
+then start a new, tentative track, reported once it has enough evidence (sources x frames).
+Two tracks that turn out to be one person (close torsos, no sensor in common) are merged. A
+walking person whose fused skeleton keeps facing backwards has its labelling turned around (the
+flip repair then follows it).
+
+Track state lives in arrays (positions (T, J, 3), velocities, times) so a frame costs a few
+vectorised operations whatever the number of people; Track objects only hold the bookkeeping.
 """
 
 from __future__ import annotations
@@ -17,47 +21,54 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from kinfuse.fuse.flip import facing_xy
+from kinfuse.fuse.flip import FacingCheck
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
 
 _BIG = 1e9
+_MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
+_MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
 
 class Track:
-    __slots__ = ("id", "born", "pos", "conf", "t", "seen_t", "vel", "evidence", "confirmed",
-                 "alive", "facing_bad", "keys", "sensors")
+    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys",
+                 "sensors")
 
-    def __init__(self, born: int, t: int):
+    def __init__(self, born: int):
+        self.row = -1  # index into the matcher's arrays once it has a fused skeleton
         self.id: int | None = None
         self.born = born
-        self.pos: np.ndarray | None = None  # (J, 3) last fused skeleton
-        self.conf: np.ndarray | None = None
-        self.t = t  # time of pos
-        self.seen_t = t
-        self.vel = np.zeros(3)  # mm per usec
         self.evidence = 0
         self.confirmed = False
         self.alive = True
-        self.facing_bad = 0
         self.keys: set = set()  # associations (sensor, body_id) pointing here
-        self.sensors: frozenset = frozenset()  # sensor indices seen in the last frame
-
-    def predict(self, t: int) -> np.ndarray:
-        dt = min(t - self.t, 500_000)  # do not extrapolate a stopped walker across the room
-        return self.pos + self.vel * dt
+        self.sensors: frozenset = frozenset()  # sensor indices of the last frame
 
 
-def torso_cost(pred: np.ndarray, pred_ok: np.ndarray, torso: np.ndarray, torso_m: np.ndarray,
-               ok: np.ndarray) -> np.ndarray:
-    """(T, N) mean distance between predicted torsos (T, K, 3) and bodies' torsos (N, K, 3),
-    over joints confident in both, the smaller of the body as reported and mirrored."""
-    w = pred_ok[:, None] & ok[None]  # (T, N, K)
-    n = w.sum(-1)
-    d = np.sqrt(((pred[:, None] - torso[None]) ** 2).sum(-1))
-    dm = np.sqrt(((pred[:, None] - torso_m[None]) ** 2).sum(-1))
-    c = np.minimum((d * w).sum(-1), (dm * w).sum(-1)) / np.maximum(n, 1)
-    return np.where(n >= 2, c, _BIG)
+def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
+    """Mean distances (T, N) between predicted torsos (T, K, 3) and bodies' torsos (N, K, 3)
+    over the body's confident joints (okf (N, K) as 0/1), for the body as reported and
+    mirrored; bodies with fewer than 2 confident torso joints cost _BIG."""
+    n = okf.sum(1)
+    diff = pred[:, None] - torso[None]
+    d = np.einsum("tnk,nk->tn", np.sqrt(np.einsum("tnki,tnki->tnk", diff, diff)), okf)
+    diff = pred[:, None] - torso_m[None]
+    dm = np.einsum("tnk,nk->tn", np.sqrt(np.einsum("tnki,tnki->tnk", diff, diff)), okf)
+    scale = np.where(n >= 2, 1.0 / np.maximum(n, 1), np.nan)
+    d *= scale
+    dm *= scale
+    return d, dm
+
+
+def pair_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
+    """The same for N (prediction, body) pairs: pred, torso, torso_m (N, K, 3) -> d, dm (N,)."""
+    n = okf.sum(1)
+    diff = torso - pred
+    d = np.einsum("nk,nk->n", np.sqrt(np.einsum("nki,nki->nk", diff, diff)), okf)
+    diff = torso_m - pred
+    dm = np.einsum("nk,nk->n", np.sqrt(np.einsum("nki,nki->nk", diff, diff)), okf)
+    scale = np.where(n >= 2, 1.0 / np.maximum(n, 1), np.nan)
+    return d * scale, dm * scale
 
 
 class TrackedMatcher:
@@ -65,8 +76,9 @@ class TrackedMatcher:
 
     def __init__(self, joint_set: JointSet, n_sensors: int, isolated: str = "confirm",
                  gate_mm: float = 300.0, keep_gate_mm: float = 500.0, bonus_mm: float = 150.0,
-                 confirm_evidence: int = 3, drop_after: int = 3, coast_usec: int = 1_000_000,
-                 max_speed_mm_s: float = 1500.0, dup_gate_mm: float = 200.0, dup_frames: int = 3,
+                 confirm_evidence: int = 3, drop_after: int = 3, recent_usec: int = 300_000,
+                 lost_usec: int = 10_000_000, revive_speed_mm_s: float = 500.0,
+                 revive_max_mm: float = 1500.0, dup_gate_mm: float = 200.0, dup_frames: int = 3,
                  facing_check: bool = True):
         self.js = joint_set
         self.n_sensors = n_sensors
@@ -76,94 +88,165 @@ class TrackedMatcher:
         self.bonus_mm = bonus_mm
         self.confirm_evidence = 1 if isolated == "include" else confirm_evidence
         self.drop_after = drop_after
-        self.coast_usec = coast_usec
-        self.max_speed = max_speed_mm_s / 1e6
+        self.recent_usec = recent_usec
+        self.lost_usec = lost_usec
+        self.revive_speed = revive_speed_mm_s / 1e6
+        self.revive_max_mm = revive_max_mm
         self.dup_gate_mm = dup_gate_mm
         self.dup_frames = dup_frames
-        self.facing_check = facing_check
+        self.facing = FacingCheck(joint_set) if facing_check else None
         self.torso = joint_set.torso_indices
         self.torso_m = joint_set.mirror[self.torso]
-        self.tracks: list[Track] = []
+        self.pelvis = joint_set.pelvis_index
+        J = joint_set.n_joints
+        self.tracks: list[Track] = []  # with rows, in row order
+        self.pos = np.zeros((0, J, 3))
+        self.conf = np.zeros((0, J), np.uint8)
+        self.vel = np.zeros((0, 3))  # mm per usec
+        self.t = np.zeros(0, np.int64)  # when each track was last seen
         self.assoc: dict[tuple[int, int], list] = {}  # (sensor, body_id) -> [track, disagree]
+        self.dup: dict = {}  # (older, younger) tracks -> consecutive frames seen as one person
         self.next_id = 1
         self.frame = 0
         self.held = 0  # bodies held out of the merge while their association is in doubt
-        self.dup: dict = {}  # (older, younger) tracks -> consecutive frames seen as one person
+        self.revived = 0
 
-    # --- per frame ----------------------------------------------------------------------------
+    # --- matching -----------------------------------------------------------------------------
 
     def step(self, t: int, obs: Observations) -> list[Group]:
         self.frame += 1
-        tracks = [tr for tr in self.tracks if tr.pos is not None]
         members: dict[Track, list[int]] = {}
-        free: list[int] = []
+        self._d = np.full(obs.n, np.nan)  # per body: torso distance to its track, as reported
+        self._dm = np.full(obs.n, np.nan)  # ... and mirrored (flip repair reads these)
         if obs.n:
-            sensor = obs.sensor.tolist()
-            body = obs.body_id.tolist()
-            keys = list(zip(sensor, body, strict=True))
-            if tracks:
-                cost = self._cost(t, tracks, obs)
-                gate = np.array([self.gate_mm + min(self.max_speed * (t - tr.seen_t), 1000.0)
-                                 for tr in tracks])
-                row_of = {tr: i for i, tr in enumerate(tracks)}
-                bounds = np.searchsorted(obs.sensor, np.arange(self.n_sensors + 1)).tolist()
-                for s in range(self.n_sensors):
-                    lo, hi = bounds[s], bounds[s + 1]
-                    if hi > lo:
-                        self._assign_sensor(cost[:, lo:hi], gate, lo, keys, tracks, row_of,
-                                            members, free)
+            keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
+            torso = obs.positions_mm[:, self.torso]
+            torso_m = obs.positions_mm[:, self.torso_m]
+            okf = (obs.confidence[:, self.torso] >= Confidence.LOW).astype(float)
+            free: list[int] = []
+            if self.tracks:
+                dt = t - self.t
+                self._pred = self.pos + self.vel[:, None] * np.minimum(
+                    dt, _MAX_EXTRAPOLATION_USEC)[:, None, None]
+                if not self._steady(keys, dt, torso, torso_m, okf, members):
+                    free = self._assign(t, obs, keys, dt, torso, torso_m, okf, members)
             else:
                 free = list(range(obs.n))
-            for tr, m in self._births(t, obs, keys, free):
-                members[tr] = m
-        return self._groups(t, members)
+            if free:
+                for tr, m in self._births(obs, keys, free, torso, torso_m, okf):
+                    members[tr] = m
+        return self._groups(members)
 
-    def _cost(self, t: int, tracks: list[Track], obs: Observations) -> np.ndarray:
-        pred = np.stack([tr.pos[self.torso] + tr.vel * min(t - tr.t, 500_000) for tr in tracks])
-        pred_ok = np.stack([tr.conf[self.torso] >= Confidence.LOW for tr in tracks])
-        torso = obs.positions_mm[:, self.torso]
-        torso_m = obs.positions_mm[:, self.torso_m]
-        ok = obs.confidence[:, self.torso] >= Confidence.LOW
-        return torso_cost(pred, pred_ok, torso, torso_m, ok)
+    def _steady(self, keys, dt, torso, torso_m, okf, members) -> bool:
+        """The common frame: every body still close to the active track it was associated with
+        (distinct tracks per sensor). Costs only one distance per body."""
+        assoc = [self.assoc.get(k) for k in keys]
+        if None in assoc:
+            return False
+        tracks = [a[0] for a in assoc]
+        if len(set(zip([k[0] for k in keys], map(id, tracks), strict=True))) < len(keys):
+            return False
+        rows = np.array([tr.row for tr in tracks])
+        if (rows < 0).any() or (dt[rows] > self.recent_usec).any():
+            return False
+        d, dm = pair_costs(self._pred[rows][:, self.torso], torso, torso_m, okf)
+        if not (np.fmin(d, dm) <= self.gate_mm).all():
+            return False
+        self._d, self._dm = d, dm
+        for n, a in enumerate(assoc):
+            a[1] = 0
+            members.setdefault(a[0], []).append(n)
+        return True
 
-    def _assign_sensor(self, C, gate, lo, keys, tracks, row_of, members, free):
-        feasible = C <= gate[:, None]
+    def _assign(self, t, obs, keys, dt, torso, torso_m, okf, members) -> list[int]:
+        """The general frame: per sensor, Hungarian over all active tracks; then bodies nobody
+        took are offered to the tracks not seen lately. Returns the bodies left over."""
+        d, dm = torso_costs(self._pred[:, self.torso], torso, torso_m, okf)
+        cost = np.fmin(d, dm)
+        cost[np.isnan(cost)] = _BIG
+        active = dt <= self.recent_usec
+        active_cost = np.where(active[:, None], cost, _BIG)
+        free: list[int] = []
+        bounds = np.searchsorted(obs.sensor, np.arange(self.n_sensors + 1)).tolist()
+        for s in range(self.n_sensors):
+            lo, hi = bounds[s], bounds[s + 1]
+            if hi > lo:
+                self._assign_sensor(active_cost[:, lo:hi], lo, keys, members, free)
+        if free and not active.all():
+            free = self._revive(t, cost, ~active, free, obs, keys, members)
+        for tr, m in members.items():
+            for n in m:
+                self._d[n], self._dm[n] = d[tr.row, n], dm[tr.row, n]
+        return free
+
+    def _assign_sensor(self, C: np.ndarray, lo: int, keys, members, free):
+        """Assign one sensor's bodies (columns of C, active tracks x bodies) to tracks."""
+        n = C.shape[1]
+        assoc = [self.assoc.get(keys[lo + j]) for j in range(n)]
+        rows = [a[0].row if a is not None and a[0].alive else -1 for a in assoc]
+        feasible = C <= self.gate_mm
         A = C.copy()
-        known = []
-        for j in range(C.shape[1]):
-            a = self.assoc.get(keys[lo + j])
-            if a is not None and a[0].alive and a[0] in row_of:
-                r = row_of[a[0]]
-                feasible[r, j] = C[r, j] <= self.keep_gate_mm + gate[r] - self.gate_mm
+        for j, r in enumerate(rows):
+            if r >= 0:
+                feasible[r, j] = C[r, j] <= self.keep_gate_mm
                 A[r, j] -= self.bonus_mm
-                known.append((j, a))
-            else:
-                known.append((j, None))
         A[~feasible] = _BIG
-        rows, cols = linear_sum_assignment(A)
-        got = {int(c): tracks[r] for r, c in zip(rows, cols, strict=True) if feasible[r, c]}
-        for j, a in known:
-            n = lo + j
+        got = {}
+        if feasible.any():
+            rr, cc = linear_sum_assignment(A)
+            got = {c: self.tracks[r] for r, c in zip(rr.tolist(), cc.tolist(), strict=True)
+                   if feasible[r, c]}
+        for j in range(n):
+            body = lo + j
             tr = got.get(j)
-            if a is not None:
+            a = assoc[j]
+            if a is not None and a[0].alive:
                 if tr is a[0]:
                     a[1] = 0
-                    members.setdefault(tr, []).append(n)
+                    members.setdefault(tr, []).append(body)
                     continue
                 a[1] += 1
                 if a[1] < self.drop_after:
                     self.held += 1
                     continue
-                self._unlink(keys[n])
-            elif keys[n] in self.assoc:
-                self._unlink(keys[n])  # its track died
+            if a is not None:
+                self._unlink(keys[body])
             if tr is None:
-                free.append(n)
+                free.append(body)
             else:
-                self._link(keys[n], tr)
-                members.setdefault(tr, []).append(n)
+                self._link(keys[body], tr)
+                members.setdefault(tr, []).append(body)
+
+    def _revive(self, t, cost, lost, free, obs, keys, members) -> list[int]:
+        """Offer the bodies nobody took to the tracks not seen lately; return those left."""
+        rows = np.nonzero(lost)[0]
+        hidden = t - self.t[rows]
+        gate = self.gate_mm + np.minimum(self.revive_speed * hidden, self.revive_max_mm)
+        left = []
+        fr = np.array(free)
+        for s in np.unique(obs.sensor[fr]).tolist():
+            cols = fr[obs.sensor[fr] == s]
+            C = cost[np.ix_(rows, cols)]
+            feasible = C <= gate[:, None]
+            got = {}
+            if feasible.any():
+                rr, cc = linear_sum_assignment(np.where(feasible, C, _BIG))
+                got = {int(cols[c]): self.tracks[rows[r]] for r, c in zip(rr, cc, strict=True)
+                       if feasible[r, c]}
+            for body in cols.tolist():
+                tr = got.get(body)
+                if tr is None:
+                    left.append(body)
+                else:
+                    self.revived += 1
+                    self._link(keys[body], tr)
+                    members.setdefault(tr, []).append(body)
+        return sorted(left)
 
     def _link(self, key, tr: Track):
+        old = self.assoc.get(key)
+        if old is not None:
+            old[0].keys.discard(key)
         self.assoc[key] = [tr, 0]
         tr.keys.add(key)
 
@@ -172,22 +255,17 @@ class TrackedMatcher:
         if a is not None:
             a[0].keys.discard(key)
 
-    def _births(self, t: int, obs: Observations, keys, free: list[int]):
-        """New tentative tracks from the bodies no track took, one per person across sensors."""
+    def _births(self, obs, keys, free, torso, torso_m, okf):
+        """New tentative tracks from the bodies nobody took, one per person across sensors."""
         clusters: list[list[int]] = []
-        if not free:
-            return []
-        torso = obs.positions_mm[:, self.torso]
-        torso_m = obs.positions_mm[:, self.torso_m]
-        ok = obs.confidence[:, self.torso] >= Confidence.LOW
         for n in free:
             best, best_cost = None, self.gate_mm
             for c in clusters:
                 if any(obs.sensor[m] == obs.sensor[n] for m in c):
                     continue
-                first = c[0]
-                cost = torso_cost(torso[first][None], ok[first][None], torso[n][None],
-                                  torso_m[n][None], ok[n][None])[0, 0]
+                d, dm = pair_costs(torso[c[0]][None], torso[n][None], torso_m[n][None],
+                                   okf[n][None])
+                cost = min(d[0], dm[0])
                 if cost < best_cost:
                     best, best_cost = c, cost
             if best is None:
@@ -196,106 +274,141 @@ class TrackedMatcher:
                 best.append(n)
         born = []
         for c in clusters:
-            tr = Track(self.frame, t)
-            self.tracks.append(tr)
+            tr = Track(self.frame)
             for n in c:
                 self._link(keys[n], tr)
             born.append((tr, c))
         return born
 
-    def _groups(self, t: int, members: dict) -> list[Group]:
+    def _groups(self, members: dict) -> list[Group]:
         groups = []
-        for tr in self.tracks:
-            m = members.get(tr)
-            if m is None:
-                continue
+        for tr, m in members.items():
             tr.evidence += len(m)
             if not tr.confirmed and tr.evidence >= self.confirm_evidence:
                 tr.confirmed = True
-            if tr.confirmed and tr.id is None:
                 tr.id = self.next_id
                 self.next_id += 1
             output = tr.confirmed and not (self.isolated == "drop" and len(m) == 1)
             groups.append(Group(tr, m, tr.id, output))
+        self._rows = np.array([g.person.row for g in groups], np.int64)
         return groups
 
     def references(self, t: int, groups: list[Group]):
         """(P, J, 3) predicted skeletons of the groups' tracks and a (P,) mask of which exist."""
-        J = self.js.n_joints
-        ref = np.zeros((len(groups), J, 3))
-        has = np.zeros(len(groups), bool)
-        for i, g in enumerate(groups):
-            if g.person.pos is not None:
-                ref[i] = g.person.predict(t)
-                has[i] = True
-        return ref, has
+        rows = self._rows
+        has = rows >= 0
+        if not has.any():
+            return np.zeros((len(groups), self.js.n_joints, 3)), has
+        return self._pred[np.maximum(rows, 0)], has
+
+    def flips(self, obs: Observations, members: np.ndarray, ref_mm: np.ndarray,
+              has_ref: np.ndarray, detector) -> np.ndarray:
+        """(P, S) flipped members: from the torso distances to the track as reported and
+        mirrored that matching measured; new people by the detector's vote."""
+        valid = members >= 0
+        d, dm = self._d[members], self._dm[members]
+        with np.errstate(invalid="ignore"):
+            flipped = (dm < detector.ratio * d) & (d - dm > detector.min_gain_mm) & valid
+        flipped &= has_ref[:, None]
+        todo = ~has_ref & (valid.sum(1) >= 2)
+        if todo.any():
+            flipped |= detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
+                                       np.zeros(len(members), bool)) & todo[:, None]
+        return flipped
+
+    # --- after merging ------------------------------------------------------------------------
 
     def update(self, t: int, groups: list[Group], obs: Observations, pos: np.ndarray,
                conf: np.ndarray) -> None:
-        """Take the fused skeletons into the tracks; end the tracks nobody saw for too long."""
-        pelvis = self.js.pelvis_index
-        for i, g in enumerate(groups):
-            tr = g.person
-            if tr.pos is not None and t > tr.t:
-                v = (pos[i, pelvis] - tr.pos[pelvis]) / (t - tr.t)
-                tr.vel = 0.7 * tr.vel + 0.3 * v
-                speed = np.linalg.norm(tr.vel)
-                if speed > 3 * self.max_speed:
-                    tr.vel *= 3 * self.max_speed / speed
-            tr.pos = pos[i]
-            tr.conf = conf[i]
-            tr.t = tr.seen_t = t
-            tr.sensors = frozenset(obs.sensor[g.members].tolist())
-        if self.facing_check and groups:
-            self._check_facing(groups, pos)
-        seen = {g.person for g in groups}
+        """Take the fused skeletons into the tracks; end tentative tracks nobody saw and lost
+        tracks nobody saw for too long; merge duplicates; check facing."""
+        rows = self._rows if groups else np.zeros(0, np.int64)
+        old = rows >= 0
+        all_old = old.all()
+        if len(rows) and (all_old or old.any()):
+            r, p = (rows, pos) if all_old else (rows[old], pos[old])
+            dt = t - self.t[r]
+            v = (p[:, self.pelvis] - self.pos[r, self.pelvis]) / np.maximum(dt, 1)[:, None]
+            # A long-hidden track gets its velocity from scratch, not an average with the past.
+            keep = 0.7 if dt.max() <= self.recent_usec else np.where(
+                dt <= self.recent_usec, 0.7, 0.0)[:, None]
+            vel = keep * self.vel[r] + (1 - keep) * v
+            speed2 = np.einsum("ti,ti->t", vel, vel)
+            if speed2.max() > _MAX_SPEED**2:
+                vel *= np.minimum(1.0, _MAX_SPEED / np.sqrt(np.maximum(speed2, 1e-24)))[:, None]
+            self.vel[r] = vel
+            self.pos[r] = p
+            self.conf[r] = conf if all_old else conf[old]
+            self.t[r] = t
+        if not all_old:
+            new = np.nonzero(~old)[0]
+            base = len(self.tracks)
+            for k, i in enumerate(new.tolist()):
+                groups[i].person.row = base + k
+                self.tracks.append(groups[i].person)
+            self.pos = np.concatenate([self.pos, pos[new]])
+            self.conf = np.concatenate([self.conf, conf[new]])
+            self.vel = np.concatenate([self.vel, np.zeros((len(new), 3))])
+            self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
+            rows = np.array([g.person.row for g in groups], np.int64)
+        sensor_of = obs.sensor.tolist()
+        for g in groups:
+            g.person.sensors = frozenset(sensor_of[n] for n in g.members)
+        if self.facing is not None and groups:
+            for i in self.facing.check(self.frame, [g.person for g in groups], pos,
+                                       self.vel[rows] * 1e6):
+                # The whole track has been labelled mirrored: turn its reference around.
+                r = groups[i].person.row
+                self.pos[r] = self.pos[r][self.js.mirror]
+                self.conf[r] = self.conf[r][self.js.mirror]
+        if len(groups) > 1:
+            self._merge_duplicates(groups, pos)
+        else:
+            self.dup = {}
+        self._end_tracks(t)
+
+    def _end_tracks(self, t: int):
+        unseen = self.t < t
+        if not unseen.any() and all(tr.alive for tr in self.tracks):
+            return
+        if unseen.any():
+            for i in np.nonzero(unseen)[0].tolist():
+                tr = self.tracks[i]
+                if not tr.confirmed or t - self.t[i] > self.lost_usec:
+                    tr.alive = False
+        keep = np.array([tr.alive for tr in self.tracks], bool)
+        if keep.all():
+            return
         for tr in self.tracks:
-            if tr in seen:
-                continue
-            if not tr.confirmed or t - tr.seen_t > self.coast_usec:
-                tr.alive = False
-        self._merge_duplicates(groups, pos)
-        dead = [tr for tr in self.tracks if not tr.alive]
-        if dead:
-            for tr in dead:
+            if not tr.alive:
                 for key in list(tr.keys):
                     self._unlink(key)
-            self.tracks = [tr for tr in self.tracks if tr.alive]
-
-    def _check_facing(self, groups: list[Group], pos: np.ndarray):
-        vel = np.stack([g.person.vel[:2] for g in groups]) * 1e6  # mm/s
-        speed = np.linalg.norm(vel, axis=1)
-        moving = speed > 400.0
-        if not moving.any():
-            return
-        dot = (facing_xy(pos, self.js) * vel).sum(1) / np.maximum(speed, 1e-9)
-        for i in np.nonzero(moving)[0]:
-            tr = groups[i].person
-            tr.facing_bad = tr.facing_bad + 1 if dot[i] < -0.5 else 0
-            if tr.facing_bad >= 15:
-                # The whole track has been labelled mirrored: turn its reference around.
-                m = self.js.mirror
-                tr.pos, tr.conf = tr.pos[m], tr.conf[m]
-                tr.facing_bad = 0
+        self.tracks = [tr for tr in self.tracks if tr.alive]
+        for i, tr in enumerate(self.tracks):
+            tr.row = i
+        self.pos, self.conf = self.pos[keep], self.conf[keep]
+        self.vel, self.t = self.vel[keep], self.t[keep]
 
     def _merge_duplicates(self, groups: list[Group], pos: np.ndarray):
-        if len(groups) < 2:
+        pelvis = pos[:, self.pelvis]
+        diff = pelvis[:, None] - pelvis[None]
+        close = np.einsum("abi,abi->ab", diff, diff) < self.dup_gate_mm**2
+        if close.sum() == len(groups):  # only the diagonal: nobody twice
             self.dup = {}
             return
-        torso = pos[:, self.torso]
-        d = np.sqrt(((torso[:, None] - torso[None]) ** 2).sum(-1)).mean(-1)
-        close = np.argwhere(np.triu(d < self.dup_gate_mm, 1))
         counts = {}
-        for i, j in close.tolist():
+        for i, j in np.argwhere(np.triu(close, 1)).tolist():
             a, b = groups[i].person, groups[j].person
-            if not (a.alive and b.alive) or (a.sensors & b.sensors):
+            if a.sensors & b.sensors:
+                continue
+            d = np.sqrt(((pos[i, self.torso] - pos[j, self.torso]) ** 2).sum(-1)).mean()
+            if d >= self.dup_gate_mm or not (a.alive and b.alive):
                 continue
             old, young = (a, b) if (a.confirmed, -a.born) >= (b.confirmed, -b.born) else (b, a)
             n = counts[old, young] = self.dup.get((old, young), 0) + 1
             if n >= self.dup_frames or not young.confirmed:
                 for key in list(young.keys):
                     self._link(key, old)
-                young.keys.clear()
                 young.alive = False
                 old.evidence += young.evidence
         self.dup = counts

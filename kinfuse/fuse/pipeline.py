@@ -21,7 +21,7 @@ from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.sync import Clock, SensorTimeline
-from kinfuse.fuse.world import Observations, SensorPose, member_matrix
+from kinfuse.fuse.world import Observations, RigPoses, member_matrix
 from kinfuse.io import detect_kind, open_stream, stream_sensors
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter
@@ -136,9 +136,9 @@ def fuse_streams(
                            max_gap_usec=int(max_gap_ms * 1000))
             for s in opened
         ]
-        poses = [SensorPose(extrinsics.sensor_to_world[s]) for s in sensors]
-        filters = [BodyFilter(js.pelvis_index, min_distance_mm, max_range_mm, area,
-                              min_confident_joints) for _ in sensors]
+        poses = RigPoses([extrinsics.sensor_to_world[s] for s in sensors])
+        filt = BodyFilter(js.pelvis_index, len(sensors), min_distance_mm, max_range_mm, area,
+                          min_confident_joints)
         m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **(matcher_options or {}))
         flipper = FlipDetector(js)
         merger = Merger(weights)
@@ -150,49 +150,76 @@ def fuse_streams(
             writer = FusedJsonlWriter(output, js, sensors, **header)
         try:
             _run(timelines, Clock(timelines, sensors.index(reference) if reference else 0, rate_hz),
-                 poses, filters, m, flipper, merger, writer, sensors, js, summary, progress,
+                 poses, filt, m, flipper, merger, writer, sensors, js, summary, progress,
                  with_inputs)
         except BaseException:
             writer.abandon()
             raise
-        _finish(summary, timelines, opened, filters, sensors, m)
+        _finish(summary, timelines, opened, filt, sensors, m)
         writer.commit()
     return summary
 
 
-def _run(timelines, clock, poses, filters, m, flipper, merger, writer, sensors, js, summary,
+def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):
+    """Every sensor's bodies at t, in the world, filtered; and the frames they came from."""
+    frames = []
+    for k, tl in enumerate(timelines):
+        f = tl.at(t)
+        if f is not None and f.n_bodies:
+            frames.append((k, f))
+    if not frames:
+        return Observations.empty(J), frames
+    if len(frames) == 1:
+        k, f = frames[0]
+        sensor = np.full(f.n_bodies, k)
+        ids, pos, quat, conf = f.ids, f.positions_mm, f.quat_wxyz, f.confidence.copy()
+    else:
+        sensor = np.repeat([k for k, _ in frames], [f.n_bodies for _, f in frames])
+        ids = np.concatenate([f.ids for _, f in frames])
+        pos = np.concatenate([f.positions_mm for _, f in frames])
+        quat = np.concatenate([f.quat_wxyz for _, f in frames])
+        conf = np.concatenate([f.confidence for _, f in frames])
+    world = poses.positions(sensor, pos)
+    keep = filt.keep(sensor, pos, world, conf)
+    if keep is not None:
+        sensor, ids, world, quat, conf = sensor[keep], ids[keep], world[keep], quat[keep], conf[keep]
+    obs = Observations(sensor, ids, world, poses.orientations(sensor, quat), conf,
+                       np.zeros(len(sensor), bool))
+    return obs, frames
+
+
+def _inputs(t: int, obs: Observations, frames, sensors) -> dict[str, BodyFrame]:
+    """Per sensor, its bodies of this instant in the world (copies, before flip repair)."""
+    out = {}
+    for k, f in frames:
+        m = obs.sensor == k
+        out[sensors[k]] = BodyFrame(t, f.frame_id, obs.body_id[m], obs.positions_mm[m],
+                                    obs.quat_wxyz[m], obs.confidence[m])
+    return out
+
+
+def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
          progress, with_inputs):
     J = js.n_joints
     S = len(sensors)
     used = np.zeros(S, np.int64)
     ids_seen: set[int] = set()
     for t in clock:
-        parts = []
-        for k, tl in enumerate(timelines):
-            f = tl.at(t)
-            if f is None or not f.n_bodies:
-                continue
-            pos = poses[k].positions(f.positions_mm)
-            keep = filters[k].keep(f.positions_mm, pos, f.confidence)
-            quat = poses[k].orientations(f.quat_wxyz)
-            if keep.all():
-                parts.append((k, BodyFrame(t, f.frame_id, f.ids, pos, quat, f.confidence.copy())))
-            elif keep.any():
-                parts.append((k, BodyFrame(t, f.frame_id, f.ids[keep], pos[keep], quat[keep],
-                                           f.confidence[keep])))
-        obs = Observations.concatenate(parts, J)
+        obs, frames = _gather(t, timelines, poses, filt, J)
+        inputs = _inputs(t, obs, frames, sensors) if with_inputs else None
         groups = m.step(t, obs)
         if groups:
             members = member_matrix(groups)
             ref, has_ref = m.references(t, groups)
-            flipped = flipper.detect(obs, members, ref, has_ref)
+            flipped = m.flips(obs, members, ref, has_ref, flipper)
             if flipped.any():
                 flipper.relabel(obs, members[flipped])
             pos, quat, conf = merger.merge(obs, members, ref, has_ref)
         else:
             pos = quat = conf = None
         m.update(t, groups, obs, pos, conf)
-        used += np.bincount(obs.sensor, minlength=S)
+        if obs.n:
+            used += np.bincount(obs.sensor, minlength=S)
         out = [i for i, g in enumerate(groups) if g.output]
         if out:
             sensor_of = obs.sensor.tolist()
@@ -201,8 +228,10 @@ def _run(timelines, clock, poses, filters, m, flipper, merger, writer, sensors, 
             sources = [[(sensors[sensor_of[n]], body_of[n], relabelled[n])
                         for n in groups[i].members] for i in out]
             n_src = np.array([len(s) for s in sources])
-            frame = FusedFrame(t, np.array([groups[i].id for i in out], np.int64),
-                               pos[out], quat[out], conf[out], sources, n_src == 1,
+            if len(out) < len(groups):
+                pos, quat, conf = pos[out], quat[out], conf[out]
+            frame = FusedFrame(t, np.array([groups[i].id for i in out], np.int64), pos, quat,
+                               conf, sources, n_src == 1,
                                np.array([any(r for _, _, r in s) for s in sources]))
             ids_seen.update(frame.ids.tolist())
             summary.person_frames += len(out)
@@ -212,7 +241,7 @@ def _run(timelines, clock, poses, filters, m, flipper, merger, writer, sensors, 
             frame = FusedFrame(t, np.zeros(0, np.int64), np.zeros((0, J, 3)),
                                np.zeros((0, J, 4)), np.zeros((0, J), np.uint8), [],
                                np.zeros(0, bool), np.zeros(0, bool))
-        writer.write(frame, {sensors[k]: f for k, f in parts} if with_inputs else None)
+        writer.write(frame, inputs)
         summary.frames += 1
         if summary.first_usec is None:
             summary.first_usec = t
@@ -224,15 +253,15 @@ def _run(timelines, clock, poses, filters, m, flipper, merger, writer, sensors, 
         summary.sensors[s] = {"bodies_used": int(used[k])}
 
 
-def _finish(summary: FuseSummary, timelines, opened, filters, sensors, m):
+def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m):
     end = max((tl.last_usec for tl in timelines if tl.last_usec is not None), default=None)
     summary.held_bodies = getattr(m, "held", 0)
-    for tl, stream, filt, s in zip(timelines, opened, filters, sensors, strict=True):
+    for k, (tl, stream, s) in enumerate(zip(timelines, opened, sensors, strict=True)):
         info = summary.sensors.setdefault(s, {"bodies_used": 0})
         info.update(path=stream.info.path, frames=tl.frames, interpolated=tl.interpolated,
                     out_of_order=tl.out_of_order, duplicates=tl.duplicates,
                     first_usec=tl.first_usec, last_usec=tl.last_usec,
-                    dropped=dict(filt.dropped))
+                    dropped=filt.counts(k))
         where = f"{stream.info.path} (sensor {s})"
         if tl.out_of_order:
             summary.warnings.append(f"{where}: dropped {tl.out_of_order} frames whose timestamp "

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinfuse.geometry import matrix_to_quat
-from kinfuse.skeleton import BodyFrame
 
 
 @dataclass
@@ -33,43 +32,32 @@ class Observations:
                    np.zeros((0, n_joints, 4)), np.zeros((0, n_joints), np.uint8),
                    np.zeros(0, bool))
 
-    @classmethod
-    def concatenate(cls, parts: list[tuple[int, BodyFrame]], n_joints: int) -> Observations:
-        """Join (sensor index, BodyFrame already in world) pairs into one Observations."""
-        parts = [(i, f) for i, f in parts if f.n_bodies]
-        if not parts:
-            return cls.empty(n_joints)
-        if len(parts) == 1:
-            i, f = parts[0]
-            return cls(np.full(f.n_bodies, i), f.ids, f.positions_mm, f.quat_wxyz,
-                       f.confidence, np.zeros(f.n_bodies, bool))
-        n = sum(f.n_bodies for _, f in parts)
-        return cls(
-            np.concatenate([np.full(f.n_bodies, i) for i, f in parts]),
-            np.concatenate([f.ids for _, f in parts]),
-            np.concatenate([f.positions_mm for _, f in parts]),
-            np.concatenate([f.quat_wxyz for _, f in parts]),
-            np.concatenate([f.confidence for _, f in parts]),
-            np.zeros(n, bool),
-        )
+    def select(self, mask) -> Observations:
+        return Observations(self.sensor[mask], self.body_id[mask], self.positions_mm[mask],
+                            self.quat_wxyz[mask], self.confidence[mask], self.relabelled[mask])
 
 
-class SensorPose:
-    """A sensor_to_world transform ready to apply to positions and joint orientations."""
+class RigPoses:
+    """Every sensor's sensor_to_world, stacked so one instant's bodies of all sensors go to the
+    world in one batched product each for positions and joint orientations."""
 
-    def __init__(self, sensor_to_world: np.ndarray):
-        self.matrix = np.asarray(sensor_to_world, dtype=float)
-        self.R_T = self.matrix[:3, :3].T.copy()
-        self.t = self.matrix[:3, 3].copy()
-        w, x, y, z = matrix_to_quat(self.matrix[:3, :3])
-        # q_world = q_sensor_to_world * q_joint, as one matrix product on the right.
-        self.left_T = np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]]).T
+    def __init__(self, sensor_to_world: list[np.ndarray]):
+        M = np.stack([np.asarray(T, dtype=float) for T in sensor_to_world])
+        self.matrices = M
+        self.R_T = np.ascontiguousarray(np.transpose(M[:, :3, :3], (0, 2, 1)))  # (S, 3, 3)
+        self.t = M[:, None, :3, 3].copy()  # (S, 1, 3)
+        w, x, y, z = np.moveaxis(matrix_to_quat(M[:, :3, :3]), -1, 0)
+        # q_world = q_sensor_to_world * q_joint, as a matrix product on the right.
+        L = np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
+                      np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], axis=1)
+        self.left_T = np.ascontiguousarray(np.transpose(L, (0, 2, 1)))  # (S, 4, 4)
 
-    def positions(self, pos_mm: np.ndarray) -> np.ndarray:
-        return pos_mm @ self.R_T + self.t
+    def positions(self, sensor: np.ndarray, pos_mm: np.ndarray) -> np.ndarray:
+        """(N, J, 3) positions of bodies of sensors `sensor` (N,) in the world."""
+        return pos_mm @ self.R_T[sensor] + self.t[sensor]
 
-    def orientations(self, quat_wxyz: np.ndarray) -> np.ndarray:
-        return quat_wxyz @ self.left_T
+    def orientations(self, sensor: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
+        return quat_wxyz @ self.left_T[sensor]
 
 
 class Group:
