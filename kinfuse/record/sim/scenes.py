@@ -64,13 +64,14 @@ def _wanderers(room, n, seconds, rng, region=None, avoid=()) -> list[PersonSpec]
 
 # -- paper -----------------------------------------------------------------------------------------
 
-_PAPER_C = np.array([3000.0, 3000.0])
+# The sensors hang on two walls looking at _PAPER_C (2450 mm away), 90 degrees apart; the
+# boxes stand on the bisector beyond it, 2.5-3 m from both; the person stands on the near side.
+_PAPER_C = np.array([2700.0, 2700.0])
 _DIAG = np.array([1.0, 1.0]) / np.sqrt(2.0)  # the bisector between the two default sensors
-_PAPER_STAND = _PAPER_C - 950.0 * _DIAG
-_PAPER_AIM = tuple(_PAPER_C - 400.0 * _DIAG)  # between the boxes and the standing spot
+_PAPER_STAND = _PAPER_C - 550.0 * _DIAG
 _PAPER_BOXES = tuple(
     Box(tuple(_PAPER_C + s * _DIAG), (280.0, 280.0, h), 45.0, f"calibration box {i}")
-    for i, (s, h) in enumerate([(-350.0, 500.0), (0.0, 800.0), (350.0, 650.0)])
+    for i, (s, h) in enumerate([(100.0, 500.0), (390.0, 800.0), (680.0, 650.0)])
 )
 
 
@@ -101,7 +102,7 @@ def _room_people(room, n, seconds, rng, poses):
 SCENES: dict[str, _Scene] = {
     "paper": _Scene(Room(6000.0, 6000.0, 2700.0, _PAPER_BOXES), tuple(_PAPER_C),
                     lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
-                    2, 1, 20.0, _paper_people, _PAPER_AIM, 600.0),
+                    2, 1, 20.0, _paper_people, None, 600.0),
     "crowd": _Scene(Room(6000.0, 6000.0, 2700.0, (
         Box((4400.0, 1700.0), (1200.0, 700.0, 750.0), 10.0, "table"),
         Box((1400.0, 4500.0), (500.0, 400.0, 1200.0), -20.0, "cabinet"))), (3000.0, 3000.0),
