@@ -1,10 +1,132 @@
-"""`kinfuse fuse` (work in progress)."""
+"""`kinfuse fuse`: every sensor's body stream in, one list of people per instant out."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
+from rich import box
+from rich.markup import escape
+from rich.table import Table
+
+from kinfuse.cli import console
+from kinfuse.errors import UsageError
+
+PIPELINE_PANEL = "Pipeline"
+FILTER_PANEL = "Filters"
+
+
+def _parse_offsets(items: list[str]) -> dict[str, int]:
+    offsets = {}
+    for item in items:
+        sensor, sep, value = item.partition("=")
+        try:
+            if not sep or not sensor:
+                raise ValueError
+            offsets[sensor] = int(value)
+        except ValueError:
+            raise UsageError(f"--time-offset {item!r}: expected SENSOR=USEC, like sensor1=160") from None
+    return offsets
+
+
+def _parse_weights(text: str | None):
+    if text is None:
+        return None
+    try:
+        weights = [float(x) for x in text.split(",")]
+    except ValueError:
+        weights = []
+    if len(weights) != 4:
+        raise UsageError(f"--weights {text!r}: expected 4 numbers for NONE,LOW,MEDIUM,HIGH")
+    return weights
+
+
+def _summary_table(summary) -> Table:
+    """Per sensor: frames read, bodies fused, frames interpolated, bodies dropped by the filters
+    (near / far / outside the area / weak), frames dropped for bad timestamps."""
+    table = Table(box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left",
+                  title=f"fused {summary.frames} frames ({summary.duration_s:.1f} s), "
+                        f"{summary.people} people, matcher {summary.matcher}")
+    for name in ("sensor", "frames", "bodies", "interp", "dropped n/f/a/w", "bad ts"):
+        table.add_column(name, justify="left" if name == "sensor" else "right",
+                         style="bold cyan" if name == "sensor" else None)
+    for sensor, s in summary.sensors.items():
+        d = s.get("dropped", {})
+        table.add_row(escape(sensor), str(s.get("frames", 0)), str(s.get("bodies_used", 0)),
+                      str(s.get("interpolated", 0)),
+                      f"{d.get('near', 0)}/{d.get('far', 0)}/{d.get('area', 0)}/{d.get('weak', 0)}",
+                      str(s.get("out_of_order", 0) + s.get("duplicates", 0)))
+    return table
 
 
 def register(app: typer.Typer) -> None:
     @app.command("fuse")
-    def _cmd():
-        """Not available yet."""
-        raise typer.Exit(1)
+    def fuse(
+        streams: list[Path] = typer.Argument(
+            ..., help="Body streams (.bodies.jsonl, offline_processor .json, NTU .skeleton, capture "
+                      ".mcap with all its sensors); '-' reads a body stream JSONL from stdin."),
+        extrinsics: Path = typer.Option(..., "--extrinsics", "-e",
+                                        help="Sensor poses (from `kinfuse calibrate`)."),
+        output: str = typer.Option("-", "--output", "-o",
+                                   help="fused.jsonl, fused.mcap (Foxglove), or - for JSONL on stdout."),
+        matcher: str = typer.Option("tracked", "--matcher", help="tracked (persistent people, "
+                                    "default) or paper (the four steps of the paper).",
+                                    rich_help_panel=PIPELINE_PANEL),
+        rate: float = typer.Option(None, "--rate", help="Output rate in Hz (default: one frame per "
+                                   "frame of the reference sensor).", rich_help_panel=PIPELINE_PANEL),
+        reference: str = typer.Option(None, "--reference", help="Sensor whose frames clock the "
+                                      "output (default: the first stream).",
+                                      rich_help_panel=PIPELINE_PANEL),
+        time_offset: list[str] = typer.Option([], "--time-offset", metavar="SENSOR=USEC",
+                                              help="Add USEC to a sensor's timestamps (overrides "
+                                              "its stream header); repeatable.",
+                                              rich_help_panel=PIPELINE_PANEL),
+        max_gap: float = typer.Option(50.0, "--max-gap", metavar="MS", help="Longest gap between "
+                                      "two frames of a sensor to interpolate across.",
+                                      rich_help_panel=PIPELINE_PANEL),
+        isolated: str = typer.Option("confirm", "--isolated", help="People seen by one sensor "
+                                     "only: include at once, confirm over a few frames first, or "
+                                     "drop.", rich_help_panel=PIPELINE_PANEL),
+        weights: str = typer.Option(None, "--weights", metavar="N,L,M,H", help="Merge weights per "
+                                    "confidence level (default 0,0.25,0.5,1).",
+                                    rich_help_panel=PIPELINE_PANEL),
+        area: Path = typer.Option(None, "--area", help='Tracking area on the floor: {"polygon_mm": '
+                                  '\\[\\[x, y], ...]} in world mm.', rich_help_panel=FILTER_PANEL),
+        min_distance: float = typer.Option(500.0, "--min-distance", metavar="MM",
+                                           help="Drop bodies closer than this to their sensor.",
+                                           rich_help_panel=FILTER_PANEL),
+        max_range: float = typer.Option(6000.0, "--max-range", metavar="MM",
+                                        help="Drop bodies farther than this from their sensor "
+                                        "(0: no limit).", rich_help_panel=FILTER_PANEL),
+        follow: bool = typer.Option(False, "--follow", help="Keep reading body stream files "
+                                    "that are still being written."),
+        with_inputs: bool = typer.Option(False, "--with-inputs", help="MCAP only: also write "
+                                         "every sensor's own bodies in the world frame."),
+    ):
+        """Match and merge the skeletons of every sensor into one list of people per instant.
+
+        Fused JSONL (a header line, then one frame per line) goes to stdout by default:
+        `kinfuse fuse a.bodies.jsonl b.bodies.jsonl -e extrinsics.json | jq`
+
+        An .mcap output opens in Foxglove: people in 3D, sensor poses, optionally the inputs.
+        """
+        from kinfuse.fuse import fuse_streams
+
+        if with_inputs and not output.lower().endswith(".mcap"):
+            raise UsageError("--with-inputs needs an .mcap output")
+        with console.progress("fusing") as update:
+            summary = fuse_streams(
+                [str(s) for s in streams], extrinsics, output, matcher=matcher, rate_hz=rate,
+                area=area, min_distance_mm=min_distance, max_range_mm=max_range or None,
+                isolated=isolated, time_offsets=_parse_offsets(time_offset), follow=follow,
+                with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
+                reference=reference, max_gap_ms=max_gap)
+        for w in summary.warnings:
+            console.warn(escape(w))
+        if not console.state["quiet"]:
+            console.console.print(_summary_table(summary))
+        if output != "-":
+            console.info(f"wrote {escape(output)}")
+            if output.lower().endswith(".mcap"):
+                console.info("open it in Foxglove (File > Open local file) and add a 3D panel "
+                             "showing /fused/scene")

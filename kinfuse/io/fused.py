@@ -210,45 +210,55 @@ _PALETTE = np.array([
 ])
 
 
-def _schema(title: str, properties: dict) -> bytes:
-    return orjson.dumps({"title": title, "type": "object", "properties": properties})
+def _obj(properties: dict, title: str | None = None, required=None) -> dict:
+    """A JSON schema object; every property required unless told (as Foxglove's schemas do)."""
+    o = {"type": "object", "properties": properties,
+         "required": list(properties) if required is None else required}
+    if title:
+        o["title"] = title
+    return o
 
 
-_VEC = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-_POSE = {"type": "object", "properties": {"position": _VEC, "orientation": _QUAT}}
-_SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
-    "deletions": {"type": "array", "items": {"type": "object", "properties": {
-        "timestamp": _TIME, "type": {"type": "integer"}, "id": {"type": "string"}}}},
-    "entities": {"type": "array", "items": {"type": "object", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
-        "lifetime": _TIME, "frame_locked": {"type": "boolean"},
-        "spheres": {"type": "array", "items": {"type": "object", "properties": {
-            "pose": _POSE, "size": _VEC, "color": _COLOR}}},
-        "lines": {"type": "array", "items": {"type": "object", "properties": {
-            "type": {"type": "integer"}, "pose": _POSE, "thickness": {"type": "number"},
-            "scale_invariant": {"type": "boolean"},
-            "points": {"type": "array", "items": _VEC}, "color": _COLOR}}},
-        "texts": {"type": "array", "items": {"type": "object", "properties": {
-            "pose": _POSE, "billboard": {"type": "boolean"}, "font_size": {"type": "number"},
-            "scale_invariant": {"type": "boolean"}, "color": _COLOR,
-            "text": {"type": "string"}}}},
-    }}},
-})
-_TRANSFORMS_SCHEMA = _schema("foxglove.FrameTransforms", {
-    "transforms": {"type": "array", "items": {"type": "object", "properties": {
-        "timestamp": _TIME, "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"}, "translation": _VEC, "rotation": _QUAT}}},
-})
-_FUSED_SCHEMA = _schema("kinfuse.FusedFrame", {
-    "timestamp_usec": {"type": "integer"}, "bodies": {"type": "array", "items": {"type": "object"}},
-})
-_BODIES_SCHEMA = _schema("kinfuse.BodyFrame", {
-    "timestamp_usec": {"type": "integer"}, "frame_id": {"type": "integer"},
-    "bodies": {"type": "array", "items": {"type": "object"}},
-})
+def _arr(items: dict) -> dict:
+    return {"type": "array", "items": items}
+
+
+_NUM, _INT, _STR, _BOOL = ({"type": "number"}, {"type": "integer"}, {"type": "string"},
+                           {"type": "boolean"})
+_VEC = _obj({k: _NUM for k in "xyz"}, "foxglove.Vector3")
+_QUAT = _obj({k: _NUM for k in "xyzw"}, "foxglove.Quaternion")
+_COLOR = _obj({k: _NUM for k in "rgba"}, "foxglove.Color")
+_TIME = _obj({"sec": _INT, "nsec": _INT}, "time")
+_POSE = _obj({"position": _VEC, "orientation": _QUAT}, "foxglove.Pose")
+_ENTITY = _obj({
+    "timestamp": _TIME, "frame_id": _STR, "id": _STR, "lifetime": _TIME, "frame_locked": _BOOL,
+    "metadata": _arr(_obj({"key": _STR, "value": _STR})),
+    "arrows": _arr({"type": "object"}), "cubes": _arr({"type": "object"}),
+    "spheres": _arr(_obj({"pose": _POSE, "size": _VEC, "color": _COLOR},
+                         "foxglove.SpherePrimitive")),
+    "cylinders": _arr({"type": "object"}),
+    "lines": _arr(_obj({"type": _INT, "pose": _POSE, "thickness": _NUM, "scale_invariant": _BOOL,
+                        "points": _arr(_VEC), "color": _COLOR, "colors": _arr(_COLOR),
+                        "indices": _arr(_INT)}, "foxglove.LinePrimitive")),
+    "triangles": _arr({"type": "object"}),
+    "texts": _arr(_obj({"pose": _POSE, "billboard": _BOOL, "font_size": _NUM,
+                        "scale_invariant": _BOOL, "color": _COLOR, "text": _STR},
+                       "foxglove.TextPrimitive")),
+    "models": _arr({"type": "object"}),
+}, "foxglove.SceneEntity")
+SCENE_UPDATE_SCHEMA = _obj({"deletions": _arr(_obj({"timestamp": _TIME, "type": _INT, "id": _STR})),
+                            "entities": _arr(_ENTITY)}, "foxglove.SceneUpdate")
+FRAME_TRANSFORMS_SCHEMA = _obj({"transforms": _arr(_obj({
+    "timestamp": _TIME, "parent_frame_id": _STR, "child_frame_id": _STR, "translation": _VEC,
+    "rotation": _QUAT}, "foxglove.FrameTransform"))}, "foxglove.FrameTransforms")
+_SOURCE = _obj({"sensor": _STR, "body_id": _INT, "relabelled": _BOOL}, required=["sensor", "body_id"])
+FUSED_FRAME_SCHEMA = _obj({"timestamp_usec": _INT, "bodies": _arr(_obj({
+    "id": _INT, "joint_positions": _arr(_arr(_NUM)), "joint_orientations": _arr(_arr(_NUM)),
+    "joint_confidences": _arr(_INT), "sources": _arr(_SOURCE), "isolated": _BOOL,
+    "relabelled": _BOOL}))}, "kinfuse.FusedFrame")
+WORLD_BODIES_SCHEMA = _obj({"timestamp_usec": _INT, "frame_id": _INT, "bodies": _arr(_obj({
+    "body_id": _INT, "joint_positions": _arr(_arr(_NUM)), "joint_orientations": _arr(_arr(_NUM)),
+    "joint_confidences": _arr(_INT)}))}, "kinfuse.BodyFrame")
 _IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
                   "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 
@@ -319,22 +329,26 @@ class FusedMcapWriter:
         self.writer.start(profile="", library="kinfuse")
         header = orjson.dumps(header_record(joint_set_, sensors, **header_extra)).decode()
 
-        def channel(topic, name, data, **meta):
-            sid = self.writer.register_schema(name=name, encoding="jsonschema", data=data)
+        schema_ids = {}
+
+        def channel(topic, schema, **meta):
+            name = schema["title"]
+            if name not in schema_ids:
+                schema_ids[name] = self.writer.register_schema(
+                    name=name, encoding="jsonschema", data=orjson.dumps(schema))
+            sid = schema_ids[name]
             return self.writer.register_channel(topic=topic, message_encoding="json",
                                                 schema_id=sid, metadata=meta)
 
-        self.ch_bodies = channel("/fused/bodies", "kinfuse.FusedFrame", _FUSED_SCHEMA,
-                                 header=header)
-        self.ch_scene = channel("/fused/scene", "foxglove.SceneUpdate", _SCENE_SCHEMA)
-        self.ch_tf = channel("/world/sensors", "foxglove.FrameTransforms", _TRANSFORMS_SCHEMA)
+        self.ch_bodies = channel("/fused/bodies", FUSED_FRAME_SCHEMA, header=header)
+        self.ch_scene = channel("/fused/scene", SCENE_UPDATE_SCHEMA)
+        self.ch_tf = channel("/world/sensors", FRAME_TRANSFORMS_SCHEMA)
         self.ch_inputs = {}
         if with_inputs:
             for s in self.sensors:
                 self.ch_inputs[s] = (
-                    channel(f"/inputs/{s}/bodies", "kinfuse.BodyFrame", _BODIES_SCHEMA,
-                            sensor=s, frame="world"),
-                    channel(f"/inputs/{s}/scene", "foxglove.SceneUpdate", _SCENE_SCHEMA),
+                    channel(f"/inputs/{s}/bodies", WORLD_BODIES_SCHEMA, sensor=s, frame="world"),
+                    channel(f"/inputs/{s}/scene", SCENE_UPDATE_SCHEMA),
                 )
         self._tf_written = False
 
