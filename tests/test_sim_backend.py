@@ -179,3 +179,5 @@ def test_simulate_returns_the_session_in_memory():
     deps = sim.depth_captures("sensor0")
     assert [c.bodies.frame_id for c in deps] == [0, 8] and deps[0].ir is None
     assert sim.info["scene"] == "walk"
+    late = simulate("walk", seed=1, seconds=1.0, depth_fps=6.0, depth_from_s=0.5, ir=False)
+    assert [c.bodies.frame_id for c in late.depth_captures("sensor1")] == [15, 20, 25]

@@ -3,7 +3,7 @@
 Two ways in:
 
 - `SimBackend(scene="paper", seed=0, sensors=None, people=None, seconds=None, depth=True,
-  depth_fps=2.0, ir=True)` is a record Backend (`kinfuse record --device sim`): `.sensors`,
+  depth_fps=2.0, ir=True, depth_from_s=0.0)` is a record Backend (`kinfuse record --device sim`): `.sensors`,
   `captures(stop)`, `session_info()`, and `finish(session_dir)`, which writes
   `truth/extrinsics.json` (true sensor_to_world; world = floor frame, z up, mm) and
   `truth/people.jsonl` (kinfuse.io.truth: per master frame every person's true joints in world

@@ -38,7 +38,8 @@ class SimBackend(Backend):
     """A simulated multi-Kinect rig. See kinfuse.record.sim for the scenes and the models.
 
     depth: render depth (and IR when `ir`) every `30 / depth_fps`-th frame, starting with frame
-    0; body frames and an IMU sample come with every capture. `tracking` and `depth_model`
+    0, skipping those before `depth_from_s` (e.g. only once the paper scene's person stands by
+    the boxes, to keep a session small); body frames and an IMU sample come with every capture. `tracking` and `depth_model`
     replace the error models' parameters, `room` the scene's room.
     """
 
@@ -48,12 +49,14 @@ class SimBackend(Backend):
                  sensors: int | Sequence[np.ndarray] | None = None,
                  people: int | Sequence[PersonSpec] | None = None, seconds: float | None = None,
                  depth: bool = True, depth_fps: float = 2.0, ir: bool = True,
+                 depth_from_s: float = 0.0,
                  tracking: TrackingModel | None = None, depth_model: DepthModel | None = None,
                  room: Room | None = None):
         if depth and not 0 < depth_fps <= FPS:
             raise UsageError(f"depth_fps must be in (0, {FPS}], got {depth_fps}")
         self.scene_name, self.seed = scene, int(seed)
         self.depth, self.depth_fps, self.ir = bool(depth), float(depth_fps), bool(ir)
+        self.depth_from_frame = int(np.ceil(float(depth_from_s) * FPS - 1e-9))
         self.tracking = tracking or TrackingModel()
         self.depth_model = depth_model or DepthModel()
         self._seeds = np.random.SeedSequence(self.seed)
@@ -81,8 +84,11 @@ class SimBackend(Backend):
         return {s.id: s.sensor_to_world.copy() for s in self.rig}
 
     def session_info(self) -> dict:
-        return {"scene": self.scene_name, "seed": self.seed, "people": len(self.person_ids),
+        info = {"scene": self.scene_name, "seed": self.seed, "people": len(self.person_ids),
                 "seconds": self.setup.seconds, "depth_fps": self.depth_fps if self.depth else 0}
+        if self.depth and self.depth_from_frame:
+            info["depth_from_s"] = self.depth_from_frame / FPS
+        return info
 
     # -- the simulation --------------------------------------------------------------------------
 
@@ -114,7 +120,8 @@ class SimBackend(Backend):
             scene = raycaster(static, verts, tris)
             fwd, _ = body_axes(state.heading_rad)
             t_master = frame_time_usec(k)
-            render_depth = self.depth and k % self.depth_every == 0
+            render_depth = (self.depth and k % self.depth_every == 0
+                            and k >= self.depth_from_frame)
             captures = []
             sources: list[dict[str, int]] = [{} for _ in range(P)]
             flipped: list[list[str]] = [[] for _ in range(P)]

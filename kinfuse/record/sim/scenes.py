@@ -1,8 +1,8 @@
 """Named scenes: a room, where the sensors hang, who walks where, for how long.
 
 - paper:  the source paper's set-up: 2 sensors ~90 degrees apart, one person who walks around
-          for half the time, then stands beside three calibration boxes placed in line 2.5-3 m
-          from both sensors, facing them.
+          for 40 % of the time, then stands beside three calibration boxes placed in line
+          2.5-3 m from both sensors, facing them (standing after ~65 % of the time).
 - crowd:  3 sensors around a 6 x 6 m room, 8 people wandering with pauses.
 - facing: 2 sensors facing each other 5 m apart, 3 people walking between them.
 - room4:  4 sensors in the corners of a room, 1 person walking (multi-sensor calibration).
@@ -80,7 +80,7 @@ def _paper_people(room, n, seconds, rng, poses):
     mid = np.mean([T[:2, 3] for T in poses[:2]], axis=0)
     region = (1200.0, 1200.0, 4800.0, 4800.0)
     p = room.random_free_point(rng, 600.0, region)
-    ref = PersonSpec(start_xy=(float(p[0]), float(p[1])), wander_s=seconds / 2,
+    ref = PersonSpec(start_xy=(float(p[0]), float(p[1])), wander_s=0.4 * seconds,
                      route=(Waypoint(float(stand[0]), float(stand[1]), float("inf"),
                                      (float(mid[0]), float(mid[1]))),),
                      wander_region=region)

@@ -112,6 +112,9 @@ class Crowd:
     def _update_goals(self):
         for i, g in enumerate(self._goals):
             spec = self.people[i]
+            if g.random and self.t_s >= spec.wander_s:  # wandering is over: on to the route
+                self._goals[i] = self._next_goal(i)
+                continue
             if not g.arrived:
                 g.walking_s += self.dt_s
                 close = np.linalg.norm(g.target - self.xy[i]) < ARRIVE_MM
@@ -120,8 +123,7 @@ class Crowd:
                     g.arrived = True
                 continue
             g.waited_s += self.dt_s
-            wander_over = g.random and self.t_s >= spec.wander_s
-            if g.waited_s >= g.pause_s or wander_over:
+            if g.waited_s >= g.pause_s:
                 self._goals[i] = self._next_goal(i)
 
     # -- dynamics --------------------------------------------------------------------------------
