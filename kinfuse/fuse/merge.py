@@ -18,7 +18,7 @@ from kinfuse.skeleton import DEFAULT_WEIGHTS, Confidence
 
 
 class Merger:
-    def __init__(self, weights=None, sigma_mm: float = 100.0, ref_weight: float = 0.5,
+    def __init__(self, weights=None, sigma_mm: float = 80.0, ref_weight: float = 2.0,
                  iterations: int = 1):
         w = DEFAULT_WEIGHTS if weights is None else np.asarray(weights, dtype=float)
         if w.shape != (4,) or (w < 0).any():

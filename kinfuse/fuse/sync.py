@@ -64,6 +64,11 @@ class SensorTimeline:
     def exhausted(self) -> bool:
         return self.next is None
 
+    def skip_before(self, t: int) -> None:
+        while self.next is not None and self.next.timestamp_usec < t:
+            self.prev = self.next
+            self.next = self._read()
+
     def at(self, t: int) -> BodyFrame | None:
         """This sensor's bodies at master time t (instants must not decrease), or None when it
         has no frame near enough."""
@@ -131,6 +136,8 @@ class Clock:
             t0, k = min(starts), 0
             while True:
                 t = t0 + int(round(k * step))
+                for tl in self.timelines:  # frames too old for t will never be used
+                    tl.skip_before(t - tl.hold_usec)
                 if not self._others_pending(t):
                     return
                 yield t
@@ -145,6 +152,11 @@ class Clock:
         step = (ref.last_usec - ref.first_usec) / (ref.frames - 1)
         self.reference_ended_usec = t
         k = 1
-        while any(tl.next is not None for tl in self.timelines):
-            yield t + int(round(k * step))
+        while True:
+            tk = t + int(round(k * step))
+            for tl in self.timelines:  # frames too old for tk will never be used
+                tl.skip_before(tk - tl.hold_usec)
+            if all(tl.next is None for tl in self.timelines):
+                return
+            yield tk
             k += 1

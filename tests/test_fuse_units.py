@@ -1,0 +1,250 @@
+"""The fuse stages one by one: time alignment, filters, flip repair, merging, paper matching."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinfuse.fuse.filters import BodyFilter, inside_polygon
+from kinfuse.fuse.flip import FacingCheck, FlipDetector, facing_xy
+from kinfuse.fuse.match_paper import bottleneck_assignment, match_steps
+from kinfuse.fuse.merge import Merger
+from kinfuse.fuse.sync import Clock, SensorTimeline, interpolate
+from kinfuse.fuse.synthetic import rest_pose
+from kinfuse.fuse.world import Group, Observations, RigPoses, member_matrix
+from kinfuse.geometry import make_transform, matrix_to_quat, quat_multiply
+from kinfuse.io.base import BodyStream, StreamInfo
+from kinfuse.skeleton import K4ABT32, BodyFrame, Confidence
+
+J = K4ABT32.n_joints
+
+
+def _frame(t, ids, offset_mm=0.0, conf=2):
+    n = len(ids)
+    offset = np.broadcast_to(np.asarray(offset_mm, float), (n, 3))
+    pos = np.broadcast_to(rest_pose(), (n, J, 3)) + offset[:, None, :]
+    quat = np.tile([1.0, 0, 0, 0], (n, J, 1))
+    return BodyFrame(t, 0, np.array(ids), pos.copy(), quat, np.full((n, J), conf, np.uint8))
+
+
+class _ListStream(BodyStream):
+    def __init__(self, frames, sensor="a", has_timestamps=True):
+        super().__init__()
+        self.info = StreamInfo("mem", "bodies_jsonl", sensor, K4ABT32,
+                               has_timestamps=has_timestamps)
+        self._frames = frames
+
+    def __iter__(self):
+        yield from self._frames
+
+
+def _obs(pos, conf=None, sensor=None, ids=None):
+    pos = np.asarray(pos, float)
+    n = len(pos)
+    conf = np.full((n, J), 2, np.uint8) if conf is None else conf
+    return Observations(np.arange(n) if sensor is None else np.asarray(sensor),
+                        np.arange(n) if ids is None else np.asarray(ids), pos,
+                        np.tile([1.0, 0, 0, 0], (n, J, 1)), conf, np.zeros(n, bool))
+
+
+# --- sync ---------------------------------------------------------------------------------------
+
+
+def test_timeline_drops_bad_timestamps_and_snaps():
+    frames = [_frame(t, [1]) for t in (0, 33_333, 33_333, 20_000, 66_666, 100_000)]
+    tl = SensorTimeline(_ListStream(frames), offset_usec=1_000)
+    assert tl.at(1_000).timestamp_usec == 1_000  # master = device + offset
+    assert tl.at(34_333 + 500) is not None  # within snap of a frame: taken as is
+    got = [tl.at(t) for t in (67_666, 101_000)]
+    assert all(g is not None for g in got)
+    assert (tl.duplicates, tl.out_of_order, tl.frames) == (1, 1, 4)
+    assert tl.at(200_000) is None  # beyond the last frame by more than the hold time
+
+
+def test_interpolate_per_body_id():
+    a = _frame(0, [1, 2], offset_mm=[[0, 0, 0], [1000, 0, 0]])
+    b = _frame(30_000, [2, 3], offset_mm=[[1300, 0, 0], [5000, 0, 0]])
+    q = matrix_to_quat(make_transform(np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]), [0, 0, 0])[:3, :3])
+    b.quat_wxyz[:] = q
+    f = interpolate(a, b, 10_000, hold_usec=25_000)
+    i2 = list(f.ids).index(2)
+    assert np.allclose(f.positions_mm[i2], rest_pose() + [1100, 0, 0])
+    # slerp: a third of the way from identity to 90 degrees about z is 30 degrees
+    assert np.allclose(f.quat_wxyz[i2, 0], [np.cos(np.pi / 12), 0, 0, np.sin(np.pi / 12)])
+    assert 1 in f.ids and 3 not in f.ids  # body 1 only in the nearer frame a: kept
+    far = interpolate(a, b, 20_000, hold_usec=5_000)
+    assert list(far.ids) == [2]
+
+
+def test_streams_without_timestamps_count_frames():
+    frames = [_frame(0, [1]) for _ in range(4)]
+    tl = SensorTimeline(_ListStream(frames, has_timestamps=False))
+    times = [f.timestamp_usec for f in (tl.at(t) for t in (0, 33_333, 66_667, 100_000))]
+    assert times == [0, 33_333, 66_667, 100_000]
+
+
+def test_clock_goes_on_when_the_reference_stops_early():
+    ref = SensorTimeline(_ListStream([_frame(k * 33_333, [1]) for k in range(3)]))
+    other = SensorTimeline(_ListStream([_frame(k * 33_333 + 160, [1], ) for k in range(6)], "b"))
+    times = []
+    for t in Clock([ref, other]):
+        times.append(t)
+        ref.at(t), other.at(t)
+    assert len(times) == 6 and times[3] == 99_999
+
+
+def test_clock_at_a_fixed_rate():
+    a = SensorTimeline(_ListStream([_frame(k * 33_333, [1]) for k in range(30)]))
+    times = []
+    for t in Clock([a], rate_hz=10):
+        times.append(t)
+        a.at(t)
+    assert times[:3] == [0, 100_000, 200_000] and len(times) == 10
+
+
+# --- world and filters ---------------------------------------------------------------------------
+
+
+def test_rig_poses_rotate_positions_and_orientations():
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    poses = RigPoses([np.eye(4), make_transform(R, [100, 200, 300])])
+    pos = np.ones((2, J, 3))
+    q = np.tile(matrix_to_quat(R), (2, J, 1))
+    sensor = np.array([0, 1])
+    w = poses.positions(sensor, pos)
+    assert np.allclose(w[0], 1) and np.allclose(w[1], [99, 201, 301])
+    qw = poses.orientations(sensor, q)
+    assert np.allclose(qw[1], quat_multiply(matrix_to_quat(R), q[1]))
+
+
+def test_filter_counts_each_reason():
+    f = BodyFilter(K4ABT32.pelvis_index, 2, min_distance_mm=500, max_range_mm=4000,
+                   area=np.array([[-1000, -1000], [1000, -1000], [1000, 1000], [-1000, 1000.0]]))
+    pos = np.zeros((4, J, 3))
+    pos[0, :, 2] = 300  # near
+    pos[1, :, 2] = 5000  # far
+    pos[2, :, 2] = 2000
+    pos[3, :, 2] = 2000
+    world = pos.copy()
+    world[2, :, 0] = 3000  # outside the area
+    conf = np.full((4, J), 2, np.uint8)
+    keep = f.keep(np.array([0, 1, 0, 1]), pos, world, conf)
+    assert keep.tolist() == [False, False, False, True]
+    assert f.counts(0) == {"near": 1, "far": 0, "area": 1, "weak": 0}
+    conf[3, 3:] = 0
+    assert f.keep(np.array([0, 1, 0, 1]), pos, world, conf)[3] == False  # noqa: E712
+    assert f.counts(1)["weak"] == 1
+    assert inside_polygon(np.array([[0.0, 0], [2000, 0]]), f.area).tolist() == [True, False]
+
+
+# --- flip repair ---------------------------------------------------------------------------------
+
+
+def test_flip_detected_against_reference_and_relabelled():
+    rest = rest_pose()
+    obs = _obs([rest, rest[K4ABT32.mirror]])
+    det = FlipDetector(K4ABT32)
+    members = np.array([[0, 1]])
+    flipped = det.detect(obs, members, rest[None], np.array([True]))
+    assert flipped.tolist() == [[False, True]]
+    det.relabel(obs, members[flipped])
+    assert np.allclose(obs.positions_mm[1], rest) and obs.relabelled.tolist() == [False, True]
+
+
+def test_flip_vote_without_reference():
+    rest = rest_pose()
+    conf = np.full((3, J), 2, np.uint8)
+    obs = _obs([rest, rest[K4ABT32.mirror], rest + 10], conf)
+    det = FlipDetector(K4ABT32)
+    flipped = det.detect(obs, np.array([[0, 1, 2]]), np.zeros((1, J, 3)), np.array([False]))
+    assert flipped.tolist() == [[False, True, False]]  # the odd one out
+    conf2 = np.full((2, J), 2, np.uint8)
+    conf2[0, :10] = 1  # the less confident of two mirror images is the one relabelled
+    obs = _obs([rest[K4ABT32.mirror], rest], conf2)
+    flipped = det.detect(obs, np.array([[0, 1]]), np.zeros((1, J, 3)), np.array([False]))
+    assert flipped.tolist() == [[True, False]]
+
+
+def test_facing_and_facing_check():
+    rest = rest_pose()  # faces +y in a z-up world
+    assert np.allclose(facing_xy(rest[None], K4ABT32), [[0, 1]], atol=1e-6)
+    check = FacingCheck(K4ABT32, every=1, bad_checks=3)
+    backwards = np.array([[0.0, -1000.0, 0]])  # walking towards -y while facing +y
+    turned = [check.check(k, ["p"], rest[None], backwards) for k in range(3)]
+    assert turned == [[], [], [0]]
+    assert check.check(3, ["p"], rest[None], -backwards) == []
+
+
+# --- merging -------------------------------------------------------------------------------------
+
+
+def test_merge_confidence_weights_and_none_joints():
+    a, b = rest_pose(), rest_pose() + [90, 0, 0]
+    conf = np.full((2, J), Confidence.MEDIUM, np.uint8)
+    conf[1, :] = Confidence.LOW
+    conf[:, 5] = Confidence.NONE
+    obs = _obs([a, b], conf)
+    pos, quat, c = Merger(iterations=0).merge(obs, np.array([[0, 1]]))
+    # paper: p = p_i + w_j / (w_i + w_j) (p_j - p_i) = a + 0.25 / 0.75 * 90
+    assert np.allclose(pos[0, 0], a[0] + [30, 0, 0])
+    assert c[0, 0] == Confidence.MEDIUM and c[0, 5] == Confidence.NONE
+    assert np.allclose(pos[0, 5], a[5] + [45, 0, 0])  # every weight 0: the plain mean
+    assert np.allclose(np.linalg.norm(quat, axis=-1), 1)
+
+
+def test_merge_orientations_are_valid_rotations():
+    R1 = np.eye(3)
+    c, s = np.cos(0.4), np.sin(0.4)
+    R2 = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    obs = _obs([rest_pose(), rest_pose()])
+    obs.quat_wxyz[0] = matrix_to_quat(R1)
+    obs.quat_wxyz[1] = -matrix_to_quat(R2)  # the same rotation with the other sign
+    _, quat, _ = Merger().merge(obs, np.array([[0, 1]]))
+    half = matrix_to_quat(np.array([[np.cos(0.2), -np.sin(0.2), 0], [np.sin(0.2), np.cos(0.2), 0],
+                                    [0, 0, 1]]))
+    assert np.allclose(np.abs(quat[0] @ half), 1, atol=1e-6)
+
+
+def test_merge_downweights_an_outlier_against_the_prediction():
+    ref = rest_pose()
+    bad = ref.copy()
+    bad[7] += [400, 0, 0]  # one wrist 40 cm off in one source
+    obs = _obs([ref + 5, bad])
+    pos, _, _ = Merger().merge(obs, np.array([[0, 1]]), ref[None], np.array([True]))
+    plain, _, _ = Merger(iterations=0).merge(obs, np.array([[0, 1]]))
+    assert np.linalg.norm(pos[0, 7] - ref[7]) < 0.5 * np.linalg.norm(plain[0, 7] - ref[7])
+
+
+def test_member_matrix_pads():
+    M = member_matrix([Group("a", [0, 3]), Group("b", [1])])
+    assert M.tolist() == [[0, 3], [1, -1]]
+
+
+# --- the paper's matching steps ------------------------------------------------------------------
+
+
+def test_paper_steps_easy_cases_and_previous_matches():
+    D = np.array([[100.0, 900], [900, 150]])
+    assert match_steps(D, 400, np.zeros((2, 2), bool)) == [(0, 0), (1, 1)]
+    # Both bodies near both groups: the previous frame decides (step 3) ...
+    D = np.array([[200.0, 250], [240, 210]])
+    prev = np.array([[False, True], [True, False]])
+    assert match_steps(D, 400, prev) == [(0, 1), (1, 0)]
+    # ... and without it, the assignment with the smallest worst distance (step 4).
+    assert match_steps(D, 400, np.zeros((2, 2), bool)) == [(0, 0), (1, 1)]
+
+
+def test_bottleneck_minimises_the_worst_pair():
+    D = np.array([[1.0, 2.0], [2.0, 100.0]])
+    # The sum-optimal assignment (1 + 100) has a worse worst pair than (2 + 2).
+    assert sorted(bottleneck_assignment(D, np.ones((2, 2), bool))) == [(0, 1), (1, 0)]
+
+
+@pytest.mark.parametrize("n_bodies", [0, 1])
+def test_paper_matcher_handles_tiny_frames(n_bodies):
+    from kinfuse.fuse.match_paper import PaperMatcher
+
+    m = PaperMatcher(K4ABT32, 2)
+    obs = _obs(np.zeros((n_bodies, J, 3)) + 2000, sensor=[0] * n_bodies)
+    groups = m.step(0, obs)
+    assert len(groups) == n_bodies
