@@ -156,9 +156,10 @@ def test_scene_defaults():
     assert a[:2, 2] @ b[:2, 2] / np.linalg.norm(a[:2, 2]) / np.linalg.norm(b[:2, 2]) < -0.95
     room4 = build_scene("room4", rng(0))
     assert len(room4.sensor_poses) == 4 and len(room4.people) == 1
+    w = room4.room.width_mm
     for T in room4.sensor_poses:  # each in a corner
         x, y = T[:2, 3]
-        assert min(x, 6000 - x) < 400 and min(y, 6000 - y) < 400
+        assert min(x, w - x) < 400 and min(y, w - y) < 400
     walk = build_scene("walk", rng(0))
     assert len(walk.sensor_poses) == 2 and 30 <= walk.seconds <= 40
 

@@ -5,7 +5,8 @@
           2.5-3 m from both sensors, facing them (standing after ~65 % of the time).
 - crowd:  3 sensors around a 6 x 6 m room, 8 people wandering with pauses.
 - facing: 2 sensors facing each other 5 m apart, 3 people walking between them.
-- room4:  4 sensors in the corners of a room, 1 person walking (multi-sensor calibration).
+- room4:  4 sensors in the corners of a 5 x 5 m room, 1 person walking in the middle
+          (multi-sensor calibration).
 - walk:   2 sensors ~90 degrees apart, 1 person walking 36 s (skeleton-based calibration).
 `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
 or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs; `room` replaces the room.
@@ -95,6 +96,10 @@ def _central_people(room, n, seconds, rng, poses):
     return _wanderers(room, n, seconds, rng, region=(1500.0, 1500.0, 4500.0, 4500.0))
 
 
+def _room4_people(room, n, seconds, rng, poses):
+    return _wanderers(room, n, seconds, rng, region=(1200.0, 1200.0, 3800.0, 3800.0))
+
+
 def _room_people(room, n, seconds, rng, poses):
     return _wanderers(room, n, seconds, rng)
 
@@ -110,10 +115,11 @@ SCENES: dict[str, _Scene] = {
     "facing": _Scene(Room(5600.0, 5000.0, 2700.0, (
         Box((2800.0, 4550.0), (900.0, 450.0, 900.0), 0.0, "sideboard"),)), (2800.0, 2500.0),
         lambda n: 180.0 + 360.0 * np.arange(n) / n, 2, 3, 20.0, _facing_people),
-    "room4": _Scene(Room(6000.0, 6000.0, 2700.0, (
-        Box((2500.0, 3300.0), (400.0, 400.0, 700.0), 30.0, "box"),
-        Box((3600.0, 2600.0), (500.0, 300.0, 900.0), -15.0, "box"))), (3000.0, 3000.0),
-        lambda n: 45.0 + 360.0 * np.arange(n) / n, 4, 1, 30.0, _room_people),
+    # 5 x 5 m: the centre is 3.2 m from every corner, inside the NFOV depth range.
+    "room4": _Scene(Room(5000.0, 5000.0, 2700.0, (
+        Box((2100.0, 2800.0), (400.0, 400.0, 700.0), 30.0, "box"),
+        Box((3000.0, 2100.0), (500.0, 300.0, 900.0), -15.0, "box"))), (2500.0, 2500.0),
+        lambda n: 45.0 + 360.0 * np.arange(n) / n, 4, 1, 30.0, _room4_people),
     "walk": _Scene(Room(6000.0, 6000.0, 2700.0, (
         Box((3300.0, 3300.0), (400.0, 400.0, 700.0), 45.0, "box"),)), (3000.0, 3000.0),
         lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
