@@ -50,7 +50,7 @@ class TrackingModel:
     body_bias_tau_s: float = 4.0
     joint_bias_mm: float = 5.0  # per axis, x EXTREMITY
     joint_bias_tau_s: float = 1.5
-    hidden_mm: float = 30.0  # per axis, extra drift of joints the tracker cannot see
+    hidden_mm: float = 30.0  # per axis, extra drift (+ half as much jitter) of unseen joints
     hidden_tau_s: float = 1.0
     orientation_deg: float = 3.0  # x EXTREMITY
     min_depth_mm: float = 500.0
@@ -79,7 +79,7 @@ class TrackingModel:
         `hidden` are (..., J); hidden joints include their extra drift."""
         var = (self.body_bias_mm ** 2 + (self.joint_bias_mm * EXTREMITY) ** 2
                + (self.jitter_sigma_mm(depth_mm) * self.depth_axis_factor) ** 2)
-        var = var + np.where(hidden, 2.0 * self.hidden_mm ** 2, 0.0)
+        var = var + np.where(hidden, 1.25 * self.hidden_mm ** 2, 0.0)
         return 6.0 * np.sqrt(var)
 
 
@@ -150,6 +150,7 @@ class SensorTracker:
         n_body, n_joint, n_hidden = (rng.standard_normal((P, 3)), rng.standard_normal((P, J, 3)),
                                      rng.standard_normal((P, J, 3)))
         n_jitter, n_rot = rng.standard_normal((P, J, 3)), rng.standard_normal((P, J, 3))
+        n_hidden_white = rng.standard_normal((P, J, 3))
         u_flip, u_dur = rng.random(P), rng.random(P)
         n_init = rng.standard_normal((P, 3)), rng.standard_normal((P, J, 3))
 
@@ -194,7 +195,7 @@ class SensorTracker:
                                                                     m.depth_axis_factor])
         err = self.bias_body[idx][:, None] + self.bias_joint[idx] + sigma * n_jitter[idx]
         err += np.where(vis_lab[..., None], 0.0,
-                        self.bias_hidden[idx] + m.hidden_mm * n_hidden[idx])
+                        self.bias_hidden[idx] + 0.5 * m.hidden_mm * n_hidden_white[idx])
         conf = np.where(vis_lab, Confidence.MEDIUM, Confidence.LOW)
         conf = np.where(rng_lab, conf, Confidence.NONE).astype(np.uint8)
         quat = matrix_to_quat(_small_rotations(n_rot[idx] * np.radians(m.orientation_deg)
