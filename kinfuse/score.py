@@ -172,6 +172,7 @@ def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict):
         if tf.flipped and tf.flipped[i]:
             flipped.update((s, tf.sources[i][s]) for s in tf.flipped[i] if s in tf.sources[i])
     carriers: dict[int, list[tuple[int, int]]] = {}  # person -> [(body index, sources of them)]
+    owners: dict[int, list[tuple[int, int]]] = {}  # person -> bodies mostly made of them
     for b, sources in enumerate(frame.sources):
         people = Counter()
         for s, bid, relabelled in sources:
@@ -190,7 +191,8 @@ def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict):
         if len(people) > 1:
             c["wrong_merge_bodies"] += 1
         if people:
-            owner = people.most_common(1)[0][0]
+            owner, n_owner = people.most_common(1)[0]
+            owners.setdefault(owner, []).append((n_owner, b))
             truth_pos = tf.positions_mm[row_of[owner]]
             e = _joint_error(frame.positions_mm[b], frame.confidence[b], truth_pos)
             em = _joint_error(frame.positions_mm[b], frame.confidence[b], truth_pos[mirror])
@@ -213,11 +215,14 @@ def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict):
             c["multi_person_frames"] += 1
             if any({(s, bid) for s, bid, _ in frame.sources[b]} >= srcs for b, _ in mine):
                 c["fully_merged"] += 1
-        best = max(mine, key=lambda bn: bn[1])[0]
-        fid = int(frame.ids[best])
-        if pid in last_id and last_id[pid] != fid:
-            c["id_switches"] += 1
-        last_id[pid] = fid
+        if pid in owners:  # the id of the body that is mostly this person (kept if a duplicate)
+            ranked = sorted((-n, int(frame.ids[b])) for n, b in owners[pid])  # most sources,
+            ids = [fid for _, fid in ranked]  # then the oldest (smallest) id
+            if pid in last_id and last_id[pid] not in ids:
+                c["id_switches"] += 1
+                last_id[pid] = ids[0]
+            elif pid not in last_id:
+                last_id[pid] = ids[0]
 
 
 def _people_of(sources, owner_of) -> set:

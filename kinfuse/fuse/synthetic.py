@@ -192,19 +192,20 @@ def simulate_frames(rig: Rig, seconds: float, sensors: list[str] | None = None):
 
 
 def write_session(rig: Rig, session_dir, seconds: float, device_offset_usec: int = 1_000_000):
-    """Write `<sensor>.bodies.jsonl` (device time = master - offset, offset in the header),
-    truth/people.jsonl, truth/extrinsics.json and session.json; return the stream paths."""
+    """Write `<sensor>.bodies.jsonl` (sensor i's device clock runs (i + 1) x device_offset_usec
+    ahead of the master clock; the header's time_offset_usec takes it back), truth/people.jsonl,
+    truth/extrinsics.json and session.json; return the stream paths."""
     d = Path(session_dir)
     (d / "truth").mkdir(parents=True, exist_ok=True)
     sensors = list(rig.sensor_to_world)
     offsets = {s: device_offset_usec * (i + 1) for i, s in enumerate(sensors)}
     paths = {s: d / f"{s}.bodies.jsonl" for s in sensors}
-    writers = {s: BodiesJsonlWriter(paths[s], s, time_offset_usec=offsets[s]) for s in sensors}
+    writers = {s: BodiesJsonlWriter(paths[s], s, time_offset_usec=-offsets[s]) for s in sensors}
     with TruthWriter(d / "truth" / "people.jsonl", sensors, rig.people_ids) as truth_out:
         for _, truth, frames in simulate_frames(rig, seconds):
             truth_out.write(truth)
             for s, frame in frames.items():
-                frame.timestamp_usec -= offsets[s]
+                frame.timestamp_usec += offsets[s]
                 writers[s].write(frame)
     for w in writers.values():
         w.close()
