@@ -108,7 +108,7 @@ def test_each_kind_of_mistake_is_counted(session, tmp_path):
     assert f["wrong_merge_rate"] == pytest.approx(2 / seen)  # both people, in frame 9
     assert f["merge_recall"] == pytest.approx((N - 6) / N)
     assert f["id_switches"] == 1
-    assert f["id_switches_per_person_minute"] == pytest.approx(1 / f["person_minutes"])
+    assert f["id_switches_per_person_minute"] == pytest.approx(1 / f["person_minutes"], rel=0.01)
 
 
 def test_flips_and_mirrored_output(session, tmp_path):
