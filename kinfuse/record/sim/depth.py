@@ -41,11 +41,9 @@ def render(scene, sensor: VirtualSensor, rng: np.random.Generator,
     `scene` is a RaycastingScene from scene.raycaster (geometry 0 the room, others people).
     Draws exactly two fixed-shape noise arrays from `rng` (one without IR).
     """
-    import open3d as o3d
-
     K = sensor.intrinsics
     mask = sensor.fov_mask
-    hit = scene.cast_rays(o3d.core.Tensor(sensor.pixel_rays_world))
+    hit = scene.cast_rays(sensor.pixel_rays_tensor)
     t = hit["t_hit"].numpy()  # = depth, the rays have camera z = 1 (float32, inf on a miss)
     d = sensor.pixel_rays_world[:, 3:]
     cos_inc = np.abs(np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), d))

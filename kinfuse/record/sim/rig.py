@@ -147,6 +147,13 @@ class VirtualSensor:
         return np.ascontiguousarray(np.concatenate([origin, dirs], axis=1), dtype=np.float32)
 
     @cached_property
+    def pixel_rays_tensor(self):
+        """`pixel_rays_world` as an Open3D tensor, made once (the copy costs ~5 ms a frame)."""
+        import open3d as o3d
+
+        return o3d.core.Tensor(self.pixel_rays_world)
+
+    @cached_property
     def pixel_ray_inv_norm(self) -> np.ndarray:
         """(M,) float32 1 / length of each pixel ray (depth -> distance along the ray)."""
         return (1.0 / np.linalg.norm(self.pixel_rays_world[:, 3:].astype(np.float64), axis=1)
