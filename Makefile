@@ -35,8 +35,12 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m benchmarks.run
 
+# The paper's set-up, simulated: 2 sensors ~90 degrees apart, calibration boxes, 2 people, 20 s of
+# body streams, depth once a second for the last 6 s (for ICP). Bit for bit the same every time.
 sample-data: $(STAMP)
-	$(PY) -m benchmarks.make_sample_data
+	SOURCE_DATE_EPOCH=1765497600 $(KINFUSE) --quiet record --device sim --scene paper --seed 0 \
+	  --people 2 --seconds 20 --depth-fps 1 --depth-from 14 --no-ir --out sample_data --force
+	@du -sh sample_data
 
 demo: $(STAMP)
 	@bash benchmarks/demo.sh $(KINFUSE) $(DEMO_OUT)

@@ -86,7 +86,7 @@ def _parse_devices(text: str | None) -> list[int] | None:
 
 def _backend(device, devices, recordings, scene, seed, sensors, people, seconds, depth_mode,
              color, color_format, fps, no_sync, master, sync_delay, body_tracking, processing_mode,
-             no_depth, depth_fps):
+             no_depth, depth_fps, no_ir, depth_from):
     if device == "k4a":
         from kinfuse.record.k4a import K4aBackend
 
@@ -104,7 +104,8 @@ def _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
     from kinfuse.record.sim import SimBackend
 
     return SimBackend(scene=scene or "paper", seed=seed, sensors=sensors, people=people,
-                      seconds=seconds, depth=not no_depth, depth_fps=depth_fps)
+                      seconds=seconds, depth=not no_depth, depth_fps=depth_fps, ir=not no_ir,
+                      depth_from_s=depth_from)
 
 
 def register(app: typer.Typer) -> None:
@@ -155,6 +156,11 @@ def register(app: typer.Typer) -> None:
                                       "rendering (fast).", rich_help_panel=SIM_PANEL),
         depth_fps: float = typer.Option(2.0, "--depth-fps", help="Depth frames rendered per second.",
                                         rich_help_panel=SIM_PANEL),
+        depth_from: float = typer.Option(0.0, "--depth-from", min=0.0, help="Render depth only from "
+                                         "this many seconds in (keeps sessions small).",
+                                         rich_help_panel=SIM_PANEL),
+        no_ir: bool = typer.Option(False, "--no-ir", help="No IR track (halves the MKV size).",
+                                   rich_help_panel=SIM_PANEL),
     ):
         """Record a session: per sensor an MKV and a body stream, plus session.json.
 
@@ -173,7 +179,7 @@ def register(app: typer.Typer) -> None:
             raise UsageError("recordings to replay need --device playback")
         backend = _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
                            depth_mode, color, color_format, fps, no_sync, master, sync_delay,
-                           body_tracking, processing_mode, no_depth, depth_fps)
+                           body_tracking, processing_mode, no_depth, depth_fps, no_ir, depth_from)
         show = console.console.is_terminal and not console.state["quiet"]
         roles: dict[str, str] = {}
         live = Live(console=console.console, refresh_per_second=4, transient=True) if show else None

@@ -263,6 +263,11 @@ def _check_sensors(sensors: list[SensorSpec]) -> None:
 
 
 def _utc(ts: float) -> str:
+    # SOURCE_DATE_EPOCH (the reproducible-builds convention) pins the clock, so that a simulated
+    # session is regenerated bit for bit (`make sample-data`)
+    pinned = os.environ.get("SOURCE_DATE_EPOCH")
+    if pinned:
+        ts = float(pinned)
     return datetime.fromtimestamp(ts, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
