@@ -13,12 +13,16 @@ from kinfuse.calibrate import graph
 from kinfuse.calibrate.associate import associate
 from kinfuse.calibrate.icp import (
     CROP_RADIUS_MM,
+    PERSON_RADIUS_MM,
     SensorCloud,
     crop_frame,
-    pair_clouds,
+    floor_plane,
+    foreground_depth,
     refine_icp,
     relative_pose,
     skeleton_consistent,
+    static_depth,
+    synchronised_person,
 )
 from kinfuse.calibrate.skeleton import PairEstimate, estimate_skeleton, estimate_skeleton_average
 from kinfuse.calibrate.sources import SensorInput, group_inputs
@@ -67,7 +71,7 @@ class CalibrationResult:
 
 def calibrate(inputs, method: str = "auto", reference: str | None = None, world: str = "floor",
               body=None, report=None, progress=None, output=None, board=(9, 6),
-              square_mm: float | None = None, icp_backend: str = "open3d") -> CalibrationResult:
+              square_mm: float | None = None, icp_backend: str = "kinfuse") -> CalibrationResult:
     """Calibrate every sensor of `inputs` into one world frame.
 
     inputs: paths (body streams, MKV recordings, capture MCAPs; grouped by sensor, see
@@ -188,13 +192,16 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
     clouds = {}
     if method == "icp":
         clouds = _load_clouds(sensors_in, corrs, progress)
+        floors = {n: floor_plane(c.full, _up_hint(sensors_in[n])) for n, c in clouds.items()}
         final_edges = []
         for k, e in enumerate(edges):
             progress(k, len(edges), f"ICP {e.src}->{e.dst}")
             start = relative_pose(sol.sensor_to_ref, e.src, e.dst)
-            sp, dp, frames, synced = pair_clouds(clouds[e.src], clouds[e.dst])
-            res = refine_icp(sp, dp, start, backend=icp_backend)
-            res.frames, res.synchronised = frames, synced
+            sc, dc = clouds[e.src], clouds[e.dst]
+            ps, pd, n_sync = synchronised_person(sc, dc)
+            res = refine_icp(np.vstack([sc.points, ps]), np.vstack([dc.points, pd]), start,
+                             floors[e.src], floors[e.dst], backend=icp_backend)
+            res.frames = min(sc.frames, dc.frames)
             corr = corrs[(e.src, e.dst)]
             if res.accepted:
                 ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
@@ -208,10 +215,18 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
                 n = max(res.src_points, 1)
                 rmse = res.inlier_rmse_mm
                 final_edges.append(PairEstimate(
-                    e.src, e.dst, res.T, "icp", frames_used=frames, points_used=res.src_points,
+                    e.src, e.dst, res.T, "icp", frames_used=res.frames, points_used=res.src_points,
                     residual_rms_mm=e.residual_rms_mm,
                     rot_sigma_deg=float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50))),
                     trans_sigma_mm=float(rmse / np.sqrt(n / 50)), info=dict(e.info)))
+            elif res.floor_aligned:
+                warnings.append(f"{e.src}->{e.dst}: ICP kept the floor alignment only (yaw and "
+                                f"position from the skeletons): {res.reason}")
+                final_edges.append(PairEstimate(
+                    e.src, e.dst, res.T, "icp-floor", frames_used=e.frames_used,
+                    points_used=e.points_used, residual_rms_mm=e.residual_rms_mm,
+                    rot_sigma_deg=e.rot_sigma_deg, trans_sigma_mm=e.trans_sigma_mm,
+                    info=dict(e.info)))
             else:
                 warnings.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
                 final_edges.append(e)
@@ -238,7 +253,8 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
             row.update(icp_fitness=icp.fitness, icp_inlier_rmse_mm=icp.inlier_rmse_mm,
                        icp_accepted=icp.accepted, icp_moved_deg=icp.moved_deg,
                        icp_moved_mm=icp.moved_mm, icp_points=icp.src_points,
-                       icp_frames=icp.frames, icp_reason=icp.reason)
+                       icp_frames=icp.frames, icp_reason=icp.reason,
+                       icp_floor_aligned=icp.floor_aligned)
         pair_rows.append(row)
     for s in order:
         if s == reference:
@@ -280,48 +296,67 @@ def _chosen_ids(corrs, sensor: str) -> set[int]:
     return ids
 
 
-def _load_clouds(sensors_in, corrs, progress) -> dict[str, SensorCloud]:
-    """Per sensor: depth frames turned into points, cropped around the reference person."""
+def _up_hint(s: SensorInput) -> np.ndarray:
+    """Up in a sensor's frame: its IMU, else its people's spines, else the sensor's -y."""
+    g = s.depth.gravity_down() if s.depth is not None else None
+    if g is not None:
+        return -np.asarray(g, dtype=float)
+    b = s.bodies
+    up = spine_up(b.positions_mm, b.confidence, b.joint_set) if b is not None and b.n_rows else None
+    return up if up is not None else np.array([0.0, -1.0, 0.0])
+
+
+def _strided_points(sub: np.ndarray, intr) -> np.ndarray:
+    """Points of a depth image sampled every DEPTH_STRIDE-th row and column."""
     from kinfuse.camera import depth_to_points
 
+    img = np.zeros((intr.height, intr.width), np.uint16)
+    img[::DEPTH_STRIDE, ::DEPTH_STRIDE] = np.rint(sub).astype(np.uint16)
+    return depth_to_points(img, intr, stride=DEPTH_STRIDE).astype(np.float32)
+
+
+def _load_clouds(sensors_in, corrs, progress) -> dict[str, SensorCloud]:
+    """Per sensor: the static scene (temporal median of its depth frames) as points, and the
+    part of it within a radius of the reference person's path."""
     out = {}
     for k, (name, s) in enumerate(sensors_in.items()):
         progress(k, len(sensors_in), f"depth {name}")
         b = s.bodies
         ids = _chosen_ids(corrs, name)
         rows = np.isin(b.body_id, list(ids)) if ids else np.zeros(b.n_rows, bool)
-        t_rows = b.t_usec[rows]
         pel = b.positions_mm[rows][:, b.joint_set.pelvis_index]
-        joints = b.positions_mm[rows]
-        order = np.argsort(t_rows, kind="stable")
-        t_rows, pel, joints = t_rows[order], pel[order], joints[order]
+        conf = b.confidence[rows][:, b.joint_set.pelvis_index]
+        centres = pel[conf >= Confidence.LOW][::5]
         intr = s.depth.intrinsics()
-        times, pts, bodies_at = [], [], []
-        last = None
+        depths, last = [], None
         for t, depth in s.depth.frames():
-            if last is not None and t - last < MIN_DEPTH_GAP_USEC:
-                continue
-            if len(t_rows) == 0:
-                break
+            if last is None or t - last >= MIN_DEPTH_GAP_USEC:
+                depths.append((t, depth))
+                last = t
+        if len(depths) > MAX_DEPTH_FRAMES:
+            keep = np.linspace(0, len(depths) - 1, MAX_DEPTH_FRAMES).round().astype(int)
+            depths = [depths[i] for i in keep]
+        if not depths:
+            raise CalibrationError(f"sensor {name}: no depth frames in {s.depth.path}; record "
+                                   "with depth for ICP or use --method skeleton")
+        static = static_depth([d for _, d in depths], stride=DEPTH_STRIDE)
+        pts = _strided_points(static, intr)
+        cloud = SensorCloud(name, crop_frame(pts, centres, CROP_RADIUS_MM), pts, len(depths))
+        # the reference person in each frame: foreground near their pelvis at that instant
+        t_rows, pel_all = b.t_usec[rows], pel
+        order = np.argsort(t_rows, kind="stable")
+        t_rows, pel_all = t_rows[order], pel_all[order]
+        pt, pp = [], []
+        for t, depth in depths:
             i = np.searchsorted(t_rows, t)
-            near = [j for j in (i - 1, i) if 0 <= j < len(t_rows) and abs(t_rows[j] - t) <= 70_000]
+            near = [k for k in (i - 1, i) if 0 <= k < len(t_rows) and abs(t_rows[k] - t) <= 40_000]
             if not near:
                 continue
-            # every chosen body at (about) this instant: several when two people were used
-            j0 = near[0]
-            same = np.abs(t_rows - t_rows[j0]) <= 0
-            centres = pel[same]
-            last = t
-            p = depth_to_points(depth, intr, stride=DEPTH_STRIDE)
-            times.append(t)
-            pts.append(crop_frame(p, centres, CROP_RADIUS_MM).astype(np.float32))
-            bodies_at.append(joints[same].reshape(-1, 3))
-        if len(times) > MAX_DEPTH_FRAMES:
-            keep = np.linspace(0, len(times) - 1, MAX_DEPTH_FRAMES).round().astype(int)
-            times = [times[i] for i in keep]
-            pts = [pts[i] for i in keep]
-            bodies_at = [bodies_at[i] for i in keep]
-        out[name] = SensorCloud(name, np.array(times, dtype=np.int64), pts, bodies_at)
+            fg = _strided_points(foreground_depth(depth, static, DEPTH_STRIDE), intr)
+            pt.append(t)
+            pp.append(crop_frame(fg, pel_all[near], PERSON_RADIUS_MM))
+        cloud.person_t_usec, cloud.person_points = np.array(pt, dtype=np.int64), pp
+        out[name] = cloud
     return out
 
 

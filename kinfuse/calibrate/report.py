@@ -23,8 +23,8 @@ def _draw(ax, result, poses, view: str, bones) -> None:
         color = COLORS[k % len(COLORS)]
         T = poses[s]
         cloud = result.clouds.get(s)
-        if cloud is not None and cloud.points:
-            pts = _subsample(np.concatenate(cloud.points), MAX_POINTS, k)
+        if cloud is not None and len(cloud.points):
+            pts = _subsample(cloud.points, MAX_POINTS, k)
             w = apply_transform(T, pts.astype(float)) / 1000.0
             ax.scatter(w[:, a], w[:, b], s=0.3, c=color, alpha=0.35, linewidths=0, rasterized=True)
         skel = result.skeletons.get(s)

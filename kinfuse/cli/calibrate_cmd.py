@@ -85,7 +85,7 @@ def register(app: typer.Typer) -> None:
         report: Path = typer.Option(None, "--report", help="Write the calibration picture (PNG)."),
         board: str = typer.Option("9x6", "--board", help="Checkerboard inner corners COLSxROWS."),
         square_mm: float = typer.Option(None, "--square-mm", help="Checkerboard square size."),
-        icp_backend: str = typer.Option("open3d", "--icp-backend", hidden=True),
+        icp_backend: str = typer.Option("kinfuse", "--icp-backend", hidden=True),
     ):
         """Calibrate the sensors into one world frame and write extrinsics.json."""
         from kinfuse.calibrate import calibrate
