@@ -56,7 +56,7 @@ class BodyFilter:
 
     def __init__(self, pelvis: int, n_sensors: int, min_distance_mm: float = 500.0,
                  max_range_mm: float | None = 6000.0, area: np.ndarray | None = None,
-                 min_confident_joints: int = 5):
+                 min_confident_joints: int = 1):
         self.pelvis = pelvis
         self.n_sensors = n_sensors
         self.min_d2 = float(min_distance_mm) ** 2

@@ -128,7 +128,7 @@ class TrackedMatcher:
                 dt = t - self.t
                 self._pred = self.pos + self.vel[:, None] * np.minimum(
                     dt, _MAX_EXTRAPOLATION_USEC)[:, None, None]
-                if not self._steady(keys, dt, torso, torso_m, okf, members):
+                if not self._steady(obs, keys, dt, torso, torso_m, okf, members):
                     free = self._assign(t, obs, keys, dt, torso, torso_m, okf, members)
             else:
                 free = list(range(obs.n))
@@ -137,7 +137,7 @@ class TrackedMatcher:
                     members[tr] = m
         return self._groups(members)
 
-    def _steady(self, keys, dt, torso, torso_m, okf, members) -> bool:
+    def _steady(self, obs, keys, dt, torso, torso_m, okf, members) -> bool:
         """The common frame: every body still close to the active track it was associated with
         (distinct tracks per sensor). Costs only one distance per body."""
         assoc = [self.assoc.get(k) for k in keys]
@@ -150,7 +150,13 @@ class TrackedMatcher:
         if (rows < 0).any() or (dt[rows] > self.recent_usec).any():
             return False
         d, dm = pair_costs(self._pred[rows][:, self.torso], torso, torso_m, okf)
-        if not (np.fmin(d, dm) <= self.gate_mm).all():
+        c = np.fmin(d, dm)
+        blind = np.isnan(c)
+        if blind.any():  # too few torso joints: all confident joints; none: trust the link
+            idx = np.nonzero(blind)[0]
+            d[idx], dm[idx] = self._all_joint_pairs(obs, idx, rows[idx])
+            c[idx] = np.nan_to_num(np.fmin(d[idx], dm[idx]), nan=0.0)
+        if not (c <= self.gate_mm).all():
             return False
         self._d, self._dm = d, dm
         for n, a in enumerate(assoc):
@@ -158,12 +164,29 @@ class TrackedMatcher:
             members.setdefault(a[0], []).append(n)
         return True
 
+    def _all_joint_pairs(self, obs, idx, rows):
+        """Pair distances over every confident joint, for bodies whose torso is not seen."""
+        pos = obs.positions_mm[idx]
+        okf = (obs.confidence[idx] >= Confidence.LOW).astype(float)
+        return pair_costs(self._pred[rows], pos, pos[:, self.js.mirror], okf)
+
     def _assign(self, t, obs, keys, dt, torso, torso_m, okf, members) -> list[int]:
         """The general frame: per sensor, Hungarian over all active tracks; then bodies nobody
         took are offered to the tracks not seen lately. Returns the bodies left over."""
         d, dm = torso_costs(self._pred[:, self.torso], torso, torso_m, okf)
         cost = np.fmin(d, dm)
+        blind = np.isnan(cost).all(0)
+        if blind.any():  # too few torso joints: use every confident joint
+            idx = np.nonzero(blind)[0]
+            pos = obs.positions_mm[idx]
+            ok_all = (obs.confidence[idx] >= Confidence.LOW).astype(float)
+            d[:, idx], dm[:, idx] = torso_costs(self._pred, pos, pos[:, self.js.mirror], ok_all)
+            cost[:, idx] = np.fmin(d[:, idx], dm[:, idx])
         cost[np.isnan(cost)] = _BIG
+        for n in np.nonzero(blind)[0].tolist():  # no geometry at all: keep an existing link
+            a = self.assoc.get(keys[n])
+            if cost[0, n] >= _BIG and a is not None and a[0].alive and a[0].row >= 0:
+                cost[a[0].row, n] = 0.0
         active = dt <= self.recent_usec
         active_cost = np.where(active[:, None], cost, _BIG)
         free: list[int] = []
@@ -173,10 +196,12 @@ class TrackedMatcher:
             if hi > lo:
                 self._assign_sensor(active_cost[:, lo:hi], lo, keys, members, free)
         if free and not active.all():
-            free = self._revive(t, cost, ~active, free, obs, keys, members)
+            free = self._revive(t, ~active, free, obs, keys, members)
         for tr, m in members.items():
             for n in m:
                 self._d[n], self._dm[n] = d[tr.row, n], dm[tr.row, n]
+        if free:  # a body without a confident joint cannot start a person
+            free = [n for n in free if (obs.confidence[n] >= Confidence.LOW).sum() >= 2]
         return free
 
     def _assign_sensor(self, C: np.ndarray, lo: int, keys, members, free):
@@ -217,16 +242,23 @@ class TrackedMatcher:
                 self._link(keys[body], tr)
                 members.setdefault(tr, []).append(body)
 
-    def _revive(self, t, cost, lost, free, obs, keys, members) -> list[int]:
-        """Offer the bodies nobody took to the tracks not seen lately; return those left."""
+    def _revive(self, t, lost, free, obs, keys, members) -> list[int]:
+        """Offer the bodies nobody took to the tracks not seen lately, by where they were last
+        seen (hidden people mostly stood still; the gate grows with the time hidden); return
+        the bodies left over."""
         rows = np.nonzero(lost)[0]
         hidden = t - self.t[rows]
         gate = self.gate_mm + np.minimum(self.revive_speed * hidden, self.revive_max_mm)
         left = []
         fr = np.array(free)
+        pos = obs.positions_mm[fr]
+        ok = (obs.confidence[fr] >= Confidence.LOW).astype(float)
+        d, dm = torso_costs(self.pos[rows], pos, pos[:, self.js.mirror], ok)
+        last_seen = np.nan_to_num(np.fmin(d, dm), nan=_BIG)
         for s in np.unique(obs.sensor[fr]).tolist():
-            cols = fr[obs.sensor[fr] == s]
-            C = cost[np.ix_(rows, cols)]
+            sel = obs.sensor[fr] == s
+            cols = fr[sel]
+            C = last_seen[:, sel]
             feasible = C <= gate[:, None]
             got = {}
             if feasible.any():

@@ -86,7 +86,7 @@ def fuse_streams(
     progress: Callable | None = None,
     reference: str | None = None,
     max_gap_ms: float = 50.0,
-    min_confident_joints: int = 5,
+    min_confident_joints: int = 1,
     matcher_options: dict | None = None,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
