@@ -119,6 +119,7 @@ def test_rig_poses_rotate_positions_and_orientations():
 
 def test_filter_counts_each_reason():
     f = BodyFilter(K4ABT32.pelvis_index, 2, min_distance_mm=500, max_range_mm=4000,
+                   min_confident_joints=5,
                    area=np.array([[-1000, -1000], [1000, -1000], [1000, 1000], [-1000, 1000.0]]))
     pos = np.zeros((4, J, 3))
     pos[0, :, 2] = 300  # near
