@@ -18,7 +18,8 @@ from kinfuse.geometry import make_transform
 RANSAC_HYPOTHESES = 400
 RANSAC_INLIER_MM = 20.0
 MAX_TILT_DEG = 35.0  # the floor normal must lie this close to the hinted up direction
-FOOT_ABOVE_FLOOR_MM = 40.0  # foot joints sit about this high above the floor
+FOOT_ABOVE_FLOOR_MM = 40.0
+MIN_HEIGHT_MM = 200.0  # the floor is at least this far below the sensor  # foot joints sit about this high above the floor
 
 
 @dataclass
@@ -44,7 +45,8 @@ def _unit(v) -> np.ndarray:
 def ransac_plane(points_mm: np.ndarray, up_hint: np.ndarray, rng=None,
                  hypotheses: int = RANSAC_HYPOTHESES, inlier_mm: float = RANSAC_INLIER_MM,
                  max_tilt_deg: float = MAX_TILT_DEG):
-    """The plane with the most inliers among those within `max_tilt_deg` of `up_hint`.
+    """The plane with the most inliers among those within `max_tilt_deg` of `up_hint` that
+    lie below the sensor (the origin) by at least MIN_HEIGHT_MM: a ceiling is level too.
 
     Vectorised: all hypotheses are scored at once on a subsample. Returns (normal, d, inlier
     mask) with the normal oriented along up_hint, or None when no horizontal plane is found.
@@ -67,6 +69,10 @@ def ransac_plane(points_mm: np.ndarray, up_hint: np.ndarray, rng=None,
         return None
     n, tri = n[level], tri[level]
     d = -np.sum(n * tri[:, 0], axis=1)
+    below = d >= MIN_HEIGHT_MM  # n . origin + d = d: the sensor's height above the plane
+    if not below.any():
+        return None
+    n, tri, d = n[below], tri[below], d[below]
     counts = (np.abs(sub @ n.T + d) < inlier_mm).sum(axis=0)
     best = int(np.argmax(counts))
     normal, dd = n[best], d[best]

@@ -36,19 +36,21 @@ def render(result) -> None:
                         f"world {ext.world.get('frame')})", title_justify="left",
                   box=box.SIMPLE_HEAD, pad_edge=False)
     icp = any("icp_fitness" in d for d in ext.diagnostics.values())
-    # Short headers and no ICP columns without ICP: the table must fit 80 columns when piped.
-    cols = ["sensor", "method", "from", "frames", "rms mm"] + (["ICP fit", "ICP mm"] if icp else [])
-    for col in cols + ["x mm", "y mm", "z mm", "warn"]:
+    chain = len(ext.sensors) > 2  # with two sensors "from" is always the reference
+    # Short headers, positions in metres, optional columns: it must fit 80 columns when piped.
+    cols = ["sensor", "method"] + (["from"] if chain else []) + ["frames", "rms mm"]
+    cols += (["ICP fit", "ICP mm"] if icp else []) + ["x m", "y m", "z m"]
+    for col in cols:
         table.add_column(col, justify="left" if col in ("sensor", "method", "from") else "right",
                          no_wrap=True)
     for s in ext.sensors:
         d = ext.diagnostics.get(s, {})
-        x, y, z = (int(round(v)) for v in ext.pose(s)[:3, 3])
-        row = [s, d.get("method", "-"), d.get("relative_to", "-"),
-               _fmt(d.get("frames_used", d.get("frames"))), _fmt(d.get("residual_rms_mm"))]
+        x, y, z = (round(float(v) / 1000.0, 2) + 0.0 for v in ext.pose(s)[:3, 3])  # no "-0.00"
+        row = [s, d.get("method", "-")] + ([d.get("relative_to", "-")] if chain else [])
+        row += [_fmt(d.get("frames_used", d.get("frames"))), _fmt(d.get("residual_rms_mm"))]
         if icp:
             row += [_fmt(d.get("icp_fitness"), 2), _fmt(d.get("icp_inlier_rmse_mm"), 1)]
-        table.add_row(*row, str(x + 0), str(y + 0), str(z + 0), str(len(d.get("warnings", []))))
+        table.add_row(*row, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}")
     console.out.print(table)
     if result.loop_closure:
         worst = max(result.loop_closure, key=lambda e: e["rot_deg"])

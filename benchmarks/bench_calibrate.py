@@ -1,0 +1,201 @@
+"""`kinfuse calibrate` quality bars on simulated sessions with ground truth, and its speed.
+
+Errors are of each sensor's pose relative to the reference (rotation deg, translation mm), the
+worst sensor of a session, median over seeds. Scenes are the simulator's (kinfuse.record.sim):
+walk (one person walking, 2 sensors ~90 deg apart), paper (the paper's set-up with boxes in line),
+room4 (4 sensors in the corners of a room). Timings include reading the files: JSONL body streams
+for skeleton, MKV recordings written by the session writer for ICP.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kinfuse.calibrate import calibrate
+from kinfuse.calibrate.api import relative_to_reference
+from kinfuse.calibrate.bodies import SensorBodies
+from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+from kinfuse.camera import CameraCalibration
+from kinfuse.geometry import invert_transform, transform_error
+
+
+def _inputs(sim, depth: bool) -> list[SensorInput]:
+    out = []
+    for s in sim.sensors:
+        bodies = SensorBodies.from_frames(s.id, s.joint_set, sim.bodies(s.id))
+        inp = SensorInput(s.id, bodies)
+        if depth:
+            cal = CameraCalibration.from_json(s.calibration_json, depth_mode=s.depth_mode)
+            caps = [c for c in sim.captures if c.sensor == s.id]
+            imu = np.concatenate([c.imu for c in caps[:30] if c.imu is not None])
+            g = -cal.accel_to_depth_vector(imu[:, 1:4].mean(axis=0))
+            frames = [(c.timestamp_usec, c.depth) for c in caps if c.depth is not None]
+            inp.depth = ArrayDepthSource(s.id, frames, cal.depth, g / np.linalg.norm(g))
+        out.append(inp)
+    return out
+
+
+def _errors(result, truth) -> tuple[float, float]:
+    """Worst (rotation deg, translation mm) over the non-reference sensors."""
+    ref = result.reference
+    errs = [transform_error(relative_to_reference(result, s),
+                            invert_transform(truth.pose(ref)) @ truth.pose(s))
+            for s in result.sensors if s != ref]
+    return max(e[0] for e in errs), max(e[1] for e in errs)
+
+
+def _row(name, value, unit, target=None, ok=None, note=None, digits=3):
+    row = {"name": name, "value": round(float(value), digits), "unit": unit}
+    if target is not None:
+        row["target"] = target
+        row["ok"] = bool(ok)
+    if note:
+        row["note"] = note
+    return row
+
+
+def _median_errors(runs):
+    return float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
+
+
+def _icp_backends(sim) -> list[dict]:
+    """The measurement behind the ICP choice: library registrations on the same clouds."""
+    from kinfuse.calibrate import api
+    from kinfuse.calibrate.associate import associate
+    from kinfuse.calibrate.icp import floor_plane, refine_icp, synchronised_person
+    from kinfuse.calibrate.skeleton import estimate_skeleton
+
+    sin = {i.sensor: i for i in _inputs(sim, depth=True)}
+    dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
+    corr = associate(sin[src].bodies, sin[dst].bodies)
+    est = estimate_skeleton(corr, sin[dst].bodies.joint_set)
+    clouds = api._load_clouds(sin, {(src, dst): corr}, lambda *a, **k: None)
+    floors = {n: floor_plane(c.full, api._up_hint(sin[n])) for n, c in clouds.items()}
+    ps, pd, _ = synchronised_person(clouds[src], clouds[dst])
+    sp = np.vstack([clouds[src].points, ps]).astype(float)
+    dp = np.vstack([clouds[dst].points, pd]).astype(float)
+    truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+    rows = []
+    for backend in ("kinfuse", "open3d", "small_gicp"):
+        try:
+            t0 = time.perf_counter()
+            res = refine_icp(sp, dp, est.T, floors[src], floors[dst], backend=backend)
+            dt = time.perf_counter() - t0
+        except Exception as e:  # small_gicp is optional: say so instead of failing the bench
+            rows.append(_row(f"icp backend {backend}", float("nan"), "deg",
+                             note=f"icp backend {backend}: not measured ({e})"))
+            continue
+        rot, trans = transform_error(res.T_icp, truth)
+        rows.append(_row(f"icp backend {backend}: rotation error (raw result)", rot, "deg",
+                         note=f"backend {backend}: {rot:.3f} deg / {trans:.1f} mm from the truth "
+                              f"in {dt:.1f} s, accepted={res.accepted} {res.reason}".rstrip()))
+        rows.append(_row(f"icp backend {backend}: translation error (raw result)", trans, "mm",
+                         digits=1))
+    return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    from kinfuse.record.sim.simulate import simulate
+
+    seeds = [1] if quick else [1, 2, 3]
+    rows = []
+
+    # 1. skeleton on one person walking ~36 s, skeleton-average beside it
+    skel, avg = [], []
+    for seed in seeds:
+        sim = simulate("walk", seed=seed, depth=False)
+        inputs = _inputs(sim, depth=False)
+        skel.append(_errors(calibrate(inputs, method="skeleton", world="sensor"), sim.extrinsics))
+        avg.append(_errors(calibrate(inputs, method="skeleton-average", world="sensor"),
+                           sim.extrinsics))
+    (r, t), (ra, ta) = _median_errors(skel), _median_errors(avg)
+    rows += [
+        _row("skeleton, walk 36 s: rotation error", r, "deg", "<= 0.5", r <= 0.5,
+             note=f"skeleton per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in skel]}"),
+        _row("skeleton, walk 36 s: translation error", t, "mm", "<= 20", t <= 20, digits=1),
+        _row("skeleton-average (paper), walk 36 s: rotation error", ra, "deg"),
+        _row("skeleton-average (paper), walk 36 s: translation error", ta, "mm", digits=1),
+    ]
+
+    # 2. icp on the paper's set-up, and skeleton on the same data
+    icp, skel_p = [], []
+    first = None
+    for seed in seeds:
+        sim = simulate("paper", seed=seed, seconds=30.0, depth=True, depth_fps=2.0)
+        first = first or sim
+        inputs = _inputs(sim, depth=True)
+        icp.append(_errors(calibrate(inputs, method="icp", world="sensor"), sim.extrinsics))
+        skel_p.append(_errors(calibrate(inputs, method="skeleton", world="sensor"),
+                              sim.extrinsics))
+    (r, t), (rs, ts) = _median_errors(icp), _median_errors(skel_p)
+    rows += [
+        _row("icp, paper set-up: rotation error", r, "deg", "<= 0.3", r <= 0.3,
+             note=f"icp per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in icp]}; "
+                  f"skeleton on the same: {[(round(a, 3), round(b, 1)) for a, b in skel_p]}"),
+        _row("icp, paper set-up: translation error", t, "mm", "<= 5", t <= 5, digits=1),
+        _row("skeleton, paper set-up: rotation error", rs, "deg"),
+        _row("skeleton, paper set-up: translation error", ts, "mm", digits=1),
+    ]
+    rows += _icp_backends(first)
+
+    # 3. poor overlap: icp on the walk scene (no calibration objects) must not be worse
+    sim = simulate("walk", seed=1, seconds=30.0, depth=True, depth_fps=2.0)
+    inputs = _inputs(sim, depth=True)
+    ri, ti = _errors(calibrate(inputs, method="icp", world="sensor"), sim.extrinsics)
+    rs, ts = _errors(calibrate(inputs, method="skeleton", world="sensor"), sim.extrinsics)
+    rows += [
+        _row("icp vs skeleton, walk (poor overlap): rotation error icp - skeleton", ri - rs, "deg",
+             "<= 0.05", ri - rs <= 0.05,
+             note=f"walk with depth: icp {ri:.3f} deg / {ti:.1f} mm, skeleton {rs:.3f} deg / "
+                  f"{ts:.1f} mm"),
+        _row("icp vs skeleton, walk (poor overlap): translation error icp - skeleton", ti - ts,
+             "mm", "<= 2", ti - ts <= 2, digits=1),
+    ]
+
+    # 4. four sensors around a room
+    sim = simulate("room4", seed=1, seconds=20.0 if quick else 30.0, depth=True, depth_fps=2.0)
+    inputs = _inputs(sim, depth=True)
+    for method in ("icp", "skeleton"):
+        res = calibrate(inputs, method=method, world="sensor")
+        r, t = _errors(res, sim.extrinsics)
+        loop = max((e["rot_deg"] for e in res.loop_closure), default=0.0)
+        rows += [
+            _row(f"room4 ({method}): worst rotation error", r, "deg", "<= 0.5", r <= 0.5,
+                 note=f"room4 {method}: worst {r:.3f} deg / {t:.1f} mm; loop closure worst "
+                      f"{loop:.3f} deg"),
+            _row(f"room4 ({method}): worst translation error", t, "mm", "<= 10", t <= 10,
+                 digits=1),
+        ]
+
+    # 5. speed, from files: skeleton 2 x 40 s of JSONL; icp including MKV decode
+    from kinfuse.record.session import record_session
+    from kinfuse.record.sim.backend import SimBackend
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sess = Path(tmp) / "walk"
+        record_session(SimBackend("walk", seed=1, seconds=40.0, depth=False), sess)
+        paths = sorted(str(p) for p in sess.glob("*.bodies.jsonl"))
+        times = []
+        for _ in range(1 if quick else 3):
+            t0 = time.perf_counter()
+            calibrate(paths, method="skeleton")
+            times.append(time.perf_counter() - t0)
+        dt = float(np.median(times))
+        rows.append(_row("skeleton, 2 sensors x 40 s from JSONL: time", dt, "s", "< 5", dt < 5,
+                         digits=2))
+        sess = Path(tmp) / "paper"
+        record_session(SimBackend("paper", seed=1, seconds=40.0, depth=True, depth_fps=2.0),
+                       sess)
+        paths = sorted(str(p) for p in sess.glob("*.bodies.jsonl")) + \
+            sorted(str(p) for p in sess.glob("*.mkv"))
+        t0 = time.perf_counter()
+        res = calibrate(paths, method="icp")
+        dt = time.perf_counter() - t0
+        rows.append(_row("icp, 2 sensors x 40 s incl. MKV decode: time", dt, "s", "< 20", dt < 20,
+                         note=f"icp from MKV: {res.pairs[0]['method']} "
+                              f"{res.pairs[0].get('icp_reason') or 'accepted'}", digits=2))
+    return rows
