@@ -1,13 +1,14 @@
 """fuse: quality on simulated sessions with ground truth (both matchers), and speed.
 
 Quality bars (issue 5) on the simulator's `crowd` (3 sensors, 8 people) and `facing` (2 sensors
-facing each other, 3 people) scenes, each fused with the true extrinsics by both matchers and
-scored with kinfuse.score (the code `inspect --truth` runs).
+facing each other, 3 people) scenes (seed 1, 60 s; --quick: 20 s), each fused with the true
+extrinsics by both matchers and scored with kinfuse.score (the code `inspect --truth` runs).
 
 Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), on one
-core: fused frames/s; the ratio to a loop that only parses the same inputs and writes the same
-outputs with orjson (interleaved in the same run, medians); peak memory (max RSS of a fresh
-process) for a 10-minute input against a 1-minute one.
+core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures the
+neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
+with orjson (interleaved in the same run, medians); peak memory (max RSS of a fresh process)
+for a 10-minute input against a 1-minute one.
 """
 
 from __future__ import annotations
@@ -133,8 +134,69 @@ def speed_rows(quick: bool) -> list[dict]:
     return rows
 
 
+# --- quality -----------------------------------------------------------------------------------
+
+
+def _write_sim_session(scene: str, seconds: float, seed: int, d: Path) -> list[Path]:
+    """A simulated session on disk: one body stream per sensor, truth and true extrinsics."""
+    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
+    from kinfuse.io.extrinsics import write_extrinsics
+    from kinfuse.io.truth import TruthWriter
+    from kinfuse.record.sim import simulate
+
+    sim = simulate(scene, seed=seed, seconds=seconds, depth=False)
+    (d / "truth").mkdir(parents=True, exist_ok=True)
+    paths = []
+    for s in sim.sensor_ids:
+        paths.append(d / f"{s}.bodies.jsonl")
+        with BodiesJsonlWriter(paths[-1], s) as w:
+            for f in sim.bodies(s):
+                w.write(f)
+    people = [int(p) for p in sim.truth[0].person_ids]
+    with TruthWriter(d / "truth" / "people.jsonl", sim.sensor_ids, people) as w:
+        for f in sim.truth:
+            w.write(f)
+    write_extrinsics(d / "truth" / "extrinsics.json", sim.extrinsics)
+    return paths
+
+
+def quality_rows(quick: bool) -> list[dict]:
+    from kinfuse.fuse import fuse_streams
+    from kinfuse.score import score_fused
+
+    seconds = 20.0 if quick else 60.0
+    rows = []
+    tmp = Path(tempfile.mkdtemp(prefix="bench_fuse_q_"))
+    try:
+        for scene in ("crowd", "facing"):
+            d = tmp / scene
+            paths = _write_sim_session(scene, seconds, 1, d)
+            for matcher in ("tracked", "paper"):
+                out = d / f"fused_{matcher}.jsonl"
+                fuse_streams(paths, d / "truth" / "extrinsics.json", out, matcher=matcher)
+                f = score_fused(out, d)
+                where = f"{scene} ({len(paths)} sensors, {seconds:.0f} s), {matcher}"
+                for name, op, target, unit in QUALITY_BARS:
+                    value = f[name]
+                    shown, goal = (value * 100, target * 100) if unit == "%" else (value, target)
+                    rows.append({"name": f"{where}: {name}", "value": round(shown, 3),
+                                 "unit": unit, "target": f"{op} {goal:g}",
+                                 "ok": _ok(value, op, target)})
+                rows.append({"name": f"{where}: MPJPE fused / single-sensor",
+                             "value": f"{f['mpjpe_fused_mm']:.1f} / {f['mpjpe_single_mm']:.1f}",
+                             "unit": "mm",
+                             "note": f"{where}: {f['person_frames']} person-frames "
+                                     f"({f['multi_sensor_person_frames']} seen by several sensors), "
+                                     f"{f['id_switches']} id switches, flips repaired "
+                                     f"{f['flip_recall']:.1%} (precision {f['flip_precision']:.1%}), "
+                                     f"mirrored output {f['mirrored_rate']:.2%}"})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
-    return speed_rows(quick)
+    return quality_rows(quick) + speed_rows(quick)
 
 
 if __name__ == "__main__":
