@@ -1,0 +1,54 @@
+"""`kinfuse calibrate` on the command line: summary table, files written or not, exit status."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from test_calibrate_synth import make_session, write_streams
+from typer.testing import CliRunner
+
+from kinfuse.cli.app import app
+from kinfuse.io.extrinsics import read_extrinsics
+
+
+def test_cli_writes_extrinsics_report_and_table(tmp_path):
+    session, _ = make_session(seconds=20, n_sensors=3, seed=21)
+    paths = [str(p) for p in write_streams(tmp_path, session)]
+    out, png = tmp_path / "extrinsics.json", tmp_path / "calib.png"
+    res = CliRunner().invoke(app, ["calibrate", *paths, "-o", str(out), "--report", str(png),
+                                   "--reference", "k1"])
+    assert res.exit_code == 0, res.output
+    for s in ("k0", "k1", "k2", "skeleton", "reference"):
+        assert s in res.output
+    assert max(len(line) for line in res.stdout.splitlines()) <= 80  # fits a piped terminal
+    ext = read_extrinsics(out)
+    assert ext.world["reference"] == "k1" and ext.world["frame"] == "floor"
+    assert ext.diagnostics["k0"]["method"] == "skeleton"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
+
+
+def test_cli_bad_input_is_one_error_line_and_no_file(tmp_path):
+    session, _ = make_session(seconds=10, still=True, seed=22)
+    paths = [str(p) for p in write_streams(tmp_path, session)]
+    out = tmp_path / "extrinsics.json"
+    res = CliRunner().invoke(app, ["calibrate", *paths, "-o", str(out)])
+    assert res.exit_code == 1
+    assert "error:" in res.output and "hardly moved" in res.output
+    assert "Traceback" not in res.output
+    assert not out.exists()
+    res = CliRunner().invoke(app, ["calibrate", *paths, "-o", str(out), "--method", "nope"])
+    assert res.exit_code == 2 and "unknown method" in res.output
+
+
+def test_cli_manual_poses(tmp_path):
+    poses = tmp_path / "poses.json"
+    poses.write_text(json.dumps({"sensors": {
+        "left": {"position_mm": [0, 0, 1800], "pitch_deg": -15},
+        "right": {"position_mm": [3000, 2000, 1800], "yaw_deg": -120, "pitch_deg": -15}}}))
+    out = tmp_path / "extrinsics.json"
+    res = CliRunner().invoke(app, ["calibrate", str(poses), "-o", str(out), "-m", "manual"])
+    assert res.exit_code == 0, res.output
+    ext = read_extrinsics(out)
+    np.testing.assert_allclose(ext.pose("right")[:3, 3], [3000, 2000, 1800])
+    assert ext.diagnostics["left"]["method"] == "manual"

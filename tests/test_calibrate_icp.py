@@ -1,0 +1,188 @@
+"""calibrate: ICP refinement on ray-cast depth, MKV inputs end to end, checkerboard."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_calibrate_synth import (
+    depth_intrinsics,
+    look_at,
+    make_session,
+    render_depth,
+    sensor_inputs,
+    write_streams,
+)
+
+from kinfuse.calibrate import calibrate
+from kinfuse.calibrate.api import relative_to_reference
+from kinfuse.calibrate.icp import align_floors, refine_icp, static_depth
+from kinfuse.errors import CalibrationError
+from kinfuse.geometry import invert_transform, make_transform, transform_error
+
+
+@pytest.fixture(scope="module")
+def scene():
+    session, poses = make_session(seconds=10, seed=11, bias_mm=25)
+    return session, poses, sensor_inputs(session, poses)
+
+
+def _truth(poses, s="k1", ref="k0"):
+    return invert_transform(poses[ref]) @ poses[s]
+
+
+def test_icp_refines_the_skeleton_pose(scene):
+    _, poses, inputs = scene
+    skel = calibrate(inputs, method="skeleton", world="sensor")
+    icp = calibrate(inputs, method="icp", world="sensor")
+    e_skel = transform_error(relative_to_reference(skel, "k1"), _truth(poses))
+    e_icp = transform_error(relative_to_reference(icp, "k1"), _truth(poses))
+    assert e_icp[0] < 0.1 and e_icp[1] < 5
+    assert e_icp[0] < e_skel[0] and e_icp[1] < e_skel[1]
+    d = icp.extrinsics.diagnostics["k1"]
+    assert d["method"] == "icp" and d["icp_fitness"] > 0 and d["icp_inlier_rmse_mm"] < 20
+
+
+def test_without_shared_objects_only_the_floor_is_used(scene):
+    session, poses, _ = scene
+    inputs = sensor_inputs(session, poses, depth_every=30)
+    for inp in inputs:  # re-render without the boxes: only floor (and the moving person)
+        frames = [(t, render_depth(poses[inp.sensor], depth_intrinsics(), boxes=[]))
+                  for t, _ in inp.depth.frames()]
+        inp.depth._frames = frames
+    skel = calibrate(inputs, method="skeleton", world="sensor")
+    icp = calibrate(inputs, method="icp", world="sensor")
+    assert icp.extrinsics.diagnostics["k1"]["method"] == "icp-floor"
+    assert any("floor alignment only" in w for w in icp.warnings)
+    e_skel = transform_error(relative_to_reference(skel, "k1"), _truth(poses))
+    e_icp = transform_error(relative_to_reference(icp, "k1"), _truth(poses))
+    assert e_icp[0] <= e_skel[0] + 0.02 and e_icp[1] <= e_skel[1] + 2  # never worse
+
+
+def test_disjoint_clouds_are_rejected_and_the_start_kept():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 1000, (3000, 3))
+    dst = rng.uniform(5000, 6000, (3000, 3))
+    start = make_transform(np.eye(3), (10, 0, 0))
+    res = refine_icp(src, dst, start, None, None)
+    assert not res.accepted and res.reason
+    np.testing.assert_allclose(res.T, start)
+
+
+def test_floor_alignment_makes_the_floors_coincide():
+    from scipy.spatial.transform import Rotation
+
+    T_true = look_at((0, 3000, 1500), (0, 0, 0))
+    W0 = look_at((-3000, 0, 1600), (0, 0, 0))  # dst = sensor 0, src = sensor 1
+    up = np.array([0, 0, 1.0])
+    floor_src = (T_true[:3, :3].T @ up, T_true[2, 3])  # n . p + d = 0 in the source frame
+    floor_dst = (W0[:3, :3].T @ up, W0[2, 3])
+    rel = invert_transform(W0) @ T_true
+    off = make_transform(Rotation.from_euler("xyz", [1.0, -0.7, 2.0], degrees=True).as_matrix(),
+                         (40, -30, 25))
+    T = align_floors(rel @ off, floor_src, floor_dst)
+    n = T[:3, :3] @ floor_src[0]
+    np.testing.assert_allclose(n, floor_dst[0], atol=1e-9)
+    p = np.array([[500.0, 200, 3000]])  # a source point on its floor, moved into dst
+    p -= (p @ floor_src[0] + floor_src[1])[:, None] * floor_src[0]
+    q = p @ T[:3, :3].T + T[:3, 3]
+    assert abs(q @ floor_dst[0] + floor_dst[1])[0] < 1e-6
+
+
+def test_static_depth_removes_the_moving_person_and_noise():
+    intr = depth_intrinsics()
+    T = look_at((-3000, 0, 1500), (0, 0, 800))
+    rng = np.random.default_rng(3)
+    frames = [render_depth(T, intr, person_xy=(x, 0), noise_mm=10, rng=rng)
+              for x in np.linspace(-1500, 1500, 9)]
+    clean = render_depth(T, intr)
+    static = static_depth(frames, stride=2)
+    ref = clean[::2, ::2].astype(float)
+    both = (static > 0) & (ref > 0)
+    assert both.mean() > 0.3
+    err = np.abs(static[both] - ref[both])
+    assert np.median(err) < 5  # 10 mm noise, mostly averaged out
+    assert np.percentile(err, 99) < 60  # and no person left standing in it
+
+
+def test_calibrate_from_mkv_files_groups_by_stem_and_uses_icp(tmp_path, scene):
+    from test_calibrate_synth import DATA
+
+    from kinfuse.io.mkv_writer import MkvWriter
+
+    session, poses, inputs = scene
+    write_streams(tmp_path, session)
+    raw = (DATA / "calibration.json").read_bytes()
+    for inp in inputs:
+        with MkvWriter(tmp_path / f"{inp.sensor}.mkv", raw, serial=f"SER{inp.sensor}",
+                       ir=False, imu=False) as w:
+            for t, depth in inp.depth.frames():
+                w.write_capture(t, depth=depth)
+    paths = sorted(tmp_path.glob("*.mkv")) + sorted(tmp_path.glob("*.bodies.jsonl"))
+    out = tmp_path / "extrinsics.json"
+    r = calibrate(paths, output=out)
+    assert r.method == "icp" and out.exists()
+    assert set(r.sensors) == {"k0", "k1"}
+    assert r.floor["source"] == "depth"  # no IMU in these MKVs: up from the spines, floor by RANSAC
+    W = r.extrinsics.pose("k0")
+    assert W[2, 3] == pytest.approx(poses["k0"][2, 3], abs=5)  # sensor height above the floor
+    rot, trans = transform_error(relative_to_reference(r, "k1"), _truth(poses))
+    assert rot < 0.1 and trans < 5
+
+
+def test_icp_without_depth_for_a_sensor_says_so(tmp_path, scene):
+    session, _, _ = scene
+    with pytest.raises(CalibrationError, match="depth missing for ICP.*k0, k1.*--method skeleton"):
+        calibrate(write_streams(tmp_path, session), method="icp")
+
+
+# --- checkerboard --------------------------------------------------------------------------------
+
+
+def _pinhole():
+    from kinfuse.camera import Intrinsics
+
+    return Intrinsics(640, 576, 504.0, 504.0, 319.5, 287.5, np.zeros(6), 0.0, 0.0)
+
+
+def _board_image(intr, camera_to_world, board_to_world, board=(7, 5), square=60.0):
+    """An IR image of a checkerboard (with a white margin) seen by a pinhole camera."""
+    import cv2
+
+    cols, rows = board[0] + 1, board[1] + 1  # squares
+    px = 20
+    tex = np.full(((rows + 2) * px, (cols + 2) * px), 230, np.uint8)
+    for r in range(rows):
+        for c in range(cols):
+            if (r + c) % 2 == 0:
+                tex[(r + 1) * px:(r + 2) * px, (c + 1) * px:(c + 2) * px] = 20
+    # texture pixel (u, v) -> board plane point; inner corner (0, 0) is at texture (2px, 2px)
+    s = square / px
+    A = np.array([[s, 0, -2 * px * s], [0, s, -2 * px * s], [0, 0, 1.0]])
+    cam_from_board = invert_transform(camera_to_world) @ board_to_world
+    Rt = cam_from_board[:3, [0, 1, 3]]
+    H = intr.K @ Rt @ A
+    img = cv2.warpPerspective(tex, H, (intr.width, intr.height), flags=cv2.INTER_LINEAR,
+                              borderValue=120)
+    return (img.astype(np.uint16) * 8)
+
+
+def test_checkerboard_recovers_the_relative_pose():
+    from kinfuse.calibrate.bodies import SensorBodies
+    from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+    from kinfuse.skeleton import K4ABT32
+
+    intr = _pinhole()
+    board = look_at((0, 0, 1200), (0, -1000, 1200))  # an upright board facing -y
+    poses = {"a": look_at((-500, -1300, 1300), (0, 0, 1100)),
+             "b": look_at((600, -1200, 1250), (0, 0, 1150))}
+    inputs = []
+    for name, T in poses.items():
+        ir = [(k * 33333, _board_image(intr, T, board, (8, 6), 80.0)) for k in range(4)]
+        inputs.append(SensorInput(name, SensorBodies.from_frames(name, K4ABT32, []),
+                                  depth=ArrayDepthSource(name, [], intr, ir=ir)))
+    r = calibrate(inputs, method="checkerboard", board=(8, 6), square_mm=80.0, world="sensor")
+    rot, trans = transform_error(relative_to_reference(r, "b"), _truth(poses, "b", "a"))
+    assert rot < 0.5 and trans < 10
+    assert r.extrinsics.diagnostics["b"]["reprojection_rms_px"] < 0.5
+    with pytest.raises(CalibrationError, match="no 9x6 checkerboard"):
+        calibrate(inputs, method="checkerboard", board=(9, 6), square_mm=80.0, world="sensor")
