@@ -31,8 +31,7 @@ _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
 
 class Track:
-    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys",
-                 "sensors")
+    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys")
 
     def __init__(self, born: int):
         self.row = -1  # index into the matcher's arrays once it has a fused skeleton
@@ -42,7 +41,6 @@ class Track:
         self.confirmed = False
         self.alive = True
         self.keys: set = set()  # associations (sensor, body_id) pointing here
-        self.sensors: frozenset = frozenset()  # sensor indices of the last frame
 
 
 def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
@@ -383,9 +381,6 @@ class TrackedMatcher:
             self.vel = np.concatenate([self.vel, np.zeros((len(new), 3))])
             self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
             rows = np.array([g.person.row for g in groups], np.int64)
-        sensor_of = obs.sensor.tolist()
-        for g in groups:
-            g.person.sensors = frozenset(sensor_of[n] for n in g.members)
         if self.facing is not None and groups:
             for i in self.facing.check(self.frame, [g.person for g in groups], pos,
                                        self.vel[rows] * 1e6):
@@ -394,7 +389,7 @@ class TrackedMatcher:
                 self.pos[r] = self.pos[r][self.js.mirror]
                 self.conf[r] = self.conf[r][self.js.mirror]
         if len(groups) > 1:
-            self._merge_duplicates(groups, pos)
+            self._merge_duplicates(groups, obs, pos)
         else:
             self.dup = {}
         self._end_tracks(t)
@@ -421,7 +416,7 @@ class TrackedMatcher:
         self.pos, self.conf = self.pos[keep], self.conf[keep]
         self.vel, self.t = self.vel[keep], self.t[keep]
 
-    def _merge_duplicates(self, groups: list[Group], pos: np.ndarray):
+    def _merge_duplicates(self, groups: list[Group], obs: Observations, pos: np.ndarray):
         pelvis = pos[:, self.pelvis]
         diff = pelvis[:, None] - pelvis[None]
         close = np.einsum("abi,abi->ab", diff, diff) < self.dup_gate_mm**2
@@ -431,8 +426,9 @@ class TrackedMatcher:
         counts = {}
         for i, j in np.argwhere(np.triu(close, 1)).tolist():
             a, b = groups[i].person, groups[j].person
-            if a.sensors & b.sensors:
-                continue
+            if set(obs.sensor[groups[i].members].tolist()) & set(
+                    obs.sensor[groups[j].members].tolist()):
+                continue  # one sensor sees both: two people
             d = np.sqrt(((pos[i, self.torso] - pos[j, self.torso]) ** 2).sum(-1)).mean()
             if d >= self.dup_gate_mm or not (a.alive and b.alive):
                 continue

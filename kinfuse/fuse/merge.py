@@ -38,20 +38,20 @@ class Merger:
             return obs.positions_mm[idx], obs.quat_wxyz[idx], obs.confidence[idx]
         valid = members >= 0  # padding (-1) gathers the last body, weighted 0 below
         X = obs.positions_mm[members]  # (P, S, J, 3)
-        C = obs.confidence[members] * valid[:, :, None]  # (P, S, J)
+        C = obs.confidence[members]  # (P, S, J)
+        if not valid.all():
+            C[~valid] = Confidence.NONE
         w0 = self.weights[C]
         w = w0
-        if self.iterations:
-            if has_ref is not None and has_ref.any():
-                rw = (self.ref_weight * has_ref)[:, None]  # (P, 1)
-                ref_term = rw[..., None] * ref_mm
-            else:
-                rw, ref_term = 0.0, 0.0
+        if self.iterations and has_ref is not None and has_ref.any():
+            rw = self.ref_weight * has_ref
+            ref_term = rw[:, None, None] * ref_mm
+            den = (w0.sum(1) + rw[:, None])[..., None]
             for _ in range(self.iterations):
-                den = w.sum(1) + rw
-                m = (np.einsum("psj,psji->pji", w, X) + ref_term) / np.maximum(den, 1e-12)[..., None]
+                m = (np.einsum("psj,psji->pji", w, X) + ref_term) / np.maximum(den, 1e-12)
                 r = X - m[:, None]
                 w = w0 / (1.0 + np.einsum("psji,psji->psj", r, r) * self._inv_sigma2)
+                den = (w.sum(1) + rw[:, None])[..., None]
         wn = w.sum(1)  # (P, J)
         pos = np.einsum("psj,psji->pji", w, X) / np.maximum(wn, 1e-12)[..., None]
         empty = wn <= 0
@@ -59,9 +59,8 @@ class Merger:
             plain = np.einsum("ps,psji->pji", valid, X) / valid.sum(1)[:, None, None]
             pos[empty] = plain[empty]
         Q = obs.quat_wxyz[members]  # (P, S, J, 4)
-        # Sign-align to the first source (always valid), weight, normalise.
-        sign = np.where(np.einsum("psjk,pjk->psj", Q, Q[:, 0]) < 0, -1.0, 1.0)
-        q = np.einsum("psj,psjk->pjk", w * sign, Q)
+        # Sign-align to the first source (always valid) by signing the weights; normalise.
+        q = np.einsum("psj,psjk->pjk", np.copysign(w, np.einsum("psjk,pjk->psj", Q, Q[:, 0])), Q)
         qn = np.sqrt(np.einsum("pjk,pjk->pj", q, q))
         bad = qn < 1e-12
         if bad.any():
