@@ -247,3 +247,30 @@ def test_custom_weights_change_the_merge(session, tmp_path):
     pb = np.array([x["joint_positions"] for x in b["bodies"]])
     assert pa.shape == pb.shape and not np.allclose(pa, pb)
     assert K4ABT32.n_joints == pa.shape[1]
+
+
+def test_follow_reads_streams_that_are_still_growing(session, tmp_path):
+    """--follow: frames appended while fusing are fused too (the reader stops after 2 s idle)."""
+    import threading
+    import time
+
+    _, paths, ext = session
+    grown = []
+    for p in paths:
+        lines = open(p, "rb").read().splitlines(keepends=True)
+        q = tmp_path / p.name
+        q.write_bytes(b"".join(lines[:31]))  # header + 30 frames now, the rest later
+        grown.append((q, lines[31:91]))
+
+    def append():
+        for k in range(0, 60, 10):
+            time.sleep(0.05)
+            for q, rest in grown:
+                with open(q, "ab") as f:
+                    f.write(b"".join(rest[k:k + 10]))
+
+    writer = threading.Thread(target=append)
+    writer.start()
+    s = fuse_streams([q for q, _ in grown], ext, tmp_path / "o.jsonl", follow=True)
+    writer.join()
+    assert s.frames == 90 and s.multi_source_person_frames > 100
