@@ -186,3 +186,28 @@ def test_checkerboard_recovers_the_relative_pose():
     assert r.extrinsics.diagnostics["b"]["reprojection_rms_px"] < 0.5
     with pytest.raises(CalibrationError, match="no 9x6 checkerboard"):
         calibrate(inputs, method="checkerboard", board=(9, 6), square_mm=80.0, world="sensor")
+
+
+def test_calibrate_from_a_capture_mcap(tmp_path, scene):
+    from test_calibrate_synth import DATA
+
+    from kinfuse.io.mcap import McapCaptureWriter
+    from kinfuse.skeleton import BodyFrame
+
+    session, poses, inputs = scene
+    raw = (DATA / "calibration.json").read_bytes()
+    path = tmp_path / "capture.mcap"
+    with McapCaptureWriter(path) as w:
+        for inp in inputs:
+            w.add_sensor(inp.sensor, calibration_json=raw)
+        for inp in inputs:
+            t, pos, q, conf = session[inp.sensor]
+            for k in range(len(t)):
+                w.write_bodies(inp.sensor, BodyFrame(int(t[k]), k, np.array([1]), pos[k:k + 1],
+                                                     q[k:k + 1], conf[k:k + 1]))
+            for ts, depth in inp.depth.frames():
+                w.write_depth(inp.sensor, ts, depth)
+    r = calibrate([path], world="sensor")
+    assert r.method == "icp" and set(r.sensors) == {"k0", "k1"}
+    rot, trans = transform_error(relative_to_reference(r, "k1"), _truth(poses))
+    assert rot < 0.1 and trans < 5
