@@ -16,7 +16,7 @@ NFOV_RANGE_MM = 3860.0
 
 def _plane_axes(world: dict) -> tuple[int, int, str, str]:
     """Which two coordinates make a top view: x-y for a z-up floor frame, x-z for a camera frame."""
-    if world.get("up") == "z" or world.get("frame") == "floor":
+    if str(world.get("up", "")).lstrip("+") == "z" or world.get("frame") == "floor":
         return 0, 1, "x (mm)", "y (mm)"
     return 0, 2, "x (mm)", "z (mm)"
 
