@@ -75,8 +75,8 @@ class TrackedMatcher:
     def __init__(self, joint_set: JointSet, n_sensors: int, isolated: str = "confirm",
                  gate_mm: float = 300.0, keep_gate_mm: float = 500.0, bonus_mm: float = 150.0,
                  confirm_evidence: int = 3, drop_after: int = 3, recent_usec: int = 300_000,
-                 lost_usec: int = 10_000_000, revive_speed_mm_s: float = 500.0,
-                 revive_max_mm: float = 1500.0, dup_gate_mm: float = 200.0, dup_frames: int = 3,
+                 lost_usec: int = 20_000_000, revive_speed_mm_s: float = 1000.0,
+                 revive_max_mm: float = 3000.0, dup_gate_mm: float = 200.0, dup_frames: int = 3,
                  facing_check: bool = True):
         self.js = joint_set
         self.n_sensors = n_sensors
