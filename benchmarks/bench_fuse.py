@@ -72,13 +72,16 @@ def _fuse_once(inputs, extrinsics, out, matcher) -> tuple[float, int]:
     return time.process_time() - t0, summary.frames
 
 
+# VmHWM, not getrusage: ru_maxrss survives exec, so it would report the benchmark's own size.
 _MEMORY_SCRIPT = """
-import resource, sys
+import sys
 from kinfuse.fuse import fuse_streams
 d = sys.argv[1]
 fuse_streams([d + '/s0.bodies.jsonl', d + '/s1.bodies.jsonl'], d + '/truth/extrinsics.json',
              d + '/fused.jsonl', matcher=sys.argv[2])
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+for line in open('/proc/self/status'):
+    if line.startswith('VmHWM:'):
+        print(int(line.split()[1]))
 """
 
 
