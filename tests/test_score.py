@@ -150,3 +150,14 @@ def test_fused_file_checked(session, tmp_path):
     bad.write_text('{"kinfuse": "bodies", "version": 1}\n')
     with pytest.raises(FormatError, match="fused"):
         score_fused(bad, session)
+
+
+def test_session_json_of_the_session_writer(session):
+    """record's session.json lists sensors with their body stream files."""
+    (session / "s0.bodies.jsonl").rename(session / "north.jsonl")
+    (session / "session.json").write_text(json.dumps({
+        "kinfuse": "session", "sensors": [{"id": "s0", "bodies": "north.jsonl"},
+                                          {"id": "s1", "bodies": "s1.bodies.jsonl"}],
+        "truth": {"people": "truth/people.jsonl", "extrinsics": "truth/extrinsics.json"}}))
+    files = session_files(session)
+    assert files["streams"] == {"s0": session / "north.jsonl", "s1": session / "s1.bodies.jsonl"}
