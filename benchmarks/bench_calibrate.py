@@ -62,38 +62,51 @@ def _median_errors(runs):
     return float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
 
 
-def _icp_backends(sim) -> list[dict]:
-    """The measurement behind the ICP choice: library registrations on the same clouds."""
+def _icp_backends(sims) -> list[dict]:
+    """The measurement behind the ICP choice: the same clouds (static median depth plus the
+    synchronised person, cropped), refined from the same skeleton start by kinfuse's floor +
+    yaw/position Gauss-Newton and by whole 6-DOF registrations of the two libraries."""
     from kinfuse.calibrate import api
     from kinfuse.calibrate.associate import associate
     from kinfuse.calibrate.icp import floor_plane, refine_icp, synchronised_person
     from kinfuse.calibrate.skeleton import estimate_skeleton
 
-    sin = {i.sensor: i for i in _inputs(sim, depth=True)}
-    dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
-    corr = associate(sin[src].bodies, sin[dst].bodies)
-    est = estimate_skeleton(corr, sin[dst].bodies.joint_set)
-    clouds = api._load_clouds(sin, {(src, dst): corr}, lambda *a, **k: None)
-    floors = {n: floor_plane(c.full, api._up_hint(sin[n])) for n, c in clouds.items()}
-    ps, pd, _ = synchronised_person(clouds[src], clouds[dst])
-    sp = np.vstack([clouds[src].points, ps]).astype(float)
-    dp = np.vstack([clouds[dst].points, pd]).astype(float)
-    truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+    results = {b: [] for b in ("kinfuse", "open3d", "small_gicp")}
+    notes = {}
+    for sim in sims:
+        sin = {i.sensor: i for i in _inputs(sim, depth=True)}
+        dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
+        corr = associate(sin[src].bodies, sin[dst].bodies)
+        est = estimate_skeleton(corr, sin[dst].bodies.joint_set)
+        clouds = api._load_clouds(sin, {(src, dst): corr}, lambda *a, **k: None)
+        floors = {n: floor_plane(c.full, api._up_hint(sin[n])) for n, c in clouds.items()}
+        ps, pd, _ = synchronised_person(clouds[src], clouds[dst])
+        sp = np.vstack([clouds[src].points, ps]).astype(float)
+        dp = np.vstack([clouds[dst].points, pd]).astype(float)
+        truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+        for backend in results:
+            try:
+                t0 = time.perf_counter()
+                res = refine_icp(sp, dp, est.T, floors[src], floors[dst], backend=backend)
+                dt = time.perf_counter() - t0
+            except Exception as e:  # small_gicp is optional: say so instead of failing
+                notes[backend] = f"not measured ({e})"
+                continue
+            rot, trans = transform_error(res.T_icp, truth)
+            results[backend].append((rot, trans, dt, res.accepted))
     rows = []
-    for backend in ("kinfuse", "open3d", "small_gicp"):
-        try:
-            t0 = time.perf_counter()
-            res = refine_icp(sp, dp, est.T, floors[src], floors[dst], backend=backend)
-            dt = time.perf_counter() - t0
-        except Exception as e:  # small_gicp is optional: say so instead of failing the bench
+    for backend, runs in results.items():
+        if not runs:
             rows.append(_row(f"icp backend {backend}", float("nan"), "deg",
-                             note=f"icp backend {backend}: not measured ({e})"))
+                             note=f"icp backend {backend}: {notes.get(backend)}"))
             continue
-        rot, trans = transform_error(res.T_icp, truth)
-        rows.append(_row(f"icp backend {backend}: rotation error (raw result)", rot, "deg",
-                         note=f"backend {backend}: {rot:.3f} deg / {trans:.1f} mm from the truth "
-                              f"in {dt:.1f} s, accepted={res.accepted} {res.reason}".rstrip()))
-        rows.append(_row(f"icp backend {backend}: translation error (raw result)", trans, "mm",
+        rot, trans = _median_errors(runs)
+        dt = float(np.median([r[2] for r in runs]))
+        per = [(round(r[0], 3), round(r[1], 1), r[3]) for r in runs]
+        rows.append(_row(f"icp backend {backend}, paper: rotation error (raw)", rot, "deg",
+                         note=f"backend {backend} per seed (deg, mm, accepted): {per}; median "
+                              f"{dt:.1f} s"))
+        rows.append(_row(f"icp backend {backend}, paper: translation error (raw)", trans, "mm",
                          digits=1))
     return rows
 
@@ -123,10 +136,10 @@ def run(quick: bool = False) -> list[dict]:
 
     # 2. icp on the paper's set-up, and skeleton on the same data
     icp, skel_p = [], []
-    first = None
+    sims = []
     for seed in seeds:
         sim = simulate("paper", seed=seed, seconds=30.0, depth=True, depth_fps=2.0)
-        first = first or sim
+        sims.append(sim)
         inputs = _inputs(sim, depth=True)
         icp.append(_errors(calibrate(inputs, method="icp", world="sensor"), sim.extrinsics))
         skel_p.append(_errors(calibrate(inputs, method="skeleton", world="sensor"),
@@ -140,7 +153,8 @@ def run(quick: bool = False) -> list[dict]:
         _row("skeleton, paper set-up: rotation error", rs, "deg"),
         _row("skeleton, paper set-up: translation error", ts, "mm", digits=1),
     ]
-    rows += _icp_backends(first)
+    rows += _icp_backends(sims)
+    del sims
 
     # 3. poor overlap: icp on the walk scene (no calibration objects) must not be worse
     sim = simulate("walk", seed=1, seconds=30.0, depth=True, depth_fps=2.0)

@@ -206,7 +206,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
             if res.accepted:
                 ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
                 if not ok:
-                    res.accepted = False
+                    res.accepted, res.floor_aligned = False, False
                     res.reason = (f"ICP result contradicts the skeletons (median joint residual "
                                   f"{ri:.0f} mm vs {rs:.0f} mm at the start)")
                     res.T = start
@@ -214,11 +214,15 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
             if res.accepted:
                 n = max(res.src_points, 1)
                 rmse = res.inlier_rmse_mm
+                trans_sigma = float(rmse / np.sqrt(n / 50))
+                if res.note:  # one horizontal direction still rests on the skeletons
+                    warnings.append(f"{e.src}->{e.dst}: {res.note}")
+                    trans_sigma = max(trans_sigma, e.trans_sigma_mm)
                 final_edges.append(PairEstimate(
                     e.src, e.dst, res.T, "icp", frames_used=res.frames, points_used=res.src_points,
                     residual_rms_mm=e.residual_rms_mm,
                     rot_sigma_deg=float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50))),
-                    trans_sigma_mm=float(rmse / np.sqrt(n / 50)), info=dict(e.info)))
+                    trans_sigma_mm=trans_sigma, info=dict(e.info)))
             elif res.floor_aligned:
                 warnings.append(f"{e.src}->{e.dst}: ICP kept the floor alignment only (yaw and "
                                 f"position from the skeletons): {res.reason}")
@@ -254,7 +258,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
                        icp_accepted=icp.accepted, icp_moved_deg=icp.moved_deg,
                        icp_moved_mm=icp.moved_mm, icp_points=icp.src_points,
                        icp_frames=icp.frames, icp_reason=icp.reason,
-                       icp_floor_aligned=icp.floor_aligned)
+                       icp_floor_aligned=icp.floor_aligned, icp_face_spread=icp.spread)
         pair_rows.append(row)
     for s in order:
         if s == reference:

@@ -212,7 +212,9 @@ def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
                     if sensor not in with_depth:
                         raise
                 if sensor in with_depth:
-                    _set_depth(slot(sensor), McapDepthSource(p, sensor))
+                    b = slot(sensor).bodies
+                    _set_depth(slot(sensor), McapDepthSource(
+                        p, sensor, b.time_offset_usec if b is not None else 0))
         elif kind in ("bodies_jsonl", "k4abt_json", "ntu"):
             add_bodies(_load_bodies(p), p)
         else:
