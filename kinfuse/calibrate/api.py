@@ -82,6 +82,10 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
     sensor (the reference's frame). body: the reference person's body id in the reference
     sensor, or {sensor: body id}. report: a PNG path for the calibration picture. output: where
     to write the extrinsics JSON (only when calibration succeeded). progress(done, total, note).
+    board / square_mm: checkerboard inner corners and square size. icp_backend: kinfuse (the
+    floor + yaw/position refinement) or open3d / small_gicp (whole 6-DOF registration, kept for
+    the comparison in benchmarks/bench_calibrate.py). Raises CalibrationError (nothing written)
+    when the inputs cannot give trustworthy extrinsics, saying what to record instead.
     """
     t0 = time.perf_counter()
     if method not in METHODS:

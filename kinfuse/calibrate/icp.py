@@ -11,7 +11,10 @@ by what constrains what:
    standing still), with normal-compatibility rejection and Tukey weights.
 Clouds are the temporal median of each sensor's depth frames (noise / ~sqrt(N), moving people
 vanish), cropped to a radius around the reference person's positions as in the paper (the floor
-beneath, the objects they stood beside). The result is accepted only if it converged with enough
+beneath, the objects they stood beside), plus the reference person themselves from depth frames
+both sensors took at the same instant (the same surfaces in both clouds). Directions the shared
+faces leave free (all parallel, as with boxes in one line) are held at the skeleton result by a
+weak prior and reported. The result is accepted only if it converged with enough
 vertical overlap in two directions, stayed plausibly close to the skeleton start and does not
 contradict the skeletons; otherwise the floor alignment alone is kept (never worse than the
 skeleton), or the skeleton result when there is no floor.
