@@ -114,8 +114,9 @@ class TrackedMatcher:
     def step(self, t: int, obs: Observations) -> list[Group]:
         self.frame += 1
         members: dict[Track, list[int]] = {}
-        self._d = np.full(obs.n, np.nan)  # per body: torso distance to its track, as reported
-        self._dm = np.full(obs.n, np.nan)  # ... and mirrored (flip repair reads these)
+        # Per body: torso distance to its track as reported and mirrored (flip repair reads
+        # these); NaN where not measured. The steady path replaces them whole.
+        self._d = self._dm = np.full(obs.n, np.nan)
         if obs.n:
             keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
             torso = obs.positions_mm[:, self.torso]
@@ -144,8 +145,11 @@ class TrackedMatcher:
         tracks = [a[0] for a in assoc]
         if len(set(zip([k[0] for k in keys], map(id, tracks), strict=True))) < len(keys):
             return False
-        rows = np.array([tr.row for tr in tracks])
-        if (rows < 0).any() or (dt[rows] > self.recent_usec).any():
+        rows = [tr.row for tr in tracks]
+        if min(rows) < 0:
+            return False
+        rows = np.array(rows)
+        if dt[rows].max() > self.recent_usec:
             return False
         d, dm = pair_costs(self._pred[rows][:, self.torso], torso, torso_m, okf)
         c = np.fmin(d, dm)
@@ -171,6 +175,7 @@ class TrackedMatcher:
     def _assign(self, t, obs, keys, dt, torso, torso_m, okf, members) -> list[int]:
         """The general frame: per sensor, Hungarian over all active tracks; then bodies nobody
         took are offered to the tracks not seen lately. Returns the bodies left over."""
+        self._d, self._dm = np.full(obs.n, np.nan), np.full(obs.n, np.nan)
         d, dm = torso_costs(self._pred[:, self.torso], torso, torso_m, okf)
         cost = np.fmin(d, dm)
         blind = np.isnan(cost).all(0)
@@ -336,9 +341,8 @@ class TrackedMatcher:
         """(P, S) flipped members: from the torso distances to the track as reported and
         mirrored that matching measured; new people by the detector's vote."""
         valid = members >= 0
-        d, dm = self._d[members], self._dm[members]
-        with np.errstate(invalid="ignore"):
-            flipped = (dm < detector.ratio * d) & (d - dm > detector.min_gain_mm) & valid
+        d, dm = self._d[members], self._dm[members]  # NaN (no measure) compares False
+        flipped = (dm < np.minimum(detector.ratio * d, d - detector.min_gain_mm)) & valid
         flipped &= has_ref[:, None]
         todo = ~has_ref & (valid.sum(1) >= 2)
         if todo.any():

@@ -46,12 +46,11 @@ class Merger:
         if self.iterations and has_ref is not None and has_ref.any():
             rw = self.ref_weight * has_ref
             ref_term = rw[:, None, None] * ref_mm
-            den = (w0.sum(1) + rw[:, None])[..., None]
             for _ in range(self.iterations):
-                m = (np.einsum("psj,psji->pji", w, X) + ref_term) / np.maximum(den, 1e-12)
+                den = np.maximum(w.sum(1) + rw[:, None], 1e-12)[..., None]
+                m = (np.einsum("psj,psji->pji", w, X) + ref_term) / den
                 r = X - m[:, None]
                 w = w0 / (1.0 + np.einsum("psji,psji->psj", r, r) * self._inv_sigma2)
-                den = (w.sum(1) + rw[:, None])[..., None]
         wn = w.sum(1)  # (P, J)
         pos = np.einsum("psj,psji->pji", w, X) / np.maximum(wn, 1e-12)[..., None]
         empty = wn <= 0
