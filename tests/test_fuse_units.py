@@ -87,10 +87,12 @@ def test_clock_goes_on_when_the_reference_stops_early():
     ref = SensorTimeline(_ListStream([_frame(k * 33_333, [1]) for k in range(3)]))
     other = SensorTimeline(_ListStream([_frame(k * 33_333 + 160, [1], ) for k in range(6)], "b"))
     times = []
-    for t in Clock([ref, other]):
+    clock = Clock([ref, other])
+    for t in clock:
         times.append(t)
         ref.at(t), other.at(t)
     assert len(times) == 6 and times[3] == 99_999
+    assert clock.reference_ended_usec == 66_666
 
 
 def test_clock_at_a_fixed_rate():

@@ -43,7 +43,8 @@ class FuseSummary:
     person_frames: int = 0
     multi_source_person_frames: int = 0
     relabelled_bodies: int = 0
-    held_bodies: int = 0
+    held_bodies: int = 0  # tracked: bodies held out while their association was in doubt
+    revived: int = 0  # tracked: people who kept their id after being hidden from every sensor
     first_usec: int | None = None
     last_usec: int | None = None
     sensors: dict[str, dict] = field(default_factory=dict)
@@ -148,14 +149,14 @@ def fuse_streams(
                                                            for s in sensors}, with_inputs, **header)
         else:
             writer = FusedJsonlWriter(output, js, sensors, **header)
+        clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
         try:
-            _run(timelines, Clock(timelines, sensors.index(reference) if reference else 0, rate_hz),
-                 poses, filt, m, flipper, merger, writer, sensors, js, summary, progress,
-                 with_inputs)
+            _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
+                 progress, with_inputs)
         except BaseException:
             writer.abandon()
             raise
-        _finish(summary, timelines, opened, filt, sensors, m)
+        _finish(summary, timelines, opened, filt, sensors, m, clock)
         writer.commit()
     return summary
 
@@ -253,9 +254,14 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
         summary.sensors[s] = {"bodies_used": int(used[k])}
 
 
-def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m):
+def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m, clock: Clock):
     end = max((tl.last_usec for tl in timelines if tl.last_usec is not None), default=None)
     summary.held_bodies = getattr(m, "held", 0)
+    summary.revived = getattr(m, "revived", 0)
+    if clock.reference_ended_usec is not None:
+        summary.warnings.append(
+            f"reference sensor {clock.reference.sensor} ended at "
+            f"{clock.reference_ended_usec / 1e6:.2f} s; the output went on at its frame rate")
     for k, (tl, stream, s) in enumerate(zip(timelines, opened, sensors, strict=True)):
         info = summary.sensors.setdefault(s, {"bodies_used": 0})
         info.update(path=stream.info.path, frames=tl.frames, interpolated=tl.interpolated,

@@ -150,7 +150,6 @@ class Clock:
         if t is None or ref.frames < 2:
             return
         step = (ref.last_usec - ref.first_usec) / (ref.frames - 1)
-        self.reference_ended_usec = t
         k = 1
         while True:
             tk = t + int(round(k * step))
@@ -158,5 +157,6 @@ class Clock:
                 tl.skip_before(tk - tl.hold_usec)
             if all(tl.next is None for tl in self.timelines):
                 return
+            self.reference_ended_usec = t
             yield tk
             k += 1

@@ -32,10 +32,6 @@ class Observations:
                    np.zeros((0, n_joints, 4)), np.zeros((0, n_joints), np.uint8),
                    np.zeros(0, bool))
 
-    def select(self, mask) -> Observations:
-        return Observations(self.sensor[mask], self.body_id[mask], self.positions_mm[mask],
-                            self.quat_wxyz[mask], self.confidence[mask], self.relabelled[mask])
-
 
 class RigPoses:
     """Every sensor's sensor_to_world, stacked so one instant's bodies of all sensors go to the
