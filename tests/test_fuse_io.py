@@ -116,3 +116,24 @@ def test_cli_bad_extrinsics_is_one_line(session, tmp_path):
                    '{"sensor_to_world": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}}}')
     res = CliRunner().invoke(app, ["fuse", *map(str, paths), "-e", str(ext)])
     assert res.exit_code == 2 and "not a rigid transform" in res.output
+
+
+def test_other_formats_and_joint_sets(data_dir, tmp_path):
+    """NTU RGB+D (Kinect v2, no timestamps) and offline_processor JSON fuse like any stream."""
+    ext = tmp_path / "ext.json"
+    ext.write_text(json.dumps({"kinfuse": "extrinsics", "version": 1, "sensors": {
+        s: {"sensor_to_world": np.eye(4).tolist()} for s in ("fmt_ntu", "fmt_offline_processor")}}))
+    out = tmp_path / "ntu.mcap"
+    s = fuse_streams([data_dir / "fmt_ntu.skeleton"], ext, out, isolated="include")
+    assert s.frames == 3 and s.people >= 1
+    with FusedReader(out) as r:
+        frames = list(r)
+    assert r.info.joint_set.name == "kinect_v2_25" and frames[1].timestamp_usec == 33_333
+    assert frames[0].positions_mm.shape[1:] == (25, 3)
+    s = fuse_streams([data_dir / "fmt_offline_processor.json"], ext, tmp_path / "op.jsonl",
+                     isolated="include")
+    assert s.frames >= 4 and s.person_frames > 0
+    from kinfuse.errors import UsageError
+    with pytest.raises(UsageError, match="joint set"):
+        fuse_streams([data_dir / "fmt_ntu.skeleton", data_dir / "fmt_offline_processor.json"],
+                     ext, tmp_path / "x.jsonl")

@@ -279,7 +279,8 @@ def scene_entities(t_usec: int, prefix: str, ids, positions_mm: np.ndarray,
     bones = joint_set_.bones
     ts = _time(t_usec)
     life = {"sec": 0, "nsec": 200_000_000}  # a person nobody sees any more fades out
-    head = joint_set_.index("HEAD") if "HEAD" in joint_set_.joint_names else 0
+    names = joint_set_.joint_names
+    head = names.index("HEAD") if "HEAD" in names else names.index("Head") if "Head" in names else 0
     entities = []
     for i, pid in enumerate(ids):
         seen = confidence[i] > Confidence.NONE
