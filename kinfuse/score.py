@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from kinfuse.errors import FormatError, UsageError
-from kinfuse.geometry import apply_transform
+from kinfuse.geometry import apply_transform, invert_transform
 from kinfuse.io import open_stream
 from kinfuse.io.extrinsics import read_extrinsics
 from kinfuse.io.fused import FusedReader
@@ -92,6 +92,24 @@ def _joint_error(pos: np.ndarray, conf: np.ndarray, truth: np.ndarray) -> float:
     return float(np.linalg.norm(pos[ok] - truth[ok], axis=1).mean())
 
 
+def world_alignment(fused_header: dict, truth_extrinsics) -> np.ndarray | None:
+    """The transform from the fused file's world to the truth's world, through the reference
+    sensor (the poses the fuse run used are in its header); None when they are the same frame.
+
+    A calibrated world (floor below the reference sensor, say) differs from the simulator's by a
+    rigid motion; mapping through the reference keeps the other sensors' calibration error in the
+    fused error, as it should be.
+    """
+    poses = fused_header.get("sensor_to_world") or {}
+    common = [s for s in poses if s in truth_extrinsics.sensor_to_world]
+    if not common:
+        return None
+    ref = (fused_header.get("world") or {}).get("reference")
+    ref = ref if ref in common else common[0]
+    T = truth_extrinsics.pose(ref) @ invert_transform(np.asarray(poses[ref], dtype=float))
+    return None if np.allclose(T, np.eye(4), atol=1e-6) else T
+
+
 def score_fused(fused_path, session_dir, streams: dict | None = None,
                 tolerance_usec: int = TIME_TOLERANCE_USEC) -> dict:
     """The quality figures of a fused file against the session's truth (see module doc)."""
@@ -108,9 +126,12 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
         if fused.info.joint_set is not truth.joint_set:
             raise FormatError(fused_path, "line 1", f"joint set {fused.info.joint_set.name} "
                               f"differs from the truth's {truth.joint_set.name}")
+        align = world_alignment(fused.info.header, read_extrinsics(files["extrinsics"]))
         prev_t = None
         for frame, tf in _nearest(truth, fused, lambda f: f.timestamp_usec, tolerance_usec):
             c["frames"] += 1
+            if align is not None:
+                frame.positions_mm = apply_transform(align, frame.positions_mm)
             if tf is None:
                 c["frames_without_truth"] += 1
                 continue

@@ -143,7 +143,10 @@ def fuse_streams(
         m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **(matcher_options or {}))
         flipper = FlipDetector(js)
         merger = Merger(weights)
-        header = {"matcher": matcher}
+        # the world and poses go along so that a reader (and scoring) knows the frame
+        header = {"matcher": matcher, "world": extrinsics.world,
+                  "sensor_to_world": {s: np.round(extrinsics.sensor_to_world[s], 6).tolist()
+                                      for s in sensors}}
         if str(output).lower().endswith(".mcap"):
             writer = FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
                                                            for s in sensors}, with_inputs, **header)
