@@ -42,8 +42,20 @@ sample-data: $(STAMP)
 	  --people 2 --seconds 20 --depth-fps 1 --depth-from 14 --no-ir --out sample_data --force
 	@du -sh sample_data
 
+# The main job on sample_data/: calibrate (ICP on depth, from the skeletons), fuse to JSONL and
+# MCAP, then score against the simulator's ground truth and draw a top view.
 demo: $(STAMP)
-	@bash benchmarks/demo.sh $(KINFUSE) $(DEMO_OUT)
+	@mkdir -p $(DEMO_OUT)
+	$(KINFUSE) calibrate sample_data -o $(DEMO_OUT)/extrinsics.json --report $(DEMO_OUT)/calibration.png
+	$(KINFUSE) fuse sample_data/*.bodies.jsonl -e $(DEMO_OUT)/extrinsics.json -o $(DEMO_OUT)/fused.jsonl
+	$(KINFUSE) fuse sample_data/*.bodies.jsonl -e $(DEMO_OUT)/extrinsics.json -o $(DEMO_OUT)/fused.mcap --with-inputs
+	$(KINFUSE) inspect $(DEMO_OUT)/fused.jsonl $(DEMO_OUT)/extrinsics.json --truth sample_data --plot $(DEMO_OUT)/top_view.png
+	@echo
+	@echo "outputs in $(DEMO_OUT)/:"
+	@echo "  extrinsics.json   sensor poses (calibration.png shows the point clouds before/after ICP)"
+	@echo "  fused.jsonl       one line per frame of fused people (try: head -3 $(DEMO_OUT)/fused.jsonl | jq .)"
+	@echo "  fused.mcap        open in Foxglove (File > Open local file), add a 3D panel on /fused/scene"
+	@echo "  top_view.png      sensors, fields of view and the fused people's paths"
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache
