@@ -54,10 +54,18 @@ class Backend:
     sensors: list[SensorSpec]
 
     def __enter__(self):
+        try:
+            self.open()
+        except BaseException:
+            self.close()  # a half-opened rig (one device of three) is released
+            raise
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+    def open(self) -> None:
+        """Acquire devices or files; called on entering the context."""
 
     def close(self) -> None:
         pass

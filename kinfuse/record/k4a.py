@@ -177,14 +177,6 @@ class K4aBackend(Backend):
 
     # -- set-up --------------------------------------------------------------------------------
 
-    def __enter__(self):
-        try:
-            self.open()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
     def _k4a_call(self, what: str, fn, *args):
         pk = self._pk
         try:

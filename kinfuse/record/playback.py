@@ -44,14 +44,6 @@ class PlaybackBackend(Backend):
         self._readers: dict[str, MkvReader] = {}  # sensor id -> reader
         self._trackers: dict[str, object] = {}
 
-    def __enter__(self):
-        try:
-            self.open()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
     def open(self) -> None:
         readers = self._opened
         for path in self.paths:
