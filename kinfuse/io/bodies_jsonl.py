@@ -17,6 +17,7 @@ import orjson
 
 from kinfuse.errors import FormatError
 from kinfuse.io.base import AtomicOutput, BodyStream, StreamInfo, frame_from_bodies, frame_to_record
+from kinfuse.io.body_lines import BodyLineParser
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 VERSION = 1
@@ -138,9 +139,15 @@ class BodiesJsonlReader(BodyStream):
         J = self.info.joint_set.n_joints
         path = self.path
         loads = orjson.loads
+        fast = BodyLineParser(J).parse  # lines in our writer's layout; None: the general path
         lineno = 1
         for line in self._follow_lines() if self.follow else self.file:
             lineno += 1
+            frame = fast(line)
+            if frame is not None:
+                self.frames_read += 1
+                yield frame
+                continue
             try:
                 rec = loads(line)
             except orjson.JSONDecodeError as e:
