@@ -12,6 +12,7 @@ from kinfuse.errors import FormatError, UsageError
 from kinfuse.fuse import fuse_streams
 from kinfuse.fuse.synthetic import make_rig, write_session
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
+from kinfuse.io.extrinsics import read_extrinsics
 from kinfuse.io.fused import FusedReader
 from kinfuse.score import score_fused
 from kinfuse.skeleton import K4ABT32, BodyFrame
@@ -54,8 +55,11 @@ def test_output_format(session, tmp_path):
     out = tmp_path / "fused.jsonl"
     fuse_streams(paths, ext, out)
     header, *frames = _lines(out)
+    poses = header.pop("sensor_to_world")
     assert header == {"kinfuse": "fused", "version": 1, "joint_set": "k4abt32", "units": "mm",
-                      "frame": "world", "sensors": ["s0", "s1"], "matcher": "tracked"}
+                      "frame": "world", "sensors": ["s0", "s1"], "matcher": "tracked",
+                      "world": read_extrinsics(ext).world}
+    assert set(poses) == {"s0", "s1"} and np.array(poses["s0"]).shape == (4, 4)
     assert [f["timestamp_usec"] for f in frames] == sorted(f["timestamp_usec"] for f in frames)
     body = frames[-1]["bodies"][0]
     assert set(body) == {"id", "joint_positions", "joint_orientations", "joint_confidences",

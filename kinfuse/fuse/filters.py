@@ -66,18 +66,23 @@ class BodyFilter:
         self.dropped = {r: np.zeros(n_sensors, np.int64) for r in self.REASONS}
 
     def keep(self, sensor: np.ndarray, pos_sensor_mm: np.ndarray, pos_world_mm: np.ndarray,
-             confidence: np.ndarray) -> np.ndarray:
-        """sensor (N,); pos_*: (N, J, 3) in each body's sensor frame and the world; (N, J)."""
-        p = pos_sensor_mm[:, self.pelvis]
+             confidence: np.ndarray, pelvis_sensor_mm: np.ndarray | None = None) -> np.ndarray:
+        """sensor (N,); pos_*: (N, J, 3) in each body's sensor frame and the world; (N, J).
+        The pelvis in the sensor frame (N, 3) may be given instead of pos_sensor_mm."""
+        p = pos_sensor_mm[:, self.pelvis] if pelvis_sensor_mm is None else pelvis_sensor_mm
         d2 = np.einsum("ni,ni->n", p, p)
         near = d2 < self.min_d2
         far = d2 > self.max_d2
-        weak = np.count_nonzero(confidence, axis=1) < self.min_confident_joints
+        if self.min_confident_joints <= 1:  # any confident joint (a cheaper reduction)
+            weak = ~confidence.any(axis=1) if self.min_confident_joints == 1 else None
+        else:
+            weak = (confidence != 0).sum(1) < self.min_confident_joints
         out = (inside_polygon(pos_world_mm[:, self.pelvis, :2], self.area) == 0
                if self.area is not None else None)
-        bad = near | far | weak
-        if out is not None:
-            bad |= out
+        bad = near | far
+        for mask in (weak, out):
+            if mask is not None:
+                bad |= mask
         if bad.any():
             seen = np.zeros(len(sensor), bool)
             for reason, mask in (("near", near), ("far", far), ("area", out), ("weak", weak)):

@@ -173,22 +173,27 @@ def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):
             frames.append((k, f))
     if not frames:
         return Observations.empty(J), frames
+    # Each sensor's bodies go to the world with its own pose (one matrix product each), which
+    # is cheaper than gathering a pose per body.
+    pelvis = filt.pelvis
     if len(frames) == 1:
         k, f = frames[0]
-        sensor = np.full(f.n_bodies, k)
-        ids, pos, quat, conf = f.ids, f.positions_mm, f.quat_wxyz, f.confidence.copy()
+        sensor = poses.labels(k, f.n_bodies)
+        ids, conf = f.ids, f.confidence.copy()
+        world, quat = poses.sensor_to_world(k, f.positions_mm, f.quat_wxyz)
+        pelvis_mm = f.positions_mm[:, pelvis]
     else:
-        sensor = np.repeat([k for k, _ in frames], [f.n_bodies for _, f in frames])
+        sensor = np.concatenate([poses.labels(k, f.n_bodies) for k, f in frames])
         ids = np.concatenate([f.ids for _, f in frames])
-        pos = np.concatenate([f.positions_mm for _, f in frames])
-        quat = np.concatenate([f.quat_wxyz for _, f in frames])
         conf = np.concatenate([f.confidence for _, f in frames])
-    world = poses.positions(sensor, pos)
-    keep = filt.keep(sensor, pos, world, conf)
+        moved = [poses.sensor_to_world(k, f.positions_mm, f.quat_wxyz) for k, f in frames]
+        world = np.concatenate([w for w, _ in moved])
+        quat = np.concatenate([q for _, q in moved])
+        pelvis_mm = np.concatenate([f.positions_mm[:, pelvis] for _, f in frames])
+    keep = filt.keep(sensor, None, world, conf, pelvis_mm)
     if keep is not None:
         sensor, ids, world, quat, conf = sensor[keep], ids[keep], world[keep], quat[keep], conf[keep]
-    obs = Observations(sensor, ids, world, poses.orientations(sensor, quat), conf,
-                       np.zeros(len(sensor), bool))
+    obs = Observations(sensor, ids, world, quat, conf, np.zeros(len(sensor), bool))
     return obs, frames
 
 
@@ -208,6 +213,8 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
     S = len(sensors)
     used = np.zeros(S, np.int64)
     ids_seen: set[int] = set()
+    nobody = (np.zeros(0, np.int64), np.zeros((0, J, 3)), np.zeros((0, J, 4)),  # shared, read-only
+              np.zeros((0, J), np.uint8), [], np.zeros(0, bool), np.zeros(0, bool))
     for t in clock:
         obs, frames = _gather(t, timelines, poses, filt, J)
         inputs = _inputs(t, obs, frames, sensors) if with_inputs else None
@@ -226,25 +233,14 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
             used += np.bincount(obs.sensor, minlength=S)
         out = [i for i, g in enumerate(groups) if g.output]
         if out:
-            sensor_of = obs.sensor.tolist()
-            body_of = obs.body_id.tolist()
-            relabelled = obs.relabelled.tolist()
-            sources = [[(sensors[sensor_of[n]], body_of[n], relabelled[n])
-                        for n in groups[i].members] for i in out]
-            n_src = np.array([len(s) for s in sources])
-            if len(out) < len(groups):
-                pos, quat, conf = pos[out], quat[out], conf[out]
-            frame = FusedFrame(t, np.array([groups[i].id for i in out], np.int64), pos, quat,
-                               conf, sources, n_src == 1,
-                               np.array([any(r for _, _, r in s) for s in sources]))
+            frame = _fused_frame(t, groups, out, obs, pos, quat, conf, sensors)
             ids_seen.update(frame.ids.tolist())
             summary.person_frames += len(out)
-            summary.multi_source_person_frames += int((n_src > 1).sum())
+            n_isolated = int(frame.isolated.sum())
+            summary.multi_source_person_frames += len(out) - n_isolated
             summary.relabelled_bodies += int(frame.relabelled.sum())
         else:
-            frame = FusedFrame(t, np.zeros(0, np.int64), np.zeros((0, J, 3)),
-                               np.zeros((0, J, 4)), np.zeros((0, J), np.uint8), [],
-                               np.zeros(0, bool), np.zeros(0, bool))
+            frame = FusedFrame(t, *nobody)
         writer.write(frame, inputs)
         summary.frames += 1
         if summary.first_usec is None:
@@ -255,6 +251,21 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
     summary.people = len(ids_seen)
     for k, s in enumerate(sensors):
         summary.sensors[s] = {"bodies_used": int(used[k])}
+
+
+def _fused_frame(t: int, groups, out: list[int], obs: Observations, pos, quat, conf,
+                 sensors) -> FusedFrame:
+    """The output frame of groups[out] (merged skeletons pos, quat, conf over all groups)."""
+    names = [sensors[k] for k in obs.sensor.tolist()]
+    body_of = obs.body_id.tolist()
+    relabelled = obs.relabelled.tolist()
+    chosen = [groups[i] for i in out]
+    sources = [[(names[n], body_of[n], relabelled[n]) for n in g.members] for g in chosen]
+    if len(out) < len(groups):
+        pos, quat, conf = pos[out], quat[out], conf[out]
+    return FusedFrame(t, np.array([g.id for g in chosen], np.int64), pos, quat, conf, sources,
+                      np.array([len(s) == 1 for s in sources]),
+                      np.array([any(r for _, _, r in s) for s in sources]))
 
 
 def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m, clock: Clock):

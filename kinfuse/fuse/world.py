@@ -47,6 +47,18 @@ class RigPoses:
         L = np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
                       np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], axis=1)
         self.left_T = np.ascontiguousarray(np.transpose(L, (0, 2, 1)))  # (S, 4, 4)
+        self._labels = np.zeros((len(M), 0), np.int64)
+
+    def labels(self, k: int, n: int) -> np.ndarray:
+        """(n,) sensor index k, a read-only view (one instant's labels cost no allocation)."""
+        if n > self._labels.shape[1]:
+            self._labels = np.repeat(np.arange(len(self.matrices))[:, None], 2 * n, axis=1)
+            self._labels.flags.writeable = False
+        return self._labels[k, :n]
+
+    def sensor_to_world(self, k: int, pos_mm: np.ndarray, quat_wxyz: np.ndarray):
+        """(N, J, 3) positions and (N, J, 4) orientations of sensor k's bodies in the world."""
+        return pos_mm @ self.R_T[k] + self.t[k], quat_wxyz @ self.left_T[k]
 
     def positions(self, sensor: np.ndarray, pos_mm: np.ndarray) -> np.ndarray:
         """(N, J, 3) positions of bodies of sensors `sensor` (N,) in the world."""

@@ -59,17 +59,22 @@ def frame_record(frame: FusedFrame) -> dict:
     """A FusedFrame as its JSON-ready object (numpy arrays serialised by orjson)."""
     pos = np.round(frame.positions_mm, 1)
     quat = np.round(frame.quat_wxyz, 5)
-    conf = frame.confidence.astype(np.int64)
-    isolated = frame.isolated.tolist()
-    relabelled = frame.relabelled.tolist()
-    bodies = []
-    for i, pid in enumerate(frame.ids.tolist()):
-        sources = [{"sensor": s, "body_id": b, "relabelled": True} if r
-                   else {"sensor": s, "body_id": b} for s, b, r in frame.sources[i]]
-        bodies.append({"id": pid, "joint_positions": pos[i], "joint_orientations": quat[i],
-                       "joint_confidences": conf[i], "sources": sources,
-                       "isolated": isolated[i], "relabelled": relabelled[i]})
-    return {"timestamp_usec": int(frame.timestamp_usec), "bodies": bodies}
+    conf = frame.confidence  # orjson writes integer arrays of any width alike
+    if conf.dtype.kind not in "iu" or not conf.flags.c_contiguous:
+        conf = conf.astype(np.int64)
+    return {"timestamp_usec": int(frame.timestamp_usec), "bodies": [
+        {"id": pid, "joint_positions": p, "joint_orientations": q, "joint_confidences": c,
+         "sources": [{"sensor": s, "body_id": b, "relabelled": True} if r
+                     else {"sensor": s, "body_id": b} for s, b, r in sources],
+         "isolated": isolated, "relabelled": relabelled}
+        for pid, p, q, c, sources, isolated, relabelled in zip(
+            frame.ids.tolist(), pos, quat, conf, frame.sources, frame.isolated.tolist(),
+            frame.relabelled.tolist(), strict=True)]}
+
+
+def frame_line(frame: FusedFrame) -> bytes:
+    """One frame as its JSONL line, newline included."""
+    return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
 
 
 class FusedJsonlWriter:
@@ -83,7 +88,7 @@ class FusedJsonlWriter:
         self.file.write(orjson.dumps(header_record(joint_set_, sensors, **header_extra)) + b"\n")
 
     def write(self, frame: FusedFrame, inputs=None) -> None:
-        self.file.write(orjson.dumps(frame_record(frame), option=_NUMPY) + b"\n")
+        self.file.write(frame_line(frame))
         self.file.flush()
         self.frames_written += 1
 
@@ -314,8 +319,9 @@ class FusedMcapWriter:
     with `with_inputs`, {sensor: BodyFrame in world} of the same instant."""
 
     def __init__(self, path, joint_set_: JointSet, sensors: list[str],
-                 sensor_to_world: dict[str, np.ndarray], with_inputs: bool = False,
-                 **header_extra):
+                 poses: dict[str, np.ndarray], with_inputs: bool = False, **header_extra):
+        """poses: sensor_to_world per sensor; header_extra goes into the header (it may hold
+        its own "sensor_to_world", as the pipeline's does)."""
         from mcap.writer import Writer
 
         if str(path) == "-":
@@ -323,7 +329,7 @@ class FusedMcapWriter:
         self.out = AtomicOutput(path)
         self.js = joint_set_
         self.sensors = list(sensors)
-        self.poses = sensor_to_world
+        self.poses = poses
         self.with_inputs = with_inputs
         self.frames_written = 0
         self.writer = Writer(self.out.file)
