@@ -8,7 +8,8 @@ Most of the time of reading a body stream went into building nested Python lists
    same brackets, J joints of 3 and 4 values, J confidences, no spaces, no exponents, no null;
 2. blanking the keys and brackets leaves the numbers separated by commas: one orjson.loads of
    that flat list checks every number's JSON syntax and yields them in order;
-3. one conversion to float64, then the bodies are a reshaped (N, 1 + 8J) matrix.
+3. one struct.pack to float64 (the cheapest conversion of a list of Python numbers), then the
+   bodies are a reshaped (N, 1 + 8J) matrix.
 
 Anything else (other layouts, exponents, null joints, wrong types or ranges) returns None and
 the reader takes its general path, so results and error messages are those of that path.
@@ -16,7 +17,7 @@ the reader takes its general path, so results and error messages are those of th
 
 from __future__ import annotations
 
-from array import array
+from struct import Struct
 
 import numpy as np
 import orjson
@@ -28,7 +29,6 @@ _NUMBER_CHARS = b"-.0123456789"
 # become spaces (not deleted, so that a digit slipped into a key cannot join a number).
 _STRUCTURE_CHARS = b'"_:[]{}abcdefghijklmnopqrstuvwxyz'
 _BLANK_STRUCTURE = bytes.maketrans(_STRUCTURE_CHARS, b" " * len(_STRUCTURE_CHARS))
-_MAX_EXACT_ID = float(2**53)  # ids pass through float64: beyond this they would not be exact
 
 
 class BodyLineParser:
@@ -42,11 +42,12 @@ class BodyLineParser:
                       b'"joint_orientations":[' + b"[,,,],".join([b""] * J) + b'[,,,]],'
                       b'"joint_confidences":[' + b"," * (J - 1) + b"]}")
         self._tail = b"]}\n"
-        self._skeletons: dict[int, tuple[bytes, int]] = {}  # skeleton length -> (skeleton, n)
+        # skeleton length -> (skeleton, number of bodies, packer of all the line's numbers)
+        self._skeletons: dict[int, tuple[bytes, int, Struct]] = {}
 
-    def _skeleton(self, length: int) -> tuple[bytes, int] | None:
+    def _skeleton(self, length: int) -> tuple[bytes, int, Struct] | None:
         """The skeleton of a line of this length, if one exists (each body count has its own
-        length), and its number of bodies."""
+        length), its number of bodies and a packer of its numbers as float64."""
         known = self._skeletons.get(length)
         if known is None:
             extra = length - len(self._head) - len(self._tail)  # n bodies and n - 1 commas
@@ -54,7 +55,7 @@ class BodyLineParser:
             if n < 0 or rest or len(self._skeletons) >= 256:
                 return None
             skeleton = self._head + b",".join([self._body] * n) + self._tail
-            known = self._skeletons[length] = (skeleton, n)
+            known = self._skeletons[length] = (skeleton, n, Struct(f"{2 + n * self.width}d"))
         return known
 
     def parse(self, line: bytes) -> BodyFrame | None:
@@ -76,16 +77,16 @@ class BodyLineParser:
         J = self.n_joints
         if not n:
             return BodyFrame.empty(J, ts, fid)
-        flat = np.frombuffer(array("d", values), np.float64)
-        bodies = flat[2:].reshape(n, self.width)
-        ids = bodies[:, 0]
-        if np.abs(ids).max() >= _MAX_EXACT_ID:
+        try:  # ids as the general path converts them (from the parsed numbers, exactly)
+            ids = np.array(values[2::self.width], np.int64)
+        except OverflowError:
             return None
-        int_ids = ids.astype(np.int64)
+        flat = np.frombuffer(known[2].pack(*values), np.float64)
+        bodies = flat[2:].reshape(n, self.width)
         conf = bodies[:, 1 + 7 * J:]
         levels = conf.astype(np.uint8)
         # levels 0..3 written as integers; anything else is the general path's to judge
-        if not ((int_ids == ids).all() and (levels == conf).all() and levels.max() <= 3):
+        if not ((levels == conf).all() and levels.max() <= 3):
             return None
-        return BodyFrame(ts, fid, int_ids, bodies[:, 1:1 + 3 * J].reshape(n, J, 3),
+        return BodyFrame(ts, fid, ids, bodies[:, 1:1 + 3 * J].reshape(n, J, 3),
                          bodies[:, 1 + 3 * J:1 + 7 * J].reshape(n, J, 4), levels)
