@@ -4,11 +4,12 @@ Quality bars (issue 5) on the simulator's `crowd` (3 sensors, 8 people) and `fac
 facing each other, 3 people) scenes (seed 1, 60 s; --quick: 20 s), each fused with the true
 extrinsics by both matchers and scored with kinfuse.score (the code `inspect --truth` runs).
 
-Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), on one
-core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures the
-neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
-with orjson (interleaved in the same run, medians); peak memory (max RSS of a fresh process)
-for a 10-minute input against a 1-minute one.
+Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), pinned to
+one core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures
+the neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
+with orjson (interleaved in the same run, medians), with how much of fuse its own reading and
+writing take; peak memory (max RSS of a fresh process) for a 10-minute input against a 1-minute
+one.
 """
 
 from __future__ import annotations
@@ -64,6 +65,30 @@ def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
     return elapsed
 
 
+def _stages(inputs: list[Path], fused: Path, out: Path) -> tuple[float, float]:
+    """Seconds kinfuse's own reading (every input frame) and writing (every fused frame) take,
+    the two ends of fuse that the orjson loop mirrors."""
+    from kinfuse.io.bodies_jsonl import BodiesJsonlReader
+    from kinfuse.io.fused import FusedJsonlWriter, FusedReader
+
+    t0 = time.process_time()
+    for p in inputs:
+        with BodiesJsonlReader(p) as r:
+            for _ in r:
+                pass
+    read = time.process_time() - t0
+    with FusedReader(fused) as r:
+        frames = list(r)
+        info = r.info
+    w = FusedJsonlWriter(out, info.joint_set, info.sensors)
+    t0 = time.process_time()
+    for f in frames:
+        w.write(f)
+    write = time.process_time() - t0
+    w.commit()
+    return read, write
+
+
 def _fuse_once(inputs, extrinsics, out, matcher) -> tuple[float, int]:
     from kinfuse.fuse import fuse_streams
 
@@ -92,11 +117,20 @@ def _peak_rss_kb(session: Path, matcher: str) -> int:
     return int(out.stdout.strip().splitlines()[-1])
 
 
+def _one_core():
+    """Pin this process to one core (the issue's "one core"; no second BLAS thread either);
+    returns the affinity to restore."""
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(allowed)})
+    return allowed
+
+
 def speed_rows(quick: bool) -> list[dict]:
     from kinfuse.fuse.synthetic import make_rig, write_session
 
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuse_"))
+    allowed = _one_core()
     try:
         rig = make_rig(2, 6, seed=7, room_mm=7000.0, fov_deg=120.0)
         short = tmp / "short"
@@ -104,14 +138,16 @@ def speed_rows(quick: bool) -> list[dict]:
         ext = short / "truth" / "extrinsics.json"
         for matcher in ("tracked", "paper"):
             fused = short / f"fused_{matcher}.jsonl"
-            fuse_t, base_t = [], []
+            fuse_t, base_t, read_t, write_t = [], [], [], []
             for _ in range(3 if quick else 5):
                 dt, frames = _fuse_once(inputs, ext, fused, matcher)
                 fuse_t.append(dt)
                 base_t.append(_baseline(inputs, fused, short / "baseline.jsonl"))
-            fuse_t.sort()
-            base_t.sort()
-            f_med, b_med = fuse_t[len(fuse_t) // 2], base_t[len(base_t) // 2]
+                read, write = _stages(inputs, fused, short / "rewritten.jsonl")
+                read_t.append(read)
+                write_t.append(write)
+            f_med, b_med, r_med, w_med = (sorted(x)[len(x) // 2]
+                                          for x in (fuse_t, base_t, read_t, write_t))
             fps = frames / f_med
             ratio = f_med / b_med
             rows.append({"name": f"{matcher}: fused frames/s (2 sensors x 6 people, JSONL)",
@@ -121,7 +157,11 @@ def speed_rows(quick: bool) -> list[dict]:
                          "value": round(ratio, 2), "unit": "x", "target": "<= 2.0",
                          "ok": ratio <= 2.0,
                          "note": f"{matcher}: fuse {f_med * 1e6 / frames:.0f} us/frame, "
-                                 f"orjson loop {b_med * 1e6 / frames:.0f} us/frame"})
+                                 f"orjson loop {b_med * 1e6 / frames:.0f} us/frame; of fuse, "
+                                 f"reading the inputs {r_med * 1e6 / frames:.0f}, writing the "
+                                 f"output {w_med * 1e6 / frames:.0f}, the rest (sync, world, "
+                                 f"filters, matching, flips, merge) "
+                                 f"{(f_med - r_med - w_med) * 1e6 / frames:.0f}"})
         long = tmp / "long"
         write_session(rig, long, 120.0 if quick else 600.0)
         for matcher in ("tracked",) if quick else ("tracked", "paper"):
@@ -133,6 +173,7 @@ def speed_rows(quick: bool) -> list[dict]:
                          "ok": ratio <= 1.2,
                          "note": f"{matcher}: max RSS {small / 1024:.0f} MiB vs {big / 1024:.0f} MiB"})
     finally:
+        os.sched_setaffinity(0, allowed)
         shutil.rmtree(tmp, ignore_errors=True)
     return rows
 

@@ -13,7 +13,7 @@ from kinfuse.cli.app import app
 from kinfuse.fuse import fuse_streams
 from kinfuse.fuse.synthetic import make_rig, write_session
 from kinfuse.io import open_stream
-from kinfuse.io.fused import FusedReader
+from kinfuse.io.fused import FusedFrame, FusedReader, frame_line, frame_record
 from kinfuse.io.mcap import McapCaptureWriter
 
 
@@ -22,6 +22,26 @@ def session(tmp_path_factory):
     d = tmp_path_factory.mktemp("synth_io")
     paths = write_session(make_rig(2, 2, seed=5, room_mm=6000.0, fov_deg=110.0), d, 3.0)
     return d, paths, d / "truth" / "extrinsics.json"
+
+
+@pytest.mark.parametrize("conf_dtype", [np.uint8, np.int64, np.float64, bool])
+def test_fused_line_is_the_frame_record_as_json(conf_dtype):
+    rng = np.random.default_rng(1)
+    P, J = 4, 32
+    pos = rng.normal(0, 2000, (P, J, 3))
+    pos[0, 3] = np.nan
+    pos[1, 4] = -0.0
+    quat = rng.normal(size=(P, J, 4))
+    conf = rng.integers(0, 4, (P, J)).astype(conf_dtype)
+    frame = FusedFrame(123, np.array([5, 1, 9, 2]), pos, quat, conf[:, ::-1],
+                       [[("a", 1, False)], [("a", 2, True), ("b", 7, False)], [("b\"x", 3, False)],
+                        [("a", 4, False)]], np.array([True, False, True, True]),
+                       np.array([False, True, False, False]))
+    line = frame_line(frame)
+    assert line == orjson.dumps(frame_record(frame), option=orjson.OPT_SERIALIZE_NUMPY) + b"\n"
+    back = orjson.loads(line)["bodies"]
+    assert back[1]["sources"][0] == {"sensor": "a", "body_id": 2, "relabelled": True}
+    assert back[0]["joint_confidences"] == conf[0, ::-1].astype(int).tolist()
 
 
 def test_mcap_output_for_foxglove(session, tmp_path):

@@ -119,6 +119,40 @@ def test_rig_poses_rotate_positions_and_orientations():
     assert np.allclose(qw[1], quat_multiply(matrix_to_quat(R), q[1]))
 
 
+def test_rig_poses_per_sensor_transform_matches_the_per_body_one():
+    rng = np.random.default_rng(2)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R[:, 0] *= np.sign(np.linalg.det(R))  # a rotation, not a reflection
+    poses = RigPoses([np.eye(4), make_transform(R, [100, -200, 3000])])
+    pos = rng.normal(0, 2000, (3, J, 3))
+    q = rng.normal(size=(3, J, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    w, qw = poses.sensor_to_world(1, pos, q)
+    np.testing.assert_array_equal(w, poses.positions(np.ones(3, int), pos))
+    np.testing.assert_array_equal(qw, poses.orientations(np.ones(3, int), q))
+    labels = poses.labels(1, 3)
+    assert labels.tolist() == [1, 1, 1] and poses.labels(0, 5).tolist() == [0] * 5
+    with pytest.raises(ValueError):
+        labels[0] = 0  # shared between instants: read-only
+
+
+@pytest.mark.parametrize("min_joints", [0, 1, 2, 5])
+def test_filter_weak_bodies_by_count_of_confident_joints(min_joints):
+    f = BodyFilter(K4ABT32.pelvis_index, 1, min_distance_mm=0, max_range_mm=None,
+                   min_confident_joints=min_joints)
+    pos = np.zeros((6, J, 3))
+    pos[:, :, 2] = 2000
+    conf = np.zeros((6, J), np.uint8)
+    for n in range(6):
+        conf[n, :n] = 1 + n % 3  # body n has n confident joints
+    keep = f.keep(np.zeros(6, int), pos, pos, conf)
+    expected = [n >= min_joints for n in range(6)]
+    assert (keep is None and all(expected)) or keep.tolist() == expected
+    # the sensor-frame pelvis alone gives the same answer
+    keep2 = f.keep(np.zeros(6, int), None, pos, conf, pos[:, K4ABT32.pelvis_index])
+    assert (keep2 is None and keep is None) or keep2.tolist() == keep.tolist()
+
+
 def test_filter_counts_each_reason():
     f = BodyFilter(K4ABT32.pelvis_index, 2, min_distance_mm=500, max_range_mm=4000,
                    min_confident_joints=5,
