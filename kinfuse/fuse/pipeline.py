@@ -261,11 +261,12 @@ def _fused_frame(t: int, groups, out: list[int], obs: Observations, pos, quat, c
     relabelled = obs.relabelled.tolist()
     chosen = [groups[i] for i in out]
     sources = [[(names[n], body_of[n], relabelled[n]) for n in g.members] for g in chosen]
+    flags = np.array([(len(g.members) == 1, any(relabelled[n] for n in g.members))
+                      for g in chosen], bool).reshape(-1, 2)
     if len(out) < len(groups):
         pos, quat, conf = pos[out], quat[out], conf[out]
     return FusedFrame(t, np.array([g.id for g in chosen], np.int64), pos, quat, conf, sources,
-                      np.array([len(s) == 1 for s in sources]),
-                      np.array([any(r for _, _, r in s) for s in sources]))
+                      flags[:, 0], flags[:, 1])
 
 
 def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m, clock: Clock):
