@@ -36,36 +36,45 @@ class Merger:
         if members.shape[1] == 1:
             idx = members[:, 0]
             return obs.positions_mm[idx], obs.quat_wxyz[idx], obs.confidence[idx]
-        valid = members >= 0  # padding (-1) gathers the last body, weighted 0 below
-        X = obs.positions_mm[members]  # (P, S, J, 3)
-        C = obs.confidence[members]  # (P, S, J)
-        if not valid.all():
-            C[~valid] = Confidence.NONE
+        X = obs.positions_mm[members]  # (P, S, J, 3); padding (-1) gathers the last body,
+        C = obs.confidence[members]  # (P, S, J)           weighted 0 below
+        padded = members.min() < 0
+        if padded:
+            C[members < 0] = Confidence.NONE
         w0 = self.weights[C]
         w = w0
         if self.iterations and has_ref is not None and has_ref.any():
-            rw = self.ref_weight * has_ref
-            ref_term = rw[:, None, None] * ref_mm
+            rw = (self.ref_weight * has_ref)[:, None]
+            ref_term = ref_mm * rw[..., None]
             for _ in range(self.iterations):
-                den = np.maximum(w.sum(1) + rw[:, None], 1e-12)[..., None]
-                m = (np.einsum("psj,psji->pji", w, X) + ref_term) / den
-                r = X - m[:, None]
-                w = w0 / (1.0 + np.einsum("psji,psji->psj", r, r) * self._inv_sigma2)
+                den = w.sum(1)
+                den += rw
+                m = np.einsum("psj,psji->pji", w, X)
+                m += ref_term
+                m /= np.maximum(den, 1e-12, out=den)[..., None]
+                e = np.einsum("psji,psji->psj", r := X - m[:, None], r)
+                e *= self._inv_sigma2
+                e += 1.0
+                w = w0 / e
         wn = w.sum(1)  # (P, J)
-        pos = np.einsum("psj,psji->pji", w, X) / np.maximum(wn, 1e-12)[..., None]
+        pos = np.einsum("psj,psji->pji", w, X)
+        pos /= np.maximum(wn, 1e-12)[..., None]
         empty = wn <= 0
-        if empty.any():  # every source NONE (or weighted 0): the plain mean, confidence NONE
+        any_empty = empty.any()
+        if any_empty:  # every source NONE (or weighted 0): the plain mean, confidence NONE
+            valid = members >= 0
             plain = np.einsum("ps,psji->pji", valid, X) / valid.sum(1)[:, None, None]
             pos[empty] = plain[empty]
         Q = obs.quat_wxyz[members]  # (P, S, J, 4)
         # Sign-align to the first source (always valid) by signing the weights; normalise.
         q = np.einsum("psj,psjk->pjk", np.copysign(w, np.einsum("psjk,pjk->psj", Q, Q[:, 0])), Q)
         qn = np.sqrt(np.einsum("pjk,pjk->pj", q, q))
-        bad = qn < 1e-12
-        if bad.any():
+        if qn.min() < 1e-12:
+            bad = qn < 1e-12
             q[bad] = Q[:, 0][bad]
             qn[bad] = 1.0
         q /= qn[..., None]
         conf = C.max(1)
-        conf[empty] = Confidence.NONE
+        if any_empty:
+            conf[empty] = Confidence.NONE
         return pos, q, conf
