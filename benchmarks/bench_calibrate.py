@@ -63,15 +63,17 @@ def _median_errors(runs):
 
 
 def _icp_backends(sims) -> list[dict]:
-    """The measurement behind the ICP choice: the same clouds (static median depth plus the
-    synchronised person, cropped), refined from the same skeleton start by kinfuse's floor +
-    yaw/position Gauss-Newton and by whole 6-DOF registrations of the two libraries."""
+    """The measurement behind the ICP choice, on one pair from the same skeleton start: kinfuse's
+    floor + matched planar faces + people seen at the same instant, the same without the people
+    (what the people add along the faces), and whole 6-DOF registrations by the two libraries on
+    the clouds cropped around the person (static median depth plus the synchronised person)."""
     from kinfuse.calibrate import api
     from kinfuse.calibrate.associate import associate
-    from kinfuse.calibrate.icp import floor_plane, refine_icp, synchronised_person
+    from kinfuse.calibrate.icp import floor_observation, refine_icp, synchronised_person
+    from kinfuse.calibrate.planes import Surfaces, vertical_planes
     from kinfuse.calibrate.skeleton import estimate_skeleton
 
-    results = {b: [] for b in ("kinfuse", "open3d", "small_gicp")}
+    results = {b: [] for b in ("kinfuse", "kinfuse without people", "open3d", "small_gicp")}
     notes = {}
     for sim in sims:
         sin = {i.sensor: i for i in _inputs(sim, depth=True)}
@@ -79,34 +81,41 @@ def _icp_backends(sims) -> list[dict]:
         corr = associate(sin[src].bodies, sin[dst].bodies)
         est = estimate_skeleton(corr, sin[dst].bodies.joint_set)
         clouds = api._load_clouds(sin, {(src, dst): corr}, lambda *a, **k: None)
-        floors = {n: floor_plane(c.full, api._up_hint(sin[n])) for n, c in clouds.items()}
+        floors = {n: floor_observation(n, c.full, api._up_hint(sin[n])) for n, c in clouds.items()}
+        faces = {n: vertical_planes(c.full, floors[n].normal, api._people(sin[n].bodies))
+                 for n, c in clouds.items()}
         ps, pd, _ = synchronised_person(clouds[src], clouds[dst])
         sp = np.vstack([clouds[src].points, ps]).astype(float)
         dp = np.vstack([clouds[dst].points, pd]).astype(float)
+        people = Surfaces(np.vstack([ps, clouds[src].standing]),
+                          np.vstack([pd, clouds[dst].standing]))
         truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
-        for backend in results:
+        for name in results:
+            backend = name.split()[0]
             try:
                 t0 = time.perf_counter()
-                res = refine_icp(sp, dp, est.T, floors[src], floors[dst], backend=backend)
+                res = refine_icp(sp, dp, est.T, floors[src], floors[dst], backend=backend,
+                                 src_planes=faces[src], dst_planes=faces[dst],
+                                 surfaces=people if name == "kinfuse" else None)
                 dt = time.perf_counter() - t0
             except Exception as e:  # small_gicp is optional: say so instead of failing
-                notes[backend] = f"not measured ({e})"
+                notes[name] = f"not measured ({e})"
                 continue
             rot, trans = transform_error(res.T_icp, truth)
-            results[backend].append((rot, trans, dt, res.accepted))
+            results[name].append((rot, trans, dt, res.accepted))
     rows = []
-    for backend, runs in results.items():
+    for name, runs in results.items():
         if not runs:
-            rows.append(_row(f"icp backend {backend}", float("nan"), "deg",
-                             note=f"icp backend {backend}: {notes.get(backend)}"))
+            rows.append(_row(f"icp backend {name}", float("nan"), "deg",
+                             note=f"icp backend {name}: {notes.get(name)}"))
             continue
         rot, trans = _median_errors(runs)
         dt = float(np.median([r[2] for r in runs]))
         per = [(round(r[0], 3), round(r[1], 1), r[3]) for r in runs]
-        rows.append(_row(f"icp backend {backend}, paper: rotation error (raw)", rot, "deg",
-                         note=f"backend {backend} per seed (deg, mm, accepted): {per}; median "
-                              f"{dt:.1f} s"))
-        rows.append(_row(f"icp backend {backend}, paper: translation error (raw)", trans, "mm",
+        rows.append(_row(f"icp backend {name}, paper: rotation error (raw)", rot, "deg",
+                         note=f"backend {name} per seed (deg, mm, accepted): {per}; median "
+                              f"{dt:.2f} s"))
+        rows.append(_row(f"icp backend {name}, paper: translation error (raw)", trans, "mm",
                          digits=1))
     return rows
 

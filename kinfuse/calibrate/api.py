@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 import re
 import time
@@ -13,17 +14,18 @@ from kinfuse.calibrate import graph
 from kinfuse.calibrate.associate import associate
 from kinfuse.calibrate.icp import (
     CROP_RADIUS_MM,
-    PERSON_RADIUS_MM,
+    FLOOR_TOLERANCE_DEG,
     SensorCloud,
     crop_frame,
-    floor_plane,
-    foreground_depth,
+    crop_standing,
+    floor_observation,
     refine_icp,
     relative_pose,
     skeleton_consistent,
     static_depth,
     synchronised_person,
 )
+from kinfuse.calibrate.planes import vertical_planes
 from kinfuse.calibrate.skeleton import PairEstimate, estimate_skeleton, estimate_skeleton_average
 from kinfuse.calibrate.sources import SensorInput, group_inputs
 from kinfuse.calibrate.world import find_floor, spine_up, world_from_reference
@@ -38,6 +40,8 @@ DEPTH_STRIDE = 2  # every other row and column: 4x fewer points, still ~5 mm spa
 MAX_DEPTH_FRAMES = 40  # per sensor; spread over the recording
 MIN_DEPTH_GAP_USEC = 200_000
 FLOOR_FRAMES = 3
+ICP_ROUNDS = 2
+MAX_FLOOR_HEIGHT_MM = 150.0  # a sensor's floor this far from the reference's is another plane
 
 
 @dataclass
@@ -54,6 +58,8 @@ class CalibrationResult:
     seconds: float = 0.0
     output: str | None = None
     report: str | None = None
+    # every edge after the joint solve: rot_deg, trans_mm, chi2 (r' Omega r); see graph.py
+    edges: list[dict] = field(default_factory=list)
     # for the report picture: per sensor, cropped clouds in the sensor frame and the skeleton
     # start poses; the final poses are in `extrinsics`.
     clouds: dict = field(default_factory=dict, repr=False)
@@ -191,54 +197,42 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
     reason_text = {n: "; ".join(dict.fromkeys(r)) for n, r in reasons.items() if r}
     sol = graph.solve(order, reference, edges, reason_text)
     start_poses = dict(sol.sensor_to_ref)
-    final_edges = edges
     icp_results = {}
     clouds = {}
+    icp_edges: list[PairEstimate] = []
+    floor_obs = []
     if method == "icp":
         clouds = _load_clouds(sensors_in, corrs, progress)
-        floors = {n: floor_plane(c.full, _up_hint(sensors_in[n])) for n, c in clouds.items()}
-        final_edges = []
-        for k, e in enumerate(edges):
-            progress(k, len(edges), f"ICP {e.src}->{e.dst}")
-            start = relative_pose(sol.sensor_to_ref, e.src, e.dst)
-            sc, dc = clouds[e.src], clouds[e.dst]
-            ps, pd, n_sync = synchronised_person(sc, dc)
-            res = refine_icp(np.vstack([sc.points, ps]), np.vstack([dc.points, pd]), start,
-                             floors[e.src], floors[e.dst], backend=icp_backend)
-            res.frames = min(sc.frames, dc.frames)
-            corr = corrs[(e.src, e.dst)]
-            if res.accepted:
-                ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
-                if not ok:
-                    res.accepted, res.floor_aligned = False, False
-                    res.reason = (f"ICP result contradicts the skeletons (median joint residual "
-                                  f"{ri:.0f} mm vs {rs:.0f} mm at the start)")
-                    res.T = start
-            icp_results[(e.src, e.dst)] = res
-            if res.accepted:
-                n = max(res.src_points, 1)
-                rmse = res.inlier_rmse_mm
-                trans_sigma = float(rmse / np.sqrt(n / 50))
-                if res.note:  # one horizontal direction still rests on the skeletons
-                    warnings.append(f"{e.src}->{e.dst}: {res.note}")
-                    trans_sigma = max(trans_sigma, e.trans_sigma_mm)
-                final_edges.append(PairEstimate(
-                    e.src, e.dst, res.T, "icp", frames_used=res.frames, points_used=res.src_points,
-                    residual_rms_mm=e.residual_rms_mm,
-                    rot_sigma_deg=float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50))),
-                    trans_sigma_mm=trans_sigma, info=dict(e.info)))
-            elif res.floor_aligned:
-                warnings.append(f"{e.src}->{e.dst}: ICP kept the floor alignment only (yaw and "
-                                f"position from the skeletons): {res.reason}")
-                final_edges.append(PairEstimate(
-                    e.src, e.dst, res.T, "icp-floor", frames_used=e.frames_used,
-                    points_used=e.points_used, residual_rms_mm=e.residual_rms_mm,
-                    rot_sigma_deg=e.rot_sigma_deg, trans_sigma_mm=e.trans_sigma_mm,
-                    info=dict(e.info)))
-            else:
-                warnings.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
-                final_edges.append(e)
-        sol = graph.solve(order, reference, final_edges, reason_text)
+        floors = {n: floor_observation(n, c.full, _up_hint(sensors_in[n]))
+                  for n, c in clouds.items()}
+        floor_obs = _consistent_floors(floors, sol.sensor_to_ref, reference, warnings)
+        for n, c in clouds.items():  # the standing bodies without the floor under them
+            f = floors[n]
+            if f is not None and len(c.standing):
+                c.standing = c.standing[c.standing @ f.normal + f.d_mm > 60.0]
+        faces = {n: vertical_planes(c.full, floors[n].normal if floors[n] is not None
+                                    else _up_hint(sensors_in[n]), _people(bodies[n]), sensor=n)
+                 for n, c in clouds.items()}
+        # two rounds: the second matches faces from the jointly solved poses
+        cache: dict = {}
+        for _round in range(ICP_ROUNDS):
+            icp_edges, icp_results, notes = [], {}, []
+            for k, e in enumerate(edges):
+                progress(k, len(edges), f"ICP {e.src}->{e.dst}")
+                res = _icp_pair(e, sol.sensor_to_ref, clouds, floors, faces,
+                                corrs[(e.src, e.dst)], icp_backend, cache)
+                icp_results[(e.src, e.dst)] = res
+                if res.accepted:
+                    if res.note:  # one horizontal direction rests on the skeletons
+                        notes.append(f"{e.src}->{e.dst}: {res.note}")
+                    icp_edges.append(_icp_edge(e, res))
+                elif res.floor_aligned:
+                    notes.append(f"{e.src}->{e.dst}: ICP kept the floor alignment only (yaw "
+                                 f"and position from the skeletons): {res.reason}")
+                else:
+                    notes.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
+            sol = graph.solve(order, reference, edges + icp_edges, reason_text, floor_obs)
+        warnings += notes
 
     # 2. world frame
     world_from_ref, world_doc, floor_info, floor_warnings = world_transform(
@@ -246,17 +240,21 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
     warnings += floor_warnings
     poses = {s: world_from_ref @ sol.sensor_to_ref[s] for s in order}
 
-    # 3. diagnostics per sensor, from the edge that places it (its tree parent)
-    by_pair = {frozenset((e.src, e.dst)): e for e in final_edges}
+    # 3. diagnostics per sensor, from the pair that places it in the tree (its parent)
     parent = {child: par for par, child in sol.tree_edges}
+    in_tree = {frozenset(t) for t in sol.tree_edges}
+    floor_sensors = {f.sensor for f in floor_obs}
     diagnostics = {}
     pair_rows = []
-    for e in final_edges:
-        skel = next(x for x in edges if {x.src, x.dst} == {e.src, e.dst})
+    for e in edges:
         icp = icp_results.get((e.src, e.dst))
-        row = {"src": e.src, "dst": e.dst, "method": e.method, "frames": skel.frames_used,
-               "points": skel.points_used, "residual_rms_mm": skel.residual_rms_mm,
-               "in_tree": frozenset((e.src, e.dst)) in {frozenset(t) for t in sol.tree_edges}}
+        pair_method = e.method
+        if icp is not None:
+            pair_method = "icp" if icp.accepted else (
+                "icp-floor" if {e.src, e.dst} <= floor_sensors else e.method)
+        row = {"src": e.src, "dst": e.dst, "method": pair_method, "frames": e.frames_used,
+               "points": e.points_used, "residual_rms_mm": e.residual_rms_mm,
+               "in_tree": frozenset((e.src, e.dst)) in in_tree}
         if icp is not None:
             row.update(icp_fitness=icp.fitness, icp_inlier_rmse_mm=icp.inlier_rmse_mm,
                        icp_accepted=icp.accepted, icp_moved_deg=icp.moved_deg,
@@ -268,29 +266,103 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
         if s == reference:
             diagnostics[s] = {"method": "reference", "frames": bodies[s].frames}
             continue
-        e = by_pair[frozenset((s, parent[s]))]
-        row = next(r for r in pair_rows if {r["src"], r["dst"]} == {e.src, e.dst})
-        d = {"method": e.method, "relative_to": parent[s], "frames_used": row["frames"],
+        row = next(r for r in pair_rows if {r["src"], r["dst"]} == {s, parent[s]})
+        d = {"method": row["method"], "relative_to": parent[s], "frames_used": row["frames"],
              "points_used": row["points"], "residual_rms_mm": round(row["residual_rms_mm"], 2)}
         if "icp_fitness" in row:
             d.update(icp_fitness=round(row["icp_fitness"], 4),
                      icp_inlier_rmse_mm=round(row["icp_inlier_rmse_mm"], 3)
                      if np.isfinite(row["icp_inlier_rmse_mm"]) else None,
                      icp_points=row["icp_points"], icp_frames=row["icp_frames"])
+        if s in sol.sigmas:  # what the edges' information says about this pose (1 sigma)
+            d["sigma_rot_deg"] = round(sol.sigmas[s]["rot_deg"], 4)
+            d["sigma_trans_mm"] = round(sol.sigmas[s]["trans_mm"], 2)
         d["warnings"] = [w for w in warnings if re.search(rf"(^|[^\w-]){re.escape(s)}([^\w-]|$)", w)]
-        info = next(x for x in edges if {x.src, x.dst} == {e.src, e.dst}).info
+        info = next(x for x in edges if {x.src, x.dst} == {s, parent[s]}).info
         if "flipped_frames" in info:
             d["flipped_frames"] = info["flipped_frames"]
         diagnostics[s] = d
     used = {"skeleton": "skeleton", "skeleton-average": "skeleton-average", "icp": "icp"}[method]
     result = CalibrationResult(
         Extrinsics(poses, world_doc, diagnostics), reference, used, pair_rows,
-        sol.loop_closure, floor_info, list(dict.fromkeys(warnings)),
+        sol.loop_closure, floor_info, list(dict.fromkeys(warnings)), edges=sol.edge_errors,
         clouds={s: c for s, c in clouds.items()},
         start_poses={s: world_from_ref @ start_poses[s] for s in order},
         skeletons=_skeleton_samples(bodies, corrs, reference) if want_report else {},
     )
     return result
+
+
+def _people(b, dwell: float = 0.25, radius_mm: float = 250.0) -> np.ndarray:
+    """Where a sensor saw someone stand long enough to be in its static depth (pelvis
+    positions with `dwell` of all body samples within `radius_mm`): bodies are not faces."""
+    from scipy.spatial import cKDTree
+
+    if b is None or not b.n_rows:
+        return np.zeros((0, 3))
+    pel = b.positions_mm[:, b.joint_set.pelvis_index][::3]
+    counts = cKDTree(pel).query_ball_point(pel, radius_mm, return_length=True)
+    return pel[counts >= dwell * len(pel)]
+
+
+def _icp_pair(e: PairEstimate, poses, clouds, floors, faces, corr, backend, cache: dict):
+    """ICP of one pair from the current poses, checked against the skeletons. `cache` keeps
+    the pair's people (synchronised frames, static bodies) between rounds."""
+    from kinfuse.calibrate.planes import Surfaces
+
+    start = relative_pose(poses, e.src, e.dst)
+    sc, dc = clouds[e.src], clouds[e.dst]
+    if (e.src, e.dst) not in cache:
+        ps, pd, _n_sync = synchronised_person(sc, dc)
+        sp, dp = np.vstack([ps, sc.standing]), np.vstack([pd, dc.standing])
+        cache[(e.src, e.dst)] = (np.vstack([sc.points, ps]), np.vstack([dc.points, pd]),
+                                 Surfaces(sp, dp) if len(sp) and len(dp) else None)
+    src_pts, dst_pts, surfaces = cache[(e.src, e.dst)]
+    res = refine_icp(src_pts, dst_pts, start, floors[e.src], floors[e.dst], backend=backend,
+                     src_planes=faces[e.src], dst_planes=faces[e.dst], surfaces=surfaces)
+    res.frames = min(sc.frames, dc.frames)
+    if res.accepted:
+        ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
+        if not ok:
+            res.accepted, res.floor_aligned = False, False
+            res.reason = (f"ICP result contradicts the skeletons (median joint residual "
+                          f"{ri:.0f} mm vs {rs:.0f} mm at the start)")
+            res.T = start
+    return res
+
+
+def _icp_edge(e: PairEstimate, res) -> PairEstimate:
+    """The pose-graph edge of an accepted ICP result (beside the pair's skeleton edge)."""
+    n = max(res.src_points, 1)
+    rmse = res.inlier_rmse_mm
+    rot_sigma = float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50)))
+    trans_sigma = float(rmse / np.sqrt(n / 50))
+    T = res.T_faces if res.T_faces is not None else res.T
+    return PairEstimate(e.src, e.dst, T, "icp", frames_used=res.frames,
+                        points_used=res.src_points, residual_rms_mm=rmse,
+                        rot_sigma_deg=rot_sigma, trans_sigma_mm=trans_sigma, info=dict(e.info),
+                        information=res.information)
+
+
+def _consistent_floors(floors, start_poses, reference, warnings) -> list:
+    """Floor factors for the pose graph: every sensor's floor that agrees with the reference's
+    under the skeleton poses (a table top or a step taken for the floor would pull them)."""
+    ref = floors.get(reference)
+    ok = []
+    for name, f in floors.items():
+        if f is None:
+            continue
+        if ref is not None and name != reference:
+            T = invert_transform(start_poses[reference]) @ start_poses[name]  # ref <- name
+            n = T[:3, :3] @ f.normal
+            tilt = np.degrees(np.arccos(np.clip(n @ ref.normal, -1, 1)))
+            height = ref.normal @ (T[:3, :3] @ f.centroid_mm + T[:3, 3]) + ref.d_mm
+            if tilt > FLOOR_TOLERANCE_DEG or abs(height) > MAX_FLOOR_HEIGHT_MM:
+                warnings.append(f"sensor {name}: its floor plane is {tilt:.1f} deg / "
+                                f"{height:.0f} mm off the reference's; not used")
+                continue
+        ok.append(f)
+    return ok
 
 
 def _chosen_ids(corrs, sensor: str) -> set[int]:
@@ -350,20 +422,24 @@ def _load_clouds(sensors_in, corrs, progress) -> dict[str, SensorCloud]:
         static = static_depth([d for _, d in depths], stride=DEPTH_STRIDE)
         pts = _strided_points(static, intr)
         cloud = SensorCloud(name, crop_frame(pts, centres, CROP_RADIUS_MM), pts, len(depths))
-        # the reference person in each frame: foreground near their pelvis at that instant
+        cloud.standing = crop_standing(pts, _people(b), _up_hint(s))
+        # the reference person in each frame: the depth image and where their pelvis was
         t_rows, pel_all = b.t_usec[rows], pel
         order = np.argsort(t_rows, kind="stable")
         t_rows, pel_all = t_rows[order], pel_all[order]
-        pt, pp = [], []
+        pt, pd, pp = [], [], []
         for t, depth in depths:
             i = np.searchsorted(t_rows, t)
             near = [k for k in (i - 1, i) if 0 <= k < len(t_rows) and abs(t_rows[k] - t) <= 40_000]
             if not near:
                 continue
-            fg = _strided_points(foreground_depth(depth, static, DEPTH_STRIDE), intr)
             pt.append(t)
-            pp.append(crop_frame(fg, pel_all[near], PERSON_RADIUS_MM))
-        cloud.person_t_usec, cloud.person_points = np.array(pt, dtype=np.int64), pp
+            pd.append(np.asarray(depth)[::DEPTH_STRIDE, ::DEPTH_STRIDE].astype(np.uint16))
+            pp.append(pel_all[near].mean(axis=0))
+        cloud.person_t_usec = np.array(pt, dtype=np.int64)
+        cloud.person_depth, cloud.person_pelvis_mm = pd, np.array(pp).reshape(-1, 3)
+        cloud.static_depth = static
+        cloud.to_points = functools.partial(_strided_points, intr=intr)
         out[name] = cloud
     return out
 

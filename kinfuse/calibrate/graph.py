@@ -1,9 +1,22 @@
-"""N sensors: pairwise estimates -> spanning tree from the reference -> least-squares pose graph.
+"""N sensors: pairwise estimates -> spanning tree from the reference -> joint least squares.
 
-Edges carry rough 1-sigma uncertainties; the tree takes the most certain path to each sensor,
-the refinement spreads the disagreement of redundant edges (loops) by their uncertainty, and the
-loop-closure disagreement (how far the tree's chain of transforms is from each redundant edge)
-is reported because it is an honest, ground-truth-free measure of calibration quality.
+Every edge measures one transform dst <- src with a 6x6 information matrix that says which
+directions it fixes and how well: a skeleton fit is a little uncertain in every direction, an ICP
+alignment on faces that all face one way fixes yaw and the position across the faces but not
+along them. Convention (INFORMATION_CONVENTION): xi = (omega rad, v mm) perturbs T on the left in
+the dst frame, T_true = [Exp(omega) | v] @ T, so a point p of dst moves by omega x p + v.
+Sensors that see the floor add a floor factor each: their floor planes are one plane (a
+landmark solved with the poses), which fixes roll, pitch and height between them.
+
+1. The edges of each sensor pair are fused into one full-rank pair estimate; the spanning tree
+   takes the most certain chain of those from the reference (Dijkstra) to start.
+2. Gauss-Newton (Levenberg-Marquardt damped) on SE(3), every pose perturbed on the left in the
+   reference frame, minimises sum_e r_e' Omega_e r_e over all edges and floor factors jointly,
+   so that different edges fix different directions.
+3. Reported: the loop-closure disagreement (how far the tree's chain of pair estimates is from
+   each redundant pair's own estimate: an honest, ground-truth-free measure), every edge's
+   residual after the joint solve with its chi2 = r' Omega r, and each pose's 1-sigma
+   uncertainty from the inverse of the solved system (as good as the edges' information).
 """
 
 from __future__ import annotations
@@ -13,11 +26,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kinfuse.calibrate.planes import Plane
 from kinfuse.calibrate.skeleton import PairEstimate
 from kinfuse.errors import CalibrationError
 from kinfuse.geometry import invert_transform, make_transform, transform_error
 
+INFORMATION_CONVENTION = "left perturbation in the dst frame: xi = (omega rad, v mm)"
 LEVER_MM = 3000.0  # a rotation error of 1 rad moves a point at room distance by this much
+MAX_ITERATIONS = 30
+
+
+# one sensor's floor plane in its own frame, with its covariance (planes.Plane, `sensor` set)
+FloorObservation = Plane
 
 
 @dataclass
@@ -27,8 +47,11 @@ class GraphSolution:
     reference: str
     sensor_to_ref: dict[str, np.ndarray]
     tree_edges: list[tuple[str, str]] = field(default_factory=list)
-    edge_errors: list[dict] = field(default_factory=list)  # per edge, after refinement
-    loop_closure: list[dict] = field(default_factory=list)  # per redundant edge, tree solution
+    edge_errors: list[dict] = field(default_factory=list)  # per edge, after the joint solve
+    loop_closure: list[dict] = field(default_factory=list)  # per redundant pair, tree solution
+    sigmas: dict[str, dict] = field(default_factory=dict)  # per sensor, 1-sigma of the solve
+    floor_errors: list[dict] = field(default_factory=list)  # per floor factor, after the solve
+    iterations: int = 0
 
     @property
     def max_loop_rot_deg(self) -> float:
@@ -39,43 +62,158 @@ class GraphSolution:
         return max((e["trans_mm"] for e in self.loop_closure), default=0.0)
 
 
-def _cost(e: PairEstimate) -> float:
-    rot = e.rot_sigma_deg if np.isfinite(e.rot_sigma_deg) else 1.0
-    trans = e.trans_sigma_mm if np.isfinite(e.trans_sigma_mm) else 20.0
-    return float(np.radians(rot) * LEVER_MM + trans) + 1e-6
+# --- SE(3) helpers: the split exponential [Exp(omega) | v] that matches the convention ---------
 
 
-def _relative(e: PairEstimate, frm: str) -> tuple[str, np.ndarray]:
-    """(other sensor, T other <- frm)."""
-    return (e.dst, e.T) if e.src == frm else (e.src, invert_transform(e.T))
+def _exp(xi: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return make_transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:6])
+
+
+def _log(T: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def move_information(info: np.ndarray, pivot_mm) -> np.ndarray:
+    """Information given about a pivot (xi_c = (omega, v at the pivot)) -> about the origin."""
+    M = np.eye(6)
+    M[3:, :3] = _skew(np.asarray(pivot_mm, float))  # v = v_c + c x omega
+    Mi = np.linalg.inv(M)
+    return Mi.T @ info @ Mi
+
+
+def sigma_information(rot_sigma_deg: float, trans_sigma_mm: float) -> np.ndarray:
+    """Isotropic information from rough 1-sigma values (for edges that carry no matrix)."""
+    rot = np.radians(rot_sigma_deg if np.isfinite(rot_sigma_deg) and rot_sigma_deg > 0 else 1.0)
+    trans = trans_sigma_mm if np.isfinite(trans_sigma_mm) and trans_sigma_mm > 0 else 20.0
+    return np.diag([rot**-2] * 3 + [trans**-2] * 3)
+
+
+def edge_information(e: PairEstimate) -> np.ndarray:
+    info = getattr(e, "information", None)
+    if info is None:
+        return sigma_information(e.rot_sigma_deg, e.trans_sigma_mm)
+    return 0.5 * (np.asarray(info, float) + np.asarray(info, float).T)
+
+
+def _sqrt_info(info: np.ndarray) -> np.ndarray:
+    """L' with L' L = info (for whitened residuals), robust to a singular (rank-deficient) info."""
+    w, V = np.linalg.eigh(0.5 * (info + info.T))
+    return (V * np.sqrt(np.clip(w, 0, None))).T
+
+
+def _position_sigma(cov6: np.ndarray, t_mm: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, position mm) 1-sigma (largest axis) of a pose whose left perturbation has
+    covariance cov6; the position is that of the sensor's origin at t_mm."""
+    J = np.hstack([-_skew(t_mm), np.eye(3)])  # the origin moves by omega x t + v
+    pos = J @ cov6 @ J.T
+    rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov6[:3, :3])[-1], 0.0))))
+    return rot, float(np.sqrt(max(np.linalg.eigvalsh(pos)[-1], 0.0)))
+
+
+# --- fusing the edges of one pair ----------------------------------------------------------------
+
+
+@dataclass
+class _Pair:
+    src: str
+    dst: str
+    T: np.ndarray  # dst <- src, the information-weighted fusion of the pair's edges
+    info: np.ndarray
+    edges: list[PairEstimate]
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """Ad(T) for the split convention: T [Exp(w)|v] T^-1 = [Exp(R w) | R v + t x (R w)] to first
+    order, i.e. a perturbation in T's source frame seen in its destination frame."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, :3] = _skew(t) @ R
+    A[3:, 3:] = R
+    return A
+
+
+def fuse_pair(edges: list[PairEstimate], src: str, dst: str) -> _Pair:
+    """One dst <- src estimate from several edges of the same pair (information-weighted)."""
+    meas = [_oriented_to(e, src, dst) for e in edges]
+    T = meas[int(np.argmax([np.trace(i[3:, 3:]) for _, i in meas]))][0].copy()
+    info_sum = sum(i for _, i in meas)
+    if len(meas) > 1:
+        for _ in range(10):  # the sum is quadratic near the solution: a step or two
+            g = np.zeros(6)
+            for Tm, info in meas:
+                g += info @ _log(T @ invert_transform(Tm))
+            step = -np.linalg.lstsq(info_sum, g, rcond=1e-12)[0]
+            T = _exp(step) @ T
+            if np.abs(step).max() < 1e-9:
+                break
+    return _Pair(src, dst, T, info_sum, edges)
+
+
+def _oriented_to(e: PairEstimate, src: str, dst: str) -> tuple[np.ndarray, np.ndarray]:
+    if e.src == src:
+        return e.T, edge_information(e)
+    # e measures src <- dst: invert it; its information moves from the src frame to dst's
+    # (Exp(xi) T)^-1 = T^-1 Exp(-xi) = Exp(-Ad(T)^-1 xi) T^-1: the perturbation of the inverse
+    # is xi' = -Ad(T)^-1 xi, so xi = -Ad(T) xi' and info' = Ad(T)' info Ad(T)
+    A = _adjoint(e.T)
+    return invert_transform(e.T), A.T @ edge_information(e) @ A
+
+
+def _pairs(edges: list[PairEstimate]) -> dict[frozenset, _Pair]:
+    groups: dict[frozenset, list[PairEstimate]] = {}
+    for e in edges:
+        groups.setdefault(frozenset((e.src, e.dst)), []).append(e)
+    return {k: fuse_pair(v, v[0].src, v[0].dst) for k, v in groups.items()}
+
+
+def _pair_cost(p: _Pair) -> float:
+    cov = np.linalg.inv(p.info + 1e-12 * np.eye(6))
+    rot, pos = _position_sigma(cov, p.T[:3, 3])
+    return float(np.radians(rot) * LEVER_MM + pos) + 1e-6
+
+
+# --- the spanning tree ---------------------------------------------------------------------------
 
 
 def spanning_tree(sensors: list[str], reference: str, edges: list[PairEstimate],
                   reasons: dict[str, str] | None = None) -> GraphSolution:
-    """Poses by the cheapest (most certain) chain of edges from the reference (Dijkstra)."""
-    adj: dict[str, list[PairEstimate]] = {s: [] for s in sensors}
-    for e in edges:
-        adj[e.src].append(e)
-        adj[e.dst].append(e)
+    """Poses by the cheapest (most certain) chain of pair estimates from the reference."""
+    pairs = _pairs(edges)
+    adj: dict[str, list[_Pair]] = {s: [] for s in sensors}
+    for p in pairs.values():
+        adj[p.src].append(p)
+        adj[p.dst].append(p)
     pose = {reference: np.eye(4)}
     best = {reference: 0.0}
     tree: list[tuple[str, str]] = []
-    heap = [(0.0, reference, "", -1)]
+    heap = [(0.0, 0, reference, "")]
     done: set[str] = set()
+    tick = 0
     while heap:
-        cost, s, parent, _ = heapq.heappop(heap)
+        cost, _, s, parent = heapq.heappop(heap)
         if s in done:
             continue
         done.add(s)
         if parent:
             tree.append((parent, s))
-        for k, e in enumerate(adj[s]):
-            other, T_other_s = _relative(e, s)
-            c = cost + _cost(e)
+        for p in adj[s]:
+            other = p.dst if p.src == s else p.src
+            T_other_s = p.T if p.src == s else invert_transform(p.T)
+            c = cost + _pair_cost(p)
             if other not in done and c < best.get(other, np.inf):
                 best[other] = c
                 pose[other] = pose[s] @ invert_transform(T_other_s)  # ref <- s <- other
-                heapq.heappush(heap, (c, other, s, k))
+                tick += 1
+                heapq.heappush(heap, (c, tick, other, s))
     missing = [s for s in sensors if s not in done]
     if missing:
         lines = []
@@ -87,10 +225,145 @@ def spanning_tree(sensors: list[str], reference: str, edges: list[PairEstimate],
             "both see them")
     sol = GraphSolution(reference, {s: pose[s] for s in sensors}, tree)
     in_tree = {frozenset(t) for t in tree}
-    for e in edges:
-        if frozenset((e.src, e.dst)) not in in_tree:
-            sol.loop_closure.append(_edge_error(e, sol.sensor_to_ref))
+    for key, p in pairs.items():
+        if key not in in_tree:
+            predicted = invert_transform(sol.sensor_to_ref[p.dst]) @ sol.sensor_to_ref[p.src]
+            rot, trans = transform_error(predicted, p.T)
+            sol.loop_closure.append({"src": p.src, "dst": p.dst,
+                                     "method": "+".join(sorted({e.method for e in p.edges})),
+                                     "rot_deg": rot, "trans_mm": trans})
     return sol
+
+
+# --- the joint solve -----------------------------------------------------------------------------
+
+
+def _edge_residual(e: PairEstimate, P: dict[str, np.ndarray]) -> np.ndarray:
+    predicted = invert_transform(P[e.dst]) @ P[e.src]
+    return _log(predicted @ invert_transform(e.T))
+
+
+def _floor_residual(f: FloorObservation, P: np.ndarray, n_w: np.ndarray, d_w: float,
+                    basis: np.ndarray) -> np.ndarray:
+    """(tilt along the landmark's tangents (2), height of the sensor's floor centroid above the
+    landmark plane) for one sensor's floor seen from the reference frame."""
+    n = P[:3, :3] @ f.normal
+    c = P[:3, :3] @ f.centroid_mm + P[:3, 3]
+    return np.array([basis[0] @ n, basis[1] @ n, n_w @ c + d_w])
+
+
+def _tangents(n: np.ndarray) -> np.ndarray:
+    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(n, a)])
+
+
+def _floor_sqrt_info(f: FloorObservation, P: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    # the sensor's tilt covariance, rotated into the reference frame and onto the landmark basis
+    Bt = basis @ P[:3, :3] @ f.tangents.T  # (2, 2)
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = Bt @ f.tilt_cov_rad2 @ Bt.T
+    cov[2, 2] = f.height_sigma_mm**2
+    return _sqrt_info(np.linalg.inv(cov))
+
+
+def refine(sol: GraphSolution, edges: list[PairEstimate],
+           floors: list[FloorObservation] | None = None) -> GraphSolution:
+    """Joint least squares over all edges (and floor factors), from the tree solution."""
+    from scipy.spatial.transform import Rotation
+
+    free = [s for s in sol.sensor_to_ref if s != sol.reference]
+    floors = [f for f in (floors or []) if f.sensor in sol.sensor_to_ref]
+    if len({f.sensor for f in floors}) < 2:
+        floors = []
+    col = {s: 6 * i for i, s in enumerate(free)}
+    n_x = 6 * len(free) + (3 if floors else 0)
+    P = {s: T.copy() for s, T in sol.sensor_to_ref.items()}
+    ref_floor = next((f for f in floors if f.sensor == sol.reference), floors[0] if floors else None)
+    if ref_floor is not None:
+        T0 = P[ref_floor.sensor]
+        n_w = T0[:3, :3] @ ref_floor.normal
+        d_w = float(-(n_w @ (T0[:3, :3] @ ref_floor.centroid_mm + T0[:3, 3])))
+    else:
+        n_w, d_w = np.zeros(3), 0.0
+    infos = [_sqrt_info(edge_information(e)) for e in edges]
+    eps = np.array([1e-6] * 3 + [1e-3] * 3)
+
+    def whitened(P, n_w, d_w):
+        out = [L @ _edge_residual(e, P) for e, L in zip(edges, infos, strict=True)]
+        basis = _tangents(n_w) if floors else None
+        out += [_floor_sqrt_info(f, P[f.sensor], basis)
+                @ _floor_residual(f, P[f.sensor], n_w, d_w, basis) for f in floors]
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def perturbed(P, n_w, d_w, dx):
+        Q = dict(P)
+        for s, c in col.items():
+            Q[s] = _exp(dx[c:c + 6]) @ P[s]
+        if floors:
+            basis = _tangents(n_w)
+            a = dx[-3:]
+            n2 = Rotation.from_rotvec(a[0] * basis[0] + a[1] * basis[1]).apply(n_w)
+            return Q, n2, d_w + a[2]
+        return Q, n_w, d_w
+
+    def jacobian(P, n_w, d_w, r0):
+        # numerical, per variable block; cheap for the handful of sensors a rig has
+        J = np.zeros((len(r0), n_x))
+        steps = np.concatenate([np.tile(eps, len(free))] + ([[1e-6, 1e-6, 1e-3]] if floors else []))
+        for k in range(n_x):
+            dx = np.zeros(n_x)
+            dx[k] = steps[k]
+            J[:, k] = (whitened(*perturbed(P, n_w, d_w, dx)) - r0) / steps[k]
+        return J
+
+    lam = 1e-6
+    r = whitened(P, n_w, d_w)
+    cost = float(r @ r)
+    iterations = 0
+    H = np.eye(n_x)
+    while n_x and iterations < MAX_ITERATIONS:
+        iterations += 1
+        J = jacobian(P, n_w, d_w, r)
+        H = J.T @ J
+        g = J.T @ r
+        while True:
+            D = np.diag(np.maximum(np.diag(H), 1e-12))
+            dx = -np.linalg.solve(H + lam * D, g)
+            Q, n2, d2 = perturbed(P, n_w, d_w, dx)
+            r2 = whitened(Q, n2, d2)
+            c2 = float(r2 @ r2)
+            if c2 <= cost or lam > 1e6:
+                break
+            lam *= 10
+        if c2 > cost:
+            break
+        P, n_w, d_w, r = Q, n2, d2, r2
+        done = cost - c2 < 1e-10 * max(cost, 1.0) and np.abs(dx).max() < 1e-7
+        cost = c2
+        lam = max(lam / 10, 1e-9)
+        if done:
+            break
+    out = GraphSolution(sol.reference, P, sol.tree_edges, loop_closure=sol.loop_closure,
+                        iterations=iterations)
+    for e in edges:
+        err = _edge_error(e, P)
+        res = _edge_residual(e, P)
+        err["chi2"] = float(res @ edge_information(e) @ res)
+        out.edge_errors.append(err)
+    if floors:
+        basis = _tangents(n_w)
+        for f in floors:
+            res = _floor_residual(f, P[f.sensor], n_w, d_w, basis)
+            out.floor_errors.append({"sensor": f.sensor,
+                                     "tilt_deg": float(np.degrees(np.hypot(res[0], res[1]))),
+                                     "height_mm": float(res[2])})
+    if n_x:
+        cov = np.linalg.pinv(H)
+        for s, c in col.items():
+            rot, pos = _position_sigma(cov[c:c + 6, c:c + 6], P[s][:3, 3])
+            out.sigmas[s] = {"rot_deg": rot, "trans_mm": pos}
+    return out
 
 
 def _edge_error(e: PairEstimate, poses: dict[str, np.ndarray]) -> dict:
@@ -99,53 +372,7 @@ def _edge_error(e: PairEstimate, poses: dict[str, np.ndarray]) -> dict:
     return {"src": e.src, "dst": e.dst, "method": e.method, "rot_deg": rot, "trans_mm": trans}
 
 
-def _rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(v).as_matrix()
-
-
-def refine(sol: GraphSolution, edges: list[PairEstimate]) -> GraphSolution:
-    """Least-squares pose graph: minimise every edge's disagreement weighted by its sigmas."""
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
-
-    free = [s for s in sol.sensor_to_ref if s != sol.reference]
-    if len(edges) <= len(free):  # a tree: nothing to spread
-        sol.edge_errors = [_edge_error(e, sol.sensor_to_ref) for e in edges]
-        return sol
-    index = {s: i for i, s in enumerate(free)}
-    x0 = np.concatenate([np.concatenate([Rotation.from_matrix(sol.sensor_to_ref[s][:3, :3])
-                                         .as_rotvec(), sol.sensor_to_ref[s][:3, 3]])
-                         for s in free])
-    inv_meas = [invert_transform(e.T) for e in edges]
-    sig = np.array([[np.radians(max(e.rot_sigma_deg, 1e-3)) if np.isfinite(e.rot_sigma_deg)
-                     else np.radians(1.0),
-                     max(e.trans_sigma_mm, 0.1) if np.isfinite(e.trans_sigma_mm) else 20.0]
-                    for e in edges])
-
-    def poses(x):
-        out = {sol.reference: np.eye(4)}
-        for s, i in index.items():
-            out[s] = make_transform(_rotvec_to_matrix(x[6 * i:6 * i + 3]), x[6 * i + 3:6 * i + 6])
-        return out
-
-    def residual(x):
-        P = poses(x)
-        res = []
-        for k, e in enumerate(edges):
-            E = inv_meas[k] @ invert_transform(P[e.dst]) @ P[e.src]
-            res.append(Rotation.from_matrix(E[:3, :3]).as_rotvec() / sig[k, 0])
-            res.append(E[:3, 3] / sig[k, 1])
-        return np.concatenate(res)
-
-    fit = least_squares(residual, x0, method="lm" if len(x0) <= 6 * len(edges) else "trf")
-    refined = poses(fit.x)
-    out = GraphSolution(sol.reference, refined, sol.tree_edges, loop_closure=sol.loop_closure)
-    out.edge_errors = [_edge_error(e, refined) for e in edges]
-    return out
-
-
 def solve(sensors: list[str], reference: str, edges: list[PairEstimate],
-          reasons: dict[str, str] | None = None) -> GraphSolution:
-    return refine(spanning_tree(sensors, reference, edges, reasons), edges)
+          reasons: dict[str, str] | None = None,
+          floors: list[FloorObservation] | None = None) -> GraphSolution:
+    return refine(spanning_tree(sensors, reference, edges, reasons), edges, floors)

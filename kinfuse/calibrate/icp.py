@@ -1,23 +1,27 @@
-"""ICP refinement of a pair's skeleton transform on depth (the paper's final method).
+"""Depth refinement of a pair's skeleton transform (the paper's ICP step), and its inputs.
 
-Measured on the simulated paper set-up (benchmarks/bench_calibrate.py), plain point-to-plane ICP
-(Open3D) and GICP (small_gicp) on the cropped clouds both creep away from the true pose, even when
-started there: floor points dominate, their PCA normals are tilted by the sensor's oblique depth
-noise, and only a few box faces hold yaw and the horizontal position. So the refinement is split
-by what constrains what:
-1. each sensor's floor plane (RANSAC on its static depth) fixes roll, pitch and height exactly;
-2. yaw and the horizontal position are refined by point-to-plane Gauss-Newton on the roughly
-   vertical, locally planar surfaces both sensors see (calibration objects, walls, a person
-   standing still), with normal-compatibility rejection and Tukey weights.
-Clouds are the temporal median of each sensor's depth frames (noise / ~sqrt(N), moving people
-vanish), cropped to a radius around the reference person's positions as in the paper (the floor
-beneath, the objects they stood beside), plus the reference person themselves from depth frames
-both sensors took at the same instant (the same surfaces in both clouds). Directions the shared
-faces leave free (all parallel, as with boxes in one line) are held at the skeleton result by a
-weak prior and reported. The result is accepted only if it converged with enough
-vertical overlap in two directions, stayed plausibly close to the skeleton start and does not
-contradict the skeletons; otherwise the floor alignment alone is kept (never worse than the
-skeleton), or the skeleton result when there is no floor.
+The paper refines the skeleton result by ICP on the clouds near the reference person. Measured
+on the simulated set-ups (benchmarks/bench_calibrate.py), nearest-point ICP (Open3D
+point-to-plane, small_gicp GICP, and our own earlier yaw/position point-to-plane) is biased by a
+few tenths of a degree: floor points dominate, estimated normals are tilted by depth noise, and
+two sensors rarely see the same patch of a wall (depth range). So the refinement works on what
+the depth actually holds, each part with an honest uncertainty (planes.py):
+1. each sensor's floor (RANSAC on its static depth): roll, pitch and height;
+2. vertical planar faces (walls, box sides) found in each sensor's static depth and matched
+   between the two as infinite planes: yaw and the position across the faces, even when the two
+   saw different parts of a wall;
+3. the reference person as both sensors saw them at the same instant (and people who stood still
+   long enough to be in the static depth): point-to-plane on their body surfaces, translation
+   only, where both sensors see the surface squarely.
+One Gauss-Newton on SE(3) over these (and a weak pull to the start) gives the pair's pose; the
+faces and people alone give the pose-graph edge (their 6x6 information), the floors go to the
+graph as floor factors, and the skeleton edge stays beside it, so directions that no face fixes
+(faces all facing one way, as with boxes in a line) come from the skeletons, weighted by how
+well each is known. Static depth is the temporal median of each sensor's depth frames (noise /
+~sqrt(N), moving people vanish). The result is accepted only if it converged, stayed plausibly
+close to the skeleton start and does not contradict the skeletons; otherwise the floor
+alignment alone is kept (roll, pitch, height), or the skeleton result when there is no floor.
+The library backends (open3d, small_gicp) stay for the comparison in the benchmark.
 """
 
 from __future__ import annotations
@@ -29,21 +33,17 @@ import numpy as np
 from kinfuse.geometry import invert_transform, make_transform, transform_error
 
 CROP_RADIUS_MM = 2000.0  # around the reference person's pelvis positions
-SCALES_MM = ((20.0, 60.0), (15.0, 30.0), (10.0, 20.0))  # (voxel, max correspondence distance)
-MIN_FITNESS = 0.05  # share of vertical source points with a correspondence (walls seen by one
-# sensor only count against it, so the number of correspondences, MIN_VERTICAL, matters more)
+MIN_FITNESS = 0.05  # share of source points with a correspondence (library backends)
 MAX_INLIER_RMSE_MM = 20.0
 MAX_MOVE_DEG = 4.0  # farther than this from the skeleton start is implausible
 MAX_MOVE_MM = 200.0
 CONVERGED_DEG = 0.01  # the last Gauss-Newton step must be smaller than this
 CONVERGED_MM = 0.3
 MIN_POINTS = 500
-MIN_VERTICAL = 200  # vertical correspondences needed to refine yaw and position
-MIN_SPREAD = 0.15  # weaker horizontal normal direction / stronger: two directions of faces
-PRIOR_YAW_DEG = 0.5  # the skeleton start's typical error: a soft prior that holds directions
-PRIOR_MM = 25.0  # the shared faces leave free where the skeletons put them
-NORMAL_DEG = 30.0  # correspondences whose normals differ more are different surfaces
-VERTICAL_DEG = 50.0  # a face is "vertical" when its normal is this far from up or more
+MIN_PERSON_POINTS = 300  # with no shared face, the people must give at least this many pairs
+MIN_SPREAD = 0.15  # weaker horizontal direction / stronger the faces fix: below, say so
+MIN_FLOOR_TILT_DEG = 0.01  # a floor plane is never taken as better than this ...
+MIN_FLOOR_MM = 0.5  # ... and this (real depth has systematic errors of this order)
 FLOOR_TOLERANCE_DEG = 10.0  # a sensor's floor must be within this of the skeleton's up
 
 
@@ -55,9 +55,16 @@ class SensorCloud:
     points: np.ndarray  # (M, 3) float32, cropped around the reference person
     full: np.ndarray  # (K, 3) float32, the whole static scene (for the floor)
     frames: int = 0
-    # the reference person (what moved) per depth frame: times (K,) and K point arrays
+    # the reference person per depth frame: times (K,), the depth images (every DEPTH_STRIDE-th
+    # pixel, as `static_depth`), their pelvis (K, 3); `to_points(image)` unprojects an image
     person_t_usec: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    person_points: list = field(default_factory=list)
+    person_depth: list = field(default_factory=list, repr=False)
+    person_pelvis_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    static_depth: np.ndarray | None = field(default=None, repr=False)
+    to_points: object = None
+    person_cache: dict = field(default_factory=dict, repr=False)
+    # static points of people who stood still long enough to be in the static depth
+    standing: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
     @property
     def n_points(self) -> int:
@@ -82,6 +89,12 @@ class IcpResult:
     spread: float = 0.0  # weaker / stronger horizontal face direction seen by both
     note: str = ""  # accepted, with a caveat
     scales: list = field(default_factory=list)
+    # the vertical faces' own measurement for the pose graph: T_faces with its 6x6 information
+    # (graph.INFORMATION_CONVENTION); None for the library backends
+    information: np.ndarray | None = None
+    T_faces: np.ndarray | None = None
+    faces: int = 0  # vertical faces matched
+    person_points: int = 0  # points of people seen by both at once that were used
 
 
 def static_depth(depths: list, stride: int = 2) -> np.ndarray:
@@ -115,16 +128,38 @@ def foreground_depth(depth: np.ndarray, static: np.ndarray, stride: int = 2) -> 
     return np.where(fg, d, 0.0).astype(np.float32)
 
 
+STILL_MM = 40.0  # a person whose pelvis moved less than this between frames stood still
+MIN_STILL_FRAMES = 3
+
+
+def _person_points(cloud: SensorCloud, frames: list[int]) -> np.ndarray:
+    """The person in some of a sensor's depth frames: one frame as it is, or the temporal median
+    of frames in which they stood still (depth noise / ~sqrt(n): noisy points bias the normals
+    and the nearest-point pairs of a round body)."""
+    key = tuple(frames)
+    cache = cloud.person_cache
+    if key not in cache:  # a sensor's frames serve every pair it is in
+        if len(frames) == 1:
+            img = cloud.person_depth[frames[0]]
+        else:  # where the person stood still every frame is valid: a plain median does
+            img = np.median(np.stack([cloud.person_depth[k] for k in frames]), axis=0)
+        fg = foreground_depth(img, cloud.static_depth, stride=1)
+        pts = cloud.to_points(fg)
+        cache[key] = crop_frame(pts, cloud.person_pelvis_mm[frames], PERSON_RADIUS_MM)
+    return cache[key]
+
+
 def synchronised_person(src: SensorCloud, dst: SensorCloud,
                         tolerance_usec: int = SYNC_TOLERANCE_USEC):
-    """The person's points from depth frames both sensors took at the same instant, stacked
-    (the same physical surfaces in both), or two empty arrays."""
+    """The reference person from depth frames both sensors took at the same instant (the same
+    physical surfaces in both), stacked: stretches where they stood still in both as one
+    temporal median each, the other frames one by one. Returns (src points, dst points,
+    number of synchronised frames)."""
     empty = np.zeros((0, 3))
-    if not len(src.person_t_usec) or not len(dst.person_t_usec):
+    if not len(src.person_t_usec) or not len(dst.person_t_usec) or src.to_points is None:
         return empty, empty, 0
     j = np.searchsorted(dst.person_t_usec, src.person_t_usec)
-    sp, dp = [], []
-    used = set()
+    synced, used = [], set()
     for i, t in enumerate(src.person_t_usec):
         cand = [k for k in (j[i] - 1, j[i]) if 0 <= k < len(dst.person_t_usec)]
         if not cand:
@@ -132,11 +167,43 @@ def synchronised_person(src: SensorCloud, dst: SensorCloud,
         k = min(cand, key=lambda k: abs(int(dst.person_t_usec[k]) - int(t)))
         if abs(int(dst.person_t_usec[k]) - int(t)) <= tolerance_usec and k not in used:
             used.add(k)
-            sp.append(src.person_points[i])
-            dp.append(dst.person_points[k])
-    if not sp:
+            synced.append((i, k))
+    if not synced:
         return empty, empty, 0
-    return np.concatenate(sp).astype(float), np.concatenate(dp).astype(float), len(sp)
+    groups = [[synced[0]]]
+    for i, k in synced[1:]:
+        i0, k0 = groups[-1][0]
+        still = (np.linalg.norm(src.person_pelvis_mm[i] - src.person_pelvis_mm[i0]) < STILL_MM
+                 and np.linalg.norm(dst.person_pelvis_mm[k] - dst.person_pelvis_mm[k0])
+                 < STILL_MM)
+        if still:
+            groups[-1].append((i, k))
+        else:
+            groups.append([(i, k)])
+    sp, dp = [], []
+    for g in groups:
+        parts = [g] if len(g) >= MIN_STILL_FRAMES else [[f] for f in g]
+        for part in parts:
+            sp.append(_person_points(src, [i for i, _ in part]))
+            dp.append(_person_points(dst, [k for _, k in part]))
+    return np.concatenate(sp).astype(float), np.concatenate(dp).astype(float), len(synced)
+
+
+STANDING_RADIUS_MM = 400.0  # horizontally around where someone stood: their body
+
+
+def crop_standing(points_mm: np.ndarray, standing_mm: np.ndarray, up: np.ndarray,
+                  radius_mm: float = STANDING_RADIUS_MM) -> np.ndarray:
+    """Points within `radius_mm` horizontally of where people stood (their static bodies)."""
+    from scipy.spatial import cKDTree
+
+    if len(points_mm) == 0 or len(standing_mm) == 0:
+        return points_mm[:0]
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    flat = lambda X: X - np.outer(X @ up, up)  # noqa: E731
+    d, _ = cKDTree(flat(np.asarray(standing_mm, float))).query(
+        flat(np.asarray(points_mm, float)), distance_upper_bound=radius_mm)
+    return points_mm[np.isfinite(d)]
 
 
 def crop_frame(points_mm: np.ndarray, centres_mm: np.ndarray,
@@ -226,28 +293,23 @@ def _overlap(src, dst, T, dist):
         float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("nan")
 
 
-def _prepare(points: np.ndarray, voxel: float, max_curvature: float = 0.02):
-    """Voxel-downsampled points with normals, keeping only locally planar ones (edges and
-    corners have ill-defined normals that bias point-to-plane ICP)."""
-    import open3d as o3d
-
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30)
-    pc.estimate_normals(search)
-    pc.estimate_covariances(search)
-    ev = np.linalg.eigvalsh(np.asarray(pc.covariances))
-    keep = ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) < max_curvature
-    return np.asarray(pc.points)[keep], np.asarray(pc.normals)[keep]
-
-
 def floor_plane(points: np.ndarray, up_hint: np.ndarray):
     """(unit up normal, d) of the floor in a sensor's static depth, or None."""
+    obs = floor_observation("", points, up_hint)
+    return None if obs is None else (obs.normal, obs.d_mm)
+
+
+def floor_observation(sensor: str, points: np.ndarray, up_hint: np.ndarray):
+    """The floor plane of a sensor's static depth with its uncertainty (a pose-graph floor
+    factor, graph.FloorObservation), or None."""
+    from kinfuse.calibrate.planes import Plane
     from kinfuse.calibrate.world import ransac_plane
 
     found = ransac_plane(points, up_hint)
     if found is None or found[2].sum() < 1000:
         return None
-    return found[0], found[1]
+    return Plane.from_points(np.asarray(points, float)[found[2]], found[0], sensor,
+                             min_tilt_deg=MIN_FLOOR_TILT_DEG, min_offset_mm=MIN_FLOOR_MM)
 
 
 def align_floors(T: np.ndarray, src_floor, dst_floor) -> np.ndarray:
@@ -268,89 +330,32 @@ def align_floors(T: np.ndarray, src_floor, dst_floor) -> np.ndarray:
     return T1
 
 
-def _yaw_xy_icp(src, dst, T, up, dist, iterations, T_prior=None):
-    """Gauss-Newton over yaw (about `up`) and the horizontal position only, on vertical faces,
-    with a weak prior toward `T_prior` (the floor-aligned skeleton pose) that only matters in
-    directions the faces leave free (all shared faces parallel: position along them).
-    Returns (T, fitness, rmse, n used, horizontal spread ratio, last step (deg, mm))."""
-    from scipy.spatial import cKDTree
-    from scipy.spatial.transform import Rotation
+def as_plane(floor, sensor: str = ""):
+    """A floor given as planes.Plane or as an (up normal, d) pair (then with the default
+    floor uncertainty)."""
+    from kinfuse.calibrate.planes import Plane, tangents
 
-    sp, sn = src
-    dp, dn = dst
-    cos_v = np.cos(np.radians(VERTICAL_DEG))
-    vs = np.abs(sn @ (T[:3, :3].T @ up)) < cos_v
-    vd = np.abs(dn @ up) < cos_v
-    sp, sn, dp, dn = sp[vs], sn[vs], dp[vd], dn[vd]
-    if len(sp) < MIN_VERTICAL or len(dp) < MIN_VERTICAL:
-        return T, 0.0, float("nan"), min(len(sp), len(dp)), 0.0, (np.inf, np.inf)
-    e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
-    tree = cKDTree(dp)
-    cos_n = np.cos(np.radians(NORMAL_DEG))
-    k = dist / 2.0
-    T_prior = T if T_prior is None else T_prior
-    prior = np.diag([1 / np.radians(PRIOR_YAW_DEG) ** 2, 1 / PRIOR_MM**2, 1 / PRIOR_MM**2])
-    fitness, rmse, n_used, spread, step = 0.0, float("nan"), 0, 0.0, np.full(3, np.inf)
-    for _ in range(iterations):
-        p = sp @ T[:3, :3].T + T[:3, 3]
-        n = sn @ T[:3, :3].T
-        d, j = tree.query(p, distance_upper_bound=dist)
-        ok = np.isfinite(d)
-        fitness = float(ok.mean())
-        j = j[ok]
-        same = np.abs(np.sum(n[ok] * dn[j], axis=1)) >= cos_n
-        pp, q, nq = p[ok][same], dp[j[same]], dn[j[same]]
-        n_used = len(pp)
-        if n_used < MIN_VERTICAL:
-            break
-        r = np.sum((pp - q) * nq, axis=1)
-        w = np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
-        inl = w > 0
-        rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
-        c = pp.mean(axis=0)
-        Jm = np.stack([np.cross(pp - c, nq) @ up, nq @ e1, nq @ e2], axis=1)
-        sigma2 = max(rmse, 2.0) ** 2
-        H = (Jm * w[:, None]).T @ Jm / sigma2
-        g = (Jm * w[:, None]).T @ r / sigma2
-        ev = np.linalg.eigvalsh(H[1:, 1:])
-        spread = float(ev[0] / max(ev[1], 1e-12))
-        D = T @ invert_transform(T_prior)  # deviation from the prior pose, about c
-        yaw = np.arctan2(D[:3, :3] @ e1 @ e2, D[:3, :3] @ e1 @ e1)
-        off = D[:3, :3] @ c + D[:3, 3] - c
-        e = np.array([yaw, off @ e1, off @ e2])
-        step = -np.linalg.solve(H + prior, g + prior @ e)
-        dR = Rotation.from_rotvec(step[0] * up).as_matrix()
-        S = make_transform(dR, c - dR @ c + step[1] * e1 + step[2] * e2)
-        T = S @ T
-        if abs(step[0]) < 1e-7 and np.hypot(step[1], step[2]) < 1e-2:
-            break
-    return T, fitness, rmse, n_used, spread, (float(np.degrees(abs(step[0]))),
-                                              float(np.hypot(step[1], step[2])))
-
-
-def _register_kinfuse(src_pts, dst_pts, T, scales, up, iterations=40):
-    log = []
-    res = (T, 0.0, float("nan"), 0, 0.0, (np.inf, np.inf))
-    T_prior = T
-    for voxel, dist in scales:
-        src, dst = _prepare(src_pts, voxel), _prepare(dst_pts, voxel)
-        res = _yaw_xy_icp(src, dst, T, up, dist, iterations, T_prior)
-        T = res[0]
-        log.append({"voxel_mm": voxel, "fitness": res[1], "rmse_mm": res[2],
-                    "vertical_pairs": res[3], "spread": res[4]})
-    return res, log
+    if floor is None or isinstance(floor, Plane):
+        return floor
+    n, d = np.asarray(floor[0], float), float(floor[1])
+    tilt = np.eye(2) * np.radians(MIN_FLOOR_TILT_DEG) ** 2
+    return Plane(n, d, -d * n, tangents(n), tilt, MIN_FLOOR_MM, 0, float("nan"), sensor)
 
 
 def refine_icp(src_pts: np.ndarray, dst_pts: np.ndarray, T_start: np.ndarray,
                src_floor=None, dst_floor=None, backend: str = "kinfuse",
-               scales=SCALES_MM) -> IcpResult:
+               src_planes=None, dst_planes=None, src_person=None, dst_person=None,
+               surfaces=None) -> IcpResult:
     """Refine `T_start` (dst <- src) on the two static clouds (see the module docstring).
 
-    src_floor/dst_floor: (up normal, d) of each sensor's floor or None. Other backends
-    ("open3d", "small_gicp") run a whole 6-DOF library registration instead, for comparison.
+    src_floor/dst_floor: each sensor's floor (planes.Plane or (up normal, d)) or None;
+    src_planes/dst_planes: their vertical faces (planes.vertical_planes; found in the clouds
+    when not given); src_person/dst_person: points of people both saw at the same instants
+    (or `surfaces`, a planes.Surfaces built from them earlier). Other backends ("open3d", "small_gicp") run a whole 6-DOF library
+    registration of the clouds instead, for comparison.
     """
+    from kinfuse.calibrate.planes import Surfaces, align_planes, vertical_planes
+
     T_start = np.array(T_start, dtype=float)
     if len(src_pts) < MIN_POINTS or len(dst_pts) < MIN_POINTS:
         return IcpResult(T_start, False, src_points=len(src_pts), dst_points=len(dst_pts),
@@ -363,31 +368,46 @@ def refine_icp(src_pts: np.ndarray, dst_pts: np.ndarray, T_start: np.ndarray,
         res = IcpResult(T, True, T.copy(), fitness, rmse, ns, nd, backend=backend, scales=log)
         converged = last_deg <= 0.02 and last_mm <= 0.5
         return _judge(res, T_start, converged, last_deg, last_mm, fitness, rmse, None)
-    T = T_start
+    src_floor, dst_floor = as_plane(src_floor), as_plane(dst_floor)
     floors = src_floor is not None and dst_floor is not None
     if floors:
-        tilt = np.degrees(np.arccos(np.clip((T[:3, :3] @ src_floor[0]) @ dst_floor[0], -1, 1)))
+        tilt = np.degrees(np.arccos(np.clip((T_start[:3, :3] @ src_floor.normal)
+                                            @ dst_floor.normal, -1, 1)))
         floors = tilt <= FLOOR_TOLERANCE_DEG
     if not floors:
         return IcpResult(T_start, False, T_start.copy(), backend=backend,
                          reason="no common floor in the two sensors' depth to align on")
-    T = align_floors(T, src_floor, dst_floor)
-    (T_icp, fitness, rmse, n_used, spread, (last_deg, last_mm)), log = _register_kinfuse(
-        src_pts, dst_pts, T, scales, dst_floor[0])
-    res = IcpResult(T_icp, True, T_icp.copy(), fitness, rmse, n_used, len(dst_pts),
-                    floor_aligned=True, backend=backend, scales=log)
+    if src_planes is None:
+        src_planes = vertical_planes(src_pts, src_floor.normal)
+    if dst_planes is None:
+        dst_planes = vertical_planes(dst_pts, dst_floor.normal)
+    T_floor = align_floors(T_start, (src_floor.normal, src_floor.d_mm),
+                           (dst_floor.normal, dst_floor.d_mm))
+    if (surfaces is None and src_person is not None and dst_person is not None
+            and len(src_person) and len(dst_person)):
+        surfaces = Surfaces(src_person, dst_person)
+    fit = align_planes(src_planes, dst_planes, T_floor, src_floor, dst_floor,
+                       surfaces=surfaces)
+    res = IcpResult(fit.T, True, fit.T.copy(), fit.fitness, fit.rmse_mm, fit.src_points,
+                    sum(p.n_points for p in dst_planes), floor_aligned=True, backend=backend,
+                    information=fit.information, spread=fit.spread)
+    res.T_faces = fit.T_faces
+    res.faces = len(fit.matches)
+    last_deg, last_mm = fit.last_step
     converged = last_deg <= CONVERGED_DEG and last_mm <= CONVERGED_MM
     reason = None
-    if n_used < MIN_VERTICAL:
-        reason = (f"only {n_used} correspondences on vertical faces seen by both (need "
-                  f"{MIN_VERTICAL}); put a few boxes where both sensors see them")
-    res = _judge(res, T_start, converged, last_deg, last_mm, fitness, rmse, reason)
-    res.spread = spread
-    if res.accepted and spread < MIN_SPREAD:
+    res.person_points = surfaces.n_used if surfaces is not None else 0
+    if not fit.matches and res.person_points < MIN_PERSON_POINTS:
+        reason = ("no vertical face (wall, box side) seen by both; put a few boxes where both "
+                  "sensors see them")
+    res = _judge(res, T_start, converged, last_deg, last_mm, 1.0 if reason is None else 0.0,
+                 fit.rmse_mm, reason)
+    if res.accepted and fit.spread < MIN_SPREAD:
         res.note = ("the faces both sensors see all face one way: the position along them "
                     "comes from the skeletons; objects with faces at different angles help")
     if not res.accepted:
-        res.T = T  # the floor alignment alone: roll, pitch and height from depth, rest skeleton
+        res.T = T_floor  # the floor alignment alone: roll, pitch and height from depth
+        res.information = None
     return res
 
 

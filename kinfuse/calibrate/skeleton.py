@@ -23,6 +23,8 @@ from kinfuse.geometry import (
 )
 from kinfuse.skeleton import Confidence, JointSet
 
+HAC_BIN_USEC = 200_000  # frames are summed in bins this long for the long-run covariances
+BIAS_TAU_S = 4.0  # assumed time constant of a body tracker's per-body offset (seconds)
 TRIM_FACTOR = 2.5  # x median residual norm: ~3.8 sigma for isotropic 3-D noise
 MIN_TRIM_MM = 10.0
 FLIP_MARGIN = 0.8  # mirrored labelling must cut the frame's residual by 20% to be taken
@@ -43,6 +45,9 @@ class PairEstimate:
     trans_sigma_mm: float = float("nan")
     info: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    # 6x6 information of T (graph.INFORMATION_CONVENTION: left perturbation in the dst frame);
+    # None: the pose graph builds an isotropic one from the two sigmas
+    information: np.ndarray | None = None
 
 
 def centre_joints(js: JointSet) -> np.ndarray:
@@ -158,6 +163,134 @@ def _sigmas(src_mm: np.ndarray, inl: np.ndarray, rms: float) -> tuple[float, flo
     return float(rot), float(rms / np.sqrt(n_eff))
 
 
+def _long_run_cov(t_usec: np.ndarray, g: np.ndarray, segments: np.ndarray | None,
+                  max_lag_usec: int = 10_000_000) -> np.ndarray:
+    """Covariance of sum_f g_f (F, k) for serially correlated terms: the per-bin covariance
+    times the integrated autocorrelation, summed over lags (within a segment) until the
+    autocorrelation of consecutive lag pairs turns negative (Geyer's initial positive sequence;
+    stable on a short record where a long-bandwidth kernel estimate is not)."""
+    seg = np.zeros(len(t_usec), np.int64) if segments is None else segments
+    b = (t_usec - t_usec.min()) // HAC_BIN_USEC
+    n_bins = int(b.max()) + 1
+    keys = seg * n_bins + b
+    uk, inv = np.unique(keys, return_inverse=True)
+    G = np.zeros((len(uk), g.shape[1]))
+    np.add.at(G, inv.ravel(), g)
+    sb, bb = uk // n_bins, uk % n_bins
+    full = np.zeros((int(sb.max()) + 1, n_bins, g.shape[1]))  # segment x time bin, 0 if empty
+    full[sb, bb] = G
+    c0 = float(np.einsum("sbk,sbk->", full, full))
+    if c0 <= 0:
+        return G.T @ G
+    rho = [float(np.einsum("sbk,sbk->", full[:, k:], full[:, :-k])) / c0
+           for k in range(1, min(n_bins, max_lag_usec // HAC_BIN_USEC + 1))]
+    factor = 1.0
+    for k in range(0, len(rho) - 1, 2):
+        pair = rho[k] + rho[k + 1]
+        if pair <= 0:
+            break
+        factor += 2 * pair
+    return G.T @ G * factor
+
+
+def _ou_mean_factor(duration_s: np.ndarray, tau_s: float) -> np.ndarray:
+    """Var(mean of an Ornstein-Uhlenbeck record of this duration) / its stationary variance."""
+    x = np.maximum(duration_s, 1e-3) / tau_s
+    return np.minimum(2.0 / x * (1.0 - (1.0 - np.exp(-x)) / x), 1.0)
+
+
+def _bias_mean_cov(t_usec: np.ndarray, off: np.ndarray, w: np.ndarray,
+                   segments: np.ndarray | None, tau_s: float = BIAS_TAU_S) -> np.ndarray:
+    """Covariance of the weighted mean of per-frame centroid offsets (F, 3) whose error is a
+    per-body bias drifting as an Ornstein-Uhlenbeck process of time constant `tau_s`, fresh for
+    every body track: independent between segments that share no track, correlated within.
+
+    The stationary covariance comes from the offsets' spread about each segment's mean,
+    corrected for the part a short record's own mean absorbs; a segment of duration D then
+    contributes its OU variance factor (~2 tau / D for D >> tau) of it.
+    """
+    seg = np.zeros(len(t_usec), np.int64) if segments is None else segments
+    labels = np.unique(seg)
+    spread, norm, var_sum = np.zeros((3, 3)), 0.0, 0.0
+    for g in labels:
+        m = seg == g
+        wg, og = w[m], off[m]
+        mean = (wg[:, None] * og).sum(0) / wg.sum()
+        d = og - mean
+        dur = (t_usec[m].max() - t_usec[m].min()) / 1e6 + 1 / 30
+        f = float(_ou_mean_factor(np.array(dur), tau_s))
+        spread += (wg[:, None] * d).T @ d
+        norm += wg.sum() * max(1.0 - f, 0.2)  # E[spread] = (1 - f) x stationary variance
+        var_sum += wg.sum() ** 2 * f
+    sigma = spread / max(norm, 1e-12)
+    return sigma * var_sum / w.sum() ** 2
+
+
+def _track_segments(corr, n_frames: int) -> np.ndarray | None:
+    """Per frame of a Correspondence: which group of body tracks it comes from (track pairs
+    linked by a shared track in either sensor share their bias)."""
+    pairs = getattr(corr, "track_pairs", None)
+    if not pairs or sum(p[2] for p in pairs) != n_frames:
+        return None
+    parent = list(range(len(pairs)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, a in enumerate(pairs):
+        for j in range(i):
+            if a[0] == pairs[j][0] or a[1] == pairs[j][1]:
+                parent[find(i)] = find(j)
+    group = np.array([find(i) for i in range(len(pairs))])
+    return np.repeat(group, [p[2] for p in pairs])
+
+
+def skeleton_information(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray,
+                         inl: np.ndarray, t_usec: np.ndarray,
+                         segments: np.ndarray | None = None) -> np.ndarray:
+    """6x6 information (graph.INFORMATION_CONVENTION) of a centred-Kabsch fit, from its residuals.
+
+    Rotation from the body shapes (per-frame centred joints, each joint weighted by its residual
+    variance) with an autocorrelation-consistent sandwich covariance (per-joint errors drift
+    over a second or so); translation from the per-frame centroid offsets, whose error is the
+    tracker's per-body bias (see _bias_mean_cov: a nonparametric long-run variance from 30 s is
+    far too optimistic). Rotation and the translation of the pivot (the mean body position in
+    dst) are uncorrelated to first order. `segments`: per frame, its group of body tracks.
+    """
+    from kinfuse.calibrate.graph import move_information
+
+    R, t = T[:3, :3], T[:3, 3]
+    w = inl.astype(float)
+    a = src_mm @ R.T  # src joints rotated into dst orientation
+    W = w.sum(axis=1)
+    ok = W > 0
+    a, b, w, W, tf = a[ok], dst_mm[ok], w[ok], W[ok], t_usec[ok]
+    ca = (w[..., None] * a).sum(1) / W[:, None]
+    cb = (w[..., None] * b).sum(1) / W[:, None]
+    ac, e = a - ca[:, None], (a - ca[:, None]) - (b - cb[:, None])
+    var = (w[..., None] * e * e).sum((0, 2)) / np.maximum(3 * w.sum(0), 1)  # per joint, per axis
+    wj = w / np.maximum(var, np.median(var[var > 0]) * 0.05 if (var > 0).any() else 1.0)[None]
+    # rotation: H = sum w (|a|^2 I - a a'), per-frame gradients sum w (a x e)
+    sq = (ac * ac).sum(-1)
+    H = (np.einsum("fj,fj->", wj, sq) * np.eye(3) - np.einsum("fj,fja,fjb->ab", wj, ac, ac))
+    g = np.einsum("fj,fja->fa", wj, np.cross(ac, e))
+    Hi = np.linalg.inv(H)
+    seg = segments[ok] if segments is not None else None
+    cov_rot = Hi @ _long_run_cov(tf, g, seg) @ Hi
+    # translation of the pivot: the weighted mean of the per-frame centroid offsets
+    Wf = wj.sum(axis=1)
+    off = ca + t - cb
+    cov_t = _bias_mean_cov(tf, off, Wf, seg)
+    pivot = (Wf[:, None] * cb).sum(0) / Wf.sum()
+    info_c = np.zeros((6, 6))
+    info_c[:3, :3] = np.linalg.inv(cov_rot + np.eye(3) * 1e-14)
+    info_c[3:, 3:] = np.linalg.inv(cov_t + np.eye(3) * 1e-6)
+    return move_information(info_c, pivot)
+
+
 def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDIUM,
                       ) -> PairEstimate:
     """Robust weighted Kabsch on a Correspondence (see the module docstring)."""
@@ -180,6 +313,8 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
         info={"flipped_frames": int(flipped.sum()), "frames_paired": corr.n_frames,
               "joints_trimmed": int((w > 0).sum() - inl.sum()),
               "body_pairs": [list(p) for p in corr.track_pairs]},
+        information=skeleton_information(T, src, corr.dst_mm, inl, corr.t_usec,
+                                         _track_segments(corr, corr.n_frames)),
     )
     if frames < 0.5 * corr.n_frames:
         est.warnings.append(f"{corr.src}->{corr.dst}: only {frames} of {corr.n_frames} paired "

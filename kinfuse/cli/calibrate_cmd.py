@@ -52,6 +52,11 @@ def render(result) -> None:
             row += [_fmt(d.get("icp_fitness"), 2), _fmt(d.get("icp_inlier_rmse_mm"), 1)]
         table.add_row(*row, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}")
     console.out.print(table)
+    sig = {s: d for s, d in ext.diagnostics.items() if "sigma_trans_mm" in d}
+    if sig:
+        worst = max(sig, key=lambda s: sig[s]["sigma_trans_mm"])
+        console.info(f"uncertainty (1 sigma, from the pose graph): worst {worst} "
+                     f"{sig[worst]['sigma_rot_deg']:.2f} deg / {sig[worst]['sigma_trans_mm']:.1f} mm")
     if result.loop_closure:
         worst = max(result.loop_closure, key=lambda e: e["rot_deg"])
         console.info(f"loop closure: worst {worst['rot_deg']:.2f} deg / "

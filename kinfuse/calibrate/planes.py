@@ -1,0 +1,429 @@
+"""Planar faces (walls, box sides, the floor) found in a sensor's static depth, matched across
+sensors as infinite planes, and the pair's pose from them with its 6x6 information.
+
+Why planes and not nearest points: a sensor sees only the near parts of a room's walls (depth
+range), so two sensors rarely see the same patch of a wall, but both patches lie on one plane;
+matched as planes they fix yaw over the whole distance between the patches. A plane fitted to a
+few thousand points also has a precise, honest covariance (least squares on independent depth
+noise), where nearest-point correspondences carry the errors of estimated normals.
+
+Conventions: planes are n . p + d = 0 in their sensor's frame (mm), n oriented towards the
+sensor that saw them (both sensors see the same side of a face), `tilt_cov_rad2` the 2x2
+covariance of n along `tangents`, `offset_sigma_mm` that of the plane at its `centroid_mm`
+(uncorrelated with the tilt there). Pose information follows graph.INFORMATION_CONVENTION.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+VOXEL_MM = 20.0
+NORMAL_RADIUS_MM = 60.0
+MAX_CURVATURE = 0.02
+VERTICAL_TILT_DEG = 30.0  # a face is vertical when its normal is within this of horizontal
+INLIER_MM = 15.0
+INLIER_DEG = 15.0
+MIN_PLANE_POINTS = 80  # at VOXEL_MM: about 0.03 m^2
+MAX_PLANES = 24
+HYPOTHESES = 300
+PERSON_RADIUS_MM = 300.0  # around where people stood: bodies are not planes
+MATCH_DEG = 6.0  # skeleton starts are within ~1 degree; faces of one box differ by 90
+MATCH_MM = 120.0  # and within ~50 mm; parallel faces of a box are >= 250 mm apart
+MIN_TILT_DEG = 0.01  # no fit is taken as better than this ...
+MIN_OFFSET_MM = 0.3  # ... and this (depth has systematic errors of this order)
+
+
+@dataclass
+class Plane:
+    normal: np.ndarray
+    d_mm: float
+    centroid_mm: np.ndarray
+    tangents: np.ndarray  # (2, 3)
+    tilt_cov_rad2: np.ndarray  # (2, 2)
+    offset_sigma_mm: float
+    n_points: int = 0
+    rms_mm: float = float("nan")
+    sensor: str = ""
+    points_mm: np.ndarray | None = field(default=None, repr=False)  # the inliers (for reports)
+
+    @property
+    def height_sigma_mm(self) -> float:  # graph.FloorObservation's name for the offset sigma
+        return self.offset_sigma_mm
+
+    @property
+    def inliers(self) -> int:
+        return self.n_points
+
+    @classmethod
+    def from_points(cls, points_mm: np.ndarray, normal_hint=None, sensor: str = "",
+                    min_tilt_deg: float = MIN_TILT_DEG, min_offset_mm: float = MIN_OFFSET_MM,
+                    keep_points: bool = False) -> Plane:
+        """Least-squares plane of points with the covariance of its normal and offset."""
+        P = np.asarray(points_mm, float)
+        c = P.mean(axis=0)
+        _, ev, Vt = np.linalg.svd(P - c, full_matrices=False)
+        n = Vt[2]
+        hint = -c if normal_hint is None else np.asarray(normal_hint, float)
+        n = n * (1.0 if n @ hint >= 0 else -1.0)
+        B = tangents(n)
+        r = (P - c) @ n
+        s2 = float(np.mean(r * r))
+        u = (P - c) @ B.T
+        tilt = s2 * np.linalg.inv(u.T @ u + np.eye(2) * 1e-9)
+        tilt = tilt + np.eye(2) * np.radians(min_tilt_deg) ** 2
+        off = max(float(np.sqrt(s2 / len(P))), min_offset_mm)
+        return cls(n, float(-(n @ c)), c, B, tilt, off, len(P), float(np.sqrt(s2)), sensor,
+                   P if keep_points else None)
+
+    def transformed(self, T: np.ndarray) -> Plane:
+        """The same plane expressed in another frame (T: other <- this)."""
+        R = T[:3, :3]
+        n, c = R @ self.normal, R @ self.centroid_mm + T[:3, 3]
+        B = R @ self.tangents.T
+        return Plane(n, float(-(n @ c)), c, B.T, self.tilt_cov_rad2, self.offset_sigma_mm,
+                     self.n_points, self.rms_mm, self.sensor)
+
+
+def tangents(n: np.ndarray) -> np.ndarray:
+    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(n, a)])
+
+
+def _planar_points(points_mm: np.ndarray):
+    """Voxel-downsampled points with normals oriented to the sensor, locally planar only."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_mm, float)))
+    pc = pc.voxel_down_sample(VOXEL_MM)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_MM, max_nn=30)
+    pc.estimate_normals(search)
+    pc.estimate_covariances(search)
+    P, N = np.asarray(pc.points), np.asarray(pc.normals)
+    ev = np.linalg.eigvalsh(np.asarray(pc.covariances))
+    keep = ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-12) < MAX_CURVATURE
+    N = N * np.where(np.sum(N * P, axis=1) > 0, -1.0, 1.0)[:, None]  # towards the origin
+    return P[keep], N[keep]
+
+
+def vertical_planes(points_mm: np.ndarray, up: np.ndarray, people_mm: np.ndarray | None = None,
+                    rng=None, sensor: str = "") -> list[Plane]:
+    """The vertical faces of a static cloud (sensor frame), largest first.
+
+    Greedy one-point RANSAC on oriented normals (a point and its normal propose a plane; its
+    support is the points within INLIER_MM and INLIER_DEG), refitted by least squares. Points
+    within PERSON_RADIUS_MM (horizontally) of `people_mm` (where bodies were) are left out.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    P, N = _planar_points(points_mm)
+    vert = np.abs(N @ up) < np.sin(np.radians(VERTICAL_TILT_DEG))
+    P, N = P[vert], N[vert]
+    if people_mm is not None and len(people_mm) and len(P):
+        from scipy.spatial import cKDTree
+
+        flat = lambda X: X - np.outer(X @ up, up)  # noqa: E731 - horizontal part
+        d, _ = cKDTree(flat(np.asarray(people_mm, float))).query(flat(P))
+        P, N = P[d > PERSON_RADIUS_MM], N[d > PERSON_RADIUS_MM]
+    planes: list[Plane] = []
+    cos_in = np.cos(np.radians(INLIER_DEG))
+    while len(P) >= MIN_PLANE_POINTS and len(planes) < MAX_PLANES:
+        k = rng.choice(len(P), min(HYPOTHESES, len(P)), replace=False)
+        n0, p0 = N[k], P[k]
+        dist = np.abs(n0 @ P.T - np.sum(n0 * p0, axis=1)[:, None])  # (hypotheses, points)
+        support = (dist < INLIER_MM) & (n0 @ N.T > cos_in)
+        best = int(np.argmax(support.sum(axis=1)))
+        inl = support[best]
+        if inl.sum() < MIN_PLANE_POINTS:
+            break
+        for _ in range(2):  # refit, then gather the support of the refitted plane
+            pl = Plane.from_points(P[inl], N[inl].mean(axis=0), sensor)
+            inl = (np.abs(P @ pl.normal + pl.d_mm) < INLIER_MM) & (N @ pl.normal > cos_in)
+        if inl.sum() >= MIN_PLANE_POINTS:
+            planes.append(Plane.from_points(P[inl], pl.normal, sensor, keep_points=True))
+        P, N = P[~inl], N[~inl]
+    return planes
+
+
+@dataclass
+class PlaneMatch:
+    src: int
+    dst: int
+    offset_mm: float  # src centroid's distance from the dst plane under the pose
+    angle_deg: float
+
+
+def match_planes(src: list[Plane], dst: list[Plane], T: np.ndarray,
+                 max_deg: float = MATCH_DEG, max_mm: float = MATCH_MM) -> list[PlaneMatch]:
+    """Pairs of the same infinite plane under T (dst <- src): oriented normals within max_deg,
+    each centroid within max_mm of the other plane; each plane in at most one pair (closest)."""
+    cands = []
+    for i, ps in enumerate(src):
+        q = ps.transformed(T)
+        for j, pd in enumerate(dst):
+            ang = np.degrees(np.arccos(np.clip(q.normal @ pd.normal, -1, 1)))
+            if ang > max_deg:
+                continue
+            off_s = q.centroid_mm @ pd.normal + pd.d_mm
+            off_d = pd.centroid_mm @ q.normal + q.d_mm
+            if max(abs(off_s), abs(off_d)) > max_mm:
+                continue
+            cands.append((abs(off_s) + abs(off_d) + 10.0 * ang, i, j, float(off_s), float(ang)))
+    used_s, used_d, out = set(), set(), []
+    for _, i, j, off, ang in sorted(cands):
+        if i in used_s or j in used_d:
+            continue
+        used_s.add(i)
+        used_d.add(j)
+        out.append(PlaneMatch(i, j, off, ang))
+    return out
+
+
+def _skew(v):
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def plane_pair_terms(ps: Plane, pd: Plane, T: np.ndarray):
+    """Residual (3: tilt along pd's tangents, offset of ps's centroid from pd), its 6-column
+    Jacobian in graph.INFORMATION_CONVENTION, and its 3x3 covariance (both planes' errors)."""
+    q = ps.transformed(T)
+    x, n = q.centroid_mm, q.normal
+    B = pd.tangents
+    e = np.array([B[0] @ n, B[1] @ n, pd.normal @ x + pd.d_mm])
+    J = np.zeros((3, 6))
+    J[:2, :3] = -B @ _skew(n)  # d n = omega x n
+    J[2, :3] = np.cross(x, pd.normal)  # d (n_d . x) = n_d . (omega x x + v)
+    J[2, 3:] = pd.normal
+    # errors of dst: its tilt moves both rows (the offset row through the lever from its
+    # centroid), its offset the last; errors of src: its tilt (seen in dst's basis) and offset
+    lever = B @ (x - pd.centroid_mm)
+    Jd = np.zeros((3, 3))
+    Jd[:2, :2] = -np.eye(2)
+    Jd[2, :2] = -lever
+    Jd[2, 2] = -1.0
+    Cd = np.zeros((3, 3))
+    Cd[:2, :2], Cd[2, 2] = pd.tilt_cov_rad2, pd.offset_sigma_mm**2
+    M = B @ q.tangents.T  # src tangent coordinates -> dst tangent coordinates
+    Cs = np.zeros((3, 3))
+    Cs[:2, :2], Cs[2, 2] = M @ ps.tilt_cov_rad2 @ M.T, ps.offset_sigma_mm**2
+    return e, J, Jd @ Cd @ Jd.T + Cs
+
+
+def plane_information(src: list[Plane], dst: list[Plane], matches: list[PlaneMatch],
+                      T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, g) of the matched planes at T: the 6x6 information and the gradient of
+    1/2 sum e' C^-1 e (graph.INFORMATION_CONVENTION)."""
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    for m in matches:
+        e, J, C = plane_pair_terms(src[m.src], dst[m.dst], T)
+        Ci = np.linalg.inv(C)
+        H += J.T @ Ci @ J
+        g += J.T @ Ci @ e
+    return H, g
+
+
+FROZEN_ITERATIONS = 4  # the last Gauss-Newton steps keep the surface pairs fixed
+PRIOR_DEG = 0.5  # a weak pull to the start: only directions no plane fixes keep it
+PRIOR_MM = 25.0
+LEVER_MM = 3000.0
+
+
+@dataclass
+class PlaneFit:
+    """The pair's pose from its planes: T (dst <- src) from the vertical faces, the floors and
+    the weak prior; `T_faces` and `information` the vertical faces' own measurement (what the
+    pose graph adds beside the skeleton edge and the floor factors)."""
+
+    T: np.ndarray
+    T_faces: np.ndarray
+    information: np.ndarray  # 6x6 of the vertical faces alone
+    matches: list[PlaneMatch]
+    iterations: int = 0
+    last_step: tuple = (np.inf, np.inf)  # (deg, mm)
+    fitness: float = 0.0  # share of the source's face points on matched faces
+    rmse_mm: float = float("nan")  # of those points from the matched destination planes
+    spread: float = 0.0  # weaker / stronger horizontal direction the faces fix
+    src_points: int = 0
+
+
+def _truncated_solve(H: np.ndarray, g: np.ndarray, rel: float = 1e-6) -> np.ndarray:
+    """-H^+ g over the directions H determines (rotation scaled by a room lever)."""
+    S = np.diag([LEVER_MM] * 3 + [1.0] * 3)
+    Hs = np.linalg.inv(S) @ H @ np.linalg.inv(S)
+    w, V = np.linalg.eigh(0.5 * (Hs + Hs.T))
+    keep = w > rel * max(w.max(), 1e-300)
+    step = -(V[:, keep] / w[keep]) @ (V[:, keep].T @ (np.linalg.inv(S) @ g))
+    return np.linalg.inv(S) @ step
+
+
+def horizontal_spread(H: np.ndarray, up: np.ndarray) -> float:
+    """Weaker / stronger horizontal translation information of H (0: faces all one way)."""
+    B = tangents(np.asarray(up, float))
+    Ht = B @ H[3:, 3:] @ B.T
+    ev = np.linalg.eigvalsh(Ht)
+    return float(ev[0] / ev[1]) if ev[1] > 0 else 0.0
+
+
+SURFACE_VOXEL_MM = 15.0
+SURFACE_NORMAL_MM = 70.0  # people are round: ~1/4 of a torso's curvature radius or more
+SURFACE_DIST_MM = 40.0
+SURFACE_NORMAL_DEG = 30.0
+SURFACE_VIEW_DEG = 60.0  # a surface point counts when both sensors see it this squarely
+SURFACE_CELL_MM = 100.0  # points closer than this share their errors (one patch of a body)
+# Nearest-point pairs on a round body seen from two sides also share errors the sandwich cannot
+# see (sampling, the silhouettes): measured against the simulator's truth, the sandwich
+# information was ~20x too confident per 3 degrees of freedom (median chi2 20 for the person
+# seen by two sensors at once, benchmarks: paper, room4); scaled so that the graph weighs it
+# about honestly against the skeletons and the faces.
+SURFACE_INFO_SCALE = 0.1
+
+
+class Surfaces:
+    """Point-to-plane terms on free-form surfaces both sensors saw at the same instant (people),
+    with a cluster-robust information: errors of neighbouring points (normals, sampling, the
+    body's shape) are shared, so a patch counts once, not once per point."""
+
+    def __init__(self, src_mm: np.ndarray, dst_mm: np.ndarray):
+        import open3d as o3d
+        from scipy.spatial import cKDTree
+
+        def cloud(P):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, float)))
+            return pc.voxel_down_sample(SURFACE_VOXEL_MM)
+
+        def with_normals(P):
+            if len(P) == 0:
+                return np.zeros((0, 3)), np.zeros((0, 3))
+            pc = cloud(P)
+            if len(pc.points) < 10:
+                return np.zeros((0, 3)), np.zeros((0, 3))
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(SURFACE_NORMAL_MM, 40))
+            X, N = np.asarray(pc.points), np.asarray(pc.normals)
+            return X, N * np.where(np.sum(N * X, axis=1) > 0, -1.0, 1.0)[:, None]
+
+        self.src, self.src_n = with_normals(src_mm)
+        self.dst, self.dst_n = with_normals(dst_mm)
+        self.tree = cKDTree(self.dst) if len(self.dst) else None
+        self.n_used, self.rmse_mm = 0, float("nan")
+        self.frozen = None  # (src indices, dst indices) once the pairs are held fixed
+
+    def freeze(self, T: np.ndarray) -> None:
+        """Hold the current pairs fixed: nearest points re-chosen from noisy samples keep the
+        last steps jittering; with fixed pairs Gauss-Newton converges."""
+        self.frozen = self._pairs(T) if self.tree is not None and len(self.src) >= 10 else None
+
+    def _pairs(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(src indices, dst indices) of nearest points on surface both sensors see squarely:
+        near either one's silhouette, where the other sees more of the body, nearest points
+        are not the same point."""
+        p = self.src @ T[:3, :3].T + T[:3, 3]
+        ns = self.src_n @ T[:3, :3].T
+        d, j = self.tree.query(p, distance_upper_bound=SURFACE_DIST_MM)
+        ok = np.isfinite(d)
+        j = np.where(ok, j, 0)
+        cos_v = np.cos(np.radians(SURFACE_VIEW_DEG))
+        to_dst = -p / np.linalg.norm(p, axis=1, keepdims=True)
+        to_src = T[:3, 3] - p
+        to_src /= np.linalg.norm(to_src, axis=1, keepdims=True)
+        nd = self.dst_n[j]
+        ok &= (np.sum(ns * to_dst, 1) > cos_v) & (np.sum(ns * to_src, 1) > cos_v)
+        ok &= (np.sum(nd * to_dst, 1) > cos_v) & (np.sum(nd * to_src, 1) > cos_v)
+        ok &= np.sum(ns * nd, 1) > np.cos(np.radians(SURFACE_NORMAL_DEG))
+        return np.nonzero(ok)[0], j[ok]
+
+    def terms(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(information, gradient) of the pairs at T, about the origin (INFORMATION_CONVENTION):
+        translation only, at the surfaces' centroid (a body is too small to hold a rotation: its
+        rotational information is weak and biased by its shape; floor and faces hold those),
+        cluster-robust H S^-1 H over SURFACE_CELL_MM cells, scaled by SURFACE_INFO_SCALE."""
+        H0, g0 = np.zeros((6, 6)), np.zeros(6)
+        if self.tree is None or len(self.src) < 10:
+            return H0, g0
+        i, j = self.frozen if self.frozen is not None else self._pairs(T)
+        p = self.src[i] @ T[:3, :3].T + T[:3, 3]
+        q, n = self.dst[j], self.dst_n[j]
+        if len(p) < 30:
+            self.n_used = 0
+            return H0, g0
+        r = np.sum((p - q) * n, axis=1)
+        k = SURFACE_DIST_MM / 2
+        w = np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+        self.n_used = int((w > 0).sum())
+        self.rmse_mm = float(np.sqrt(np.mean(r[w > 0] ** 2))) if self.n_used else float("nan")
+        s2 = max(self.rmse_mm, 2.0) ** 2
+        c = (w[:, None] * p).sum(0) / max(w.sum(), 1e-12)
+        J = n
+        H = (J * w[:, None]).T @ J / s2
+        gi = J * (w * r)[:, None] / s2
+        _, inv = np.unique(np.floor(p / SURFACE_CELL_MM).astype(np.int64), axis=0,
+                           return_inverse=True)
+        G = np.zeros((int(inv.max()) + 1, 3))
+        np.add.at(G, inv.ravel(), gi)
+        S = G.T @ G + 0.25 * H
+        A = H @ np.linalg.pinv(S)
+        info_c, g_c = np.zeros((6, 6)), np.zeros(6)
+        info_c[3:, 3:] = 0.5 * (A @ H + (A @ H).T) * SURFACE_INFO_SCALE
+        g_c[3:] = A @ gi.sum(axis=0) * SURFACE_INFO_SCALE
+        # about the origin: xi_c = (omega, v + omega x c), i.e. xi_c = M^-1 xi
+        M = np.eye(6)
+        M[3:, :3] = _skew(c)
+        Mi = np.linalg.inv(M)
+        return Mi.T @ info_c @ Mi, Mi.T @ g_c
+
+
+def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_floor=None,
+                 dst_floor=None, iterations: int = 20, surfaces: Surfaces | None = None
+                 ) -> PlaneFit:
+    """Gauss-Newton on SE(3) over matched vertical faces, the two floors, free-form surfaces
+    seen at the same instant and a weak prior, re-matching the faces after each step."""
+    from kinfuse.calibrate.graph import _exp, _log
+
+    T = np.array(T_start, float)
+    if surfaces is not None:
+        surfaces.frozen = None  # re-chosen from this start
+    prior = np.diag([np.radians(PRIOR_DEG) ** -2] * 3 + [PRIOR_MM**-2] * 3)
+    floors = src_floor is not None and dst_floor is not None
+    matches: list[PlaneMatch] = []
+    step = np.full(6, np.inf)
+    it = 0
+    while it < iterations:
+        it += 1
+        if surfaces is not None and it == iterations - FROZEN_ITERATIONS + 1:
+            surfaces.freeze(T)
+        matches = match_planes(src, dst, T)
+        H, g = plane_information(src, dst, matches, T)
+        if surfaces is not None:
+            Hs, gs = surfaces.terms(T)
+            H, g = H + Hs, g + gs
+        if floors:
+            e, J, C = plane_pair_terms(src_floor, dst_floor, T)
+            Ci = np.linalg.inv(C)
+            H, g = H + J.T @ Ci @ J, g + J.T @ Ci @ e
+        g = g + prior @ _log(T @ np.linalg.inv(T_start))
+        step = -np.linalg.solve(H + prior, g)
+        T = _exp(step) @ T
+        if np.degrees(np.abs(step[:3]).max()) < 1e-3 and np.abs(step[3:]).max() < 0.05:
+            if surfaces is None or surfaces.frozen is not None:
+                break
+            it = max(it, iterations - FROZEN_ITERATIONS)  # settled: hold the pairs, finish
+    matches = match_planes(src, dst, T)
+    H, g = plane_information(src, dst, matches, T)
+    if surfaces is not None:
+        Hs, gs = surfaces.terms(T)
+        H, g = H + Hs, g + gs
+    T_faces = _exp(_truncated_solve(H, g)) @ T if H.any() else T.copy()
+    fit = PlaneFit(T, T_faces, H, matches, it,
+                   (float(np.degrees(np.linalg.norm(step[:3]))), float(np.linalg.norm(step[3:]))))
+    total = sum(p.n_points for p in src)
+    used = [m for m in matches if src[m.src].points_mm is not None]
+    if used:
+        d = np.concatenate([src[m.src].points_mm @ T[:3, :3].T @ dst[m.dst].normal
+                            + T[:3, 3] @ dst[m.dst].normal + dst[m.dst].d_mm for m in used])
+        fit.rmse_mm = float(np.sqrt(np.mean(d * d)))
+    fit.src_points = sum(src[m.src].n_points for m in matches)
+    fit.fitness = fit.src_points / total if total else 0.0
+    if dst_floor is not None:
+        fit.spread = horizontal_spread(H, dst_floor.normal)
+    return fit
