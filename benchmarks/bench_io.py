@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import orjson
 
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter
 from kinfuse.io.k4abt_json import K4abtJsonReader
@@ -95,6 +96,21 @@ def read_rate(reader_cls, path: Path, repeats: int) -> tuple[float, float]:
     return float(np.median(cpu)), float(np.median(wall))
 
 
+def loads_rate(path: Path, repeats: int) -> float:
+    """Median frames/s of orjson.loads over every frame line of a stream (CPU time)."""
+    rates = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        n = 0
+        with open(path, "rb") as f:
+            f.readline()
+            for line in f:
+                orjson.loads(line)
+                n += 1
+        rates.append(n / (time.process_time() - c0))
+    return float(np.median(rates))
+
+
 _PEAK = """
 import resource, sys
 from {module} import {cls}
@@ -132,6 +148,13 @@ def run(quick: bool = False) -> list[dict]:
             rows.append(row)
             rows.append({"name": f"JSONL read, {n_bodies} bodies/frame (wall clock)",
                          "value": round(wall_fps), "unit": "frames/s"})
+            if n_bodies == 6:
+                floor = loads_rate(path, repeats)
+                rows.append({"name": "JSONL read time vs orjson.loads of the same lines, "
+                                     "6 bodies/frame", "value": round(floor / fps, 2), "unit": "x",
+                             "note": "JSONL read vs orjson.loads: the reader's lines in its own "
+                                     "layout take a strict fast path (kinfuse.io.body_lines); "
+                                     "orjson.loads alone, building no arrays, is the floor"})
             rows.append({"name": f"JSONL write, {n_bodies} bodies/frame", "value": round(write_fps),
                          "unit": "frames/s"})
 
