@@ -52,13 +52,15 @@ class BodyLineParser:
         if known is None:
             extra = length - len(self._head) - len(self._tail)  # n bodies and n - 1 commas
             n, rest = divmod(extra + 1, len(self._body) + 1) if extra else (0, 0)
-            if n < 0 or rest or len(self._skeletons) >= 256:
+            if n < 0 or rest or len(self._skeletons) >= 256:  # a bound against odd input
                 return None
             skeleton = self._head + b",".join([self._body] * n) + self._tail
             known = self._skeletons[length] = (skeleton, n, Struct(f"{2 + n * self.width}d"))
         return known
 
     def parse(self, line: bytes) -> BodyFrame | None:
+        """The frame of one line (newline included), or None: not this layout, for the
+        general path. Positions and orientations are views of one float64 buffer."""
         skeleton = line.translate(None, _NUMBER_CHARS)
         known = self._skeleton(len(skeleton))
         if known is None or known[0] != skeleton:
