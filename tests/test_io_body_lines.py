@@ -164,3 +164,14 @@ def test_random_corruptions_behave_as_on_the_general_path(tmp_path, monkeypatch)
             bad = line[:i] + c + line[i + (what == 2):]
         path.write_bytes(header + bad + line)
         _same(_read(path, True, monkeypatch), _read(path, False, monkeypatch))
+
+
+def test_fast_path_frames_are_writable(tmp_path):
+    """Readers' users may edit frames in place (as with the general path's arrays)."""
+    rng = np.random.default_rng(9)
+    line = _canonical_line(rng)
+    f = BodyLineParser(32).parse(line)
+    for a in (f.ids, f.positions_mm, f.quat_wxyz, f.confidence):
+        assert a.flags.writeable
+    f.positions_mm[0, 0] = 1.0
+    assert f.positions_mm[0, 0].tolist() == [1.0, 1.0, 1.0]

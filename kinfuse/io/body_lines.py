@@ -8,8 +8,8 @@ Most of the time of reading a body stream went into building nested Python lists
    same brackets, J joints of 3 and 4 values, J confidences, no spaces, no exponents, no null;
 2. blanking the keys and brackets leaves the numbers separated by commas: one orjson.loads of
    that flat list checks every number's JSON syntax and yields them in order;
-3. one struct.pack to float64 (the cheapest conversion of a list of Python numbers), then the
-   bodies are a reshaped (N, 1 + 8J) matrix.
+3. one struct.pack_into a float64 array (the cheapest conversion of a list of Python numbers),
+   then the bodies are a reshaped (N, 1 + 8J) matrix.
 
 Anything else (other layouts, exponents, null joints, wrong types or ranges) returns None and
 the reader takes its general path, so results and error messages are those of that path.
@@ -83,7 +83,8 @@ class BodyLineParser:
             ids = np.array(values[2::self.width], np.int64)
         except OverflowError:
             return None
-        flat = np.frombuffer(known[2].pack(*values), np.float64)
+        flat = np.empty(len(values))  # writable, unlike an array over packed bytes
+        known[2].pack_into(flat, 0, *values)
         bodies = flat[2:].reshape(n, self.width)
         conf = bodies[:, 1 + 7 * J:]
         levels = conf.astype(np.uint8)
