@@ -22,6 +22,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck
+from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
 
@@ -31,7 +32,7 @@ _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
 
 class Track:
-    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys")
+    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys", "pending")
 
     def __init__(self, born: int):
         self.row = -1  # index into the matcher's arrays once it has a fused skeleton
@@ -41,6 +42,7 @@ class Track:
         self.confirmed = False
         self.alive = True
         self.keys: set = set()  # associations (sensor, body_id) pointing here
+        self.pending = 0  # frames left to decide whether this is a newcomer or someone lost
 
 
 def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
@@ -75,9 +77,13 @@ class TrackedMatcher:
     def __init__(self, joint_set: JointSet, n_sensors: int, isolated: str = "confirm",
                  gate_mm: float = 300.0, keep_gate_mm: float = 500.0, bonus_mm: float = 150.0,
                  confirm_evidence: int = 3, drop_after: int = 3, recent_usec: int = 300_000,
-                 lost_usec: int = 20_000_000, revive_speed_mm_s: float = 1000.0,
-                 revive_max_mm: float = 3000.0, dup_gate_mm: float = 200.0, dup_frames: int = 3,
-                 facing_check: bool = True):
+                 lost_usec: int = 60_000_000, revive_speed_mm_s: float = 1000.0,
+                 revive_max_mm: float = 6000.0, dup_gate_mm: float = 200.0, dup_frames: int = 3,
+                 facing_check: bool = True, revive_sigma_mm: float = 200.0,
+                 revive_sigma_speed_mm_s: float = 300.0, revive_predict_usec: int = 400_000,
+                 revive_sigma_max_mm: float = 3000.0, birth_cost: float = 19.0,
+                 reid_weight: float = 0.5, reid_every: int = 3, revive_margin: float = 1.0,
+                 pending_frames: int = 10, reid_batch: int = 10):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -93,6 +99,22 @@ class TrackedMatcher:
         self.dup_gate_mm = dup_gate_mm
         self.dup_frames = dup_frames
         self.facing = FacingCheck(joint_set) if facing_check else None
+        self.revive_sigma_mm = revive_sigma_mm
+        self.revive_sigma_speed = revive_sigma_speed_mm_s / 1e6
+        self.revive_predict_usec = revive_predict_usec
+        self.reid_weight = reid_weight
+        self.revive_sigma_max_mm = revive_sigma_max_mm
+        self.birth_cost = birth_cost
+        self.revive_margin = revive_margin
+        self.pending_frames = pending_frames
+        self.reid_every = reid_every
+        self.reid_batch = reid_batch
+        self.bones = BoneLengths(joint_set)
+        self.bank = DescriptorBank(self.bones.n_groups)
+        self._fresh: list[int] = []  # rows revived this frame (their reference is stale)
+        self._pending_births: set[int] = set()  # clusters _revive could not call
+        self._n_pending = 0
+        self._buf: list = []  # bodies waiting to be measured for the descriptors
         self.torso = joint_set.torso_indices
         self.torso_m = joint_set.mirror[self.torso]
         self.pelvis = joint_set.pelvis_index
@@ -114,6 +136,7 @@ class TrackedMatcher:
     def step(self, t: int, obs: Observations) -> list[Group]:
         self.frame += 1
         members: dict[Track, list[int]] = {}
+        self._fresh = []
         # Per body: torso distance to its track as reported and mirrored (flip repair reads
         # these); NaN where not measured. The steady path replaces them whole.
         self._d = self._dm = np.full(obs.n, np.nan)
@@ -131,9 +154,15 @@ class TrackedMatcher:
                     free = self._assign(t, obs, keys, dt, torso, torso_m, okf, members)
             else:
                 free = list(range(obs.n))
+            if self._n_pending:
+                self._settle(t, members)
             if free:
-                for tr, m in self._births(obs, keys, free, torso, torso_m, okf):
+                clusters = self._cluster(obs, free, torso, torso_m, okf)
+                if self.tracks and (t - self.t > self.recent_usec).any():
+                    clusters = self._revive(t, obs, keys, clusters, members)
+                for tr, m in self._births(keys, clusters):
                     members[tr] = m
+                self._pending_births = set()
         return self._groups(members)
 
     def _steady(self, obs, keys, dt, torso, torso_m, okf, members) -> bool:
@@ -198,8 +227,6 @@ class TrackedMatcher:
             lo, hi = bounds[s], bounds[s + 1]
             if hi > lo:
                 self._assign_sensor(active_cost[:, lo:hi], lo, keys, members, free)
-        if free and not active.all():
-            free = self._revive(t, ~active, free, obs, keys, members)
         for tr, m in members.items():
             for n in m:
                 self._d[n], self._dm[n] = d[tr.row, n], dm[tr.row, n]
@@ -245,38 +272,109 @@ class TrackedMatcher:
                 self._link(keys[body], tr)
                 members.setdefault(tr, []).append(body)
 
-    def _revive(self, t, lost, free, obs, keys, members) -> list[int]:
-        """Offer the bodies nobody took to the tracks not seen lately, by where they were last
-        seen (hidden people mostly stood still; the gate grows with the time hidden); return
-        the bodies left over."""
-        rows = np.nonzero(lost)[0]
-        hidden = t - self.t[rows]
+    def _identity_costs(self, t, rows, xy, L, W):
+        """Cost (R, C) of candidates (C people at floor points xy (C, 2), bone lengths L (C, G)
+        measured W (C, G) times) being the lost tracks rows (R,), and which pairs are
+        feasible. The cost is -log of the Gaussian density of where the track would be now (a
+        short constant-velocity step from where it was last seen; the spread grows with the
+        time hidden) plus the proportions' log-likelihood ratio; a newcomer, appearing
+        anywhere, costs birth_cost."""
+        hidden = (t - self.t[rows]).astype(float)
+        pred = self.pos[rows][:, self.torso, :2].mean(1) + self.vel[rows, :2] * np.minimum(
+            hidden, self.revive_predict_usec)[:, None]
+        d = np.sqrt(((pred[:, None] - xy[None]) ** 2).sum(-1))
+        sigma = np.minimum(self.revive_sigma_mm + self.revive_sigma_speed * hidden,
+                           self.revive_sigma_max_mm)[:, None]
+        cost = 0.5 * (d / sigma) ** 2 + np.log(2 * np.pi * sigma**2)
+        cost += self.reid_weight * self.bank.cost(rows, L, W)[0]
         gate = self.gate_mm + np.minimum(self.revive_speed * hidden, self.revive_max_mm)
+        return cost, (d <= gate[:, None]) & (cost < self.birth_cost)
+
+    def _choose(self, cost, feasible):
+        """Optimal assignment of candidates (columns) to lost tracks or to being newcomers:
+        per candidate the chosen row (-1: newcomer) and its margin over the next best option."""
+        R, C = cost.shape
+        choice = np.full(C, -1)
+        margin = np.full(C, np.inf)
+        if not feasible.any():
+            return choice, margin
+        births = np.full((C, C), _BIG)
+        np.fill_diagonal(births, self.birth_cost)
+        A = np.vstack([np.where(feasible, cost, _BIG), births])
+        rr, cc = linear_sum_assignment(A)
+        choice[cc] = np.where(rr < R, rr, -1)
+        chosen = A[rr, cc]
+        options = np.sort(np.vstack([A[:R], np.full((1, C), self.birth_cost)]), axis=0)
+        second = np.where(np.isclose(options[0, cc], chosen), options[1, cc], options[0, cc])
+        margin[cc] = second - chosen
+        return choice, margin
+
+    def _revive(self, t, obs, keys, clusters, members) -> list[list[int]]:
+        """Offer the people nobody took (clusters of bodies) to the tracks not seen lately;
+        return the clusters left over (those too close to call are marked pending)."""
+        self._flush()
+        rows = np.nonzero(t - self.t > self.recent_usec)[0]
+        flat = [n for c in clusters for n in c]
+        which = np.repeat(np.arange(len(clusters)), [len(c) for c in clusters])
+        xy = obs.positions_mm[flat][:, self.torso, :2].mean(1)  # (M, 2)
+        k = np.bincount(which).astype(float)[:, None]
+        cxy = np.stack([np.bincount(which, xy[:, 0]), np.bincount(which, xy[:, 1])], 1) / k
+        L, W = self.bones.measure(obs.positions_mm[flat], obs.confidence[flat])
+        Wc = np.zeros((len(clusters), L.shape[1]))
+        Lc = np.zeros_like(Wc)
+        np.add.at(Wc, which, W)
+        np.add.at(Lc, which, L * W)
+        Lc /= np.maximum(Wc, 1.0)
+        cost, feasible = self._identity_costs(t, rows, cxy, Lc, Wc)
+        choice, margin = self._choose(cost, feasible)
         left = []
-        fr = np.array(free)
-        pos = obs.positions_mm[fr]
-        ok = (obs.confidence[fr] >= Confidence.LOW).astype(float)
-        d, dm = torso_costs(self.pos[rows], pos, pos[:, self.js.mirror], ok)
-        last_seen = np.nan_to_num(np.fmin(d, dm), nan=_BIG)
-        for s in np.unique(obs.sensor[fr]).tolist():
-            sel = obs.sensor[fr] == s
-            cols = fr[sel]
-            C = last_seen[:, sel]
-            feasible = C <= gate[:, None]
-            got = {}
-            if feasible.any():
-                rr, cc = linear_sum_assignment(np.where(feasible, C, _BIG))
-                got = {int(cols[c]): self.tracks[rows[r]] for r, c in zip(rr, cc, strict=True)
-                       if feasible[r, c]}
-            for body in cols.tolist():
-                tr = got.get(body)
-                if tr is None:
-                    left.append(body)
-                else:
-                    self.revived += 1
-                    self._link(keys[body], tr)
-                    members.setdefault(tr, []).append(body)
-        return sorted(left)
+        self._pending_births = set()
+        for c, (r, m) in enumerate(zip(choice.tolist(), margin.tolist(), strict=True)):
+            if m < self.revive_margin and self.pending_frames:
+                self._pending_births.add(len(left))  # too close to call: wait and see
+                left.append(clusters[c])
+            elif r < 0:
+                left.append(clusters[c])
+            else:
+                self._take(self.tracks[rows[r]], clusters[c], keys, members)
+        return left
+
+    def _take(self, tr: Track, bodies: list[int], keys, members):
+        """A lost track is back with these bodies."""
+        self.revived += 1
+        self._fresh.append(tr.row)
+        for body in bodies:
+            self._link(keys[body], tr)
+        members.setdefault(tr, []).extend(bodies)
+
+    def _settle(self, t, members):
+        """Pending people (a newcomer or one of several lost tracks, too close to call when
+        they appeared): decide once the evidence they gathered since is clear, or in time."""
+        pend = [tr for tr in members if tr.pending and tr.row >= 0]
+        if not pend:
+            return
+        self._flush()
+        rows = np.nonzero(t - self.t > self.recent_usec)[0]
+        prow = np.array([tr.row for tr in pend])
+        L, W = self.bank.query(prow)
+        cost, feasible = self._identity_costs(t, rows, self.pos[prow][:, self.torso, :2].mean(1),
+                                              L, W)
+        choice, margin = self._choose(cost, feasible)
+        for tr, r, m in zip(pend, choice.tolist(), margin.tolist(), strict=True):
+            tr.pending -= 1
+            if m < self.revive_margin and tr.pending > 0:
+                continue
+            tr.pending = 0
+            if r >= 0:  # one of the lost: they take this person's bodies, it goes
+                lost = self.tracks[rows[r]]
+                bodies = members.pop(tr)
+                for key in list(tr.keys):
+                    self._link(key, lost)
+                tr.alive = False
+                lost.evidence += tr.evidence
+                self.revived += 1
+                self._fresh.append(lost.row)
+                members[lost] = bodies
 
     def _link(self, key, tr: Track):
         old = self.assoc.get(key)
@@ -290,8 +388,8 @@ class TrackedMatcher:
         if a is not None:
             a[0].keys.discard(key)
 
-    def _births(self, obs, keys, free, torso, torso_m, okf):
-        """New tentative tracks from the bodies nobody took, one per person across sensors."""
+    def _cluster(self, obs, free, torso, torso_m, okf) -> list[list[int]]:
+        """The bodies nobody took, grouped into people: one body per sensor, torsos close."""
         clusters: list[list[int]] = []
         for n in free:
             best, best_cost = None, self.gate_mm
@@ -307,9 +405,15 @@ class TrackedMatcher:
                 clusters.append([n])
             else:
                 best.append(n)
+        return clusters
+
+    def _births(self, keys, clusters):
+        """New tentative tracks, one per cluster (pending the ones _revive could not call)."""
         born = []
-        for c in clusters:
+        for i, c in enumerate(clusters):
             tr = Track(self.frame)
+            if i in self._pending_births:
+                tr.pending = self.pending_frames
             for n in c:
                 self._link(keys[n], tr)
             born.append((tr, c))
@@ -319,19 +423,22 @@ class TrackedMatcher:
         groups = []
         for tr, m in members.items():
             tr.evidence += len(m)
-            if not tr.confirmed and tr.evidence >= self.confirm_evidence:
+            if not tr.confirmed and tr.evidence >= self.confirm_evidence and not tr.pending:
                 tr.confirmed = True
                 tr.id = self.next_id
                 self.next_id += 1
             output = tr.confirmed and not (self.isolated == "drop" and len(m) == 1)
             groups.append(Group(tr, m, tr.id, output))
         self._rows = np.array([g.person.row for g in groups], np.int64)
+        self._n_pending = sum(1 for g in groups if g.person.pending)
         return groups
 
     def references(self, t: int, groups: list[Group]):
         """(P, J, 3) predicted skeletons of the groups' tracks and a (P,) mask of which exist."""
         rows = self._rows
         has = rows >= 0
+        if self._fresh:  # just revived: where and how they stood before says nothing now
+            has &= ~np.isin(rows, self._fresh)
         if not has.any():
             return np.zeros((len(groups), self.js.n_joints, 3)), has
         return self._pred[np.maximum(rows, 0)], has
@@ -363,10 +470,11 @@ class TrackedMatcher:
             r, p = (rows, pos) if all_old else (rows[old], pos[old])
             dt = t - self.t[r]
             v = (p[:, self.pelvis] - self.pos[r, self.pelvis]) / np.maximum(dt, 1)[:, None]
-            # A long-hidden track gets its velocity from scratch, not an average with the past.
-            keep = 0.7 if dt.max() <= self.recent_usec else np.where(
-                dt <= self.recent_usec, 0.7, 0.0)[:, None]
-            vel = keep * self.vel[r] + (1 - keep) * v
+            vel = 0.7 * self.vel[r] + 0.3 * v
+            if dt.max() > self.recent_usec:
+                # A long-hidden track starts again from rest: the mean velocity while hidden is
+                # not how they walk now.
+                vel[dt > self.recent_usec] = 0.0
             speed2 = np.einsum("ti,ti->t", vel, vel)
             if speed2.max() > _MAX_SPEED**2:
                 vel *= np.minimum(1.0, _MAX_SPEED / np.sqrt(np.maximum(speed2, 1e-24)))[:, None]
@@ -384,7 +492,10 @@ class TrackedMatcher:
             self.conf = np.concatenate([self.conf, conf[new]])
             self.vel = np.concatenate([self.vel, np.zeros((len(new), 3))])
             self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
+            self.bank.append(len(new))
             rows = np.array([g.person.row for g in groups], np.int64)
+        if groups and (self._n_pending or self.frame % self.reid_every == 0):
+            self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
         if self.facing is not None and groups:
             for i in self.facing.check(self.frame, [g.person for g in groups], pos,
                                        self.vel[rows] * 1e6):
@@ -410,6 +521,7 @@ class TrackedMatcher:
         keep = np.array([tr.alive for tr in self.tracks], bool)
         if keep.all():
             return
+        self._flush()  # rows are about to change
         for tr in self.tracks:
             if not tr.alive:
                 for key in list(tr.keys):
@@ -419,6 +531,30 @@ class TrackedMatcher:
             tr.row = i
         self.pos, self.conf = self.pos[keep], self.conf[keep]
         self.vel, self.t = self.vel[keep], self.t[keep]
+        self.bank.keep(keep)
+
+    def _describe(self, groups: list[Group], rows: np.ndarray, obs: Observations,
+                  pending_only: bool = False):
+        """Keep the member bodies for their tracks' descriptors (every frame for pending
+        people, who must gather evidence fast); they are taken in batches (`_flush`)."""
+        if pending_only:
+            sel = [i for i, g in enumerate(groups) if g.person.pending]
+            groups, rows = [groups[i] for i in sel], rows[sel]
+        bodies = [n for g in groups for n in g.members]
+        self._buf.append((np.repeat(rows, [len(g.members) for g in groups]),
+                          obs.positions_mm[bodies], obs.confidence[bodies]))
+        if len(self._buf) >= self.reid_batch:
+            self._flush()
+
+    def _flush(self):
+        """Measure the kept bodies and take them into their tracks' descriptors (one batch:
+        array code costs per call, not per body). Rows must still be valid."""
+        if not self._buf:
+            return
+        rows, pos, conf = (np.concatenate(a) for a in zip(*self._buf, strict=True))
+        self._buf = []
+        L, W = self.bones.measure(pos, conf)
+        self.bank.update(rows, L, W)
 
     def _merge_duplicates(self, groups: list[Group], obs: Observations, pos: np.ndarray):
         pelvis = pos[:, self.pelvis]
