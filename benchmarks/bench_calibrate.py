@@ -62,6 +62,55 @@ def _median_errors(runs):
     return float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs]))
 
 
+def _skeleton_floor(sim) -> tuple[float, float]:
+    """What the tracker's per-body bias alone costs the skeleton translation on one walk:
+    (the median 3-D error its model implies, the error this walk's bias gave to an estimate
+    with the true rotation). The simulator's bias is an Ornstein-Uhlenbeck process per body
+    track and sensor (TrackingModel.body_bias_mm per axis, body_bias_tau_s); the pair's error
+    is the difference of the two sensors' time-averaged biases, whatever the estimator: the
+    mean of an OU record of duration D keeps 2 tau / D (1 - tau / D (1 - exp(-D / tau))) of its
+    variance (the best linear unbiased weighting gains ~4 % here)."""
+    from kinfuse.calibrate.associate import associate
+    from kinfuse.calibrate.skeleton import (
+        _ou_mean_factor,
+        _track_segments,
+        centre_joints,
+        fit_rigid,
+        resolve_flips,
+    )
+
+    m = sim.backend.tracking
+    inputs = {i.sensor: i for i in _inputs(sim, depth=False)}
+    dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
+    corr = associate(inputs[src].bodies, inputs[dst].bodies)
+    seg = _track_segments(corr, corr.n_frames)
+    seg = np.zeros(corr.n_frames, int) if seg is None else seg
+    n, var = [], []
+    for g in np.unique(seg):
+        t = corr.t_usec[seg == g]
+        n.append((seg == g).sum())
+        var.append(_ou_mean_factor(np.array((t.max() - t.min()) / 1e6), m.body_bias_tau_s))
+    n = np.array(n, float)
+    per_axis = np.sqrt(2 * m.body_bias_mm**2 * float((n**2 * np.array(var)).sum()) / n.sum() ** 2)
+    truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+    # the estimator's own frames and joints (flips relabelled, outliers trimmed)
+    js = inputs[dst].bodies.joint_set
+    w0 = corr.joint_weights() * 0.5
+    c = centre_joints(js)
+    T0, _ = fit_rigid(corr.src_mm[:, c], corr.dst_mm[:, c], w0[:, c])
+    src_mm, w1, _ = resolve_flips(T0, corr.src_mm, corr.dst_mm, w0, js.mirror)
+    _, inl = fit_rigid(src_mm, corr.dst_mm, w1, iterations=10, joint_weights=True,
+                       centre_frames=True)
+    w = inl.astype(float)
+    R = truth[:3, :3]
+    W = w.sum(axis=1)
+    ok = W > 0
+    cs = (w[..., None] * src_mm).sum(1)[ok] / W[ok, None]
+    cd = (w[..., None] * corr.dst_mm).sum(1)[ok] / W[ok, None]
+    t = (W[ok, None] * (cd - cs @ R.T)).sum(0) / W[ok].sum()
+    return float(1.538 * per_axis), float(np.linalg.norm(t - truth[:3, 3]))  # chi(3) median
+
+
 def _icp_backends(sims) -> list[dict]:
     """The measurement behind the ICP choice, on one pair from the same skeleton start: kinfuse's
     floor + matched planar faces + people seen at the same instant, the same without the people
@@ -127,9 +176,10 @@ def run(quick: bool = False) -> list[dict]:
     rows = []
 
     # 1. skeleton on one person walking ~36 s, skeleton-average beside it
-    skel, avg = [], []
+    skel, avg, floors = [], [], []
     for seed in seeds:
         sim = simulate("walk", seed=seed, depth=False)
+        floors.append(_skeleton_floor(sim))
         inputs = _inputs(sim, depth=False)
         skel.append(_errors(calibrate(inputs, method="skeleton", world="sensor"), sim.extrinsics))
         avg.append(_errors(calibrate(inputs, method="skeleton-average", world="sensor"),
@@ -139,6 +189,12 @@ def run(quick: bool = False) -> list[dict]:
         _row("skeleton, walk 36 s: rotation error", r, "deg", "<= 0.5", r <= 0.5,
              note=f"skeleton per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in skel]}"),
         _row("skeleton, walk 36 s: translation error", t, "mm", "<= 20", t <= 20, digits=1),
+        _row("skeleton, walk 36 s: translation floor of the tracker's body bias (median)",
+             float(np.median([f[0] for f in floors])), "mm", digits=1,
+             note="skeleton walk, per seed: the simulated tracker's per-body bias (20 mm per "
+                  "axis, OU 4 s) implies a median error of "
+                  f"{[round(f[0], 1) for f in floors]} mm; with the true rotation this walk's "
+                  f"bias alone gives {[round(f[1], 1) for f in floors]} mm"),
         _row("skeleton-average (paper), walk 36 s: rotation error", ra, "deg"),
         _row("skeleton-average (paper), walk 36 s: translation error", ta, "mm", digits=1),
     ]

@@ -42,7 +42,7 @@ CONVERGED_MM = 0.3
 MIN_POINTS = 500
 MIN_PERSON_POINTS = 300  # with no shared face, the people must give at least this many pairs
 MIN_SPREAD = 0.15  # weaker horizontal direction / stronger the faces fix: below, say so
-MIN_FLOOR_TILT_DEG = 0.01  # a floor plane is never taken as better than this ...
+MIN_FLOOR_TILT_DEG = 0.02  # a floor plane is never taken as better than this (measured: 0.02 rms)
 MIN_FLOOR_MM = 0.5  # ... and this (real depth has systematic errors of this order)
 FLOOR_TOLERANCE_DEG = 10.0  # a sensor's floor must be within this of the skeleton's up
 
@@ -308,8 +308,22 @@ def floor_observation(sensor: str, points: np.ndarray, up_hint: np.ndarray):
     found = ransac_plane(points, up_hint)
     if found is None or found[2].sum() < 1000:
         return None
-    return Plane.from_points(np.asarray(points, float)[found[2]], found[0], sensor,
-                             min_tilt_deg=MIN_FLOOR_TILT_DEG, min_offset_mm=MIN_FLOOR_MM)
+    P = np.asarray(points, float)
+    # depth noise grows with the square of the distance: far floor points weigh less, and
+    # each point is an inlier within 3 of its own sigmas (the foot of a wall or box, within
+    # the RANSAC band, tilts an unweighted fit by a few hundredths of a degree)
+    sigma = 1.5 + 1.5 * (np.linalg.norm(P, axis=1) / 1000.0) ** 2
+    n, d = found[0], found[1]
+    inl = found[2]
+    for _ in range(3):
+        pl = Plane.from_points(P[inl], n, sensor, weights=1.0 / sigma[inl] ** 2)
+        n, d = pl.normal, pl.d_mm
+        scale = np.sqrt(np.mean(((P[inl] @ n + d) / sigma[inl]) ** 2))
+        inl = np.abs(P @ n + d) < np.maximum(3.0 * scale * sigma, 2.0)
+        if inl.sum() < 1000:
+            return None
+    return Plane.from_points(P[inl], n, sensor, min_tilt_deg=MIN_FLOOR_TILT_DEG,
+                             min_offset_mm=MIN_FLOOR_MM, weights=1.0 / sigma[inl] ** 2)
 
 
 def align_floors(T: np.ndarray, src_floor, dst_floor) -> np.ndarray:

@@ -59,21 +59,24 @@ class Plane:
     @classmethod
     def from_points(cls, points_mm: np.ndarray, normal_hint=None, sensor: str = "",
                     min_tilt_deg: float = MIN_TILT_DEG, min_offset_mm: float = MIN_OFFSET_MM,
-                    keep_points: bool = False) -> Plane:
-        """Least-squares plane of points with the covariance of its normal and offset."""
+                    keep_points: bool = False, weights: np.ndarray | None = None) -> Plane:
+        """Least-squares plane of points (optionally weighted, e.g. by the inverse variance of
+        their depth noise) with the covariance of its normal and offset."""
         P = np.asarray(points_mm, float)
-        c = P.mean(axis=0)
-        _, ev, Vt = np.linalg.svd(P - c, full_matrices=False)
+        w = np.ones(len(P)) if weights is None else np.asarray(weights, float)
+        w = w / w.mean()
+        c = (w[:, None] * P).sum(0) / w.sum()
+        _, ev, Vt = np.linalg.svd((P - c) * np.sqrt(w)[:, None], full_matrices=False)
         n = Vt[2]
         hint = -c if normal_hint is None else np.asarray(normal_hint, float)
         n = n * (1.0 if n @ hint >= 0 else -1.0)
         B = tangents(n)
         r = (P - c) @ n
-        s2 = float(np.mean(r * r))
+        s2 = float(np.sum(w * r * r) / len(P))  # variance of a unit-weight point
         u = (P - c) @ B.T
-        tilt = s2 * np.linalg.inv(u.T @ u + np.eye(2) * 1e-9)
+        tilt = s2 * np.linalg.inv((u * w[:, None]).T @ u + np.eye(2) * 1e-9)
         tilt = tilt + np.eye(2) * np.radians(min_tilt_deg) ** 2
-        off = max(float(np.sqrt(s2 / len(P))), min_offset_mm)
+        off = max(float(np.sqrt(s2 / w.sum())), min_offset_mm)
         return cls(n, float(-(n @ c)), c, B, tilt, off, len(P), float(np.sqrt(s2)), sensor,
                    P if keep_points else None)
 

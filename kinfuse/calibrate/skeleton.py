@@ -18,6 +18,7 @@ from kinfuse.errors import CalibrationError
 from kinfuse.geometry import (
     apply_transform,
     kabsch,
+    make_transform,
     quat_to_matrix,
     rotation_chordal_mean,
 )
@@ -250,7 +251,8 @@ def _track_segments(corr, n_frames: int) -> np.ndarray | None:
 
 def skeleton_information(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray,
                          inl: np.ndarray, t_usec: np.ndarray,
-                         segments: np.ndarray | None = None) -> np.ndarray:
+                         segments: np.ndarray | None = None, at_pivot: bool = False
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """6x6 information (graph.INFORMATION_CONVENTION) of a centred-Kabsch fit, from its residuals.
 
     Rotation from the body shapes (per-frame centred joints, each joint weighted by its residual
@@ -259,6 +261,7 @@ def skeleton_information(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray,
     tracker's per-body bias (see _bias_mean_cov: a nonparametric long-run variance from 30 s is
     far too optimistic). Rotation and the translation of the pivot (the mean body position in
     dst) are uncorrelated to first order. `segments`: per frame, its group of body tracks.
+    Returns (information about the dst origin, or about the pivot with `at_pivot`; the pivot).
     """
     from kinfuse.calibrate.graph import move_information
 
@@ -288,12 +291,58 @@ def skeleton_information(T: np.ndarray, src_mm: np.ndarray, dst_mm: np.ndarray,
     info_c = np.zeros((6, 6))
     info_c[:3, :3] = np.linalg.inv(cov_rot + np.eye(3) * 1e-14)
     info_c[3:, 3:] = np.linalg.inv(cov_t + np.eye(3) * 1e-6)
-    return move_information(info_c, pivot)
+    return info_c if at_pivot else move_information(info_c, pivot), pivot
+
+
+MIN_ORIENTATION_SAMPLES = 100
+ORIENTATION_TRIM = 3.0  # x a joint's median angle: mirrored frames and outliers go
+
+
+def orientation_rotation(corr, use: np.ndarray, R_ref: np.ndarray,
+                         segments: np.ndarray | None = None):
+    """Rotation dst <- src from the joints' reported orientations (R_dst R_src' per joint, as in
+    the paper's variant), weighted per joint by its scatter, with its 3x3 information (left
+    perturbation in dst) from a long-run covariance over frames; None without orientations.
+
+    use: (F, J) joints to use (confident in both, frames not mirrored between the sensors).
+    """
+    from scipy.spatial.transform import Rotation
+
+    q = corr.src_quat
+    if np.allclose(q[..., 0], 1.0) or use.sum() < MIN_ORIENTATION_SAMPLES:
+        return None
+    f_idx, j_idx = np.nonzero(use)
+    Rj = quat_to_matrix(corr.dst_quat[use]) @ np.swapaxes(quat_to_matrix(q[use]), -1, -2)
+    R = np.asarray(R_ref, float)
+    keep = np.ones(len(Rj), bool)
+    for _ in range(3):  # re-centre the tangent space; trim per joint
+        rv = Rotation.from_matrix(Rj @ R.T).as_rotvec()
+        ang = np.linalg.norm(rv, axis=1)
+        order = np.lexsort((ang, j_idx))  # by joint, then angle: each joint's median by index
+        counts = np.bincount(j_idx, minlength=use.shape[1])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        med = np.where(counts > 0, ang[order][np.minimum(starts + counts // 2, len(ang) - 1)], 0)
+        keep = ang <= ORIENTATION_TRIM * np.maximum(med[j_idx], 1e-6)
+        if keep.sum() < MIN_ORIENTATION_SAMPLES:
+            return None
+        var = np.bincount(j_idx[keep], (ang[keep] ** 2), use.shape[1]) / np.maximum(
+            3 * np.bincount(j_idx[keep], minlength=use.shape[1]), 1)
+        w = np.where(keep, 1.0 / np.maximum(var[j_idx], 1e-12), 0.0)
+        step = (w[:, None] * rv).sum(0) / w.sum()
+        R = Rotation.from_rotvec(step).as_matrix() @ R
+    rv = Rotation.from_matrix(Rj @ R.T).as_rotvec()
+    g = np.zeros((use.shape[0], 3))
+    np.add.at(g, f_idx, w[:, None] * rv)
+    frames = np.unique(f_idx)
+    seg = segments[frames] if segments is not None else None
+    cov = _long_run_cov(corr.t_usec[frames], g[frames], seg) / w.sum() ** 2
+    return R, np.linalg.inv(cov + np.eye(3) * 1e-14)
 
 
 def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDIUM,
                       ) -> PairEstimate:
     """Robust weighted Kabsch on a Correspondence (see the module docstring)."""
+    from kinfuse.calibrate.graph import move_information
     from kinfuse.skeleton import DEFAULT_WEIGHTS
 
     both = (corr.src_conf >= min_conf) & (corr.dst_conf >= min_conf)
@@ -303,6 +352,25 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
     src, w, flipped = resolve_flips(T0, corr.src_mm, corr.dst_mm, conf_w, joint_set.mirror)
     T, inl = fit_rigid(src, corr.dst_mm, w, iterations=10, joint_weights=True,
                        centre_frames=True)
+    segments = _track_segments(corr, corr.n_frames)
+    info_c, pivot = skeleton_information(T, src, corr.dst_mm, inl, corr.t_usec, segments,
+                                         at_pivot=True)
+    # the body shapes hold rotation only over ~0.5 m; the joints' orientations, where the
+    # streams carry them, add an independent measure of it (frames mirrored between the two
+    # sensors left out): combined by information about the pivot, which stays where it was
+    oriented = orientation_rotation(corr, (w > 0) & ~flipped[:, None], T[:3, :3], segments)
+    if oriented is not None:
+        from scipy.spatial.transform import Rotation
+
+        R_o, info_o = oriented
+        info_s = info_c[:3, :3]
+        w_o = Rotation.from_matrix(R_o @ T[:3, :3].T).as_rotvec()
+        dR = Rotation.from_rotvec(np.linalg.solve(info_s + info_o, info_o @ w_o)).as_matrix()
+        T = make_transform(dR @ T[:3, :3], pivot - dR @ (pivot - T[:3, 3]))
+        # two independent measures of one rotation: if they disagree more than their
+        # uncertainties allow, both were too confident (Birge ratio)
+        chi2 = float(w_o @ np.linalg.solve(np.linalg.inv(info_s) + np.linalg.inv(info_o), w_o))
+        info_c[:3, :3] = (info_s + info_o) / max(1.0, chi2 / 3.0)
     r = residuals_mm(T, src, corr.dst_mm)
     rms = float(np.sqrt(np.mean(r[inl] ** 2)))
     frames = int(inl.any(axis=1).sum())
@@ -313,9 +381,9 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
         info={"flipped_frames": int(flipped.sum()), "frames_paired": corr.n_frames,
               "joints_trimmed": int((w > 0).sum() - inl.sum()),
               "body_pairs": [list(p) for p in corr.track_pairs]},
-        information=skeleton_information(T, src, corr.dst_mm, inl, corr.t_usec,
-                                         _track_segments(corr, corr.n_frames)),
+        information=move_information(info_c, pivot),
     )
+    est.info["orientations_used"] = oriented is not None
     if frames < 0.5 * corr.n_frames:
         est.warnings.append(f"{corr.src}->{corr.dst}: only {frames} of {corr.n_frames} paired "
                             "frames survived trimming")
