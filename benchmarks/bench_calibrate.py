@@ -119,11 +119,12 @@ def _icp_backends(sims) -> list[dict]:
     from kinfuse.calibrate import api
     from kinfuse.calibrate.associate import associate
     from kinfuse.calibrate.icp import floor_observation, refine_icp, synchronised_person
-    from kinfuse.calibrate.planes import Surfaces, vertical_planes
+    from kinfuse.calibrate.planes import Surfaces, align_planes, vertical_planes
     from kinfuse.calibrate.skeleton import estimate_skeleton
 
     results = {b: [] for b in ("kinfuse", "kinfuse without people", "open3d", "small_gicp")}
     notes = {}
+    along = []  # per seed: the source position's error along the shared faces (mm)
     for sim in sims:
         sin = {i.sensor: i for i in _inputs(sim, depth=True)}
         dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
@@ -139,6 +140,12 @@ def _icp_backends(sims) -> list[dict]:
         people = Surfaces(np.vstack([ps, clouds[src].standing]),
                           np.vstack([pd, clouds[dst].standing]))
         truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+        up = floors[dst].normal
+        fit = align_planes(faces[src], faces[dst], est.T, floors[src], floors[dst])
+        n_face = faces[dst][fit.matches[0].dst].normal if fit.matches else np.cross(up, [1, 0, 0])
+        e_along = np.cross(up, n_face - (n_face @ up) * up)
+        e_along /= np.linalg.norm(e_along)
+        seed_along = {"skeleton": float((est.T[:3, 3] - truth[:3, 3]) @ e_along)}
         for name in results:
             backend = name.split()[0]
             try:
@@ -152,7 +159,16 @@ def _icp_backends(sims) -> list[dict]:
                 continue
             rot, trans = transform_error(res.T_icp, truth)
             results[name].append((rot, trans, dt, res.accepted))
-    rows = []
+            if name.startswith("kinfuse"):
+                seed_along[name] = float((res.T_icp[:3, 3] - truth[:3, 3]) @ e_along)
+        along.append(seed_along)
+    rows = [_row("icp paper: error along the shared faces, people added (median |mm|)",
+                 float(np.median([abs(a.get("kinfuse", np.nan)) for a in along])), "mm",
+                 digits=1,
+                 note="icp paper, source position error along the faces both sensors see (mm) "
+                      "per seed, skeleton / floor + faces / floor + faces + people: "
+                      + "; ".join(f"{a['skeleton']:.1f} / {a.get('kinfuse without people', np.nan):.1f}"
+                                  f" / {a.get('kinfuse', np.nan):.1f}" for a in along))]
     for name, runs in results.items():
         if not runs:
             rows.append(_row(f"icp backend {name}", float("nan"), "deg",
