@@ -52,3 +52,32 @@ def test_cli_manual_poses(tmp_path):
     ext = read_extrinsics(out)
     np.testing.assert_allclose(ext.pose("right")[:3, 3], [3000, 2000, 1800])
     assert ext.diagnostics["left"]["method"] == "manual"
+
+
+def test_cli_calibrates_a_recorded_session_directory(tmp_path):
+    from kinfuse.geometry import invert_transform, transform_error
+    from kinfuse.record.session import record_session
+    from kinfuse.record.sim.backend import SimBackend
+
+    session = tmp_path / "session"
+    record_session(SimBackend("paper", seed=1, seconds=8.0, depth=True, depth_fps=1.0,
+                              ir=False), session)
+    out = tmp_path / "extrinsics.json"
+    res = CliRunner().invoke(app, ["calibrate", str(session), "-o", str(out), "--world",
+                                   "sensor"])
+    assert res.exit_code == 0, res.output
+    ext = read_extrinsics(out)
+    assert set(ext.sensors) == {"sensor0", "sensor1"}
+    assert ext.diagnostics["sensor1"]["method"] == "icp"  # the MKVs' depth was used
+    assert ext.diagnostics["sensor1"]["icp_frames"] >= 4
+    truth = read_extrinsics(session / "truth" / "extrinsics.json")
+    rot, trans = transform_error(ext.pose("sensor1"),
+                                 invert_transform(truth.pose("sensor0")) @ truth.pose("sensor1"))
+    assert rot < 0.3 and trans < 30  # 8 s only
+    assert "session directory" in CliRunner().invoke(app, ["calibrate", "--help"]).output
+    # a directory that is not a session: one error line, exit status 2
+    empty = tmp_path / "nothing"
+    empty.mkdir()
+    res = CliRunner().invoke(app, ["calibrate", str(empty), "-o", str(tmp_path / "x.json")])
+    assert res.exit_code == 2 and "without session.json" in res.output
+    assert "Traceback" not in res.output

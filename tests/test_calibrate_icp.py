@@ -44,11 +44,7 @@ def test_icp_refines_the_skeleton_pose(scene):
 
 def test_without_shared_objects_only_the_floor_is_used(scene):
     session, poses, _ = scene
-    inputs = sensor_inputs(session, poses, depth_every=30)
-    for inp in inputs:  # re-render without the boxes: only floor (and the moving person)
-        frames = [(t, render_depth(poses[inp.sensor], depth_intrinsics(), boxes=[]))
-                  for t, _ in inp.depth.frames()]
-        inp.depth._frames = frames
+    inputs = sensor_inputs(session, poses, depth_every=30, boxes=[], person=False)  # floor only
     skel = calibrate(inputs, method="skeleton", world="sensor")
     icp = calibrate(inputs, method="icp", world="sensor")
     assert icp.extrinsics.diagnostics["k1"]["method"] == "icp-floor"

@@ -223,8 +223,10 @@ def render_depth(sensor_to_world, intrinsics, person_xy=None, boxes=BOXES_MM, fl
     return np.clip(z, 0, 65535).astype(np.uint16)
 
 
-def sensor_inputs(session, poses, depth_every=15, noise_mm=1.5, with_depth=True, seed=1):
-    """SensorInput objects with bodies and ray-cast depth (2 fps) for every synthetic sensor."""
+def sensor_inputs(session, poses, depth_every=15, noise_mm=1.5, with_depth=True, seed=1,
+                  boxes=BOXES_MM, person=True):
+    """SensorInput objects with bodies and ray-cast depth (2 fps) for every synthetic sensor;
+    `boxes` and `person` choose what stands in the depth besides the floor."""
     from kinfuse.calibrate.bodies import SensorBodies
     from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
     from kinfuse.skeleton import BodyFrame
@@ -239,8 +241,9 @@ def sensor_inputs(session, poses, depth_every=15, noise_mm=1.5, with_depth=True,
                   for k in range(len(t)))
         inp = SensorInput(name, SensorBodies.from_frames(name, K4ABT32, frames))
         if with_depth:
-            depth = [(int(t[k]), render_depth(poses[name], intr, xy[k], noise_mm=noise_mm,
-                                               rng=rng)) for k in range(0, len(t), depth_every)]
+            depth = [(int(t[k]), render_depth(poses[name], intr, xy[k] if person else None,
+                                               boxes=boxes, noise_mm=noise_mm, rng=rng))
+                     for k in range(0, len(t), depth_every)]
             g = -poses[name][:3, :3].T @ np.array([0, 0, 1.0])  # gravity (down) in the sensor
             inp.depth = ArrayDepthSource(name, depth, intr, gravity_down=g)
         out.append(inp)

@@ -80,8 +80,9 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
               square_mm: float | None = None, icp_backend: str = "kinfuse") -> CalibrationResult:
     """Calibrate every sensor of `inputs` into one world frame.
 
-    inputs: paths (body streams, MKV recordings, capture MCAPs; grouped by sensor, see
-    kinfuse.calibrate.sources) or already built SensorInput objects; for `manual`, one poses file.
+    inputs: paths (body streams, MKV recordings, capture MCAPs, or session directories written
+    by `kinfuse record`; grouped by sensor, see kinfuse.calibrate.sources) or already built
+    SensorInput objects; for `manual`, one poses file.
     method: auto (icp when every sensor has depth, else skeleton) | skeleton | skeleton-average |
     icp | checkerboard | manual. reference: the sensor whose frame anchors the world (default:
     the first sensor given). world: floor (z up, origin on the floor under the reference) or
@@ -154,11 +155,11 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
             raise CalibrationError(
                 f"sensor {s.sensor}: no body stream given (only {s.depth.path if s.depth else '?'})"
                 f"; add its .bodies.jsonl (skeleton and ICP calibration start from the skeletons)")
-    has_depth = all(s.depth is not None for s in sensors_in.values())
+    has_depth = all(s.depth is not None and s.depth.has_depth() for s in sensors_in.values())
     if method == "auto":
         method = "icp" if has_depth else "skeleton"
     if method == "icp" and not has_depth:
-        missing = [s for s, v in sensors_in.items() if v.depth is None]
+        missing = [s for s, v in sensors_in.items() if v.depth is None or not v.depth.has_depth()]
         raise CalibrationError(
             f"depth missing for ICP: no MKV or depth for sensor(s) {', '.join(missing)}; record "
             "with depth (kinfuse record writes <sensor>.mkv) or use --method skeleton")

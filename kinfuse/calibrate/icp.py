@@ -418,7 +418,8 @@ def refine_icp(src_pts: np.ndarray, dst_pts: np.ndarray, T_start: np.ndarray,
                  fit.rmse_mm, reason)
     if res.accepted and fit.spread < MIN_SPREAD:
         res.note = ("the faces both sensors see all face one way: the position along them "
-                    "comes from the skeletons; objects with faces at different angles help")
+                    "rests on the skeletons and on people both saw at once; objects with faces "
+                    "at different angles help")
     if not res.accepted:
         res.T = T_floor  # the floor alignment alone: roll, pitch and height from depth
         res.information = None

@@ -1,5 +1,8 @@
 """Calibration inputs grouped by sensor: body streams, depth (MKV or capture MCAP), IMU gravity.
 
+A directory is a session written by `kinfuse record`: its session.json lists every sensor with
+its MKV and body stream (file names in the directory), and those files are the inputs.
+
 Grouping rules (first that applies):
 - a body stream's sensor is its header `sensor` (JSONL), or what its reader reports (file stem
   for offline_processor JSON / NTU); a capture MCAP contributes every sensor it holds;
@@ -40,6 +43,10 @@ class DepthSource:
         """Unit vector of gravity (down) in the depth camera frame, or None without an IMU."""
         return None
 
+    def has_depth(self) -> bool:
+        """Whether there are depth images at all (an MKV may hold IR or IMU only)."""
+        return True
+
 
 class MkvDepthSource(DepthSource):
     def __init__(self, path: str, sensor: str, time_offset_usec: int = 0):
@@ -64,6 +71,10 @@ class MkvDepthSource(DepthSource):
         with self._reader() as r:
             for t, d in r.depth_frames():
                 yield t + self.time_offset_usec, d
+
+    def has_depth(self) -> bool:
+        with self._reader() as r:
+            return r.depth_mode not in ("OFF", "PASSIVE_IR")
 
     def ir_frames(self):
         with self._reader() as r:
@@ -172,13 +183,73 @@ def _load_bodies(path: str, sensor: str | None = None) -> SensorBodies:
     return bodies
 
 
+def session_files(folder) -> tuple[list[str], dict[str, list[str]]]:
+    """The inputs of a session directory written by `kinfuse record`: every sensor's body stream
+    and MKV as its session.json lists them. Returns (paths, warnings per sensor id)."""
+    folder = Path(folder)
+    path = folder / "session.json"
+    if not path.is_file():
+        raise FormatError(str(folder), None, "is a directory without session.json; give a "
+                          "session directory written by kinfuse record, or the files")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise FormatError(str(path), None, f"cannot be read as JSON ({e})") from None
+    sensors = doc.get("sensors") if isinstance(doc, dict) else None
+    if isinstance(sensors, dict):  # {id: entry}, as older writers had it
+        sensors = [dict(v, id=k) for k, v in sensors.items() if isinstance(v, dict)]
+    if not isinstance(sensors, list) or not sensors:
+        raise FormatError(str(path), "sensors", "lists no sensors")
+    paths: list[str] = []
+    warnings: dict[str, list[str]] = {}
+    status = doc.get("status")
+    for k, entry in enumerate(sensors):
+        if not isinstance(entry, dict) or not entry.get("id"):
+            raise FormatError(str(path), f"sensors[{k}]", "has no sensor id")
+        sid = str(entry["id"])
+        notes = warnings.setdefault(sid, [])
+        if status not in (None, "complete"):
+            notes.append(f"sensor {sid}: session {folder.name} is {status!r}, not complete")
+        bodies, mkv = entry.get("bodies"), entry.get("mkv")
+        if bodies:
+            if not (folder / bodies).is_file():
+                raise FormatError(str(path), f"sensors[{k}].bodies",
+                                  f"names {bodies}, which is not in {folder}")
+            paths.append(str(folder / bodies))
+        else:
+            notes.append(f"sensor {sid}: recorded without body tracking (no body stream)")
+        if mkv and (folder / mkv).is_file():
+            if str(entry.get("depth_mode", "")).upper() in ("OFF", "PASSIVE_IR"):
+                notes.append(f"sensor {sid}: {mkv} has no depth (depth mode "
+                             f"{entry['depth_mode']})")
+            paths.append(str(folder / mkv))
+        elif mkv:
+            notes.append(f"sensor {sid}: {mkv} listed in session.json is missing; no depth")
+    return paths, warnings
+
+
+def _expand(paths) -> tuple[list[str], dict[str, list[str]]]:
+    """Paths with session directories replaced by their files."""
+    out, warnings = [], {}
+    for p in paths:
+        if Path(p).is_dir():
+            files, notes = session_files(p)
+            out += files
+            for k, v in notes.items():
+                warnings.setdefault(k, []).extend(v)
+        else:
+            out.append(str(p))
+    return out, warnings
+
+
 def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
-    """Read the body streams and open the depth sources of every input, grouped by sensor."""
+    """Read the body streams and open the depth sources of every input (files, or session
+    directories), grouped by sensor."""
     from kinfuse.io import detect_kind
 
     out: dict[str, SensorInput] = {}
     mkvs: list[str] = []
-    paths = [str(p) for p in paths]
+    paths, session_warnings = _expand(paths)
 
     def slot(sensor: str) -> SensorInput:
         return out.setdefault(sensor, SensorInput(sensor))
@@ -231,6 +302,9 @@ def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
         s.serial = serial
         offset = s.bodies.time_offset_usec if s.bodies is not None else 0
         _set_depth(s, MkvDepthSource(p, sensor, offset))
+    for sid, notes in session_warnings.items():
+        if notes:
+            slot(sid).warnings += notes
     if progress:
         progress(len(paths), len(paths), "inputs read")
     return out

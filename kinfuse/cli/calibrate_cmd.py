@@ -74,9 +74,11 @@ def register(app: typer.Typer) -> None:
     @app.command("calibrate")
     def calibrate_cmd(
         inputs: list[Path] = typer.Argument(
-            ..., help="Body streams, MKV recordings and capture MCAPs of two or more sensors "
-            "(grouped by sensor id: stream header, session.json serial map, file stem); for "
-            "--method manual, one poses file (JSON/YAML)."),
+            ..., help="A session directory written by `kinfuse record` (its session.json lists "
+            "every sensor's MKV and body stream; all are used), or body streams, MKV "
+            "recordings and capture MCAPs of two or more sensors (grouped by sensor id: stream "
+            "header, session.json serial map, file stem); for --method manual, one poses file "
+            "(JSON/YAML)."),
         output: Path = typer.Option(..., "--output", "-o", help="Extrinsics JSON to write."),
         method: str = typer.Option(
             "auto", "--method", "-m",
@@ -94,7 +96,12 @@ def register(app: typer.Typer) -> None:
         square_mm: float = typer.Option(None, "--square-mm", help="Checkerboard square size."),
         icp_backend: str = typer.Option("kinfuse", "--icp-backend", hidden=True),
     ):
-        """Calibrate the sensors into one world frame and write extrinsics.json."""
+        """Calibrate the sensors into one world frame and write extrinsics.json.
+
+        `kinfuse calibrate SESSION_DIR -o extrinsics.json` calibrates a recorded session: ICP
+        on every sensor's depth (started from the skeletons) when each MKV has depth, else the
+        skeletons alone.
+        """
         from kinfuse.calibrate import calibrate
 
         with console.progress("calibrating") as update:
