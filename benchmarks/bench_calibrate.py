@@ -162,7 +162,7 @@ def _icp_backends(sims) -> list[dict]:
             if name.startswith("kinfuse"):
                 seed_along[name] = float((res.T_icp[:3, 3] - truth[:3, 3]) @ e_along)
         along.append(seed_along)
-    rows = [_row("icp paper: error along the shared faces, people added (median |mm|)",
+    rows = [_row("icp paper: error along the shared faces, people added (median, absolute)",
                  float(np.median([abs(a.get("kinfuse", np.nan)) for a in along])), "mm",
                  digits=1,
                  note="icp paper, source position error along the faces both sensors see (mm) "
