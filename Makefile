@@ -46,7 +46,7 @@ sample-data: $(STAMP)
 # MCAP, then score against the simulator's ground truth and draw a top view.
 demo: $(STAMP)
 	@mkdir -p $(DEMO_OUT)
-	$(KINFUSE) calibrate sample_data/*.mkv sample_data/*.bodies.jsonl -o $(DEMO_OUT)/extrinsics.json --report $(DEMO_OUT)/calibration.png
+	$(KINFUSE) calibrate sample_data -o $(DEMO_OUT)/extrinsics.json --report $(DEMO_OUT)/calibration.png
 	$(KINFUSE) fuse sample_data/*.bodies.jsonl -e $(DEMO_OUT)/extrinsics.json -o $(DEMO_OUT)/fused.jsonl
 	$(KINFUSE) fuse sample_data/*.bodies.jsonl -e $(DEMO_OUT)/extrinsics.json -o $(DEMO_OUT)/fused.mcap --with-inputs
 	$(KINFUSE) inspect $(DEMO_OUT)/fused.jsonl $(DEMO_OUT)/extrinsics.json --truth sample_data --plot $(DEMO_OUT)/top_view.png
