@@ -8,21 +8,15 @@ floor in world x, y (the calibrated world has z up); a bare list of [x, y] point
 from __future__ import annotations
 
 import numpy as np
-import orjson
 
 from kinfuse.errors import FormatError
+from kinfuse.io.base import read_json
 
 
 def read_area(path) -> np.ndarray:
     """The tracking-area polygon (K, 2) in world mm from an area JSON file."""
     path = str(path)
-    try:
-        with open(path, "rb") as f:
-            doc = orjson.loads(f.read())
-    except FileNotFoundError:
-        raise FormatError(path, None, "file not found") from None
-    except orjson.JSONDecodeError as e:
-        raise FormatError(path, f"byte {e.pos}", f"not valid JSON ({e.msg})") from None
+    doc = read_json(path)
     points = doc.get("polygon_mm") if isinstance(doc, dict) else doc
     return as_polygon(points, path)
 

@@ -202,6 +202,20 @@ def frame_to_record(frame: BodyFrame, extra: dict | None = None) -> dict:
     return record
 
 
+def read_json(path):
+    """A whole JSON file, with a FormatError naming the file (and byte) when it is missing or bad."""
+    import orjson
+
+    path = str(path)
+    try:
+        with open(path, "rb") as f:
+            return orjson.loads(f.read())
+    except FileNotFoundError:
+        raise FormatError(path, None, "file not found") from None
+    except orjson.JSONDecodeError as e:
+        raise FormatError(path, f"byte {e.pos}", f"not valid JSON ({e.msg})") from None
+
+
 class AtomicOutput:
     """Write to `<path>.partial`, rename to `path` only when closed without error.
 

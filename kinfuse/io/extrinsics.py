@@ -9,7 +9,7 @@ import orjson
 
 from kinfuse.errors import FormatError
 from kinfuse.geometry import is_rigid
-from kinfuse.io.base import AtomicOutput
+from kinfuse.io.base import AtomicOutput, read_json
 
 VERSION = 1
 
@@ -32,13 +32,7 @@ class Extrinsics:
 
 def read_extrinsics(path) -> Extrinsics:
     path = str(path)
-    try:
-        with open(path, "rb") as f:
-            doc = orjson.loads(f.read())
-    except FileNotFoundError:
-        raise FormatError(path, None, "file not found") from None
-    except orjson.JSONDecodeError as e:
-        raise FormatError(path, f"byte {e.pos}", f"not valid JSON ({e.msg})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict) or doc.get("kinfuse") != "extrinsics":
         raise FormatError(path, None, 'expected {"kinfuse": "extrinsics", ...}')
     if doc.get("version") != VERSION:
