@@ -32,7 +32,8 @@ _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
 
 class Track:
-    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys", "pending")
+    __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys", "pending",
+                 "appeared")
 
     def __init__(self, born: int):
         self.row = -1  # index into the matcher's arrays once it has a fused skeleton
@@ -43,6 +44,7 @@ class Track:
         self.alive = True
         self.keys: set = set()  # associations (sensor, body_id) pointing here
         self.pending = 0  # frames left to decide whether this is a newcomer or someone lost
+        self.appeared = None  # pending: (time, floor point) where they came into view
 
 
 def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
@@ -82,8 +84,9 @@ class TrackedMatcher:
                  facing_check: bool = True, revive_sigma_mm: float = 200.0,
                  revive_sigma_speed_mm_s: float = 300.0, revive_predict_usec: int = 400_000,
                  revive_sigma_max_mm: float = 3000.0, birth_cost: float = 19.0,
-                 reid_weight: float = 0.5, reid_every: int = 3, revive_margin: float = 1.0,
-                 pending_frames: int = 10, reid_batch: int = 10):
+                 reid_weight: float = 0.4, reid_every: int = 3, revive_margin: float = 1.0,
+                 pending_frames: int = 10, reid_batch: int = 10,
+                 reid_young: int = 60):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -109,11 +112,13 @@ class TrackedMatcher:
         self.pending_frames = pending_frames
         self.reid_every = reid_every
         self.reid_batch = reid_batch
+        self.reid_young = reid_young  # evidence (bodies x frames) below which a track is new
         self.bones = BoneLengths(joint_set)
         self.bank = DescriptorBank(self.bones.n_groups)
         self._fresh: list[int] = []  # rows revived this frame (their reference is stale)
-        self._pending_births: set[int] = set()  # clusters _revive could not call
+        self._pending_births: dict = {}  # clusters _revive could not call -> (t, xy)
         self._n_pending = 0
+        self._n_eager = 0
         self._buf: list = []  # bodies waiting to be measured for the descriptors
         self.torso = joint_set.torso_indices
         self.torso_m = joint_set.mirror[self.torso]
@@ -162,7 +167,7 @@ class TrackedMatcher:
                     clusters = self._revive(t, obs, keys, clusters, members)
                 for tr, m in self._births(keys, clusters):
                     members[tr] = m
-                self._pending_births = set()
+                self._pending_births = {}
         return self._groups(members)
 
     def _steady(self, obs, keys, dt, torso, torso_m, okf, members) -> bool:
@@ -273,22 +278,23 @@ class TrackedMatcher:
                 members.setdefault(tr, []).append(body)
 
     def _identity_costs(self, t, rows, xy, L, W):
-        """Cost (R, C) of candidates (C people at floor points xy (C, 2), bone lengths L (C, G)
-        measured W (C, G) times) being the lost tracks rows (R,), and which pairs are
+        """Cost (R, C) of candidates (C people appearing at time t (scalar or (C,)) at floor
+        points xy (C, 2), bone lengths L (C, G) measured W (C, G) times) being the lost
+        tracks rows (R,), and which pairs are
         feasible. The cost is -log of the Gaussian density of where the track would be now (a
         short constant-velocity step from where it was last seen; the spread grows with the
         time hidden) plus the proportions' log-likelihood ratio; a newcomer, appearing
         anywhere, costs birth_cost."""
-        hidden = (t - self.t[rows]).astype(float)
-        pred = self.pos[rows][:, self.torso, :2].mean(1) + self.vel[rows, :2] * np.minimum(
-            hidden, self.revive_predict_usec)[:, None]
-        d = np.sqrt(((pred[:, None] - xy[None]) ** 2).sum(-1))
+        hidden = (np.asarray(t)[None] - self.t[rows][:, None]).astype(float)  # (R, C) or (R, 1)
+        pred = self.pos[rows][:, None, self.torso, :2].mean(2) + self.vel[rows, None, :2] * \
+            np.minimum(hidden, self.revive_predict_usec)[..., None]
+        d = np.sqrt(((pred - xy[None]) ** 2).sum(-1))
         sigma = np.minimum(self.revive_sigma_mm + self.revive_sigma_speed * hidden,
-                           self.revive_sigma_max_mm)[:, None]
+                           self.revive_sigma_max_mm)
         cost = 0.5 * (d / sigma) ** 2 + np.log(2 * np.pi * sigma**2)
         cost += self.reid_weight * self.bank.cost(rows, L, W)[0]
         gate = self.gate_mm + np.minimum(self.revive_speed * hidden, self.revive_max_mm)
-        return cost, (d <= gate[:, None]) & (cost < self.birth_cost)
+        return cost, (d <= gate) & (cost < self.birth_cost)
 
     def _choose(self, cost, feasible):
         """Optimal assignment of candidates (columns) to lost tracks or to being newcomers:
@@ -328,10 +334,10 @@ class TrackedMatcher:
         cost, feasible = self._identity_costs(t, rows, cxy, Lc, Wc)
         choice, margin = self._choose(cost, feasible)
         left = []
-        self._pending_births = set()
+        self._pending_births = {}
         for c, (r, m) in enumerate(zip(choice.tolist(), margin.tolist(), strict=True)):
             if m < self.revive_margin and self.pending_frames:
-                self._pending_births.add(len(left))  # too close to call: wait and see
+                self._pending_births[len(left)] = (t, cxy[c])  # too close to call: wait
                 left.append(clusters[c])
             elif r < 0:
                 left.append(clusters[c])
@@ -357,8 +363,10 @@ class TrackedMatcher:
         rows = np.nonzero(t - self.t > self.recent_usec)[0]
         prow = np.array([tr.row for tr in pend])
         L, W = self.bank.query(prow)
-        cost, feasible = self._identity_costs(t, rows, self.pos[prow][:, self.torso, :2].mean(1),
-                                              L, W)
+        # Compared as they were when they came into view: waiting must not make them less
+        # likely to be whom they looked like.
+        cost, feasible = self._identity_costs(np.array([tr.appeared[0] for tr in pend]), rows,
+                                              np.array([tr.appeared[1] for tr in pend]), L, W)
         choice, margin = self._choose(cost, feasible)
         for tr, r, m in zip(pend, choice.tolist(), margin.tolist(), strict=True):
             tr.pending -= 1
@@ -414,6 +422,7 @@ class TrackedMatcher:
             tr = Track(self.frame)
             if i in self._pending_births:
                 tr.pending = self.pending_frames
+                tr.appeared = self._pending_births[i]
             for n in c:
                 self._link(keys[n], tr)
             born.append((tr, c))
@@ -421,8 +430,10 @@ class TrackedMatcher:
 
     def _groups(self, members: dict) -> list[Group]:
         groups = []
+        eager = 0
         for tr, m in members.items():
             tr.evidence += len(m)
+            eager += bool(tr.pending) or tr.evidence < self.reid_young
             if not tr.confirmed and tr.evidence >= self.confirm_evidence and not tr.pending:
                 tr.confirmed = True
                 tr.id = self.next_id
@@ -431,6 +442,7 @@ class TrackedMatcher:
             groups.append(Group(tr, m, tr.id, output))
         self._rows = np.array([g.person.row for g in groups], np.int64)
         self._n_pending = sum(1 for g in groups if g.person.pending)
+        self._n_eager = eager
         return groups
 
     def references(self, t: int, groups: list[Group]):
@@ -494,7 +506,7 @@ class TrackedMatcher:
             self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
             self.bank.append(len(new))
             rows = np.array([g.person.row for g in groups], np.int64)
-        if groups and (self._n_pending or self.frame % self.reid_every == 0):
+        if groups and (self._n_eager or self.frame % self.reid_every == 0):
             self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
         if self.facing is not None and groups:
             for i in self.facing.check(self.frame, [g.person for g in groups], pos,
@@ -534,11 +546,12 @@ class TrackedMatcher:
         self.bank.keep(keep)
 
     def _describe(self, groups: list[Group], rows: np.ndarray, obs: Observations,
-                  pending_only: bool = False):
-        """Keep the member bodies for their tracks' descriptors (every frame for pending
-        people, who must gather evidence fast); they are taken in batches (`_flush`)."""
-        if pending_only:
-            sel = [i for i, g in enumerate(groups) if g.person.pending]
+                  eager_only: bool = False):
+        """Keep the member bodies for their tracks' descriptors (every frame for new and
+        pending people, who must gather evidence fast); taken in batches (`_flush`)."""
+        if eager_only:
+            sel = [i for i, g in enumerate(groups)
+                   if g.person.pending or g.person.evidence < self.reid_young]
             groups, rows = [groups[i] for i in sel], rows[sel]
         bodies = [n for g in groups for n in g.members]
         self._buf.append((np.repeat(rows, [len(g.members) for g in groups]),

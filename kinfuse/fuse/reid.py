@@ -53,29 +53,42 @@ class BoneLengths:
 
 
 class DescriptorBank:
-    """Per-track robust means of bone lengths, the per-bone noise, and identity costs.
+    """Per-track robust means of bone lengths, the measurement noise, and identity costs.
 
     A track's mean is a running average whose steps are clipped at `clip` noise sigmas once it
     has `warmup` samples (a mismatched frame cannot drag it), and which forgets slowly after
-    `memory` samples. The noise variance per bone is a slow average of clipped squared
-    residuals of single bodies over all tracks; the population spread comes from the tracks'
-    means.
+    `memory` samples. Bone lengths are not independent, neither in their errors (bones that
+    share a joint err in opposite directions) nor between people (tall people have long bones):
+    the noise covariance (per bone, of one body's measurement) is a slow average of clipped
+    residual products over all tracks; the population covariance comes from the tracks' means,
+    pulled towards a prior (everyone's bones scaled by one height factor, plus a little each)
+    while there are few tracks to tell.
     """
 
     def __init__(self, n_groups: int, sigma0_mm: float = 20.0, warmup: int = 5,
                  memory: int = 300, clip: float = 2.5, rate: float = 0.02,
-                 track_corr: float = 10.0, prior_spread: float = 0.05):
+                 track_corr: float = 10.0, height_spread: float = 0.045,
+                 bone_spread: float = 0.03, prior_people: float = 3.0, min_samples: int = 5,
+                 shrink: float = 0.3):
         self.G = n_groups
         self.mean = np.zeros((0, n_groups))
         self.n = np.zeros((0, n_groups))
         self.w = np.zeros((0, n_groups))  # bones measured per body, on average
-        self.var = np.full(n_groups, sigma0_mm**2)
-        self.prior_spread = prior_spread
+        self.cov = np.eye(n_groups) * sigma0_mm**2  # noise of one bone of one body
         self.warmup = warmup
         self.memory = memory
         self.clip = clip
         self.rate = rate
         self.track_corr = track_corr  # samples this many apart are about independent
+        self.height_spread = height_spread
+        self.bone_spread = bone_spread
+        self.prior_people = prior_people
+        self.min_samples = min_samples
+        self.shrink = shrink
+
+    @property
+    def var(self) -> np.ndarray:
+        return np.diag(self.cov)
 
     # rows, in step with the matcher's
     def append(self, k: int) -> None:
@@ -97,11 +110,13 @@ class DescriptorBank:
         r = x - mu
         settled = n >= self.warmup
         sw = hf * settled
-        k = sw.sum(0)
-        seen = k > 0
-        if seen.any():  # the noise, from bodies of tracks that know their mean
-            rc = np.minimum(r * r, 9.0 * self.var)
-            self.var[seen] += self.rate * ((rc * sw).sum(0)[seen] / k[seen] - self.var[seen])
+        if sw.any():  # the noise, from bodies of tracks that know their mean, per bone
+            sigma = np.sqrt(self.var)
+            rn = np.clip(r, -3.0 * sigma, 3.0 * sigma) * np.sqrt(w) * sw
+            k = sw.T @ sw
+            seen = k > 0
+            a = np.minimum(1.0, self.rate * k[seen])
+            self.cov[seen] += a * ((rn.T @ rn)[seen] / k[seen] - self.cov[seen])
         lim = self.clip * np.sqrt(self.var)
         step = np.where(settled, np.clip(r, -lim, lim), r) * hf
         # Per track and bone: the sum of the steps of its bodies, how many, bones measured.
@@ -125,32 +140,54 @@ class DescriptorBank:
         n = np.maximum(self.n[rows], 1.0)
         return self.mean[rows], np.where(self.n[rows] > 0, self.w[rows] / (0.5 + 0.5 / n), 0.0)
 
-    def cost(self, rows: np.ndarray, x: np.ndarray, w: np.ndarray, min_samples: int = 5):
-        """(R, C) identity cost of candidates x (C, G) (w (C, G) bones measured) against tracks
-        rows (R,): the log-likelihood ratio, summed over the bones both know, of "someone of
-        the population" over "this track's person" (negative: fits the track better than a
-        stranger would; about 0 when either knows little; the track's term is clipped at
-        z = 4 per bone so one bad bone cannot veto). Also the number of bones compared (R, C)."""
-        mu, n = self.mean[rows], self.n[rows]
-        known = n >= min_samples  # (R, G)
-        has = w > 0  # (C, G)
-        pop_mean, spread2 = self.population(min_samples)
-        q = self.var / np.maximum(w, 1.0)  # the candidate's own noise (C, G)
-        v = q[None] + (self.var * self.track_corr / np.maximum(n, 1.0))[:, None]
-        vp = spread2 + q
-        z2 = np.minimum((x[None] - mu[:, None]) ** 2 / v, 16.0)
-        zp2 = (x - pop_mean) ** 2 / vp
-        llr = 0.5 * (z2 + np.log(v) - (zp2 + np.log(vp))[None])
-        both = known[:, None] & has[None] & np.isfinite(pop_mean)[None, None]
-        return np.where(both, llr, 0.0).sum(-1), both.sum(-1)
+    def population(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (G,) and covariance (G, G) of bone lengths over people (NaN mean: unknown)."""
+        known = self.n >= self.min_samples
+        kf = known.astype(float)
+        k = kf.sum(0)
+        mean = np.where(k > 0, (self.mean * kf).sum(0) / np.maximum(k, 1.0), np.nan)
+        m0 = np.nan_to_num(mean)
+        dev = (self.mean - m0) * kf
+        pairs = kf.T @ kf
+        prior = self.height_spread**2 * np.outer(m0, m0) + np.diag((self.bone_spread * m0) ** 2)
+        k0 = self.prior_people
+        return mean, (dev.T @ dev + k0 * prior) / (np.maximum(pairs - 1.0, 0.0) + k0)
 
-    def population(self, min_samples: int = 5) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (G,) and variance (G,) of bone lengths over people: from the tracks' means,
-        pulled towards `prior_spread` x the mean while there are few tracks to tell."""
-        known = self.n >= min_samples
-        k = known.sum(0)
-        mean = np.where(k > 0, (self.mean * known).sum(0) / np.maximum(k, 1), np.nan)
-        dev2 = ((self.mean - mean) ** 2 * known).sum(0)
-        prior = (self.prior_spread * mean) ** 2
-        k0 = 3.0  # the prior counts as this many people
-        return mean, (dev2 + k0 * prior) / (np.maximum(k - 1, 0) + k0)
+    def cost(self, rows: np.ndarray, x: np.ndarray, w: np.ndarray):
+        """(R, C) identity cost of candidates x (C, G) (w (C, G) bones measured) against tracks
+        rows (R,): the log-likelihood ratio, over the bones both know, of "someone of the
+        population" over "this track's person" (negative: fits the track better than a
+        stranger would; about 0 when either knows little; the track's Mahalanobis term is
+        capped so a few bad bones cannot veto). Also the number of bones compared (R, C)."""
+        R, C = len(rows), len(x)
+        out = np.zeros((R, C))
+        count = np.zeros((R, C), np.int64)
+        if not R or not C:
+            return out, count
+        pop_mean, pop_cov = self.population()
+        mu, n = self.mean[rows], self.n[rows]
+        known = (n >= self.min_samples) & np.isfinite(pop_mean)
+        sw = 1.0 / np.sqrt(np.maximum(w, 1.0))  # (C, G)
+        sn = np.sqrt(self.track_corr / np.maximum(n, 1.0))  # (R, G)
+        # Correlations shrunk towards none: estimated ones can make a direction look precise.
+        noise = (1.0 - self.shrink) * self.cov + self.shrink * np.diag(self.var)
+        pop_cov = (1.0 - self.shrink) * pop_cov + self.shrink * np.diag(np.diag(pop_cov))
+        for c in range(C):
+            Q = noise * np.outer(sw[c], sw[c])  # the candidate's own noise
+            B_full = pop_cov + Q
+            for r in range(R):
+                g = np.nonzero(known[r] & (w[c] > 0))[0]
+                if not len(g):
+                    continue
+                A = (Q + noise * np.outer(sn[r], sn[r]))[np.ix_(g, g)]
+                B = B_full[np.ix_(g, g)]
+                # Winsorised at 4 sigma per bone: one wild bone shifts, never decides.
+                lim_a = 4.0 * np.sqrt(np.diag(A))
+                lim_b = 4.0 * np.sqrt(np.diag(B))
+                d = np.clip(x[c, g] - mu[r, g], -lim_a, lim_a)
+                e = np.clip(x[c, g] - pop_mean[g], -lim_b, lim_b)
+                da = float(d @ np.linalg.solve(A, d))
+                db = float(e @ np.linalg.solve(B, e))
+                out[r, c] = 0.5 * (da + np.linalg.slogdet(A)[1] - db - np.linalg.slogdet(B)[1])
+                count[r, c] = len(g)
+        return out, count
