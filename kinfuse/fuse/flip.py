@@ -109,6 +109,16 @@ def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
     return f / np.maximum(n, 1e-9)
 
 
+def seen_from_behind(pos_mm: np.ndarray, sensor_xy: np.ndarray, joint_set: JointSet,
+                     cos_max: float = -0.5) -> np.ndarray:
+    """(N,) bodies (N, J, 3) whose labelling faces away from their sensors (N, 2) on the
+    floor: seen from behind and reported so (the mirror images a tracker makes of people
+    seen from behind face the sensor, so these labels are right)."""
+    to_sensor = sensor_xy - pos_mm[:, joint_set.pelvis_index, :2]
+    n = np.sqrt((to_sensor * to_sensor).sum(1))
+    return (facing_xy(pos_mm, joint_set) * to_sensor).sum(1) < cos_max * np.maximum(n, 1e-9)
+
+
 class FacingCheck:
     """People walk forwards: a person whose fused skeleton keeps facing against the direction
     they walk (`bad_checks` checks in a row, one every `every` frames, while faster than

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from kinfuse.fuse.flip import FacingCheck
+from kinfuse.fuse.flip import FacingCheck, facing_xy, seen_from_behind
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -33,7 +33,7 @@ _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
 class Track:
     __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys", "pending",
-                 "appeared")
+                 "appeared", "unsure", "votes")
 
     def __init__(self, born: int):
         self.row = -1  # index into the matcher's arrays once it has a fused skeleton
@@ -45,6 +45,8 @@ class Track:
         self.keys: set = set()  # associations (sensor, body_id) pointing here
         self.pending = 0  # frames left to decide whether this is a newcomer or someone lost
         self.appeared = None  # pending: (time, floor point) where they came into view
+        self.unsure = True  # left/right labelling taken from few bodies, not yet confirmed
+        self.votes = 0  # while unsure: checks in a row facing the way they walk (< 0: against)
 
 
 def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
@@ -86,7 +88,8 @@ class TrackedMatcher:
                  revive_sigma_max_mm: float = 3000.0, birth_cost: float = 19.0,
                  reid_weight: float = 0.4, reid_every: int = 3, revive_margin: float = 1.0,
                  pending_frames: int = 10, reid_batch: int = 10,
-                 reid_young: int = 60):
+                 reid_young: int = 60, reid_known: int = 200, sensor_to_world=None,
+                 unsure_speed_mm_s: float = 300.0, unsure_checks: int = 3):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -113,12 +116,23 @@ class TrackedMatcher:
         self.reid_every = reid_every
         self.reid_batch = reid_batch
         self.reid_young = reid_young  # evidence (bodies x frames) below which a track is new
+        self.reid_known = reid_known  # descriptor samples (per bone) to know someone well
         self.bones = BoneLengths(joint_set)
+        # Where each sensor stands on the floor (flip repair trusts bodies seen from behind).
+        self._sensor_xy = None if sensor_to_world is None else np.array(
+            [np.asarray(T, float)[:2, 3] for T in sensor_to_world])
+        self.turned_by_back = 0
+        self.unsure_speed_mm_s = unsure_speed_mm_s
+        self.unsure_checks = unsure_checks
+        self.turned_unsure = 0
+        self._persons: list[Track] = []
         self.bank = DescriptorBank(self.bones.n_groups)
         self._fresh: list[int] = []  # rows revived this frame (their reference is stale)
         self._pending_births: dict = {}  # clusters _revive could not call -> (t, xy)
         self._n_pending = 0
         self._n_eager = 0
+        self._n_unsure = 0
+        self._killed = False  # a track was ended outside _end_tracks
         self._buf: list = []  # bodies waiting to be measured for the descriptors
         self.torso = joint_set.torso_indices
         self.torso_m = joint_set.mirror[self.torso]
@@ -349,6 +363,7 @@ class TrackedMatcher:
         """A lost track is back with these bodies."""
         self.revived += 1
         self._fresh.append(tr.row)
+        tr.unsure = True
         for body in bodies:
             self._link(keys[body], tr)
         members.setdefault(tr, []).extend(bodies)
@@ -379,7 +394,9 @@ class TrackedMatcher:
                 for key in list(tr.keys):
                     self._link(key, lost)
                 tr.alive = False
+                self._killed = True
                 lost.evidence += tr.evidence
+                lost.unsure = True
                 self.revived += 1
                 self._fresh.append(lost.row)
                 members[lost] = bodies
@@ -430,19 +447,23 @@ class TrackedMatcher:
 
     def _groups(self, members: dict) -> list[Group]:
         groups = []
-        eager = 0
+        persons = list(members)
+        pending = eager = unsure = 0
         for tr, m in members.items():
             tr.evidence += len(m)
-            eager += bool(tr.pending) or tr.evidence < self.reid_young
+            if tr.pending or tr.unsure or tr.evidence < self.reid_young:
+                pending += bool(tr.pending)
+                eager += 1
+                unsure += tr.unsure
             if not tr.confirmed and tr.evidence >= self.confirm_evidence and not tr.pending:
                 tr.confirmed = True
                 tr.id = self.next_id
                 self.next_id += 1
             output = tr.confirmed and not (self.isolated == "drop" and len(m) == 1)
             groups.append(Group(tr, m, tr.id, output))
-        self._rows = np.array([g.person.row for g in groups], np.int64)
-        self._n_pending = sum(1 for g in groups if g.person.pending)
-        self._n_eager = eager
+        self._rows = np.array([tr.row for tr in persons], np.int64)
+        self._persons = persons
+        self._n_pending, self._n_eager, self._n_unsure = pending, eager, unsure
         return groups
 
     def references(self, t: int, groups: list[Group]):
@@ -463,10 +484,28 @@ class TrackedMatcher:
         d, dm = self._d[members], self._dm[members]  # NaN (no measure) compares False
         flipped = (dm < np.minimum(detector.ratio * d, d - detector.min_gain_mm)) & valid
         flipped &= has_ref[:, None]
-        todo = ~has_ref & (valid.sum(1) >= 2)
+        n_valid = valid.sum(1)
+        if self._n_unsure:
+            # Two sensors or more agreeing with the track, none relabelled: its labelling is right.
+            for i in np.nonzero(has_ref & (n_valid >= 2) & ~flipped.any(1))[0].tolist():
+                self._persons[i].unsure = False
+        todo = ~has_ref & (n_valid >= 2)
         if todo.any():
             flipped |= detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
                                        np.zeros(len(members), bool)) & todo[:, None]
+        if self._sensor_xy is not None:
+            # A body reported facing away from its sensor was seen from behind and labelled so:
+            # the tracker's mirror images always face it. Its labels are right; if the repair
+            # would turn it, the track's labelling is the wrong one: turn the group instead.
+            back = np.zeros(members.shape, bool)
+            back[valid] = seen_from_behind(obs.positions_mm[members[valid]],
+                                           self._sensor_xy[obs.sensor[members[valid]]], self.js)
+            wrong = (back & flipped).any(1) & ~(back & ~flipped).any(1)
+            if wrong.any():
+                flipped[wrong] = ~flipped[wrong] & valid[wrong]
+                self.turned_by_back += int(wrong.sum())
+            for i in np.nonzero(back.any(1))[0].tolist():
+                self._persons[i].unsure = False
         return flipped
 
     # --- after merging ------------------------------------------------------------------------
@@ -508,6 +547,8 @@ class TrackedMatcher:
             rows = np.array([g.person.row for g in groups], np.int64)
         if groups and (self._n_eager or self.frame % self.reid_every == 0):
             self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
+        if self._n_unsure and self.frame % 3 == 0:
+            self._check_unsure(groups, rows, pos)
         if self.facing is not None and groups:
             for i in self.facing.check(self.frame, [g.person for g in groups], pos,
                                        self.vel[rows] * 1e6):
@@ -521,10 +562,35 @@ class TrackedMatcher:
             self.dup = {}
         self._end_tracks(t)
 
+    def _check_unsure(self, groups: list[Group], rows: np.ndarray, pos: np.ndarray):
+        """People whose labelling came from few bodies (new, back from hiding): once they walk,
+        facing the way they go (or against it) in `unsure_checks` checks in a row settles it;
+        facing backwards, the track is turned around."""
+        idx = [i for i, g in enumerate(groups) if g.person.unsure]
+        if not idx:
+            return
+        v = self.vel[rows[idx], :2] * 1e6
+        speed = np.sqrt((v * v).sum(1))
+        dot = (facing_xy(pos[idx], self.js) * v).sum(1) / np.maximum(speed, 1e-9)
+        vote = np.where(speed > self.unsure_speed_mm_s, np.sign(dot) * (np.abs(dot) > 0.7), 0)
+        for i, s in zip(idx, vote.astype(int).tolist(), strict=True):
+            tr = groups[i].person
+            tr.votes = tr.votes + s if s and np.sign(tr.votes) != -s else s
+            if abs(tr.votes) < self.unsure_checks:
+                continue
+            tr.unsure = False
+            if tr.votes < 0:
+                r = rows[i]
+                self.pos[r] = self.pos[r][self.js.mirror]
+                self.conf[r] = self.conf[r][self.js.mirror]
+                self.turned_unsure += 1
+            tr.votes = 0
+
     def _end_tracks(self, t: int):
         unseen = self.t < t
-        if not unseen.any() and all(tr.alive for tr in self.tracks):
+        if not unseen.any() and not self._killed:
             return
+        self._killed = False
         if unseen.any():
             for i in np.nonzero(unseen)[0].tolist():
                 tr = self.tracks[i]
@@ -552,6 +618,14 @@ class TrackedMatcher:
         if eager_only:
             sel = [i for i, g in enumerate(groups)
                    if g.person.pending or g.person.evidence < self.reid_young]
+        elif self.frame % (10 * self.reid_every):
+            # Well-known people only now and then: more samples add little.
+            sel = np.nonzero(self.bank.n[rows].min(1) < self.reid_known)[0].tolist()
+        else:
+            sel = None
+        if sel is not None:
+            if not sel:
+                return
             groups, rows = [groups[i] for i in sel], rows[sel]
         bodies = [n for g in groups for n in g.members]
         self._buf.append((np.repeat(rows, [len(g.members) for g in groups]),
@@ -591,5 +665,6 @@ class TrackedMatcher:
                 for key in list(young.keys):
                     self._link(key, old)
                 young.alive = False
+                self._killed = True
                 old.evidence += young.evidence
         self.dup = counts
