@@ -97,3 +97,21 @@ def test_a_new_person_labelled_backwards_is_turned_once_they_walk():
     # Walking the way they face, nothing is turned.
     ahead = [[(0, 1, _body((0, 1500 + 12.0 * k), rng))] for k in range(60)]
     assert all(_left_hip_x(f) < 0 for f in _run(TrackedMatcher(K4ABT32, 1), ahead)[3:])
+
+
+def test_two_sensors_disagreeing_about_a_newcomer_the_mirror_image_faces_its_sensor():
+    """Both sensors see a newcomer from behind; sensor 0 reports them mirrored (facing it),
+    sensor 1 as they are (facing away from it). Only sensor 0's body can be the mirror image."""
+    rng = np.random.default_rng(4)
+    poses = []
+    for x in (0.0, 1500.0):
+        T = np.eye(4)
+        T[:3, 3] = [x, 0.0, 2500.0]  # both behind the person, who faces +y
+        poses.append(T)
+    frames = [[(s, 1 + s, _body((500, 2500), rng, mirrored=s == 0)) for s in (0, 1)]
+              for _ in range(10)]
+    out = _run(TrackedMatcher(K4ABT32, 2, sensor_to_world=poses), frames)
+    assert any(out) and all(_left_hip_x(f) < 0 for f in out if f)
+    # Without the poses the vote can only guess (here: wrongly, the less confident body ties).
+    blind = _run(TrackedMatcher(K4ABT32, 2), frames)
+    assert all(_left_hip_x(f) > 0 for f in blind if f)

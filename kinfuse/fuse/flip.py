@@ -109,14 +109,22 @@ def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
     return f / np.maximum(n, 1e-9)
 
 
-def seen_from_behind(pos_mm: np.ndarray, sensor_xy: np.ndarray, joint_set: JointSet,
-                     cos_max: float = -0.5) -> np.ndarray:
-    """(N,) bodies (N, J, 3) whose labelling faces away from their sensors (N, 2) on the
-    floor: seen from behind and reported so (the mirror images a tracker makes of people
-    seen from behind face the sensor, so these labels are right)."""
+def facing_sensor_cos(pos_mm: np.ndarray, sensor_xy: np.ndarray,
+                      joint_set: JointSet) -> np.ndarray:
+    """(N,) cosine between where bodies (N, J, 3) face as labelled and the direction to their
+    sensors (N, 2) on the floor. A tracker's mirror image of someone seen from behind faces
+    its sensor (cosine near 1); a body labelled facing away (negative) was seen from behind
+    and labelled right."""
     to_sensor = sensor_xy - pos_mm[:, joint_set.pelvis_index, :2]
     n = np.sqrt((to_sensor * to_sensor).sum(1))
-    return (facing_xy(pos_mm, joint_set) * to_sensor).sum(1) < cos_max * np.maximum(n, 1e-9)
+    return (facing_xy(pos_mm, joint_set) * to_sensor).sum(1) / np.maximum(n, 1e-9)
+
+
+def seen_from_behind(pos_mm: np.ndarray, sensor_xy: np.ndarray, joint_set: JointSet,
+                     cos_max: float = -0.5) -> np.ndarray:
+    """(N,) bodies whose labelling faces away from their sensors: seen from behind and
+    reported so (see facing_sensor_cos)."""
+    return facing_sensor_cos(pos_mm, sensor_xy, joint_set) < cos_max
 
 
 class FacingCheck:

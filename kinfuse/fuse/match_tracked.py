@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from kinfuse.fuse.flip import FacingCheck, facing_xy, seen_from_behind
+from kinfuse.fuse.flip import FacingCheck, facing_sensor_cos, facing_xy
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -89,7 +89,8 @@ class TrackedMatcher:
                  reid_weight: float = 0.4, reid_every: int = 3, revive_margin: float = 1.0,
                  pending_frames: int = 10, reid_batch: int = 10,
                  reid_young: int = 60, reid_known: int = 200, sensor_to_world=None,
-                 unsure_speed_mm_s: float = 300.0, unsure_checks: int = 3):
+                 unsure_speed_mm_s: float = 300.0, unsure_checks: int = 3,
+                 mirror_cos: float = -0.2):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -121,9 +122,10 @@ class TrackedMatcher:
         # Where each sensor stands on the floor (flip repair trusts bodies seen from behind).
         self._sensor_xy = None if sensor_to_world is None else np.array(
             [np.asarray(T, float)[:2, 3] for T in sensor_to_world])
-        self.turned_by_back = 0
+        self.turned_by_sensor = 0
         self.unsure_speed_mm_s = unsure_speed_mm_s
         self.unsure_checks = unsure_checks
+        self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
         self.turned_unsure = 0
         self._persons: list[Track] = []
         self.bank = DescriptorBank(self.bones.n_groups)
@@ -485,27 +487,37 @@ class TrackedMatcher:
         flipped = (dm < np.minimum(detector.ratio * d, d - detector.min_gain_mm)) & valid
         flipped &= has_ref[:, None]
         n_valid = valid.sum(1)
+        todo = ~has_ref & (n_valid >= 2)
         if self._n_unsure:
             # Two sensors or more agreeing with the track, none relabelled: its labelling is right.
             for i in np.nonzero(has_ref & (n_valid >= 2) & ~flipped.any(1))[0].tolist():
                 self._persons[i].unsure = False
-        todo = ~has_ref & (n_valid >= 2)
         if todo.any():
-            flipped |= detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
-                                       np.zeros(len(members), bool)) & todo[:, None]
+            vote = detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
+                                   np.zeros(len(members), bool))
+            flipped = np.where(todo[:, None], vote, flipped)
         if self._sensor_xy is not None:
-            # A body reported facing away from its sensor was seen from behind and labelled so:
-            # the tracker's mirror images always face it. Its labels are right; if the repair
-            # would turn it, the track's labelling is the wrong one: turn the group instead.
-            back = np.zeros(members.shape, bool)
-            back[valid] = seen_from_behind(obs.positions_mm[members[valid]],
-                                           self._sensor_xy[obs.sensor[members[valid]]], self.js)
-            wrong = (back & flipped).any(1) & ~(back & ~flipped).any(1)
-            if wrong.any():
-                flipped[wrong] = ~flipped[wrong] & valid[wrong]
-                self.turned_by_back += int(wrong.sum())
-            for i in np.nonzero(back.any(1))[0].tolist():
-                self._persons[i].unsure = False
+            flipped = self._mirror_model(obs, members, valid, flipped)
+        return flipped
+
+    def _mirror_model(self, obs, members, valid, flipped):
+        """With sensor poses: the tracker's mirror images face their sensor. A labelling that
+        makes a body mirrored which faces away from its sensor (as reported) is impossible;
+        if the repair's is, and the other one is not, turn the group."""
+        cos = np.full(members.shape, np.nan)
+        cos[valid] = facing_sensor_cos(obs.positions_mm[members[valid]],
+                                       self._sensor_xy[obs.sensor[members[valid]]], self.js)
+        can_be_mirrored = cos > self.mirror_cos  # NaN (padding) is False
+        # As repaired, the flipped members are the mirrored ones; turned, the others are.
+        ok_as_is = ~(flipped & ~can_be_mirrored).any(1)
+        ok_turned = ~(~flipped & valid & ~can_be_mirrored).any(1)
+        wrong = ~ok_as_is & ok_turned
+        if wrong.any():
+            flipped[wrong] = ~flipped[wrong] & valid[wrong]
+            self.turned_by_sensor += int(wrong.sum())
+        # Someone seen from behind and reported so: their labelling is known.
+        for i in np.nonzero((valid & ~can_be_mirrored).any(1) & (ok_as_is | ok_turned))[0]:
+            self._persons[i].unsure = False
         return flipped
 
     # --- after merging ------------------------------------------------------------------------
