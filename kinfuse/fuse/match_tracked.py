@@ -87,7 +87,7 @@ class TrackedMatcher:
                  revive_sigma_speed_mm_s: float = 300.0, revive_predict_usec: int = 400_000,
                  revive_sigma_max_mm: float = 3000.0, birth_cost: float = 19.0,
                  reid_weight: float = 0.4, reid_every: int = 3, revive_margin: float = 1.0,
-                 pending_frames: int = 10, reid_batch: int = 10,
+                 pending_frames: int = 5, reid_batch: int = 10,
                  reid_young: int = 60, reid_known: int = 200, sensor_to_world=None,
                  unsure_speed_mm_s: float = 300.0, unsure_checks: int = 3,
                  mirror_cos: float = -0.2):
