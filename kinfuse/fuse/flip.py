@@ -149,16 +149,13 @@ class FacingCheck:
         v = vel_mm_s[:, :2]
         speed = np.sqrt((v * v).sum(1))
         dot = (facing_xy(pos_mm, self.js) * v).sum(1) / np.maximum(speed, 1e-9)
-        bad, turn = {}, []
-        for i, (p, moving, d) in enumerate(zip(persons, (speed > self.min_speed).tolist(),
-                                               dot.tolist(), strict=True)):
-            n = self.bad.get(p, 0)
-            if moving:
-                n = n + 1 if d < -0.5 else 0
-            if n >= self.bad_checks:
-                turn.append(i)
-                n = 0
-            bad[p] = n
-        self.bad = bad
+        prev = (np.array([self.bad.get(p, 0) for p in persons]) if self.bad
+                else np.zeros(len(persons), np.int64))
+        n = np.where(speed > self.min_speed, np.where(dot < -0.5, prev + 1, 0), prev)
+        hit = n >= self.bad_checks
+        n[hit] = 0
+        turn = np.nonzero(hit)[0].tolist()
+        # Only people with bad checks in a row are remembered (usually nobody).
+        self.bad = {p: c for p, c in zip(persons, n.tolist(), strict=True) if c}
         self.turned += len(turn)
         return turn

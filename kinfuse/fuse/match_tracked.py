@@ -33,7 +33,7 @@ _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
 class Track:
     __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys", "pending",
-                 "appeared", "unsure", "votes")
+                 "appeared", "unsure", "votes", "known")
 
     def __init__(self, born: int):
         self.row = -1  # index into the matcher's arrays once it has a fused skeleton
@@ -47,6 +47,7 @@ class Track:
         self.appeared = None  # pending: (time, floor point) where they came into view
         self.unsure = True  # left/right labelling taken from few bodies, not yet confirmed
         self.votes = 0  # while unsure: checks in a row facing the way they walk (< 0: against)
+        self.known = False  # their descriptor has enough samples (refreshed only now and then)
 
 
 def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
@@ -134,6 +135,7 @@ class TrackedMatcher:
         self._n_pending = 0
         self._n_eager = 0
         self._n_unsure = 0
+        self._n_unknown = 0
         self._killed = False  # a track was ended outside _end_tracks
         self._buf: list = []  # bodies waiting to be measured for the descriptors
         self.torso = joint_set.torso_indices
@@ -450,13 +452,14 @@ class TrackedMatcher:
     def _groups(self, members: dict) -> list[Group]:
         groups = []
         persons = list(members)
-        pending = eager = unsure = 0
+        pending = eager = unsure = unknown = 0
         for tr, m in members.items():
             tr.evidence += len(m)
-            if tr.pending or tr.unsure or tr.evidence < self.reid_young:
+            if tr.pending or tr.unsure or not tr.known or tr.evidence < self.reid_young:
                 pending += bool(tr.pending)
-                eager += 1
+                eager += tr.pending or tr.evidence < self.reid_young
                 unsure += tr.unsure
+                unknown += not tr.known
             if not tr.confirmed and tr.evidence >= self.confirm_evidence and not tr.pending:
                 tr.confirmed = True
                 tr.id = self.next_id
@@ -466,6 +469,7 @@ class TrackedMatcher:
         self._rows = np.array([tr.row for tr in persons], np.int64)
         self._persons = persons
         self._n_pending, self._n_eager, self._n_unsure = pending, eager, unsure
+        self._n_unknown = unknown
         return groups
 
     def references(self, t: int, groups: list[Group]):
@@ -557,11 +561,12 @@ class TrackedMatcher:
             self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
             self.bank.append(len(new))
             rows = np.array([g.person.row for g in groups], np.int64)
-        if groups and (self._n_eager or self.frame % self.reid_every == 0):
+        if groups and (self._n_eager or self.frame % self.reid_every == 0 and (
+                self._n_unknown or self.frame % (10 * self.reid_every) == 0)):
             self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
         if self._n_unsure and self.frame % 3 == 0:
             self._check_unsure(groups, rows, pos)
-        if self.facing is not None and groups:
+        if self.facing is not None and groups and self.frame % self.facing.every == 0:
             for i in self.facing.check(self.frame, [g.person for g in groups], pos,
                                        self.vel[rows] * 1e6):
                 # The whole track has been labelled mirrored: turn its reference around.
@@ -632,7 +637,7 @@ class TrackedMatcher:
                    if g.person.pending or g.person.evidence < self.reid_young]
         elif self.frame % (10 * self.reid_every):
             # Well-known people only now and then: more samples add little.
-            sel = np.nonzero(self.bank.n[rows].min(1) < self.reid_known)[0].tolist()
+            sel = [i for i, g in enumerate(groups) if not g.person.known]
         else:
             sel = None
         if sel is not None:
@@ -654,6 +659,10 @@ class TrackedMatcher:
         self._buf = []
         L, W = self.bones.measure(pos, conf)
         self.bank.update(rows, L, W)
+        u = np.unique(rows)
+        for r, ok in zip(u.tolist(), (self.bank.n[u].min(1) >= self.reid_known).tolist(),
+                         strict=True):
+            self.tracks[r].known = ok
 
     def _merge_duplicates(self, groups: list[Group], obs: Observations, pos: np.ndarray):
         pelvis = pos[:, self.pelvis]
