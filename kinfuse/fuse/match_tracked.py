@@ -5,15 +5,27 @@ distance over the torso joints confident in both (the smaller of the body as rep
 mirrored, so a left/right swap does not break the match), gated. A (sensor, body_id) keeps the
 track it was assigned before: the pair gets a bonus and a looser gate, and the association is
 dropped only after several frames of disagreement (meanwhile the body is held out of the merge).
-Bodies that no track seen just now takes are offered to the tracks nobody has seen for a while
-(a person hidden behind others keeps their id; the gate grows with the time hidden), and only
-then start a new, tentative track, reported once it has enough evidence (sources x frames).
-Two tracks that turn out to be one person (close torsos, no sensor in common) are merged. A
-walking person whose fused skeleton keeps facing backwards has its labelling turned around (the
-flip repair then follows it).
 
-Track state lives in arrays (positions (T, J, 3), velocities, times) so a frame costs a few
-vectorised operations whatever the number of people; Track objects only hold the bookkeeping.
+People nobody took are grouped across sensors and offered to the tracks nobody has seen for a
+while (hidden behind others, out of range) in one optimal assignment over lost tracks and
+"a newcomer": the cost of a lost track is -log of the density of where it would be now (a short
+constant-velocity step from where it was last seen, spreading with the time hidden) plus a
+log-likelihood ratio of body proportions (kinfuse.fuse.reid: bone lengths learnt while the
+person was tracked); a newcomer costs `birth_cost`. A person too close to call (within
+`revive_margin` of the next option) waits up to `pending_frames` frames, not shown, gathering
+evidence; then they take a lost track's id or become a new, tentative track, reported once it
+has enough evidence (sources x frames). Two tracks that turn out to be one person (close torsos,
+no sensor in common) are merged.
+
+Left/right: the flip repair follows each track's labelling. A track whose labelling came from
+few bodies (new, back from hiding) is "unsure" until it walks (facing against the way they go
+turns it around) or two sensors agree with it; a long-known walker facing backwards is turned
+too. With sensor poses (`sensor_to_world`), a labelling that would make a body facing away from
+its sensor the mirror image is impossible (a tracker's mirror images face the sensor).
+
+Track state lives in arrays (positions (T, J, 3), velocities, times, descriptors) so a frame
+costs a few vectorised operations whatever the number of people; Track objects only hold the
+bookkeeping.
 """
 
 from __future__ import annotations
@@ -337,7 +349,12 @@ class TrackedMatcher:
         """Offer the people nobody took (clusters of bodies) to the tracks not seen lately;
         return the clusters left over (those too close to call are marked pending)."""
         self._flush()
-        rows = np.nonzero(t - self.t > self.recent_usec)[0]
+        lost = t - self.t > self.recent_usec
+        if self._fresh:  # taken by a pending person this frame already
+            lost[self._fresh] = False
+        rows = np.nonzero(lost)[0]
+        if not len(rows):
+            return clusters
         flat = [n for c in clusters for n in c]
         which = np.repeat(np.arange(len(clusters)), [len(c) for c in clusters])
         xy = obs.positions_mm[flat][:, self.torso, :2].mean(1)  # (M, 2)
