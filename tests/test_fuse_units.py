@@ -252,6 +252,48 @@ def test_merge_downweights_an_outlier_against_the_prediction():
     assert np.linalg.norm(pos[0, 7] - ref[7]) < 0.5 * np.linalg.norm(plain[0, 7] - ref[7])
 
 
+def _reference_merge(X, Q, C, members, weights, ref, has_ref, ref_weight, sigma_mm):
+    """The merge written out joint by joint, as the module docstring states it (one iteration)."""
+    P, J = len(members), X.shape[1]
+    pos, quat, conf = np.zeros((P, J, 3)), np.zeros((P, J, 4)), np.zeros((P, J), int)
+    for p in range(P):
+        idx = [n for n in members[p] if n >= 0]
+        for j in range(J):
+            w0 = np.array([weights[C[n, j]] for n in idx])
+            xs = np.array([X[n, j] for n in idx])
+            rw = ref_weight if has_ref[p] else 0.0
+            m = (w0 @ xs + rw * ref[p, j]) / max(w0.sum() + rw, 1e-12)
+            w = w0 / (1 + ((xs - m) ** 2).sum(1) / sigma_mm**2)
+            if w.sum() > 0:
+                pos[p, j], conf[p, j] = w @ xs / w.sum(), max(C[n, j] for n in idx)
+            else:
+                pos[p, j], conf[p, j] = xs.mean(0), 0
+            qs = np.array([Q[n, j] for n in idx])
+            q = (w * np.sign(qs @ qs[0] + 1e-300)) @ qs
+            quat[p, j] = q / np.linalg.norm(q) if np.linalg.norm(q) > 1e-12 else qs[0]
+    return pos, quat, conf
+
+
+def test_merge_kernel_agrees_with_the_merge_written_out():
+    rng = np.random.default_rng(3)
+    n = 9
+    X = rng.normal(0, 400, (n, J, 3))
+    Q = rng.normal(size=(n, J, 4))
+    Q /= np.linalg.norm(Q, axis=-1, keepdims=True)
+    C = rng.integers(0, 4, (n, J)).astype(np.uint8)
+    C[3:5, :4] = Confidence.NONE  # a group whose first joints nobody is sure of
+    obs = Observations(np.zeros(n, np.int64), np.arange(n), X, Q, C, np.zeros(n, bool))
+    members = np.array([[0, 1, 2], [3, 4, -1], [5, 6, 7], [8, -1, -1]])
+    ref = rng.normal(0, 400, (4, J, 3))
+    has = np.array([True, False, True, False])
+    weights = np.array([0.0, 0.25, 0.5, 1.0])
+    got = Merger(weights).merge(obs, members, ref, has)
+    want = _reference_merge(X, Q, C, members, weights, ref, has, 2.0, 80.0)
+    for g, w in zip(got, want, strict=True):
+        assert np.allclose(g, w, atol=1e-9)
+    assert (got[2][1, :4] == Confidence.NONE).all()
+
+
 def test_member_matrix_pads():
     M = member_matrix([Group("a", [0, 3]), Group("b", [1])])
     assert M.tolist() == [[0, 3], [1, -1]]

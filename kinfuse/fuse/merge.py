@@ -13,8 +13,9 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.errors import UsageError
+from kinfuse.fuse.kernels import merge_groups
 from kinfuse.fuse.world import Observations
-from kinfuse.skeleton import DEFAULT_WEIGHTS, Confidence
+from kinfuse.skeleton import DEFAULT_WEIGHTS
 
 
 class Merger:
@@ -31,50 +32,21 @@ class Merger:
 
     def merge(self, obs: Observations, members: np.ndarray, ref_mm: np.ndarray | None = None,
               has_ref: np.ndarray | None = None):
-        """members (P, S) padded with -1 -> positions (P, J, 3), quat_wxyz (P, J, 4),
-        confidence (P, J) uint8."""
+        """members (P, S) padded with -1 on the right -> positions (P, J, 3), quat_wxyz
+        (P, J, 4), confidence (P, J) uint8. ref_mm (P, J, 3): each person's predicted skeleton,
+        part of the consensus where has_ref (P,)."""
         if members.shape[1] == 1:
             idx = members[:, 0]
             return obs.positions_mm[idx], obs.quat_wxyz[idx], obs.confidence[idx]
-        X = obs.positions_mm[members]  # (P, S, J, 3); padding (-1) gathers the last body,
-        C = obs.confidence[members]  # (P, S, J)           weighted 0 below
-        padded = members.min() < 0
-        if padded:
-            C[members < 0] = Confidence.NONE
-        w0 = self.weights[C]
-        w = w0
-        if self.iterations and has_ref is not None and has_ref.any():
-            rw = (self.ref_weight * has_ref)[:, None]
-            ref_term = ref_mm * rw[..., None]
-            for _ in range(self.iterations):
-                den = w.sum(1)
-                den += rw
-                m = np.einsum("psj,psji->pji", w, X)
-                m += ref_term
-                m /= np.maximum(den, 1e-12, out=den)[..., None]
-                e = np.einsum("psji,psji->psj", r := X - m[:, None], r)
-                e *= self._inv_sigma2
-                e += 1.0
-                w = w0 / e
-        wn = w.sum(1)  # (P, J)
-        pos = np.einsum("psj,psji->pji", w, X)
-        pos /= np.maximum(wn, 1e-12)[..., None]
-        empty = wn <= 0
-        any_empty = empty.any()
-        if any_empty:  # every source NONE (or weighted 0): the plain mean, confidence NONE
-            valid = members >= 0
-            plain = np.einsum("ps,psji->pji", valid, X) / valid.sum(1)[:, None, None]
-            pos[empty] = plain[empty]
-        Q = obs.quat_wxyz[members]  # (P, S, J, 4)
-        # Sign-align to the first source (always valid) by signing the weights; normalise.
-        q = np.einsum("psj,psjk->pjk", np.copysign(w, np.einsum("psjk,pjk->psj", Q, Q[:, 0])), Q)
-        qn = np.sqrt(np.einsum("pjk,pjk->pj", q, q))
-        if qn.min() < 1e-12:
-            bad = qn < 1e-12
-            q[bad] = Q[:, 0][bad]
-            qn[bad] = 1.0
-        q /= qn[..., None]
-        conf = C.max(1)
-        if any_empty:
-            conf[empty] = Confidence.NONE
-        return pos, q, conf
+        P, J = len(members), obs.positions_mm.shape[1]
+        if has_ref is None:
+            ref_mm, has_ref = self._no_ref(P, J), np.zeros(P, bool)
+        pos, quat, conf = np.empty((P, J, 3)), np.empty((P, J, 4)), np.empty((P, J), np.uint8)
+        merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members, self.weights,
+                     ref_mm, has_ref, self.ref_weight, self._inv_sigma2, self.iterations,
+                     pos, quat, conf)
+        return pos, quat, conf
+
+    @staticmethod
+    def _no_ref(P: int, J: int) -> np.ndarray:
+        return np.zeros((P, J, 3))
