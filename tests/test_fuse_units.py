@@ -127,9 +127,10 @@ def test_rig_poses_per_sensor_transform_matches_the_per_body_one():
     pos = rng.normal(0, 2000, (3, J, 3))
     q = rng.normal(size=(3, J, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, qw = poses.sensor_to_world(1, pos, q)
-    np.testing.assert_array_equal(w, poses.positions(np.ones(3, int), pos))
-    np.testing.assert_array_equal(qw, poses.orientations(np.ones(3, int), q))
+    w, qw = poses.to_world([(1, pos[:2], q[:2]), (0, pos[2:], q[2:])])
+    sensor = np.array([1, 1, 0])
+    np.testing.assert_allclose(w, poses.positions(sensor, pos), atol=1e-9)
+    np.testing.assert_allclose(qw, poses.orientations(sensor, q), atol=1e-12)
     labels = poses.labels(1, 3)
     assert labels.tolist() == [1, 1, 1] and poses.labels(0, 5).tolist() == [0] * 5
     with pytest.raises(ValueError):

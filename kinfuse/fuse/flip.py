@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinfuse.fuse.kernels import mirror_bodies
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
 
@@ -82,11 +83,8 @@ class FlipDetector:
 
     def relabel(self, obs: Observations, which: np.ndarray) -> None:
         """Swap left and right of the observations `which` (indices) in place."""
-        m = self.mirror
-        obs.positions_mm[which] = obs.positions_mm[which][:, m]
-        obs.quat_wxyz[which] = obs.quat_wxyz[which][:, m]
-        obs.confidence[which] = obs.confidence[which][:, m]
-        obs.relabelled[which] = True
+        mirror_bodies(np.asarray(which, np.int64), self.mirror, obs.positions_mm, obs.quat_wxyz,
+                      obs.confidence, obs.relabelled)
 
 
 def _facing_joints(joint_set: JointSet) -> tuple[list[int], list[int], int]:

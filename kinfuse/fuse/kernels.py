@@ -118,3 +118,79 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
             quat[p, j, 1] = a1 / norm
             quat[p, j, 2] = a2 / norm
             quat[p, j, 3] = a3 / norm
+
+
+@kernel
+def body_costs(pred, rows, X, C, joints, mirrored, min_conf, d, dm):
+    """For each body n: the mean distance between the predicted skeleton pred[rows[n]] and the
+    body X[n] over `joints` confident (C >= min_conf) in the body, with the body as reported
+    (d[n], joints against joints) and mirrored (dm[n], joints against mirrored); NaN where
+    fewer than 2 joints are confident."""
+    for n in range(len(rows)):
+        r = rows[n]
+        k = 0
+        sd = 0.0
+        sm = 0.0
+        for i in range(len(joints)):
+            a = joints[i]
+            if C[n, a] < min_conf:
+                continue
+            b = mirrored[i]
+            k += 1
+            px = pred[r, a, 0]
+            py = pred[r, a, 1]
+            pz = pred[r, a, 2]
+            x = X[n, a, 0] - px
+            y = X[n, a, 1] - py
+            z = X[n, a, 2] - pz
+            sd += np.sqrt(x * x + y * y + z * z)
+            x = X[n, b, 0] - px
+            y = X[n, b, 1] - py
+            z = X[n, b, 2] - pz
+            sm += np.sqrt(x * x + y * y + z * z)
+        if k >= 2:
+            d[n] = sd / k
+            dm[n] = sm / k
+        else:
+            d[n] = np.nan
+            dm[n] = np.nan
+
+
+@kernel
+def mirror_bodies(which, mirror, X, Q, C, relabelled):
+    """Swap left and right of bodies `which` in place (joint j takes joint mirror[j])."""
+    J = len(mirror)
+    x = np.empty((J, 3))
+    q = np.empty((J, 4))
+    c = np.empty(J, C.dtype)
+    for n in which:
+        for j in range(J):
+            m = mirror[j]
+            for i in range(3):
+                x[j, i] = X[n, m, i]
+            for i in range(4):
+                q[j, i] = Q[n, m, i]
+            c[j] = C[n, m]
+        for j in range(J):
+            for i in range(3):
+                X[n, j, i] = x[j, i]
+            for i in range(4):
+                Q[n, j, i] = q[j, i]
+            C[n, j] = c[j]
+        relabelled[n] = True
+
+
+@kernel
+def to_world(X, Q, R, t, L, out_X, out_Q, at):
+    """Bodies X (n, J, 3), Q (n, J, 4) of one sensor into rows at.. of out_X, out_Q: positions
+    R x + t, orientations q_sensor_to_world * q (L is that product as a 4x4 matrix)."""
+    n, J = X.shape[0], X.shape[1]
+    for b in range(n):
+        o = at + b
+        for j in range(J):
+            x, y, z = X[b, j, 0], X[b, j, 1], X[b, j, 2]
+            for i in range(3):
+                out_X[o, j, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i]
+            q0, q1, q2, q3 = Q[b, j, 0], Q[b, j, 1], Q[b, j, 2], Q[b, j, 3]
+            for i in range(4):
+                out_Q[o, j, i] = L[i, 0] * q0 + L[i, 1] * q1 + L[i, 2] * q2 + L[i, 3] * q3

@@ -34,11 +34,13 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck, facing_sensor_cos, facing_xy
+from kinfuse.fuse.kernels import body_costs
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
 
 _BIG = 1e9
+_LOW = int(Confidence.LOW)  # a plain int: kernels type an IntEnum slowly
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
@@ -150,7 +152,8 @@ class TrackedMatcher:
         self._n_unknown = 0
         self._killed = False  # a track was ended outside _end_tracks
         self._buf: list = []  # bodies waiting to be measured for the descriptors
-        self.torso = joint_set.torso_indices
+        self.torso = np.asarray(joint_set.torso_indices, np.int64)
+        self._joints = np.arange(joint_set.n_joints)
         self.torso_m = joint_set.mirror[self.torso]
         self.pelvis = joint_set.pelvis_index
         J = joint_set.n_joints
@@ -177,22 +180,21 @@ class TrackedMatcher:
         self._d = self._dm = np.full(obs.n, np.nan)
         if obs.n:
             keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
-            torso = obs.positions_mm[:, self.torso]
-            torso_m = obs.positions_mm[:, self.torso_m]
-            okf = (obs.confidence[:, self.torso] >= Confidence.LOW).astype(float)
             free: list[int] = []
+            torsos = None
             if self.tracks:
                 dt = t - self.t
                 self._pred = self.pos + self.vel[:, None] * np.minimum(
                     dt, _MAX_EXTRAPOLATION_USEC)[:, None, None]
-                if not self._steady(obs, keys, dt, torso, torso_m, okf, members):
-                    free = self._assign(t, obs, keys, dt, torso, torso_m, okf, members)
+                if not self._steady(obs, keys, dt, members):
+                    torsos = self._torsos(obs)
+                    free = self._assign(t, obs, keys, dt, *torsos, members)
             else:
                 free = list(range(obs.n))
             if self._n_pending:
                 self._settle(t, members)
             if free:
-                clusters = self._cluster(obs, free, torso, torso_m, okf)
+                clusters = self._cluster(obs, free, *(torsos or self._torsos(obs)))
                 if self.tracks and (t - self.t > self.recent_usec).any():
                     clusters = self._revive(t, obs, keys, clusters, members)
                 for tr, m in self._births(keys, clusters):
@@ -200,7 +202,12 @@ class TrackedMatcher:
                 self._pending_births = {}
         return self._groups(members)
 
-    def _steady(self, obs, keys, dt, torso, torso_m, okf, members) -> bool:
+    def _torsos(self, obs):
+        """Torso joints of every body as reported and mirrored, and which are confident."""
+        return (obs.positions_mm[:, self.torso], obs.positions_mm[:, self.torso_m],
+                (obs.confidence[:, self.torso] >= Confidence.LOW).astype(float))
+
+    def _steady(self, obs, keys, dt, members) -> bool:
         """The common frame: every body still close to the active track it was associated with
         (distinct tracks per sensor). Costs only one distance per body."""
         assoc = [self.assoc.get(k) for k in keys]
@@ -215,7 +222,9 @@ class TrackedMatcher:
         rows = np.array(rows)
         if dt[rows].max() > self.recent_usec:
             return False
-        d, dm = pair_costs(self._pred[rows][:, self.torso], torso, torso_m, okf)
+        d, dm = np.empty(obs.n), np.empty(obs.n)
+        body_costs(self._pred, rows, obs.positions_mm, obs.confidence, self.torso, self.torso_m,
+                   _LOW, d, dm)
         c = np.fmin(d, dm)
         blind = np.isnan(c)
         if blind.any():  # too few torso joints: all confident joints; none: trust the link
@@ -232,9 +241,10 @@ class TrackedMatcher:
 
     def _all_joint_pairs(self, obs, idx, rows):
         """Pair distances over every confident joint, for bodies whose torso is not seen."""
-        pos = obs.positions_mm[idx]
-        okf = (obs.confidence[idx] >= Confidence.LOW).astype(float)
-        return pair_costs(self._pred[rows], pos, pos[:, self.js.mirror], okf)
+        d, dm = np.empty(len(idx)), np.empty(len(idx))
+        body_costs(self._pred, rows, obs.positions_mm[idx], obs.confidence[idx], self._joints,
+                   self.js.mirror, _LOW, d, dm)
+        return d, dm
 
     def _assign(self, t, obs, keys, dt, torso, torso_m, okf, members) -> list[int]:
         """The general frame: per sensor, Hungarian over all active tracks; then bodies nobody

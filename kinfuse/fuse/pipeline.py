@@ -173,22 +173,17 @@ def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):
             frames.append((k, f))
     if not frames:
         return Observations.empty(J), frames
-    # Each sensor's bodies go to the world with its own pose (one matrix product each), which
-    # is cheaper than gathering a pose per body.
     pelvis = filt.pelvis
+    world, quat = poses.to_world([(k, f.positions_mm, f.quat_wxyz) for k, f in frames])
     if len(frames) == 1:
         k, f = frames[0]
         sensor = poses.labels(k, f.n_bodies)
         ids, conf = f.ids, f.confidence.copy()
-        world, quat = poses.sensor_to_world(k, f.positions_mm, f.quat_wxyz)
         pelvis_mm = f.positions_mm[:, pelvis]
     else:
         sensor = np.concatenate([poses.labels(k, f.n_bodies) for k, f in frames])
         ids = np.concatenate([f.ids for _, f in frames])
         conf = np.concatenate([f.confidence for _, f in frames])
-        moved = [poses.sensor_to_world(k, f.positions_mm, f.quat_wxyz) for k, f in frames]
-        world = np.concatenate([w for w, _ in moved])
-        quat = np.concatenate([q for _, q in moved])
         pelvis_mm = np.concatenate([f.positions_mm[:, pelvis] for _, f in frames])
     keep = filt.keep(sensor, None, world, conf, pelvis_mm)
     if keep is not None:
