@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinfuse.fuse.kernels import mirror_bodies
+from kinfuse.fuse.kernels import facing_xy_into, mirror_bodies
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
 
@@ -87,24 +87,29 @@ class FlipDetector:
                       obs.confidence, obs.relabelled)
 
 
-def _facing_joints(joint_set: JointSet) -> tuple[list[int], list[int], int]:
-    names = joint_set.joint_names
-    i = joint_set.index
-    if "HIP_LEFT" in names:
-        return ([i("HIP_LEFT"), i("SHOULDER_LEFT")], [i("HIP_RIGHT"), i("SHOULDER_RIGHT")],
-                i("NECK"))
-    return [i("HipLeft"), i("ShoulderLeft")], [i("HipRight"), i("ShoulderRight")], i("Neck")
+_FACING_JOINTS: dict[str, tuple] = {}
+
+
+def _facing_joints(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Left hip and shoulder, their right counterparts, neck and pelvis indices (cached)."""
+    known = _FACING_JOINTS.get(joint_set.name)
+    if known is None:
+        i = joint_set.index
+        names = (("HIP_LEFT", "SHOULDER_LEFT", "HIP_RIGHT", "SHOULDER_RIGHT", "NECK")
+                 if "HIP_LEFT" in joint_set.joint_names else
+                 ("HipLeft", "ShoulderLeft", "HipRight", "ShoulderRight", "Neck"))
+        hl, sl, hr, sr, neck = (i(n) for n in names)
+        known = _FACING_JOINTS[joint_set.name] = (
+            np.array([hl, sl]), np.array([hr, sr]), neck, joint_set.pelvis_index)
+    return known
 
 
 def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
     """Horizontal facing directions (P, 2) of skeletons (P, J, 3) in a z-up world: the cross
     product of the right-to-left hip and shoulder axis with the spine's up direction."""
-    left, right, top = _facing_joints(joint_set)
-    lx, ly, lz = np.moveaxis((pos_mm[:, left] - pos_mm[:, right]).sum(1), -1, 0)
-    ux, uy, uz = np.moveaxis(pos_mm[:, top] - pos_mm[:, joint_set.pelvis_index], -1, 0)
-    f = np.stack([ly * uz - lz * uy, lz * ux - lx * uz], axis=1)
-    n = np.sqrt((f * f).sum(1, keepdims=True))
-    return f / np.maximum(n, 1e-9)
+    out = np.empty((len(pos_mm), 2))
+    facing_xy_into(pos_mm, *_facing_joints(joint_set), out)
+    return out
 
 
 def facing_sensor_cos(pos_mm: np.ndarray, sensor_xy: np.ndarray,

@@ -194,3 +194,71 @@ def to_world(X, Q, R, t, L, out_X, out_Q, at):
             q0, q1, q2, q3 = Q[b, j, 0], Q[b, j, 1], Q[b, j, 2], Q[b, j, 3]
             for i in range(4):
                 out_Q[o, j, i] = L[i, 0] * q0 + L[i, 1] * q1 + L[i, 2] * q2 + L[i, 3] * q3
+
+
+@kernel
+def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf, seen):
+    """Take fused skeletons P (G, J, 3), C (G, J) into tracks rows (G,) (-1: not a track yet):
+    velocity smoothed from the pelvis step (from rest after a hide longer than recent_usec,
+    clipped to max_speed mm/usec), skeleton, confidences and time last seen."""
+    J = P.shape[1]
+    for g in range(len(rows)):
+        r = rows[g]
+        if r < 0:
+            continue
+        dt = t - seen[r]
+        step = max(dt, 1)
+        if dt > recent_usec:
+            for i in range(3):
+                vel[r, i] = 0.0
+        else:
+            s2 = 0.0
+            for i in range(3):
+                v = 0.7 * vel[r, i] + 0.3 * (P[g, pelvis, i] - pos[r, pelvis, i]) / step
+                vel[r, i] = v
+                s2 += v * v
+            if s2 > max_speed * max_speed:
+                f = max_speed / np.sqrt(s2)
+                for i in range(3):
+                    vel[r, i] *= f
+        for j in range(J):
+            for i in range(3):
+                pos[r, j, i] = P[g, j, i]
+            conf[r, j] = C[g, j]
+        seen[r] = t
+
+
+@kernel
+def facing_xy_into(X, left, right, top, pelvis, out):
+    """Horizontal facing directions out (N, 2) of skeletons X (N, J, 3) in a z-up world: the
+    cross product of the right-to-left axis (summed over the joint pairs left/right) with the
+    pelvis-to-top direction, normalised."""
+    for n in range(X.shape[0]):
+        lx = ly = lz = 0.0
+        for k in range(len(left)):
+            lx += X[n, left[k], 0] - X[n, right[k], 0]
+            ly += X[n, left[k], 1] - X[n, right[k], 1]
+            lz += X[n, left[k], 2] - X[n, right[k], 2]
+        ux = X[n, top, 0] - X[n, pelvis, 0]
+        uy = X[n, top, 1] - X[n, pelvis, 1]
+        uz = X[n, top, 2] - X[n, pelvis, 2]
+        fx = ly * uz - lz * uy
+        fy = lz * ux - lx * uz
+        norm = max(np.sqrt(fx * fx + fy * fy), 1e-9)
+        out[n, 0] = fx / norm
+        out[n, 1] = fy / norm
+
+
+@kernel
+def any_close(P, joint, gate_mm):
+    """Whether two of the skeletons P (G, J, 3) have `joint` closer than gate_mm."""
+    g2 = gate_mm * gate_mm
+    for a in range(P.shape[0]):
+        for b in range(a + 1, P.shape[0]):
+            d2 = 0.0
+            for i in range(3):
+                d = P[a, joint, i] - P[b, joint, i]
+                d2 += d * d
+            if d2 < g2:
+                return True
+    return False

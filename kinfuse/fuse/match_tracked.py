@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck, facing_sensor_cos, facing_xy
-from kinfuse.fuse.kernels import body_costs
+from kinfuse.fuse.kernels import any_close, body_costs, update_tracks
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -558,25 +558,14 @@ class TrackedMatcher:
         """Take the fused skeletons into the tracks; end tentative tracks nobody saw and lost
         tracks nobody saw for too long; merge duplicates; check facing."""
         rows = self._rows if groups else np.zeros(0, np.int64)
-        old = rows >= 0
-        all_old = old.all()
-        if len(rows) and (all_old or old.any()):
-            r, p = (rows, pos) if all_old else (rows[old], pos[old])
-            dt = t - self.t[r]
-            v = (p[:, self.pelvis] - self.pos[r, self.pelvis]) / np.maximum(dt, 1)[:, None]
-            vel = 0.7 * self.vel[r] + 0.3 * v
-            if dt.max() > self.recent_usec:
-                # A long-hidden track starts again from rest: the mean velocity while hidden is
-                # not how they walk now.
-                vel[dt > self.recent_usec] = 0.0
-            speed2 = np.einsum("ti,ti->t", vel, vel)
-            if speed2.max() > _MAX_SPEED**2:
-                vel *= np.minimum(1.0, _MAX_SPEED / np.sqrt(np.maximum(speed2, 1e-24)))[:, None]
-            self.vel[r] = vel
-            self.pos[r] = p
-            self.conf[r] = conf if all_old else conf[old]
-            self.t[r] = t
+        all_old = rows.min() >= 0 if len(rows) else True
+        if len(rows):
+            # A long-hidden track starts again from rest: the mean velocity while hidden is not
+            # how they walk now.
+            update_tracks(rows, pos, conf, t, self.pelvis, self.recent_usec, _MAX_SPEED,
+                          self.pos, self.vel, self.conf, self.t)
         if not all_old:
+            old = rows >= 0
             new = np.nonzero(~old)[0]
             base = len(self.tracks)
             for k, i in enumerate(new.tolist()):
@@ -692,12 +681,12 @@ class TrackedMatcher:
             self.tracks[r].known = ok
 
     def _merge_duplicates(self, groups: list[Group], obs: Observations, pos: np.ndarray):
+        if not any_close(pos, self.pelvis, self.dup_gate_mm):  # nobody twice
+            self.dup = {}
+            return
         pelvis = pos[:, self.pelvis]
         diff = pelvis[:, None] - pelvis[None]
         close = np.einsum("abi,abi->ab", diff, diff) < self.dup_gate_mm**2
-        if close.sum() == len(groups):  # only the diagonal: nobody twice
-            self.dup = {}
-            return
         counts = {}
         for i, j in np.argwhere(np.triu(close, 1)).tolist():
             a, b = groups[i].person, groups[j].person
