@@ -3,12 +3,14 @@ and leave every line it does not take (or that is malformed) to the general path
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import orjson
 import pytest
 
 from kinfuse.errors import FormatError
-from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter
+from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter, frame_from_record
 from kinfuse.io.body_lines import BodyLineParser
 from kinfuse.skeleton import K4ABT32, KINECT_V2_25, BodyFrame
 
@@ -175,3 +177,175 @@ def test_fast_path_frames_are_writable(tmp_path):
         assert a.flags.writeable
     f.positions_mm[0, 0] = 1.0
     assert f.positions_mm[0, 0].tolist() == [1.0, 1.0, 1.0]
+
+
+# --- fuzz: every line the fast path takes reads bit for bit as on the general path -----------
+
+_FLOAT_SPECIALS = [
+    "-0", "-0.0", "0", "0.0", "0e0", "-0e-0", "0.000", "-0E+7", str(2**53), str(2**53 + 1),
+    "9007199254740993.0", "900719925474099.3", "9007199254740.993e3", "1e22", "1e23", "1e-22",
+    "1e-23", "-123e-24", "123456789012345678", "1234567890123456789", "0.123456789012345678",
+    "0.1234567890123456789", "12345678901234567890", "4.9e-324", "1.7976931348623157e308",
+    "1e400", "0e99999999", "1.5000000000000000", "1.50000000000000000000", "00", "01.5", "1.",
+    ".5", "+1", "--1", "1e", "1e+", "1e-", "1.e5", "NaN", "null", "Infinity", "-Infinity",
+    "0x10", "1_0", "true", '"1"', "[1]", "", "1 ", " 1", "1.5.5", "1e5e5", "-", "2.5E-3",
+]
+_INT_SPECIALS = ["-0", "0", str(2**63 - 1), str(-2**63), str(2**63), str(10**18 - 1), str(10**18),
+                 str(-10**18 + 1), "1.0", "1e3", "3.5", "-3", "true", "null", '"3"', "00", "+3"]
+_CONF_SPECIALS = ["4", "-1", "-0", "2.0", "1e0", "255", "256", "00", "01", "null", "true", "3.0"]
+_NUMBER = re.compile(r"-?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?\Z")
+
+
+def _float_text(rng, short: bool) -> str:
+    """A number as some JSON writer may print it (shortest, fixed, exponent forms); short:
+    rounded to a few significant digits, as a writer of rounded values prints them."""
+    x = float(rng.normal(0, 10.0 ** (rng.integers(-7, 9) if short else rng.integers(-9, 17))))
+    digits = int(rng.integers(0, 9 if short else 19))
+    if short:
+        x = float(f"{x:.{digits}g}")
+    if rng.random() < 0.05:
+        x = -0.0
+    style = int(rng.integers(0, 5))
+    if style == 0:
+        return orjson.dumps(x).decode()  # shortest round trip, e.g. 1e-06 for tiny numbers
+    if style == 1:
+        return repr(x)  # Python's: 1e-06, 1.5e+16
+    if style == 2:
+        return f"{x:.{digits}f}"  # .0f is integer syntax ("-0" included)
+    if style == 3:
+        return f"{x:.{digits}{'eE'[int(rng.integers(0, 2))]}}"
+    return str(int(x)) if abs(x) < 1e18 else "1"
+
+
+def _in_fast_domain(text: str, kind: str) -> bool:
+    """Whether the fast path must take this number (an oracle written independently)."""
+    match = _NUMBER.match(text)
+    if not match:
+        return False
+    whole, frac, exp = match.group(1), match.group(2) or "", match.group(3) or ""
+    if kind == "conf":
+        return text in ("0", "1", "2", "3")
+    digits = ("" if whole == "0" else whole) + frac[1:]
+    if len(digits) > 18:
+        return False
+    if kind == "int":
+        return not frac and not exp
+    mantissa = int(digits or "0")
+    e10 = (int(exp[1:]) if exp else 0) - len(frac[1:])
+    return mantissa == 0 or (mantissa <= 2**53 and -22 <= e10 <= 22)
+
+
+def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
+    """A line in the writer's layout, `specials` of its numbers replaced by odd ones; and
+    whether the fast path must take it."""
+    n = int(rng.integers(0, 4))
+    short = rng.random() < 0.7
+    slots = [("int", str(int(rng.integers(-10**15, 10**15)))), ("int", str(int(rng.integers(0, 99))))]
+    for _ in range(n):
+        slots.append(("int", str(int(rng.integers(-2**40, 2**40)))))
+        slots += [("float", _float_text(rng, short)) for _ in range(7 * J)]
+        slots += [("conf", str(int(rng.integers(0, 4)))) for _ in range(J)]
+    for _ in range(specials):
+        k = int(rng.integers(0, len(slots)))
+        kind = slots[k][0]
+        pool = {"int": _INT_SPECIALS, "float": _FLOAT_SPECIALS, "conf": _CONF_SPECIALS}[kind]
+        slots[k] = (kind, pool[int(rng.integers(0, len(pool)))])
+    take = all(_in_fast_domain(t, kind) for kind, t in slots)
+    texts = iter(t for _, t in slots)
+    ts, fid = next(texts), next(texts)
+    bodies = []
+    for _ in range(n):
+        bid = next(texts)
+        pos = ",".join("[" + ",".join(next(texts) for _ in range(3)) + "]" for _ in range(J))
+        quat = ",".join("[" + ",".join(next(texts) for _ in range(4)) + "]" for _ in range(J))
+        conf = ",".join(next(texts) for _ in range(J))
+        bodies.append(f'{{"body_id":{bid},"joint_positions":[{pos}],"joint_orientations":'
+                      f'[{quat}],"joint_confidences":[{conf}]}}')
+    line = f'{{"timestamp_usec":{ts},"frame_id":{fid},"bodies":[{",".join(bodies)}]}}\n'
+    return line.encode(), take
+
+
+def _oddly_laid_out(rng, line: bytes) -> bytes:
+    """The same frame in a layout the fast path does not take (the general path may)."""
+    edits = [(b",", b", "), (b":", b": "), (b"\n", b"\r\n"), (b"\n", b""), (b"\n", b" \n"),
+             (b'"frame_id"', b'"frame_id" '), (b'"timestamp_usec"', b'"timestamp_usec" '),
+             (b"[", b"[ "), (b"]}", b"] }"), (b'{"timestamp_usec"', b'{"extra":1,"timestamp_usec"'),
+             (b'"joint_confidences"', b'"joint_confidences2"')]
+    old, new = edits[int(rng.integers(0, len(edits)))]
+    return line.replace(old, new, int(rng.integers(1, 3)))
+
+
+class _General:
+    """The general path on one line: the frame, or why it is refused."""
+
+    def __init__(self, tmp_path, js):
+        path = tmp_path / "header.bodies.jsonl"
+        path.write_bytes(orjson.dumps({"kinfuse": "bodies", "version": 1, "sensor": "s",
+                                       "joint_set": js.name}) + b"\n")
+        self.stream = BodiesJsonlReader(path)
+        self.J = js.n_joints
+
+    def __call__(self, line: bytes):
+        try:
+            rec = orjson.loads(line)
+        except orjson.JSONDecodeError:
+            return "not JSON"
+        before = self.stream.dropped_joints
+        try:
+            frame = frame_from_record(self.stream, rec, "line 2", 0, self.J)
+        except FormatError as e:
+            return str(e)
+        return frame, self.stream.dropped_joints - before
+
+
+def _same_frame(fast: BodyFrame, general):
+    assert not isinstance(general, str), general
+    frame, dropped = general
+    assert dropped == 0
+    assert type(fast.timestamp_usec) is int and type(fast.frame_id) is int
+    _same(([fast], [], 0), ([frame], [], 0))
+
+
+def test_fuzzed_lines_fast_path_is_the_general_path_bit_for_bit(tmp_path):
+    js = KINECT_V2_25
+    rng = np.random.default_rng(11)
+    parser, general = BodyLineParser(js.n_joints), _General(tmp_path, js)
+    taken = must = 0
+    for k in range(600):
+        line, take = _line(rng, js.n_joints, [0, 0, 1, 2, 5][k % 5])
+        if k % 7 == 6:
+            odd = _oddly_laid_out(rng, line)
+            line, take = odd, take and odd == line
+        fast = parser.parse(line)
+        assert (fast is not None) == take, line  # the oracle: exactly the fast domain is taken
+        if fast is not None:
+            _same_frame(fast, general(line))
+            taken += 1
+        must += take
+    assert taken == must and taken > 150
+
+
+def test_randomly_corrupted_lines_fast_path_is_the_general_path(tmp_path):
+    js = KINECT_V2_25
+    rng = np.random.default_rng(12)
+    parser, general = BodyLineParser(js.n_joints), _General(tmp_path, js)
+    alphabet = b'-+.0123456789,[]{}":eE \n\x00x'
+    taken = 0
+    for _ in range(1500):
+        line, _take = _line(rng, js.n_joints, 0)
+        b = bytearray(line)
+        for _ in range(int(rng.integers(1, 4))):
+            i = int(rng.integers(0, len(b)))
+            what = int(rng.integers(0, 3))
+            c = alphabet[int(rng.integers(0, len(alphabet)))]
+            if what == 0:
+                del b[i]
+            elif what == 1:
+                b[i] = c
+            else:
+                b.insert(i, c)
+        fast = parser.parse(bytes(b))
+        if fast is not None:
+            _same_frame(fast, general(bytes(b)))
+            taken += 1
+    assert taken > 50  # digit-for-digit changes stay valid: the comparison is exercised
