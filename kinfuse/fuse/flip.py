@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinfuse.fuse.kernels import facing_xy_into, mirror_bodies
+from kinfuse.fuse.kernels import facing_xy_into, lateral_costs, mirror_bodies
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
+
+_LOW = int(Confidence.LOW)  # a plain int: kernels type an IntEnum slowly
 
 
 class FlipDetector:
@@ -45,18 +47,10 @@ class FlipDetector:
         valid = members >= 0
         flipped = np.zeros(members.shape, bool)
         if has_ref.any():
-            lat = obs.positions_mm[:, self.lateral]  # (N, L, 3), then gathered per member
-            lat_m = obs.positions_mm[:, self.lateral_mirrored]
-            c = obs.confidence[:, self.lateral]
-            ok = np.minimum(c, obs.confidence[:, self.lateral_mirrored]) >= Confidence.LOW
-            okm = ok[members].astype(float)  # padding (-1) rows are masked by `valid` below
-            R = ref_mm[:, None, self.lateral]
-            d = lat[members] - R
-            dm = lat_m[members] - R
-            d_norm = (np.sqrt(np.einsum("psli,psli->psl", d, d)) * okm).sum(-1)
-            d_mirr = (np.sqrt(np.einsum("psli,psli->psl", dm, dm)) * okm).sum(-1)
-            n = np.maximum(okm.sum(-1), 1.0)
-            flipped = self._decide(d_norm / n, d_mirr / n) & valid & has_ref[:, None]
+            d_norm, d_mirr = np.empty(members.shape), np.empty(members.shape)
+            lateral_costs(obs.positions_mm, obs.confidence, members, ref_mm, self.lateral,
+                          self.lateral_mirrored, _LOW, d_norm, d_mirr)
+            flipped = self._decide(d_norm, d_mirr) & valid & has_ref[:, None]
         todo = ~has_ref & (valid.sum(1) >= 2)
         if todo.any():
             for p in np.nonzero(todo)[0].tolist():

@@ -262,3 +262,38 @@ def any_close(P, joint, gate_mm):
             if d2 < g2:
                 return True
     return False
+
+
+@kernel
+def lateral_costs(X, C, members, ref, lateral, lateral_m, min_conf, d, dm):
+    """For each member members[p, s] (-1: padding, costs 0): the mean distance between its
+    lateral joints and those of the reference skeleton ref[p], over joints confident in both
+    labellings, with the body as reported (d) and mirrored (dm)."""
+    P, S = members.shape
+    for p in range(P):
+        for s in range(S):
+            n = members[p, s]
+            d[p, s] = 0.0
+            dm[p, s] = 0.0
+            if n < 0:
+                continue
+            k = 0
+            sd = 0.0
+            sm = 0.0
+            for i in range(len(lateral)):
+                a = lateral[i]
+                b = lateral_m[i]
+                if C[n, a] < min_conf or C[n, b] < min_conf:
+                    continue
+                k += 1
+                x = X[n, a, 0] - ref[p, a, 0]
+                y = X[n, a, 1] - ref[p, a, 1]
+                z = X[n, a, 2] - ref[p, a, 2]
+                sd += np.sqrt(x * x + y * y + z * z)
+                x = X[n, b, 0] - ref[p, a, 0]
+                y = X[n, b, 1] - ref[p, a, 1]
+                z = X[n, b, 2] - ref[p, a, 2]
+                sm += np.sqrt(x * x + y * y + z * z)
+            if k:
+                d[p, s] = sd / k
+                dm[p, s] = sm / k

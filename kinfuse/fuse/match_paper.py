@@ -28,29 +28,29 @@ def match_steps(D: np.ndarray, threshold: float, previous: np.ndarray) -> list[t
     previous (B, G) marks pairs matched in the previous frame."""
     cand = D < threshold
     B, G = D.shape
+    # candidates per body and per group as short lists: a few bodies, plain Python is cheapest
+    by_body = [[g for g, c in enumerate(row) if c] for row in cand.tolist()]
+    by_group = [[b for b, c in enumerate(col) if c] for col in cand.T.tolist()]
+    prev = previous.tolist()
     pairs: dict[int, int] = {}
     used: set[int] = set()
 
-    def unique_pass(reduced: bool, among=None):
+    def unique_pass(reduced: bool, among: bool = False):
         for b in range(B):
             if b in pairs:
                 continue
-            gs = [g for g in np.nonzero(cand[b])[0].tolist() if not (reduced and g in used)]
-            if among is not None:
-                gs = [g for g in gs if among[b, g]]
+            gs = [g for g in by_body[b] if not (reduced and g in used) and (not among or prev[b][g])]
             if len(gs) != 1 or gs[0] in used:
                 continue
             g = gs[0]
-            bs = [x for x in np.nonzero(cand[:, g])[0].tolist() if not (reduced and x in pairs)]
-            if among is not None:
-                bs = [x for x in bs if among[x, g]]
+            bs = [x for x in by_group[g] if not (reduced and x in pairs) and (not among or prev[x][g])]
             if bs == [b]:
                 pairs[b] = g
                 used.add(g)
 
     unique_pass(reduced=False)  # (1) the easy cases
     unique_pass(reduced=True)  # (2) ambiguities lifted by (1)
-    unique_pass(reduced=True, among=previous)  # (3) previous matchings choose
+    unique_pass(reduced=True, among=True)  # (3) previous matchings choose
     unique_pass(reduced=True)
     rb = [b for b in range(B) if b not in pairs]  # (4) minimise the worst distance
     rg = [g for g in range(G) if g not in used]
@@ -104,28 +104,35 @@ class PaperMatcher:
             return []
         pelvis = obs.positions_mm[:, self.js.pelvis_index]
         keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
+        # each body's label in the previous frame (-1: none), for step (3)
+        label = np.array([self.prev_label.get(k, -1) for k in keys], np.int64)
+        group_of = np.full(obs.n, -1, np.int64)  # which group each body has joined so far
         bounds = np.searchsorted(obs.sensor, np.arange(self.n_sensors + 1)).tolist()
         groups: list[list[int]] = []
         for s in range(self.n_sensors):
-            bodies = list(range(bounds[s], bounds[s + 1]))
-            if not bodies:
+            lo, hi = bounds[s], bounds[s + 1]
+            if hi == lo:
                 continue
             if groups:
-                centres = np.stack([pelvis[g].mean(0) for g in groups])
-                D = np.sqrt(((pelvis[bodies][:, None] - centres[None]) ** 2).sum(-1))
-                previous = np.zeros(D.shape, bool)
-                for i, n in enumerate(bodies):
-                    label = self.prev_label.get(keys[n])
-                    if label is not None:
-                        for j, g in enumerate(groups):
-                            previous[i, j] = any(self.prev_label.get(keys[m]) == label for m in g)
+                # one-hot group membership of the bodies so far: mean pelvises and labels
+                M = group_of[None, :lo] == np.arange(len(groups))[:, None]  # (G, lo)
+                centres = (M @ pelvis[:lo]) / M.sum(1)[:, None]
+                diff = pelvis[lo:hi, None] - centres[None]
+                D = np.sqrt(np.einsum("bgi,bgi->bg", diff, diff))
+                mine = label[lo:hi, None, None]
+                previous = ((mine == label[None, None, :lo]) & M[None]).any(-1) & (mine[..., 0] >= 0)
                 taken = set()
                 for i, j in match_steps(D, self.threshold_mm, previous):
-                    groups[j].append(bodies[i])
+                    groups[j].append(lo + i)
+                    group_of[lo + i] = j
                     taken.add(i)
-                groups += [[n] for i, n in enumerate(bodies) if i not in taken]
+                for i in range(hi - lo):
+                    if i not in taken:
+                        group_of[lo + i] = len(groups)
+                        groups.append([lo + i])
             else:
-                groups = [[n] for n in bodies]
+                groups = [[n] for n in range(lo, hi)]
+                group_of[lo:hi] = np.arange(hi - lo)
         return self._label(groups, keys)
 
     def _label(self, groups: list[list[int]], keys) -> list[Group]:
@@ -175,18 +182,22 @@ class PaperMatcher:
     def update(self, t: int, groups: list[Group], obs: Observations, pos: np.ndarray,
                conf: np.ndarray) -> None:
         self.frame += 1
-        pelvis = self.js.pelvis_index
-        memory = {}
-        for i, g in enumerate(groups):
-            prev = self.memory.get(g.person)
-            vel = np.zeros(3)
-            if prev is not None and t > prev[1]:
-                v = (pos[i, pelvis] - prev[0][pelvis]) * (1e6 / (t - prev[1]))
-                vel = 0.7 * prev[2] + 0.3 * v
-            memory[g.person] = (pos[i], t, vel)
+        if not groups:
+            self.memory = {}
+            return
+        labels = [g.person for g in groups]
+        prev = [self.memory.get(label) for label in labels]
+        vel = np.zeros((len(groups), 3))
+        seen = [i for i, m in enumerate(prev) if m is not None and t > m[1]]
+        if seen:  # velocity of the pelvis, smoothed
+            pelvis = self.js.pelvis_index
+            before = np.array([prev[i][0][pelvis] for i in seen])
+            rate = 1e6 / (t - np.array([prev[i][1] for i in seen]))
+            v = (pos[seen, pelvis] - before) * rate[:, None]
+            vel[seen] = 0.7 * np.array([prev[i][2] for i in seen]) + 0.3 * v
+        memory = {label: (pos[i], t, vel[i]) for i, label in enumerate(labels)}
         self.memory = memory
-        if self.facing is not None and groups:
-            vel = np.stack([memory[g.person][2] for g in groups])
-            for i in self.facing.check(self.frame, [g.person for g in groups], pos, vel):
-                skel, t_, v = memory[groups[i].person]
-                memory[groups[i].person] = (skel[self.js.mirror], t_, v)
+        if self.facing is not None:
+            for i in self.facing.check(self.frame, labels, pos, vel):
+                skel, t_, v = memory[labels[i]]
+                memory[labels[i]] = (skel[self.js.mirror], t_, v)
