@@ -11,8 +11,6 @@ paper's isolated skeletons). Output ids follow (sensor, body_id) from one frame 
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -49,6 +47,8 @@ def match_steps(D: np.ndarray, threshold: float, previous: np.ndarray) -> list[t
                 used.add(g)
 
     unique_pass(reduced=False)  # (1) the easy cases
+    if not any(g not in used for b in range(B) if b not in pairs for g in by_body[b]):
+        return sorted(pairs.items())  # nothing left to decide (the common frame)
     unique_pass(reduced=True)  # (2) ambiguities lifted by (1)
     unique_pass(reduced=True, among=True)  # (3) previous matchings choose
     unique_pass(reduced=True)
@@ -140,8 +140,10 @@ class PaperMatcher:
         labels: dict[int, int] = {}
         claimed: set[int] = set()
         for gi in sorted(range(len(groups)), key=lambda i: -len(groups[i])):
-            votes = Counter(self.prev_label[keys[m]] for m in groups[gi] if keys[m] in self.prev_label)
-            for label, _ in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0])):
+            votes = [self.prev_label[keys[m]] for m in groups[gi] if keys[m] in self.prev_label]
+            if len(votes) > 1:  # most votes first, then the smallest label
+                votes = sorted(set(votes), key=lambda v, all_=votes: (-all_.count(v), v))
+            for label in votes:
                 if label not in claimed:
                     labels[gi] = label
                     claimed.add(label)
