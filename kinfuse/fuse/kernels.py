@@ -297,3 +297,15 @@ def lateral_costs(X, C, members, ref, lateral, lateral_m, min_conf, d, dm):
             if k:
                 d[p, s] = sd / k
                 dm[p, s] = sm / k
+
+
+@kernel
+def predict(pos, vel, seen, t, max_usec, out):
+    """Where each track's skeleton pos (T, J, 3) is at time t: moved by its velocity (T, 3) for
+    the time since it was seen, at most max_usec."""
+    T, J = pos.shape[0], pos.shape[1]
+    for r in range(T):
+        dt = min(t - seen[r], max_usec)
+        for j in range(J):
+            for i in range(3):
+                out[r, j, i] = pos[r, j, i] + vel[r, i] * dt

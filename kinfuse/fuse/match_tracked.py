@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck, facing_sensor_cos, facing_xy
-from kinfuse.fuse.kernels import any_close, body_costs, update_tracks
+from kinfuse.fuse.kernels import any_close, body_costs, predict, update_tracks
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -184,8 +184,8 @@ class TrackedMatcher:
             torsos = None
             if self.tracks:
                 dt = t - self.t
-                self._pred = self.pos + self.vel[:, None] * np.minimum(
-                    dt, _MAX_EXTRAPOLATION_USEC)[:, None, None]
+                self._pred = np.empty_like(self.pos)
+                predict(self.pos, self.vel, self.t, t, _MAX_EXTRAPOLATION_USEC, self._pred)
                 if not self._steady(obs, keys, dt, members):
                     torsos = self._torsos(obs)
                     free = self._assign(t, obs, keys, dt, *torsos, members)

@@ -231,9 +231,8 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
             frame = _fused_frame(t, groups, out, obs, pos, quat, conf, sensors)
             ids_seen.update(frame.ids.tolist())
             summary.person_frames += len(out)
-            n_isolated = int(frame.isolated.sum())
-            summary.multi_source_person_frames += len(out) - n_isolated
-            summary.relabelled_bodies += int(frame.relabelled.sum())
+            summary.multi_source_person_frames += len(out) - np.count_nonzero(frame.isolated)
+            summary.relabelled_bodies += np.count_nonzero(frame.relabelled)
         else:
             frame = FusedFrame(t, *nobody)
         writer.write(frame, inputs)
