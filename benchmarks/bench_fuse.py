@@ -1,8 +1,10 @@
 """fuse: quality on simulated sessions with ground truth (both matchers), and speed.
 
 Quality bars (issue 5) on the simulator's `crowd` (3 sensors, 8 people) and `facing` (2 sensors
-facing each other, 3 people) scenes (seed 1, 60 s; --quick: 20 s), each fused with the true
-extrinsics by both matchers and scored with kinfuse.score (the code `inspect --truth` runs).
+facing each other, 3 people) scenes (seeds 1-3, 60 s each, the worst seed against each bar;
+--quick: seed 1, 20 s), each fused with the true extrinsics by both matchers and scored with
+kinfuse.score (the code `inspect --truth` runs). The bars are the default `tracked` matcher's;
+`paper` (frame-to-frame ids by design) is measured beside it for comparison.
 
 Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), pinned to
 one core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures
@@ -204,36 +206,57 @@ def _write_sim_session(scene: str, seconds: float, seed: int, d: Path) -> list[P
     return paths
 
 
+SEEDS = (1, 2, 3)
+
+
+def _worst(values: list[float], op: str) -> float:
+    return max(values) if op == "<=" else min(values)
+
+
 def quality_rows(quick: bool) -> list[dict]:
+    """Per scene and matcher, each bar's worst value over the seeds (--quick: seed 1, 20 s)."""
     from kinfuse.fuse import fuse_streams
     from kinfuse.score import score_fused
 
     seconds = 20.0 if quick else 60.0
+    seeds = SEEDS[:1] if quick else SEEDS
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuse_q_"))
     try:
         for scene in ("crowd", "facing"):
-            d = tmp / scene
-            paths = _write_sim_session(scene, seconds, 1, d)
-            for matcher in ("tracked", "paper"):
-                out = d / f"fused_{matcher}.jsonl"
-                fuse_streams(paths, d / "truth" / "extrinsics.json", out, matcher=matcher)
-                f = score_fused(out, d)
-                where = f"{scene} ({len(paths)} sensors, {seconds:.0f} s), {matcher}"
+            scores: dict[str, list[dict]] = {"tracked": [], "paper": []}
+            n_sensors = 0
+            for seed in seeds:
+                d = tmp / f"{scene}_{seed}"
+                paths = _write_sim_session(scene, seconds, seed, d)
+                n_sensors = len(paths)
+                for matcher, found in scores.items():
+                    out = d / f"fused_{matcher}.jsonl"
+                    fuse_streams(paths, d / "truth" / "extrinsics.json", out, matcher=matcher)
+                    found.append(score_fused(out, d))
+                shutil.rmtree(d, ignore_errors=True)
+            for matcher, found in scores.items():
+                where = (f"{scene} ({n_sensors} sensors, {seconds:.0f} s, "
+                         f"{'seed' if len(seeds) == 1 else 'worst of seeds'} "
+                         f"{','.join(map(str, seeds))}), {matcher}")
                 for name, op, target, unit in QUALITY_BARS:
-                    value = f[name]
+                    value = _worst([f[name] for f in found], op)
                     shown, goal = (value * 100, target * 100) if unit == "%" else (value, target)
                     rows.append({"name": f"{where}: {name}", "value": round(shown, 3),
                                  "unit": unit, "target": f"{op} {goal:g}",
                                  "ok": _ok(value, op, target)})
-                rows.append({"name": f"{where}: MPJPE fused / single-sensor",
-                             "value": f"{f['mpjpe_fused_mm']:.1f} / {f['mpjpe_single_mm']:.1f}",
-                             "unit": "mm",
-                             "note": f"{where}: {f['person_frames']} person-frames "
-                                     f"({f['multi_sensor_person_frames']} seen by several sensors), "
-                                     f"{f['id_switches']} id switches, flips repaired "
-                                     f"{f['flip_recall']:.1%} (precision {f['flip_precision']:.1%}), "
-                                     f"mirrored output {f['mirrored_rate']:.2%}"})
+                worst = max(found, key=lambda f: f["mpjpe_ratio"])
+                per_seed = "; ".join(
+                    f"seed {seed}: {f['person_frames']} person-frames "
+                    f"({f['multi_sensor_person_frames']} seen by several sensors), "
+                    f"{f['id_switches']} id switches, MPJPE {f['mpjpe_fused_mm']:.1f} / "
+                    f"{f['mpjpe_single_mm']:.1f} mm, flips repaired {f['flip_recall']:.1%} "
+                    f"(precision {f['flip_precision']:.1%}), mirrored output "
+                    f"{f['mirrored_rate']:.2%}" for seed, f in zip(seeds, found, strict=True))
+                rows.append({"name": f"{where}: MPJPE fused / single-sensor (worst ratio)",
+                             "value": f"{worst['mpjpe_fused_mm']:.1f} / "
+                                      f"{worst['mpjpe_single_mm']:.1f}", "unit": "mm",
+                             "note": f"{scene}, {matcher}: {per_seed}"})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return rows
