@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.errors import FormatError
+from kinfuse.fuse.kernels import filter_codes
 from kinfuse.io.base import read_json
 
 
@@ -46,7 +47,7 @@ class BodyFilter:
     """Thresholds; `keep` returns a mask over one instant's bodies (all sensors) and counts what
     it dropped per sensor in `dropped[reason]` (arrays indexed by sensor)."""
 
-    REASONS = ("near", "far", "area", "weak")
+    REASONS = ("near", "far", "area", "weak")  # codes 1..4, a body counted under its first
 
     def __init__(self, pelvis: int, n_sensors: int, min_distance_mm: float = 500.0,
                  max_range_mm: float | None = 6000.0, area: np.ndarray | None = None,
@@ -62,31 +63,22 @@ class BodyFilter:
     def keep(self, sensor: np.ndarray, pos_sensor_mm: np.ndarray, pos_world_mm: np.ndarray,
              confidence: np.ndarray, pelvis_sensor_mm: np.ndarray | None = None) -> np.ndarray:
         """sensor (N,); pos_*: (N, J, 3) in each body's sensor frame and the world; (N, J).
-        The pelvis in the sensor frame (N, 3) may be given instead of pos_sensor_mm."""
+        The pelvis in the sensor frame (N, 3) may be given instead of pos_sensor_mm. Returns
+        the mask of bodies kept, or None when all are."""
         p = pos_sensor_mm[:, self.pelvis] if pelvis_sensor_mm is None else pelvis_sensor_mm
-        d2 = np.einsum("ni,ni->n", p, p)
-        near = d2 < self.min_d2
-        far = d2 > self.max_d2
-        if self.min_confident_joints <= 1:  # any confident joint (a cheaper reduction)
-            weak = ~confidence.any(axis=1) if self.min_confident_joints == 1 else None
-        else:
-            weak = (confidence != 0).sum(1) < self.min_confident_joints
-        out = (inside_polygon(pos_world_mm[:, self.pelvis, :2], self.area) == 0
-               if self.area is not None else None)
-        bad = near | far
-        for mask in (weak, out):
-            if mask is not None:
-                bad |= mask
-        if bad.any():
-            seen = np.zeros(len(sensor), bool)
-            for reason, mask in (("near", near), ("far", far), ("area", out), ("weak", weak)):
-                if mask is None:
-                    continue
-                first = mask & ~seen  # count each body once, under its first reason
-                self.dropped[reason] += np.bincount(sensor[first], minlength=self.n_sensors)
-                seen |= mask
-            return ~bad
-        return None  # keep all
+        codes = np.empty(len(p), np.int64)
+        dropped = filter_codes(p, confidence, self.min_d2, self.max_d2,
+                               max(self.min_confident_joints, 0), codes)
+        if self.area is not None:
+            out = ~inside_polygon(pos_world_mm[:, self.pelvis, :2], self.area)
+            # outside the area ranks after too near / too far, before too weak
+            dropped += int(np.count_nonzero(out & (codes == 0)))
+            codes[out & ((codes == 0) | (codes == 4))] = 3
+        if not dropped:
+            return None  # keep all
+        for code, reason in enumerate(self.REASONS, start=1):
+            self.dropped[reason] += np.bincount(sensor[codes == code], minlength=self.n_sensors)
+        return codes == 0
 
     def counts(self, k: int) -> dict:
         return {r: int(v[k]) for r, v in self.dropped.items()}

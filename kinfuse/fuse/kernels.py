@@ -309,3 +309,30 @@ def predict(pos, vel, seen, t, max_usec, out):
         for j in range(J):
             for i in range(3):
                 out[r, j, i] = pos[r, j, i] + vel[r, i] * dt
+
+
+@kernel
+def filter_codes(pelvis, conf, min_d2, max_d2, min_joints, codes):
+    """Why each body (pelvis (N, 3) in its sensor's frame, confidences (N, J)) is dropped, its
+    first reason: 1 too near, 2 too far, 4 fewer than min_joints confident joints; 0 kept
+    (3, outside the area, is the caller's). Returns how many are dropped."""
+    dropped = 0
+    for n in range(pelvis.shape[0]):
+        d2 = pelvis[n, 0] ** 2 + pelvis[n, 1] ** 2 + pelvis[n, 2] ** 2
+        code = 0
+        if d2 < min_d2:
+            code = 1
+        elif d2 > max_d2:
+            code = 2
+        else:
+            k = 0
+            for j in range(conf.shape[1]):
+                if conf[n, j] != 0:
+                    k += 1
+                    if k >= min_joints:
+                        break
+            if k < min_joints:
+                code = 4
+        codes[n] = code
+        dropped += code != 0
+    return dropped
