@@ -18,6 +18,7 @@ import orjson
 from kinfuse.errors import FormatError
 from kinfuse.io.base import AtomicOutput, BodyStream, StreamInfo, frame_from_bodies, frame_to_record
 from kinfuse.io.body_lines import BodyLineParser
+from kinfuse.io.json_numbers import bodies_text, body_keys
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 VERSION = 1
@@ -194,9 +195,21 @@ def header_record(sensor: str, joint_set_: JointSet = K4ABT32, frame: str = "dep
     return header
 
 
+_BODY_KEYS = body_keys(b'{"body_id":', b',"joint_positions":', b',"joint_orientations":',
+                       b',"joint_confidences":', b"}", b",")
+
+
 def frame_line(frame: BodyFrame) -> bytes:
-    """One frame as its JSONL line, without the newline (also the MCAP bodies payload)."""
-    return orjson.dumps(frame_to_record(frame), option=orjson.OPT_SERIALIZE_NUMPY)
+    """One frame as its JSONL line, without the newline (also the MCAP bodies payload): the
+    JSON orjson writes of frame_to_record (values equal as doubles), the numbers formatted by
+    a compiled kernel (kinfuse.io.json_numbers); frames with NaN or infinite joints (written as
+    null) or other dtypes go through orjson."""
+    done = bodies_text(frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence, 2, 6,
+                       _BODY_KEYS)
+    if done is None:
+        return orjson.dumps(frame_to_record(frame), option=orjson.OPT_SERIALIZE_NUMPY)
+    return b'{"timestamp_usec":%d,"frame_id":%d,"bodies":[%b]}' % (
+        int(frame.timestamp_usec), int(frame.frame_id), done[0])
 
 
 class BodiesJsonlWriter:

@@ -24,6 +24,7 @@ import orjson
 from kinfuse.errors import FormatError
 from kinfuse.geometry import matrix_to_quat
 from kinfuse.io.base import AtomicOutput
+from kinfuse.io.json_numbers import bodies_text, body_keys
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
 
 VERSION = 1
@@ -72,9 +73,48 @@ def frame_record(frame: FusedFrame) -> dict:
             frame.relabelled.tolist(), strict=True)]}
 
 
+_BODY_KEYS = body_keys(b'{"id":', b',"joint_positions":', b',"joint_orientations":',
+                       b',"joint_confidences":', b',"sources":[', b",")
+_FLAGS = {(False, False): b'],"isolated":false,"relabelled":false}',
+          (True, False): b'],"isolated":true,"relabelled":false}',
+          (False, True): b'],"isolated":false,"relabelled":true}',
+          (True, True): b'],"isolated":true,"relabelled":true}'}
+_SOURCES: dict[tuple, bytes] = {}  # (sensor, body_id, relabelled) -> its JSON object
+
+
+def _source(source: tuple) -> bytes:
+    text = _SOURCES.get(source)
+    if text is None:
+        sensor, body_id, relabelled = source
+        text = orjson.dumps({"sensor": sensor, "body_id": body_id, "relabelled": True}
+                            if relabelled else {"sensor": sensor, "body_id": body_id},
+                            option=_NUMPY)
+        if len(_SOURCES) >= 4096:  # a bound, should ids never repeat
+            _SOURCES.clear()
+        _SOURCES[source] = text
+    return text
+
+
 def frame_line(frame: FusedFrame) -> bytes:
-    """One frame as its JSONL line, newline included."""
-    return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
+    """One frame as its JSONL line, newline included: the same JSON as orjson writes of
+    frame_record (same keys and order, values equal as doubles, -0.0 kept), the numbers
+    formatted by a compiled kernel (kinfuse.io.json_numbers); frames it cannot take exactly
+    (NaN or infinite values, which orjson writes as null; other dtypes) go through orjson."""
+    done = None
+    if frame.isolated.dtype == bool and frame.relabelled.dtype == bool:
+        done = bodies_text(frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence, 1,
+                           5, _BODY_KEYS)
+    if done is None or len(frame.sources) != len(done[1]):
+        return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
+    text, ends = done
+    parts = [b'{"timestamp_usec":%d,"bodies":[' % frame.timestamp_usec]
+    start = 0
+    for end, sources, flags in zip(ends, frame.sources, zip(
+            frame.isolated.tolist(), frame.relabelled.tolist(), strict=True), strict=True):
+        parts += (text[start:end], b",".join([_source(s) for s in sources]), _FLAGS[flags])
+        start = end
+    parts.append(b"]}\n")
+    return b"".join(parts)
 
 
 class FusedJsonlWriter:

@@ -193,58 +193,52 @@ def parse_body_line(line, head, body, tail, n_joints):
 
 # --- writing ---------------------------------------------------------------------------------
 
-_MAX_SCALED = 1e15  # |k| below this: an exact int64 with at most 15 digits
+_MAX_SCALED = 1e15  # |k| below this: an exact int64 of at most 15 digits
+_INT64_MIN = -(2**63)
+_POW10_INT = np.array([10**i for i in range(19)], np.int64)
+_POW10_UINT = _POW10_INT.astype(np.uint64)
+_U10, _U100 = np.uint64(10), np.uint64(100)
+_PAIRS = np.frombuffer("".join(f"{i:02d}" for i in range(100)).encode(), np.uint8)
+_INT64_MIN_TEXT = np.frombuffer(str(-(2**63)).encode(), np.uint8)
 
 
 @kernel
-def _put_fixed(buf, o, k, decimals):
-    """Write the integer-valued double k as the decimal k / 10^decimals at buf[o]: the sign
-    (also of -0.0), at least one digit before and one after the point, trailing zeros of the
-    fraction dropped; the index after it."""
-    if math.copysign(1.0, k) < 0:
-        buf[o] = 45
-        o += 1
-        k = -k
-    v = np.int64(k)
-    digits = np.empty(24, np.uint8)  # reversed digits, at least decimals + 1 of them
-    nd = 0
-    while v > 0 or nd <= decimals:
-        digits[nd] = 48 + v % 10
+def _n_digits(v):
+    """Decimal digits of v >= 0 (1 for 0)."""
+    n = 1
+    while n < 19 and v >= _POW10_INT[n]:
+        n += 1
+    return n
+
+
+@kernel
+def _put_digits(buf, end, v, count):
+    """Write the last `count` decimal digits of v >= 0 ending before buf[end], two at a time;
+    v without them."""
+    while count >= 2:
+        r = v % 100
+        v //= 100
+        end -= 2
+        buf[end] = _PAIRS[2 * r]
+        buf[end + 1] = _PAIRS[2 * r + 1]
+        count -= 2
+    if count:
+        buf[end - 1] = 48 + v % 10
         v //= 10
-        nd += 1
-    lo = 0  # fraction digits worth writing: drop trailing zeros, keep one
-    while lo < decimals - 1 and digits[lo] == 48:
-        lo += 1
-    for d in range(nd - 1, decimals - 1, -1):
-        buf[o] = digits[d]
-        o += 1
-    if decimals > 0:
-        buf[o] = 46
-        o += 1
-        for d in range(decimals - 1, lo - 1, -1):
-            buf[o] = digits[d]
-            o += 1
-    return o
+    return v
 
 
 @kernel
 def _put_int(buf, o, v):
     if v < 0:
+        if v == _INT64_MIN:
+            return _put(buf, o, _INT64_MIN_TEXT)
         buf[o] = 45
         o += 1
-    digits = np.empty(24, np.uint8)
-    nd = 0
-    while True:
-        r = v % 10
-        digits[nd] = 48 + (r if v >= 0 else (10 - r) % 10)
-        v = v // 10 if v >= 0 else -((-v) // 10)
-        nd += 1
-        if v == 0:
-            break
-    for d in range(nd - 1, -1, -1):
-        buf[o] = digits[d]
-        o += 1
-    return o
+        v = -v
+    end = o + _n_digits(v)
+    _put_digits(buf, end, v, end - o)
+    return end
 
 
 @kernel
@@ -256,65 +250,125 @@ def _put(buf, o, text):
 
 
 @kernel
-def format_joints(pos, quat, conf, pos_decimals, quat_decimals, pos_key, quat_key, conf_key):
-    """Per body i, the text `<pos_key>[[x,y,z],...]<quat_key>[[w,x,y,z],...]<conf_key>[c,...]`
-    (keys given with their quotes, colon and leading comma as wanted), values rounded as
-    np.round(a, decimals) and confidences as integers: (code, text, ends) with body i's text
-    in text[ends[i - 1]:ends[i]] (ends[-1] = 0); code nonzero for a non-finite or huge value."""
+def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys):
+    """Bodies as JSON text, back to back: per body i, `keys[0] id keys[1] [[x,y,z],...]
+    keys[2] [[w,x,y,z],...] keys[3] [c,...] keys[4]`, then keys[5] between bodies (keys: a
+    tuple of six uint8 arrays, quotes, colons and commas included), values rounded as
+    np.round(a, decimals) (1 <= decimals <= 9), ids and confidences as integers: (code, text,
+    ends) with body i in text[ends[i - 1]:ends[i]] (ends[-1] = 0; from body 1 on, led by the
+    separator); code nonzero when a value is not finite or too large (|rounded| >= 1e15 /
+    10^decimals).
+
+    Each value x is written as the decimal k / 10^d of k = rint(x * 10^d): a sign (also of
+    -0.0), at least one digit on each side of the point, trailing zeros of the fraction
+    dropped. (The digit writing is inline: numba calls per value cost more than the work.)"""
     n, J = conf.shape
-    ps = _POW10[pos_decimals]
-    qs = _POW10[quat_decimals]
-    per_value = 20  # sign, 15 digits, point, comma, bracket
-    size = n * (len(pos_key) + len(quat_key) + len(conf_key) + J * (7 * per_value + 4 * 4))
+    key_bytes = 0
+    for key in keys:
+        key_bytes += len(key)
+    per_value = 20  # sign, 16 digits, point, comma, slack
+    size = n * (key_bytes + 24 + J * (7 * per_value + 3 * 4))
     buf = np.empty(size + 16, np.uint8)
     ends = np.zeros(n, np.int64)
     o = 0
     for i in range(n):
-        o = _put(buf, o, pos_key)
-        buf[o] = 91
-        o += 1
-        for j in range(J):
+        if i:
+            o = _put(buf, o, keys[5])
+        o = _put(buf, o, keys[0])
+        o = _put_int(buf, o, ids[i])
+        for a in range(2):  # positions, then orientations
+            values = pos if a == 0 else quat
+            width = 3 if a == 0 else 4
+            decimals = pos_decimals if a == 0 else quat_decimals
+            scale = _POW10[decimals]
+            o = _put(buf, o, keys[1 + a])
             buf[o] = 91
             o += 1
-            for c in range(3):
-                k = np.rint(pos[i, j, c] * ps)
-                if not abs(k) < _MAX_SCALED:  # NaN too
-                    return 1, buf[:0], ends
-                if c:
+            for j in range(J):
+                buf[o] = 91
+                o += 1
+                for c in range(width):
+                    k = np.rint(values[i, j, c] * scale)
+                    if not abs(k) < _MAX_SCALED:  # NaN too
+                        return 1, buf[:0], ends
+                    buf[o] = 45  # the sign without a branch (signs are random)
+                    o += math.copysign(1.0, k) < 0
+                    v = np.uint64(abs(k))  # unsigned: no floor-division fix-ups
+                    nd = decimals + 1  # digits: the fraction's and at least one whole
+                    while nd < 16 and v >= _POW10_UINT[nd]:
+                        nd += 1
+                    end = o + nd + 1
+                    p = end  # digits last first, two at a time: fraction, point, whole
+                    for _ in range(decimals // 2):
+                        r = (v % _U100) * 2
+                        v //= _U100
+                        p -= 2
+                        buf[p] = _PAIRS[r]
+                        buf[p + 1] = _PAIRS[r + 1]
+                    if decimals % 2:
+                        p -= 1
+                        buf[p] = 48 + v % _U10
+                        v //= _U10
+                    p -= 1
+                    buf[p] = 46
+                    while v >= _U10:
+                        r = (v % _U100) * 2
+                        v //= _U100
+                        p -= 2
+                        buf[p] = _PAIRS[r]
+                        buf[p + 1] = _PAIRS[r + 1]
+                    if p > o:
+                        buf[o] = 48 + v
+                    point = end - 1 - decimals
+                    while end > point + 2 and buf[end - 1] == 48:  # trailing zeros, keep one
+                        end -= 1
+                    o = end
                     buf[o] = 44
                     o += 1
-                o = _put_fixed(buf, o, k, pos_decimals)
-            buf[o] = 93
-            buf[o + 1] = 44
-            o += 2
-        buf[o - 1] = 93
-        o = _put(buf, o, quat_key)
-        buf[o] = 91
-        o += 1
-        for j in range(J):
-            buf[o] = 91
-            o += 1
-            for c in range(4):
-                k = np.rint(quat[i, j, c] * qs)
-                if not abs(k) < _MAX_SCALED:
-                    return 1, buf[:0], ends
-                if c:
-                    buf[o] = 44
-                    o += 1
-                o = _put_fixed(buf, o, k, quat_decimals)
-            buf[o] = 93
-            buf[o + 1] = 44
-            o += 2
-        buf[o - 1] = 93
-        o = _put(buf, o, conf_key)
-        buf[o] = 91
-        o += 1
-        for j in range(J):
-            if j:
+                buf[o - 1] = 93
                 buf[o] = 44
                 o += 1
-            o = _put_int(buf, o, np.int64(conf[i, j]))
-        buf[o] = 93
+            buf[o - 1] = 93
+        o = _put(buf, o, keys[3])
+        buf[o] = 91
         o += 1
+        for j in range(J):
+            c = conf[i, j]
+            if c >= 100:
+                buf[o] = 48 + c // 100
+                o += 1
+            if c >= 10:
+                buf[o] = 48 + (c // 10) % 10
+                o += 1
+            buf[o] = 48 + c % 10
+            buf[o + 1] = 44
+            o += 2
+        buf[o - 1] = 93
+        o = _put(buf, o, keys[4])
         ends[i] = o
     return 0, buf[:o], ends
+
+
+def body_keys(*keys: bytes) -> tuple[np.ndarray, ...]:
+    """The six key texts of format_bodies as the arrays it takes."""
+    assert len(keys) == 6
+    return tuple(np.frombuffer(k, np.uint8) for k in keys)
+
+
+def bodies_text(ids, pos, quat, conf, pos_decimals: int, quat_decimals: int, keys):
+    """format_bodies for arrays it can take exactly: (text, ends), or None when the caller
+    must take its general writer (other dtypes or shapes, non-finite or huge values)."""
+    if not (pos.dtype == np.float64 and quat.dtype == np.float64 and conf.dtype == np.uint8
+            and ids.dtype.kind == "i" and conf.ndim == 2 and 1 <= pos_decimals <= 9
+            and 1 <= quat_decimals <= 9):
+        return None
+    n, J = conf.shape
+    if ids.shape != (n,) or pos.shape != (n, J, 3) or quat.shape != (n, J, 4) or not J:
+        return None
+    code, text, ends = format_bodies(
+        np.ascontiguousarray(ids, np.int64), np.ascontiguousarray(pos),
+        np.ascontiguousarray(quat), np.ascontiguousarray(conf), pos_decimals, quat_decimals,
+        keys)
+    if code:
+        return None
+    return text.tobytes(), ends.tolist()
