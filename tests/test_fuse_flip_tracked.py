@@ -115,3 +115,30 @@ def test_two_sensors_disagreeing_about_a_newcomer_the_mirror_image_faces_its_sen
     # Without the poses the vote can only guess (here: wrongly, the less confident body ties).
     blind = _run(TrackedMatcher(K4ABT32, 2), frames)
     assert all(_left_hip_x(f) > 0 for f in blind if f)
+
+
+def test_fuse_gives_the_tracked_matcher_the_sensor_poses(tmp_path):
+    """The first scenario above through files and fuse_streams: the extrinsics reach the
+    matcher, so the track started mirrored is turned once the body is reported right."""
+    from kinfuse.fuse import fuse_streams
+    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
+    from kinfuse.io.extrinsics import Extrinsics
+    from kinfuse.io.fused import FusedReader
+    from kinfuse.skeleton import BodyFrame
+
+    rng = np.random.default_rng(2)
+    sensor = np.eye(4)
+    sensor[:3, 3] = [0.0, 0.0, 2500.0]
+    path = tmp_path / "s0.bodies.jsonl"
+    with BodiesJsonlWriter(path, "s0") as w:
+        for k in range(60):
+            body = _body((0, 2000), rng, mirrored=k < 20) - sensor[:3, 3]  # in the sensor frame
+            w.write(BodyFrame(k * FRAME, k, np.array([1]), body[None],
+                              np.tile([1.0, 0, 0, 0], (1, J, 1)), np.full((1, J), 2, np.uint8)))
+    out = tmp_path / "fused.jsonl"
+    fuse_streams([path], Extrinsics({"s0": sensor}), out)
+    with FusedReader(out) as r:
+        frames = [f for f in r if f.n_people]
+    left = [f.positions_mm[0, HIP_LEFT, 0] - f.positions_mm[0, K4ABT32.pelvis_index, 0]
+            for f in frames]
+    assert len(left) > 30 and all(x < 0 for x in left[-30:])

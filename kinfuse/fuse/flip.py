@@ -84,7 +84,7 @@ class FlipDetector:
 _FACING_JOINTS: dict[str, tuple] = {}
 
 
-def _facing_joints(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray, int, int]:
+def facing_joints(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Left hip and shoulder, their right counterparts, neck and pelvis indices (cached)."""
     known = _FACING_JOINTS.get(joint_set.name)
     if known is None:
@@ -102,7 +102,7 @@ def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
     """Horizontal facing directions (P, 2) of skeletons (P, J, 3) in a z-up world: the cross
     product of the right-to-left hip and shoulder axis with the spine's up direction."""
     out = np.empty((len(pos_mm), 2))
-    facing_xy_into(pos_mm, *_facing_joints(joint_set), out)
+    facing_xy_into(pos_mm, *facing_joints(joint_set), out)
     return out
 
 

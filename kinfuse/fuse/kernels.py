@@ -336,3 +336,59 @@ def filter_codes(pelvis, conf, min_d2, max_d2, min_joints, codes):
         codes[n] = code
         dropped += code != 0
     return dropped
+
+
+@kernel
+def _facing_sensor_cos(X, n, left, right, top, pelvis, sx, sy):
+    """Cosine between where body n faces as labelled and the direction to its sensor (sx, sy)
+    on the floor (see kinfuse.fuse.flip.facing_sensor_cos)."""
+    lx = ly = lz = 0.0
+    for k in range(len(left)):
+        lx += X[n, left[k], 0] - X[n, right[k], 0]
+        ly += X[n, left[k], 1] - X[n, right[k], 1]
+        lz += X[n, left[k], 2] - X[n, right[k], 2]
+    ux = X[n, top, 0] - X[n, pelvis, 0]
+    uy = X[n, top, 1] - X[n, pelvis, 1]
+    uz = X[n, top, 2] - X[n, pelvis, 2]
+    fx = ly * uz - lz * uy
+    fy = lz * ux - lx * uz
+    f = max(np.sqrt(fx * fx + fy * fy), 1e-9)
+    tx = sx - X[n, pelvis, 0]
+    ty = sy - X[n, pelvis, 1]
+    t = max(np.sqrt(tx * tx + ty * ty), 1e-9)
+    return (fx * tx + fy * ty) / (f * t)
+
+
+@kernel
+def mirror_model(X, members, sensor, sensor_xy, left, right, top, pelvis, mirror_cos, flipped,
+                 settled):
+    """The tracker's mirror images face their sensor: a member facing away from its sensor
+    (cosine <= mirror_cos) cannot be the mirrored one. Per group, when the repair's labelling
+    (flipped (P, S), in place) is impossible and the turned one is not, turn it; settled[p]
+    says someone facing away pins the group's labelling. Returns how many groups turned."""
+    P, S = members.shape
+    turned = 0
+    for p in range(P):
+        as_is = True  # no flipped member faces away
+        other = True  # no unflipped member faces away
+        behind = False
+        for s in range(S):
+            n = members[p, s]
+            if n < 0:
+                continue
+            k = sensor[n]
+            if _facing_sensor_cos(X, n, left, right, top, pelvis, sensor_xy[k, 0],
+                                  sensor_xy[k, 1]) > mirror_cos:
+                continue
+            behind = True
+            if flipped[p, s]:
+                as_is = False
+            else:
+                other = False
+        if not as_is and other:
+            for s in range(S):
+                if members[p, s] >= 0:
+                    flipped[p, s] = not flipped[p, s]
+            turned += 1
+        settled[p] = behind and (as_is or other)
+    return turned

@@ -33,8 +33,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from kinfuse.fuse.flip import FacingCheck, facing_sensor_cos, facing_xy
-from kinfuse.fuse.kernels import any_close, body_costs, predict, update_tracks
+from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy
+from kinfuse.fuse.kernels import any_close, body_costs, mirror_model, predict, update_tracks
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -138,6 +138,7 @@ class TrackedMatcher:
         self._sensor_xy = None if sensor_to_world is None else np.array(
             [np.asarray(T, float)[:2, 3] for T in sensor_to_world])
         self.turned_by_sensor = 0
+        self._facing_joints = facing_joints(joint_set)
         self.unsure_speed_mm_s = unsure_speed_mm_s
         self.unsure_checks = unsure_checks
         self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
@@ -528,27 +529,21 @@ class TrackedMatcher:
                                    np.zeros(len(members), bool))
             flipped = np.where(todo[:, None], vote, flipped)
         if self._sensor_xy is not None:
-            flipped = self._mirror_model(obs, members, valid, flipped)
+            flipped = self._mirror_model(obs, members, flipped)
         return flipped
 
-    def _mirror_model(self, obs, members, valid, flipped):
+    def _mirror_model(self, obs, members, flipped):
         """With sensor poses: the tracker's mirror images face their sensor. A labelling that
         makes a body mirrored which faces away from its sensor (as reported) is impossible;
-        if the repair's is, and the other one is not, turn the group."""
-        cos = np.full(members.shape, np.nan)
-        cos[valid] = facing_sensor_cos(obs.positions_mm[members[valid]],
-                                       self._sensor_xy[obs.sensor[members[valid]]], self.js)
-        can_be_mirrored = cos > self.mirror_cos  # NaN (padding) is False
-        # As repaired, the flipped members are the mirrored ones; turned, the others are.
-        ok_as_is = ~(flipped & ~can_be_mirrored).any(1)
-        ok_turned = ~(~flipped & valid & ~can_be_mirrored).any(1)
-        wrong = ~ok_as_is & ok_turned
-        if wrong.any():
-            flipped[wrong] = ~flipped[wrong] & valid[wrong]
-            self.turned_by_sensor += int(wrong.sum())
-        # Someone seen from behind and reported so: their labelling is known.
-        for i in np.nonzero((valid & ~can_be_mirrored).any(1) & (ok_as_is | ok_turned))[0]:
-            self._persons[i].unsure = False
+        if the repair's is, and the other one is not, turn the group. Someone seen from
+        behind and reported so settles their track's labelling."""
+        settled = np.empty(len(members), bool)
+        self.turned_by_sensor += mirror_model(
+            obs.positions_mm, members, obs.sensor, self._sensor_xy, *self._facing_joints,
+            self.mirror_cos, flipped, settled)
+        if self._n_unsure and settled.any():
+            for i in np.nonzero(settled)[0].tolist():
+                self._persons[i].unsure = False
         return flipped
 
     # --- after merging ------------------------------------------------------------------------

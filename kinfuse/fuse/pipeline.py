@@ -140,7 +140,10 @@ def fuse_streams(
         poses = RigPoses([extrinsics.sensor_to_world[s] for s in sensors])
         filt = BodyFilter(js.pelvis_index, len(sensors), min_distance_mm, max_range_mm, area,
                           min_confident_joints)
-        m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **(matcher_options or {}))
+        options = dict(matcher_options or {})
+        if matcher == "tracked":  # where the sensors stand tells which labelling can be a mirror
+            options.setdefault("sensor_to_world", [extrinsics.sensor_to_world[s] for s in sensors])
+        m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **options)
         flipper = FlipDetector(js)
         merger = Merger(weights)
         # the world and poses go along so that a reader (and scoring) knows the frame
