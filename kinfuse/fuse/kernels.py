@@ -229,24 +229,29 @@ def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf,
 
 
 @kernel
+def _facing(X, n, left, right, top, pelvis):
+    """Horizontal facing direction (fx, fy) of skeleton X[n] in a z-up world: the cross product
+    of the right-to-left axis (summed over the joint pairs left/right) with the pelvis-to-top
+    direction, normalised."""
+    lx = ly = lz = 0.0
+    for k in range(len(left)):
+        lx += X[n, left[k], 0] - X[n, right[k], 0]
+        ly += X[n, left[k], 1] - X[n, right[k], 1]
+        lz += X[n, left[k], 2] - X[n, right[k], 2]
+    ux = X[n, top, 0] - X[n, pelvis, 0]
+    uy = X[n, top, 1] - X[n, pelvis, 1]
+    uz = X[n, top, 2] - X[n, pelvis, 2]
+    fx = ly * uz - lz * uy
+    fy = lz * ux - lx * uz
+    norm = max(np.sqrt(fx * fx + fy * fy), 1e-9)
+    return fx / norm, fy / norm
+
+
+@kernel
 def facing_xy_into(X, left, right, top, pelvis, out):
-    """Horizontal facing directions out (N, 2) of skeletons X (N, J, 3) in a z-up world: the
-    cross product of the right-to-left axis (summed over the joint pairs left/right) with the
-    pelvis-to-top direction, normalised."""
+    """Facing directions out (N, 2) of skeletons X (N, J, 3) (see _facing)."""
     for n in range(X.shape[0]):
-        lx = ly = lz = 0.0
-        for k in range(len(left)):
-            lx += X[n, left[k], 0] - X[n, right[k], 0]
-            ly += X[n, left[k], 1] - X[n, right[k], 1]
-            lz += X[n, left[k], 2] - X[n, right[k], 2]
-        ux = X[n, top, 0] - X[n, pelvis, 0]
-        uy = X[n, top, 1] - X[n, pelvis, 1]
-        uz = X[n, top, 2] - X[n, pelvis, 2]
-        fx = ly * uz - lz * uy
-        fy = lz * ux - lx * uz
-        norm = max(np.sqrt(fx * fx + fy * fy), 1e-9)
-        out[n, 0] = fx / norm
-        out[n, 1] = fy / norm
+        out[n, 0], out[n, 1] = _facing(X, n, left, right, top, pelvis)
 
 
 @kernel
@@ -342,21 +347,10 @@ def filter_codes(pelvis, conf, min_d2, max_d2, min_joints, codes):
 def _facing_sensor_cos(X, n, left, right, top, pelvis, sx, sy):
     """Cosine between where body n faces as labelled and the direction to its sensor (sx, sy)
     on the floor (see kinfuse.fuse.flip.facing_sensor_cos)."""
-    lx = ly = lz = 0.0
-    for k in range(len(left)):
-        lx += X[n, left[k], 0] - X[n, right[k], 0]
-        ly += X[n, left[k], 1] - X[n, right[k], 1]
-        lz += X[n, left[k], 2] - X[n, right[k], 2]
-    ux = X[n, top, 0] - X[n, pelvis, 0]
-    uy = X[n, top, 1] - X[n, pelvis, 1]
-    uz = X[n, top, 2] - X[n, pelvis, 2]
-    fx = ly * uz - lz * uy
-    fy = lz * ux - lx * uz
-    f = max(np.sqrt(fx * fx + fy * fy), 1e-9)
+    fx, fy = _facing(X, n, left, right, top, pelvis)
     tx = sx - X[n, pelvis, 0]
     ty = sy - X[n, pelvis, 1]
-    t = max(np.sqrt(tx * tx + ty * ty), 1e-9)
-    return (fx * tx + fy * ty) / (f * t)
+    return (fx * tx + fy * ty) / max(np.sqrt(tx * tx + ty * ty), 1e-9)
 
 
 @kernel

@@ -24,8 +24,8 @@ too. With sensor poses (`sensor_to_world`), a labelling that would make a body f
 its sensor the mirror image is impossible (a tracker's mirror images face the sensor).
 
 Track state lives in arrays (positions (T, J, 3), velocities, times, descriptors) so a frame
-costs a few vectorised operations whatever the number of people; Track objects only hold the
-bookkeeping.
+costs a few vectorised operations and compiled passes (kinfuse.fuse.kernels) whatever the number
+of people; Track objects only hold the bookkeeping.
 """
 
 from __future__ import annotations
