@@ -15,7 +15,8 @@ from kinfuse.jit import kernel
 def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2, iterations,
                  pos, quat, conf):
     """Fill pos (P, J, 3), quat (P, J, 4), conf (P, J) with the merged skeleton of each group
-    members[p] (indices into X (N, J, 3), Q (N, J, 4), C (N, J) uint8; padded with -1).
+    members[p] (indices into X (N, J, 3), Q (N, J, 4), C (N, J) uint8; padded with -1 on the
+    right).
 
     Per joint: weights[C] of each member, down-weighted by 1 / (1 + r^2 inv_sigma2) with r the
     distance to the consensus (the weighted mean of the members and, where has_ref[p], ref[p]
