@@ -1,5 +1,6 @@
 """Body-stream IO: JSONL read rate (2 and 6 bodies per frame, one core), write rate, the other
-readers' rates, and peak memory reading 1-minute vs 10-minute streams (must not grow).
+readers' rates, the fused JSONL writer against orjson.dumps, and peak memory reading 1-minute vs
+10-minute streams (must not grow).
 
 Read rates are medians of repeated full reads of a file written by BodiesJsonlWriter (so the
 numbers include orjson parsing, validation and building the frame arrays). Peak memory is the
@@ -19,6 +20,7 @@ import numpy as np
 import orjson
 
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter
+from kinfuse.io.fused import FusedFrame, FusedJsonlWriter
 from kinfuse.io.k4abt_json import K4abtJsonReader
 from kinfuse.io.mcap import McapBodyReader, McapCaptureWriter
 from kinfuse.skeleton import K4ABT32, BodyFrame
@@ -111,6 +113,43 @@ def loads_rate(path: Path, repeats: int) -> float:
     return float(np.median(rates))
 
 
+def _fused_frames(n_frames: int):
+    """Fused frames of 6 people seen by two sensors (one relabelled body, one isolated)."""
+    pool = _pool(6)
+    sources = [[("kinect_a", k, False), ("kinect_b", k + 1, k == 2)] for k in range(5)]
+    sources.append([("kinect_a", 5, False)])
+    isolated, relabelled = np.arange(6) == 5, np.arange(6) == 2
+    for i in range(n_frames):
+        f = pool[i % len(pool)]
+        yield FusedFrame(1_000_000 + i * 33_333, np.arange(6) + 1, f.positions_mm, f.quat_wxyz,
+                         f.confidence, sources, isolated, relabelled)
+
+
+def fused_write_times(path: Path, n_frames: int, repeats: int) -> tuple[float, float]:
+    """Median CPU seconds per frame: FusedJsonlWriter.write, and orjson.dumps of the same
+    records (as parsed back from the written file) to a file, flushed per line alike."""
+    frames = list(_fused_frames(n_frames))
+    ours, theirs = [], []
+    for _ in range(repeats):
+        w = FusedJsonlWriter(path, K4ABT32, ["kinect_a", "kinect_b"])
+        c0 = time.process_time()
+        for f in frames:
+            w.write(f)
+        ours.append((time.process_time() - c0) / n_frames)
+        w.commit()
+    with open(path, "rb") as f:
+        f.readline()
+        records = [orjson.loads(line) for line in f]
+    for _ in range(repeats):
+        with open(path.with_suffix(".orjson"), "wb") as o:
+            c0 = time.process_time()
+            for rec in records:
+                o.write(orjson.dumps(rec) + b"\n")
+                o.flush()
+            theirs.append((time.process_time() - c0) / n_frames)
+    return float(np.median(ours)), float(np.median(theirs))
+
+
 _PEAK = """
 import resource, sys
 from {module} import {cls}
@@ -153,12 +192,25 @@ def run(quick: bool = False) -> list[dict]:
                 rows.append({"name": "JSONL read time vs orjson.loads of the same lines, "
                                      "6 bodies/frame", "value": round(floor / fps, 2), "unit": "x",
                              "note": "JSONL read vs orjson.loads: the reader's lines in its own "
-                                     "layout take a strict fast path (kinfuse.io.body_lines); "
-                                     "orjson.loads alone, building no arrays, is the floor"})
+                                     "layout take a strict compiled fast path "
+                                     "(kinfuse.io.body_lines): "
+                                     f"{1e6 / fps:.1f} us per 6-body line, reading and building "
+                                     f"the arrays, vs {1e6 / floor:.1f} us for orjson.loads "
+                                     "alone (which builds no arrays)"})
             rows.append({"name": f"JSONL write, {n_bodies} bodies/frame", "value": round(write_fps),
                          "unit": "frames/s"})
 
         n = 1000 if quick else 3000
+        ours, theirs = fused_write_times(tmp / "fused.jsonl", n, repeats)
+        rows.append({"name": "fused JSONL write, 6 people/frame (CPU time)",
+                     "value": round(1 / ours), "unit": "frames/s"})
+        rows.append({"name": "fused JSONL write time vs orjson.dumps of the same records, "
+                             "6 people/frame", "value": round(ours / theirs, 2), "unit": "x",
+                     "note": "fused JSONL write vs orjson.dumps: FusedJsonlWriter.write (numbers "
+                             "formatted by a compiled kernel, kinfuse.io.json_numbers) "
+                             f"{ours * 1e6:.1f} us per frame vs {theirs * 1e6:.1f} us for "
+                             "orjson.dumps of the same frames parsed back into Python objects, "
+                             "both written to a file and flushed per line"})
         offline = tmp / "offline.json"
         write_offline_processor(offline, 2, n)
         rows.append({"name": "offline_processor JSON read, 2 bodies/frame (CPU time)",

@@ -54,19 +54,19 @@ def _walk(line, i, tpl, heads, ids, pos, quat, conf, at):
             continue
         # -?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)? as mantissa m (nd digits), exponent
         neg = line[i] == 45
-        if neg:
-            i += 1
+        i += neg  # no branch: signs are random, a misprediction costs more than the digits
         c = line[i]
         m = 0
         nd = 0
         if c == 48:  # no leading zeros
             i += 1
         elif 49 <= c <= 57:
+            start = i
             while 48 <= c <= 57:
                 m = m * 10 + (c - 48)
-                nd += 1
                 i += 1
                 c = line[i]
+            nd = i - start
         else:
             return -1 - BAD_NUMBER
         integer = True
@@ -78,12 +78,13 @@ def _walk(line, i, tpl, heads, ids, pos, quat, conf, at):
             c = line[i]
             if not 48 <= c <= 57:
                 return -1 - BAD_NUMBER
+            start = i
             while 48 <= c <= 57:
                 m = m * 10 + (c - 48)
-                nd += 1
-                e10 -= 1
                 i += 1
                 c = line[i]
+            nd += i - start
+            e10 = start - i
         if c == 101 or c == 69:  # 'e' 'E'
             integer = False
             i += 1
@@ -117,8 +118,7 @@ def _walk(line, i, tpl, heads, ids, pos, quat, conf, at):
                 if e10 < -22:
                     return -1 - BAD_NUMBER
                 v = m / _POW10[-e10]
-            if neg:
-                v = -v
+            v *= 1.0 - 2.0 * neg  # exact, and no branch
             if slot == SLOT_POSITION:
                 pos[a_pos] = v
                 a_pos += 1
