@@ -11,7 +11,7 @@ one core: fused frames/s in process CPU time (the machine is shared, so wall tim
 the neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
 with orjson (interleaved in the same run, medians), with how much of fuse its own reading and
 writing take; peak memory (max RSS of a fresh process) for a 10-minute input against a 1-minute
-one.
+one (after a warm-up run, so that compiling numba kernels is not what is measured).
 """
 
 from __future__ import annotations
@@ -167,6 +167,7 @@ def speed_rows(quick: bool) -> list[dict]:
         long = tmp / "long"
         write_session(rig, long, 120.0 if quick else 600.0)
         for matcher in ("tracked",) if quick else ("tracked", "paper"):
+            _peak_rss_kb(short, matcher)  # compiles any kernel not in numba's cache yet
             small, big = _peak_rss_kb(short, matcher), _peak_rss_kb(long, matcher)
             ratio = big / small
             rows.append({"name": f"{matcher}: peak memory, {'2' if quick else '10'}-min vs "

@@ -387,3 +387,34 @@ def mirror_model(X, members, sensor, sensor_xy, left, right, top, pelvis, mirror
             turned += 1
         settled[p] = behind and (as_is or other)
     return turned
+
+
+@kernel
+def group_distances(pelvis, group_of, n_groups, lo, hi, label, D, previous):
+    """Paper matching of bodies lo..hi against the groups formed by bodies 0..lo (group_of):
+    D (hi - lo, G) distances from each body's pelvis to each group's mean pelvis; previous
+    marks the groups holding a body that had the body's label (>= 0) in the previous frame."""
+    G = n_groups
+    centres = np.zeros((G, 3))
+    counts = np.zeros(G)
+    for n in range(lo):
+        g = group_of[n]
+        counts[g] += 1.0
+        for i in range(3):
+            centres[g, i] += pelvis[n, i]
+    for g in range(G):
+        for i in range(3):
+            centres[g, i] /= counts[g]
+    for b in range(hi - lo):
+        n = lo + b
+        for g in range(G):
+            d2 = 0.0
+            for i in range(3):
+                d = pelvis[n, i] - centres[g, i]
+                d2 += d * d
+            D[b, g] = np.sqrt(d2)
+            previous[b, g] = False
+        if label[n] >= 0:
+            for m in range(lo):
+                if label[m] == label[n]:
+                    previous[b, group_of[m]] = True

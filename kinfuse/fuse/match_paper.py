@@ -15,6 +15,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck
+from kinfuse.fuse.kernels import group_distances
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import JointSet
 
@@ -114,13 +115,9 @@ class PaperMatcher:
             if hi == lo:
                 continue
             if groups:
-                # one-hot group membership of the bodies so far: mean pelvises and labels
-                M = group_of[None, :lo] == np.arange(len(groups))[:, None]  # (G, lo)
-                centres = (M @ pelvis[:lo]) / M.sum(1)[:, None]
-                diff = pelvis[lo:hi, None] - centres[None]
-                D = np.sqrt(np.einsum("bgi,bgi->bg", diff, diff))
-                mine = label[lo:hi, None, None]
-                previous = ((mine == label[None, None, :lo]) & M[None]).any(-1) & (mine[..., 0] >= 0)
+                D = np.empty((hi - lo, len(groups)))
+                previous = np.empty(D.shape, bool)
+                group_distances(pelvis, group_of, len(groups), lo, hi, label, D, previous)
                 taken = set()
                 for i, j in match_steps(D, self.threshold_mm, previous):
                     groups[j].append(lo + i)
