@@ -138,6 +138,9 @@ def test_other_dtypes_and_layouts():
         ref = FusedFrame(**{**f.__dict__, **{k: np.ascontiguousarray(v)
                                              for k, v in change.items()}})
         _same_json(orjson.loads(fused.frame_line(f)), orjson.loads(_orjson_fused(ref)))
+    listed = [[list(src) for src in person] for person in frame.sources]  # unhashable
+    f = FusedFrame(**{**frame.__dict__, "sources": listed})
+    assert fused.frame_line(f) == _orjson_fused(f)
     with pytest.raises(ValueError):  # one sources list per person, as orjson's path demands
         fused.frame_line(FusedFrame(**{**frame.__dict__, "sources": frame.sources[:-1]}))
 

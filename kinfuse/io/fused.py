@@ -107,12 +107,15 @@ def frame_line(frame: FusedFrame) -> bytes:
     if done is None or len(frame.sources) != len(done[1]):
         return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
     text, ends = done
-    parts = [b'{"timestamp_usec":%d,"bodies":[' % frame.timestamp_usec]
+    parts = [b'{"timestamp_usec":%d,"bodies":[' % int(frame.timestamp_usec)]
     start = 0
-    for end, sources, flags in zip(ends, frame.sources, zip(
-            frame.isolated.tolist(), frame.relabelled.tolist(), strict=True), strict=True):
-        parts += (text[start:end], b",".join([_source(s) for s in sources]), _FLAGS[flags])
-        start = end
+    try:
+        for end, sources, flags in zip(ends, frame.sources, zip(
+                frame.isolated.tolist(), frame.relabelled.tolist(), strict=True), strict=True):
+            parts += (text[start:end], b",".join([_source(s) for s in sources]), _FLAGS[flags])
+            start = end
+    except TypeError:  # an unhashable source: orjson's path says what it makes of it
+        return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
     parts.append(b"]}\n")
     return b"".join(parts)
 

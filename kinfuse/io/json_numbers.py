@@ -4,15 +4,20 @@ Reading: `parse_body_line` walks a line's bytes once against a template (literal
 one control byte per number slot, see SLOT_*), so every key, bracket and comma is checked byte
 for byte, and parses each slot with the strict JSON number grammar
 `-?(0|[1-9][0-9]*)(\\.[0-9]+)?([eE][+-]?[0-9]+)?` straight into the output arrays. Floats are
-only taken on the exact fast path (decimal mantissa <= 2^53, decimal exponent within +-22: the
-mantissa and the power of ten are exact doubles, so one multiplication or division is correctly
-rounded, i.e. bit-identical to orjson); anything else returns a nonzero code and the caller takes
-its general path.
+only taken on the exact fast path (decimal mantissa of at most 18 digits and at most 2^53,
+decimal exponent within +-22: the mantissa and the power of ten are exact doubles, so one
+multiplication or division is correctly rounded, i.e. bit-identical to orjson); integers only
+with at most 18 digits. Anything else returns a nonzero code and the caller takes its general
+path.
 
-Writing: `format_joints` writes rounded joint arrays as JSON text: k = rint(x * 10^d) (the same
-operations as np.round(x, d)) printed as the exact decimal k / 10^d, which a JSON reader turns
-into the double nearest k / 10^d, i.e. np.round's own result (it divides the exact integer k by
-10^d in one correctly rounded step). Non-finite or huge values return a nonzero code.
+Writing: `format_bodies` (through `bodies_text`) writes bodies' ids and rounded joint arrays as
+JSON text: k = rint(x * 10^d) (the same operations as np.round(x, d)) printed as the exact
+decimal k / 10^d, which a JSON reader turns into the double nearest k / 10^d, i.e. np.round's
+own result (it divides the exact integer k by 10^d in one correctly rounded step). Non-finite or
+huge values return a nonzero code (the callers then let orjson write the frame, NaN as null).
+
+Helpers are called per body, never per number: numba's calls between kernels are not inlined
+and cost more than the work on one number.
 """
 
 from __future__ import annotations
