@@ -130,6 +130,11 @@ _EDITS = [
     (b'],[', b','),
     (b'],[', b',1],['),
     (b'},{', b',{'),
+    (b'},{', b'};{'),
+    (b'},{', b'}]{'),
+    (b'],[', b'] ['),
+    (b'],[', b'];['),
+    (b'"joint_confidences":[2,', b'"joint_confidences":[2;'),
     (b'"bodies":[', b'"bodies":[[]'),
     (b'{"timestamp_usec"', b'{"timestamp_usec":1,"timestamp_usec"'),
     (b"\n", b"\r\n"),
@@ -189,9 +194,12 @@ _FLOAT_SPECIALS = [
     "1e400", "0e99999999", "1.5000000000000000", "1.50000000000000000000", "00", "01.5", "1.",
     ".5", "+1", "--1", "1e", "1e+", "1e-", "1.e5", "NaN", "null", "Infinity", "-Infinity",
     "0x10", "1_0", "true", '"1"', "[1]", "", "1 ", " 1", "1.5.5", "1e5e5", "-", "2.5E-3",
+    "9999999999999999999", "-9999999999999999999.5", "0.9999999999999999999",  # int64 wraps
+    "99999999999999999999999", "18446744073709551621",
 ]
 _INT_SPECIALS = ["-0", "0", str(2**63 - 1), str(-2**63), str(2**63), str(10**18 - 1), str(10**18),
-                 str(-10**18 + 1), "1.0", "1e3", "3.5", "-3", "true", "null", '"3"', "00", "+3"]
+                 str(-10**18 + 1), "1.0", "1e3", "3.5", "-3", "true", "null", '"3"', "00", "+3",
+                 "9999999999999999999", "18446744073709551621"]
 _CONF_SPECIALS = ["4", "-1", "-0", "2.0", "1e0", "255", "256", "00", "01", "null", "true", "3.0"]
 _NUMBER = re.compile(r"-?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?\Z")
 
@@ -349,3 +357,30 @@ def test_randomly_corrupted_lines_fast_path_is_the_general_path(tmp_path):
             _same_frame(fast, general(bytes(b)))
             taken += 1
     assert taken > 50  # digit-for-digit changes stay valid: the comparison is exercised
+
+
+@pytest.mark.parametrize("kind", ["int", "float", "conf"])
+def test_each_odd_number_alone_is_taken_exactly_when_it_should_be(tmp_path, kind):
+    """Every odd number in every kind of slot of an otherwise clean line: taken iff in the
+    fast path's domain, and then read as the general path reads it."""
+    js = KINECT_V2_25
+    parser, general = BodyLineParser(js.n_joints), _General(tmp_path, js)
+    rng = np.random.default_rng(13)
+    pool = {"int": _INT_SPECIALS, "float": _FLOAT_SPECIALS, "conf": _CONF_SPECIALS}[kind]
+    line, take = _line(rng, js.n_joints, 0)
+    while not take or b'"body_id"' not in line:
+        line, take = _line(rng, js.n_joints, 0)
+    slots = {"int": [b'"timestamp_usec":', b'"frame_id":', b'"body_id":'],
+             "float": [b'"joint_positions":[[', b'"joint_orientations":[['],
+             "conf": [b'"joint_confidences":[']}[kind]
+    for text in pool:
+        for key in slots:
+            at = line.index(key) + len(key)
+            end = at
+            while line[end:end + 1] not in (b",", b"]"):
+                end += 1
+            odd = line[:at] + text.encode() + line[end:]
+            fast = parser.parse(odd)
+            assert (fast is not None) == _in_fast_domain(text, kind), (text, key)
+            if fast is not None:
+                _same_frame(fast, general(odd))

@@ -1,8 +1,8 @@
 """Compiled JSON number kernels for body lines: a strict template parser and a fixed-point writer.
 
-Reading: `parse_body_line` walks a line's bytes once against a template (literal bytes, plus
-one control byte per number slot, see SLOT_*), so every key, bracket and comma is checked byte
-for byte, and parses each slot with the strict JSON number grammar
+Reading: `parse_body_line` walks a line's bytes once in the layout the body writer writes (the
+literals in LINE_KEYS, then brackets and commas), so every key, bracket and comma is checked
+byte for byte, and parses each number with the strict JSON number grammar
 `-?(0|[1-9][0-9]*)(\\.[0-9]+)?([eE][+-]?[0-9]+)?` straight into the output arrays. Floats are
 only taken on the exact fast path (decimal mantissa of at most 18 digits and at most 2^53,
 decimal exponent within +-22: the mantissa and the power of ten are exact doubles, so one
@@ -28,16 +28,16 @@ import numpy as np
 
 from kinfuse.jit import kernel
 
-# Template control bytes (JSON text outside strings has no bytes below 0x09).
-SLOT_HEAD_INT = 1  # timestamp_usec, then frame_id: int64
-SLOT_ID = 2  # body_id: int64
-SLOT_POSITION = 3  # float64
-SLOT_ORIENTATION = 4  # float64
-SLOT_CONFIDENCE = 5  # an integer 0..3
-
 OK = 0
-BAD_STRUCTURE = 1  # a byte differs from the template (or the line ends early or late)
-BAD_NUMBER = 2  # not a JSON number, or not one this path takes (type, range, precision)
+NOT_TAKEN = 1  # a byte differs from the layout, or a number this path does not take
+
+# The literal parts of a body line, in order (compiled in as constants: a tuple argument
+# would cost more to dispatch than a short line takes to parse).
+LINE_KEYS = (b'{"timestamp_usec":', b',"frame_id":', b',"bodies":[', b'{"body_id":',
+             b',"joint_positions":[', b'],"joint_orientations":[', b'],"joint_confidences":[',
+             b"]}", b"]}\n")
+(_K_TS, _K_FID, _K_BODIES, _K_ID, _K_POS, _K_QUAT, _K_CONF, _K_END, _K_TAIL) = (
+    np.frombuffer(k, np.uint8) for k in LINE_KEYS)
 
 _POW10 = np.array([float(10**i) for i in range(23)])  # all exact doubles
 _MAX_EXACT = 2**53
@@ -45,154 +45,208 @@ _MAX_DIGITS = 18  # a decimal mantissa of at most 18 digits fits int64
 
 
 @kernel
-def _walk(line, i, tpl, heads, ids, pos, quat, conf, at):
-    """Match template `tpl` from line[i], filling the slots; the next index, or -1 - code.
-    `at` holds the next index into heads, ids, pos, quat, conf. The line must end with its
-    newline: no number character, so every scan stops there without a bounds check."""
-    a_head, a_id, a_pos, a_quat, a_conf = at[0], at[1], at[2], at[3], at[4]
-    for t in range(len(tpl)):
-        slot = tpl[t]
-        if slot > SLOT_CONFIDENCE:  # a literal byte
-            if line[i] != slot:
-                return -1 - BAD_STRUCTURE
-            i += 1
-            continue
-        # -?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)? as mantissa m (nd digits), exponent
-        neg = line[i] == 45
-        i += neg  # no branch: signs are random, a misprediction costs more than the digits
-        c = line[i]
-        m = 0
-        nd = 0
-        if c == 48:  # no leading zeros
-            i += 1
-        elif 49 <= c <= 57:
-            start = i
-            while 48 <= c <= 57:
-                m = m * 10 + (c - 48)
-                i += 1
-                c = line[i]
-            nd = i - start
-        else:
-            return -1 - BAD_NUMBER
-        integer = True
-        e10 = 0
-        c = line[i]
-        if c == 46:  # '.'
-            integer = False
-            i += 1
-            c = line[i]
-            if not 48 <= c <= 57:
-                return -1 - BAD_NUMBER
-            start = i
-            while 48 <= c <= 57:
-                m = m * 10 + (c - 48)
-                i += 1
-                c = line[i]
-            nd += i - start
-            e10 = start - i
-        if c == 101 or c == 69:  # 'e' 'E'
-            integer = False
-            i += 1
-            c = line[i]
-            eneg = c == 45
-            if eneg or c == 43:
-                i += 1
-                c = line[i]
-            if not 48 <= c <= 57:
-                return -1 - BAD_NUMBER
-            e = 0
-            while 48 <= c <= 57:
-                if e < 100_000:  # far outside the fast path already; stop growing
-                    e = e * 10 + (c - 48)
-                i += 1
-                c = line[i]
-            e10 += -e if eneg else e
-        if nd > _MAX_DIGITS:  # m wrapped around: only the general path can read this number
-            return -1 - BAD_NUMBER
-        if slot == SLOT_POSITION or slot == SLOT_ORIENTATION:
-            if m == 0:
-                v = 0.0
-                neg = neg and not integer  # "-0" is the integer 0, "-0.0" the float -0.0
-            elif m > _MAX_EXACT:
-                return -1 - BAD_NUMBER
-            elif e10 >= 0:
-                if e10 > 22:
-                    return -1 - BAD_NUMBER
-                v = m * _POW10[e10]
-            else:
-                if e10 < -22:
-                    return -1 - BAD_NUMBER
-                v = m / _POW10[-e10]
-            v *= 1.0 - 2.0 * neg  # exact, and no branch
-            if slot == SLOT_POSITION:
-                pos[a_pos] = v
-                a_pos += 1
-            else:
-                quat[a_quat] = v
-                a_quat += 1
-            continue
-        if not integer:
-            return -1 - BAD_NUMBER
-        if slot == SLOT_CONFIDENCE:
-            if neg or m > 3:
-                return -1 - BAD_NUMBER
-            conf[a_conf] = m
-            a_conf += 1
-        elif slot == SLOT_ID:
-            ids[a_id] = -m if neg else m
-            a_id += 1
-        else:
-            heads[a_head] = -m if neg else m
-            a_head += 1
-    at[0], at[1], at[2], at[3], at[4] = a_head, a_id, a_pos, a_quat, a_conf
+def _literal(line, i, key):
+    """The index after `key` at line[i], or -1 if the bytes differ."""
+    for b in key:
+        if line[i] != b:
+            return -1
+        i += 1
     return i
 
 
 @kernel
-def parse_body_line(line, head, body, tail, n_joints):
-    """One body line against the templates head, body (repeated, comma separated) and tail:
-    (code, timestamp, frame_id, ids (N,), positions (N, J, 3), orientations (N, J, 4),
-    confidences (N, J) uint8); code OK or the reason the line is not taken."""
-    opens = 0  # every '{' of a matching line is a template's: the head's and one per body
+def _integer(line, i):
+    """-?(0|[1-9][0-9]*) of at most 18 digits at line[i]: (index after it, value), or index -1."""
+    neg = line[i] == 45
+    i += neg
+    c = line[i]
+    if c == 48:
+        return i + 1, 0
+    if not 49 <= c <= 57:
+        return -1, 0
+    start = i
+    m = 0
+    while 48 <= c <= 57:
+        m = m * 10 + (c - 48)
+        i += 1
+        c = line[i]
+    if i - start > _MAX_DIGITS:
+        return -1, 0
+    return i, -m if neg else m
+
+
+@kernel
+def parse_body_line(line, n_joints):
+    """One body line in the writer's layout (the literals LINE_KEYS, J = n_joints joints of 3 and 4 values and J confidences per body): (code, timestamp,
+    frame_id, ids (N,), positions (N, J, 3), orientations (N, J, 4), confidences (N, J) uint8);
+    code OK or the reason the line is not taken.
+
+    The line must end with its newline: not a number character, so every scan stops there
+    and no read needs a bounds check. Only the tail literal holds a newline, and nothing is
+    read after it."""
+    opens = 0  # every '{' of a matching line is a literal's: the head's and one per body
     for c in line:
         if c == 123:
             opens += 1
     n = max(opens - 1, 0)
     J = n_joints
-    heads = np.zeros(2, np.int64)
     ids = np.empty(n, np.int64)
     pos = np.empty(n * J * 3)
     quat = np.empty(n * J * 4)
     conf = np.empty(n * J, np.uint8)
-    at = np.zeros(5, np.int64)
-    code = OK
+    fail = (NOT_TAKEN, 0, 0, ids, pos.reshape((n, J, 3)), quat.reshape((n, J, 4)),
+            conf.reshape((n, J)))
     if len(line) == 0 or line[len(line) - 1] != 10:
-        return (BAD_STRUCTURE, 0, 0, ids, pos.reshape((n, J, 3)), quat.reshape((n, J, 4)),
-                conf.reshape((n, J)))
-    i = _walk(line, 0, head, heads, ids, pos, quat, conf, at)
+        return fail
+    i = _literal(line, 0, _K_TS)
+    if i < 0:
+        return fail
+    i, ts = _integer(line, i)
+    if i < 0:
+        return fail
+    i = _literal(line, i, _K_FID)
+    if i < 0:
+        return fail
+    i, fid = _integer(line, i)
+    if i < 0:
+        return fail
+    i = _literal(line, i, _K_BODIES)
+    if i < 0:
+        return fail
     k = 0
-    if i >= 0 and i < len(line) and line[i] != 93:  # not `[]`: bodies
+    if line[i] != 93:  # not `[]`: bodies
         while True:
             if k >= n:
-                i = -1 - BAD_STRUCTURE
-                break
-            i = _walk(line, i, body, heads, ids, pos, quat, conf, at)
+                return fail
+            i = _literal(line, i, _K_ID)
             if i < 0:
-                break
-            k += 1
-            if i < len(line) and line[i] == 44:  # ','
+                return fail
+            i, body_id = _integer(line, i)
+            if i < 0:
+                return fail
+            ids[k] = body_id
+            i = _literal(line, i, _K_POS)
+            if i < 0:
+                return fail
+            for a in range(2):  # positions, then orientations
+                out = pos if a == 0 else quat
+                width = 3 if a == 0 else 4
+                if a:
+                    i = _literal(line, i, _K_QUAT)
+                    if i < 0:
+                        return fail
+                at = k * J * width
+                for j in range(J):
+                    if j:
+                        if line[i] != 44:
+                            return fail
+                        i += 1
+                    if line[i] != 91:
+                        return fail
+                    i += 1
+                    for c in range(width):
+                        if c:
+                            if line[i] != 44:
+                                return fail
+                            i += 1
+                        # -?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?: mantissa m of nd
+                        # digits, exponent e10
+                        neg = line[i] == 45
+                        i += neg  # no branch: signs are random, mispredictions cost more
+                        ch = line[i]
+                        m = 0
+                        nd = 0
+                        if ch == 48:  # no leading zeros
+                            i += 1
+                        elif 49 <= ch <= 57:
+                            start = i
+                            while 48 <= ch <= 57:
+                                m = m * 10 + (ch - 48)
+                                i += 1
+                                ch = line[i]
+                            nd = i - start
+                        else:
+                            return fail
+                        integer = True
+                        e10 = 0
+                        ch = line[i]
+                        if ch == 46:  # '.'
+                            integer = False
+                            i += 1
+                            ch = line[i]
+                            if not 48 <= ch <= 57:
+                                return fail
+                            start = i
+                            while 48 <= ch <= 57:
+                                m = m * 10 + (ch - 48)
+                                i += 1
+                                ch = line[i]
+                            nd += i - start
+                            e10 = start - i
+                        if ch == 101 or ch == 69:  # 'e' 'E'
+                            integer = False
+                            i += 1
+                            ch = line[i]
+                            eneg = ch == 45
+                            if eneg or ch == 43:
+                                i += 1
+                                ch = line[i]
+                            if not 48 <= ch <= 57:
+                                return fail
+                            e = 0
+                            while 48 <= ch <= 57:
+                                if e < 100_000:  # far outside the fast path; stop growing
+                                    e = e * 10 + (ch - 48)
+                                i += 1
+                                ch = line[i]
+                            e10 += -e if eneg else e
+                        if nd > _MAX_DIGITS:  # m wrapped around: the general path's number
+                            return fail
+                        if m == 0:
+                            v = 0.0
+                            neg = neg and not integer  # "-0" is the integer 0, "-0.0" is -0.0
+                        elif m > _MAX_EXACT:
+                            return fail
+                        elif e10 >= 0:
+                            if e10 > 22:
+                                return fail
+                            v = m * _POW10[e10]
+                        else:
+                            if e10 < -22:
+                                return fail
+                            v = m / _POW10[-e10]
+                        out[at] = v * (1.0 - 2.0 * neg)  # exact, and no branch
+                        at += 1
+                    if line[i] != 93:
+                        return fail
+                    i += 1
+            i = _literal(line, i, _K_CONF)
+            if i < 0:
+                return fail
+            at = k * J
+            for j in range(J):  # each an integer 0..3: one digit
+                if j:
+                    if line[i] != 44:
+                        return fail
+                    i += 1
+                ch = line[i]
+                if not 48 <= ch <= 51:
+                    return fail
+                conf[at + j] = ch - 48
                 i += 1
-            else:
+            i = _literal(line, i, _K_END)
+            if i < 0:
+                return fail
+            k += 1
+            if line[i] != 44:  # ','
                 break
-    if i >= 0 and k != n:
-        i = -1 - BAD_STRUCTURE
-    if i >= 0:
-        i = _walk(line, i, tail, heads, ids, pos, quat, conf, at)
-    if i >= 0 and i != len(line):
-        i = -1 - BAD_STRUCTURE
-    if i < 0:
-        code = -1 - i
-    return (code, heads[0], heads[1], ids, pos.reshape((n, J, 3)), quat.reshape((n, J, 4)),
+            i += 1
+    if k != n:
+        return fail
+    i = _literal(line, i, _K_TAIL)
+    if i != len(line):
+        return fail
+    return (OK, ts, fid, ids, pos.reshape((n, J, 3)), quat.reshape((n, J, 4)),
             conf.reshape((n, J)))
 
 
@@ -255,10 +309,20 @@ def _put(buf, o, text):
 
 
 @kernel
-def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys):
-    """Bodies as JSON text, back to back: per body i, `keys[0] id keys[1] [[x,y,z],...]
-    keys[2] [[w,x,y,z],...] keys[3] [c,...] keys[4]`, then keys[5] between bodies (keys: a
-    tuple of six uint8 arrays, quotes, colons and commas included), values rounded as
+def _put_key(buf, o, keys, key_ends, k):
+    """Write key k of the concatenated `keys` (key k ends at key_ends[k])."""
+    for t in range(key_ends[k - 1] if k else 0, key_ends[k]):
+        buf[o] = keys[t]
+        o += 1
+    return o
+
+
+@kernel
+def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys, key_ends):
+    """Bodies as JSON text, back to back: per body i, `key0 id key1 [[x,y,z],...]
+    key2 [[w,x,y,z],...] key3 [c,...] key4`, then key5 between bodies (the six keys, quotes,
+    colons and commas included, concatenated in `keys`, key k ending at key_ends[k]; one array,
+    not a tuple of six, which would cost more to dispatch), values rounded as
     np.round(a, decimals) (1 <= decimals <= 9), ids and confidences as integers: (code, text,
     ends) with body i in text[ends[i - 1]:ends[i]] (ends[-1] = 0; from body 1 on, led by the
     separator); code nonzero when a value is not finite or too large (|rounded| >= 1e15 /
@@ -268,9 +332,7 @@ def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys):
     -0.0), at least one digit on each side of the point, trailing zeros of the fraction
     dropped. (The digit writing is inline: numba calls per value cost more than the work.)"""
     n, J = conf.shape
-    key_bytes = 0
-    for key in keys:
-        key_bytes += len(key)
+    key_bytes = len(keys)
     per_value = 20  # sign, 16 digits, point, comma, slack
     size = n * (key_bytes + 24 + J * (7 * per_value + 3 * 4))
     buf = np.empty(size + 16, np.uint8)
@@ -278,15 +340,15 @@ def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys):
     o = 0
     for i in range(n):
         if i:
-            o = _put(buf, o, keys[5])
-        o = _put(buf, o, keys[0])
+            o = _put_key(buf, o, keys, key_ends, 5)
+        o = _put_key(buf, o, keys, key_ends, 0)
         o = _put_int(buf, o, ids[i])
         for a in range(2):  # positions, then orientations
             values = pos if a == 0 else quat
             width = 3 if a == 0 else 4
             decimals = pos_decimals if a == 0 else quat_decimals
             scale = _POW10[decimals]
-            o = _put(buf, o, keys[1 + a])
+            o = _put_key(buf, o, keys, key_ends, 1 + a)
             buf[o] = 91
             o += 1
             for j in range(J):
@@ -334,7 +396,7 @@ def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys):
                 buf[o] = 44
                 o += 1
             buf[o - 1] = 93
-        o = _put(buf, o, keys[3])
+        o = _put_key(buf, o, keys, key_ends, 3)
         buf[o] = 91
         o += 1
         for j in range(J):
@@ -349,15 +411,16 @@ def format_bodies(ids, pos, quat, conf, pos_decimals, quat_decimals, keys):
             buf[o + 1] = 44
             o += 2
         buf[o - 1] = 93
-        o = _put(buf, o, keys[4])
+        o = _put_key(buf, o, keys, key_ends, 4)
         ends[i] = o
     return 0, buf[:o], ends
 
 
-def body_keys(*keys: bytes) -> tuple[np.ndarray, ...]:
-    """The six key texts of format_bodies as the arrays it takes."""
+def body_keys(*keys: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """The six key texts of format_bodies as the arrays it takes (keys, key_ends)."""
     assert len(keys) == 6
-    return tuple(np.frombuffer(k, np.uint8) for k in keys)
+    return (np.frombuffer(b"".join(keys), np.uint8),
+            np.cumsum([len(k) for k in keys]).astype(np.int64))
 
 
 def bodies_text(ids, pos, quat, conf, pos_decimals: int, quat_decimals: int, keys):
@@ -373,7 +436,7 @@ def bodies_text(ids, pos, quat, conf, pos_decimals: int, quat_decimals: int, key
     code, text, ends = format_bodies(
         np.ascontiguousarray(ids, np.int64), np.ascontiguousarray(pos),
         np.ascontiguousarray(quat), np.ascontiguousarray(conf), pos_decimals, quat_decimals,
-        keys)
+        *keys)
     if code:
         return None
     return text.tobytes(), ends.tolist()
