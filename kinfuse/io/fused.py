@@ -80,6 +80,8 @@ _FLAGS = {(False, False): b'],"isolated":false,"relabelled":false}',
           (False, True): b'],"isolated":false,"relabelled":true}',
           (True, True): b'],"isolated":true,"relabelled":true}'}
 _SOURCES: dict[tuple, bytes] = {}  # (sensor, body_id, relabelled) -> its JSON object
+_SUFFIXES: dict[tuple, bytes] = {}  # (sources, isolated, relabelled) -> a person's text after
+# "sources":[ ; people keep their sources over many frames, so these are mostly found
 
 
 def _source(source: tuple) -> bytes:
@@ -95,6 +97,17 @@ def _source(source: tuple) -> bytes:
     return text
 
 
+def _suffix(key: tuple) -> bytes:
+    text = _SUFFIXES.get(key)
+    if text is None:
+        sources, isolated, relabelled = key
+        text = b",".join([_source(s) for s in sources]) + _FLAGS[isolated, relabelled]
+        if len(_SUFFIXES) >= 4096:
+            _SUFFIXES.clear()
+        _SUFFIXES[key] = text
+    return text
+
+
 def frame_line(frame: FusedFrame) -> bytes:
     """One frame as its JSONL line, newline included: the same JSON as orjson writes of
     frame_record (same keys and order, values equal as doubles, -0.0 kept), the numbers
@@ -107,15 +120,16 @@ def frame_line(frame: FusedFrame) -> bytes:
     if done is None or len(frame.sources) != len(done[1]):
         return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
     text, ends = done
-    parts = [b'{"timestamp_usec":%d,"bodies":[' % int(frame.timestamp_usec)]
-    start = 0
     try:
-        for end, sources, flags in zip(ends, frame.sources, zip(
-                frame.isolated.tolist(), frame.relabelled.tolist(), strict=True), strict=True):
-            parts += (text[start:end], b",".join([_source(s) for s in sources]), _FLAGS[flags])
-            start = end
+        suffixes = [_suffix((tuple(s), i, r)) for s, i, r in zip(
+            frame.sources, frame.isolated.tolist(), frame.relabelled.tolist(), strict=True)]
     except TypeError:  # an unhashable source: orjson's path says what it makes of it
         return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
+    parts = [b'{"timestamp_usec":%d,"bodies":[' % int(frame.timestamp_usec)]
+    start = 0
+    for end, suffix in zip(ends, suffixes, strict=True):
+        parts += (text[start:end], suffix)
+        start = end
     parts.append(b"]}\n")
     return b"".join(parts)
 

@@ -424,8 +424,9 @@ def body_keys(*keys: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def bodies_text(ids, pos, quat, conf, pos_decimals: int, quat_decimals: int, keys):
-    """format_bodies for arrays it can take exactly: (text, ends), or None when the caller
-    must take its general writer (other dtypes or shapes, non-finite or huge values)."""
+    """format_bodies for arrays it can take exactly: (text as a memoryview, ends), or None when
+    the caller must take its general writer (other dtypes or shapes, non-finite or huge
+    values)."""
     if not (pos.dtype == np.float64 and quat.dtype == np.float64 and conf.dtype == np.uint8
             and ids.dtype.kind == "i" and conf.ndim == 2 and 1 <= pos_decimals <= 9
             and 1 <= quat_decimals <= 9):
@@ -439,4 +440,4 @@ def bodies_text(ids, pos, quat, conf, pos_decimals: int, quat_decimals: int, key
         *keys)
     if code:
         return None
-    return text.tobytes(), ends.tolist()
+    return memoryview(text), ends.tolist()  # slices of a memoryview copy nothing
