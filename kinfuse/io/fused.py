@@ -417,9 +417,10 @@ class FusedMcapWriter:
         self._tf_written = False
 
     def _add(self, channel: int, t_usec: int, obj) -> None:
+        """One message: obj is a JSON-ready object or its JSON text."""
         ns = int(t_usec) * 1000
-        self.writer.add_message(channel, log_time=ns, publish_time=ns,
-                                data=orjson.dumps(obj, option=_NUMPY))
+        data = obj if isinstance(obj, bytes) else orjson.dumps(obj, option=_NUMPY)
+        self.writer.add_message(channel, log_time=ns, publish_time=ns, data=data)
 
     def _transforms(self, t_usec: int) -> dict:
         tfs = []
@@ -437,7 +438,7 @@ class FusedMcapWriter:
         if not self._tf_written:
             self._add(self.ch_tf, t, self._transforms(t))
             self._tf_written = True
-        self._add(self.ch_bodies, t, frame_record(frame))
+        self._add(self.ch_bodies, t, frame_line(frame)[:-1])  # the JSONL line's object
         colors = _PALETTE[frame.ids % len(_PALETTE)]
         self._add(self.ch_scene, t, {"deletions": [], "entities": scene_entities(
             t, "person/", frame.ids.tolist(), frame.positions_mm, frame.confidence, self.js,
