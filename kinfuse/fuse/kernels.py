@@ -418,3 +418,28 @@ def group_distances(pelvis, group_of, n_groups, lo, hi, label, D, previous):
             for m in range(lo):
                 if label[m] == label[n]:
                     previous[b, group_of[m]] = True
+
+
+@kernel
+def track_flips(members, d, dm, has_ref, ratio, min_gain_mm, flipped, agree):
+    """Flip repair against the tracks: member n of a group with a reference is flipped when its
+    torso distance as mirrored dm[n] beats the reported d[n] clearly (dm < ratio d and
+    dm < d - min_gain_mm; NaN: not measured, not flipped). agree[p]: two or more members and
+    none flipped. Returns how many groups have no reference and two or more members."""
+    P, S = members.shape
+    todo = 0
+    for p in range(P):
+        n_valid = 0
+        any_flip = False
+        for s in range(S):
+            n = members[p, s]
+            f = False
+            if n >= 0:
+                n_valid += 1
+                if has_ref[p]:
+                    f = dm[n] < min(ratio * d[n], d[n] - min_gain_mm)
+            flipped[p, s] = f
+            any_flip |= f
+        agree[p] = has_ref[p] and n_valid >= 2 and not any_flip
+        todo += not has_ref[p] and n_valid >= 2
+    return todo

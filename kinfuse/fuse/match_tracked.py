@@ -34,7 +34,14 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy
-from kinfuse.fuse.kernels import any_close, body_costs, mirror_model, predict, update_tracks
+from kinfuse.fuse.kernels import (
+    any_close,
+    body_costs,
+    mirror_model,
+    predict,
+    track_flips,
+    update_tracks,
+)
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -514,20 +521,17 @@ class TrackedMatcher:
               has_ref: np.ndarray, detector) -> np.ndarray:
         """(P, S) flipped members: from the torso distances to the track as reported and
         mirrored that matching measured; new people by the detector's vote."""
-        valid = members >= 0
-        d, dm = self._d[members], self._dm[members]  # NaN (no measure) compares False
-        flipped = (dm < np.minimum(detector.ratio * d, d - detector.min_gain_mm)) & valid
-        flipped &= has_ref[:, None]
-        n_valid = valid.sum(1)
-        todo = ~has_ref & (n_valid >= 2)
+        flipped, agree = np.empty(members.shape, bool), np.empty(len(members), bool)
+        todo = track_flips(members, self._d, self._dm, has_ref, detector.ratio,
+                           detector.min_gain_mm, flipped, agree)
         if self._n_unsure:
             # Two sensors or more agreeing with the track, none relabelled: its labelling is right.
-            for i in np.nonzero(has_ref & (n_valid >= 2) & ~flipped.any(1))[0].tolist():
+            for i in np.nonzero(agree)[0].tolist():
                 self._persons[i].unsure = False
-        if todo.any():
+        if todo:
             vote = detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
                                    np.zeros(len(members), bool))
-            flipped = np.where(todo[:, None], vote, flipped)
+            flipped = np.where((~has_ref & ((members >= 0).sum(1) >= 2))[:, None], vote, flipped)
         if self._sensor_xy is not None:
             flipped = self._mirror_model(obs, members, flipped)
         return flipped

@@ -104,6 +104,7 @@ class Group:
 def member_matrix(groups: list[Group]) -> np.ndarray:
     """(P, S) observation indices of each group, padded with -1 on the right."""
     width = max(max((len(g.members) for g in groups), default=0), 1)
-    pad = [-1] * width
-    rows = [[*g.members, *pad][:width] for g in groups]
-    return np.array(rows, np.int64).reshape(len(groups), width)
+    M = np.full((len(groups), width), -1, np.int64)
+    for i, g in enumerate(groups):
+        M[i, :len(g.members)] = g.members
+    return M
