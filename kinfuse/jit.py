@@ -14,4 +14,7 @@ import numba
 
 def kernel(fn):
     """Compile `fn` (nopython, cached, GIL released)."""
-    return numba.njit(cache=True, nogil=True)(fn)
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # nowhere to write a cache (read-only install, no home): compile per run
+        return numba.njit(nogil=True)(fn)
