@@ -112,14 +112,12 @@ def test_rig_poses_rotate_positions_and_orientations():
     poses = RigPoses([np.eye(4), make_transform(R, [100, 200, 300])])
     pos = np.ones((2, J, 3))
     q = np.tile(matrix_to_quat(R), (2, J, 1))
-    sensor = np.array([0, 1])
-    w = poses.positions(sensor, pos)
+    w, qw = poses.to_world([(0, pos[:1], q[:1]), (1, pos[1:], q[1:])])
     assert np.allclose(w[0], 1) and np.allclose(w[1], [99, 201, 301])
-    qw = poses.orientations(sensor, q)
     assert np.allclose(qw[1], quat_multiply(matrix_to_quat(R), q[1]))
 
 
-def test_rig_poses_per_sensor_transform_matches_the_per_body_one():
+def test_rig_poses_transform_every_body_by_its_sensor():
     rng = np.random.default_rng(2)
     R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     R[:, 0] *= np.sign(np.linalg.det(R))  # a rotation, not a reflection
@@ -128,9 +126,11 @@ def test_rig_poses_per_sensor_transform_matches_the_per_body_one():
     q = rng.normal(size=(3, J, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     w, qw = poses.to_world([(1, pos[:2], q[:2]), (0, pos[2:], q[2:])])
-    sensor = np.array([1, 1, 0])
-    np.testing.assert_allclose(w, poses.positions(sensor, pos), atol=1e-9)
-    np.testing.assert_allclose(qw, poses.orientations(sensor, q), atol=1e-12)
+    # body by body: x -> R x + t, q -> q_R q (sensor 0 is the identity)
+    np.testing.assert_allclose(w[:2], pos[:2] @ R.T + [100, -200, 3000], atol=1e-9)
+    np.testing.assert_allclose(w[2], pos[2], atol=1e-12)
+    np.testing.assert_allclose(qw[:2], quat_multiply(matrix_to_quat(R), q[:2]), atol=1e-12)
+    np.testing.assert_allclose(qw[2], q[2], atol=1e-12)
     labels = poses.labels(1, 3)
     assert labels.tolist() == [1, 1, 1] and poses.labels(0, 5).tolist() == [0] * 5
     with pytest.raises(ValueError):

@@ -40,13 +40,9 @@ class Merger:
             return obs.positions_mm[idx], obs.quat_wxyz[idx], obs.confidence[idx]
         P, J = len(members), obs.positions_mm.shape[1]
         if has_ref is None:
-            ref_mm, has_ref = self._no_ref(P, J), np.zeros(P, bool)
+            ref_mm, has_ref = np.zeros((P, J, 3)), np.zeros(P, bool)
         pos, quat, conf = np.empty((P, J, 3)), np.empty((P, J, 4)), np.empty((P, J), np.uint8)
         merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members, self.weights,
                      ref_mm, has_ref, self.ref_weight, self._inv_sigma2, self.iterations,
                      pos, quat, conf)
         return pos, quat, conf
-
-    @staticmethod
-    def _no_ref(P: int, J: int) -> np.ndarray:
-        return np.zeros((P, J, 3))

@@ -36,22 +36,18 @@ class Observations:
 
 class RigPoses:
     """Every sensor's sensor_to_world, stacked: one instant's bodies of all sensors go to the
-    world in one compiled pass per sensor (`to_world`); `positions`/`orientations` do the
-    same per body with numpy."""
+    world in one compiled pass per sensor (`to_world`)."""
 
     def __init__(self, sensor_to_world: list[np.ndarray]):
         M = np.stack([np.asarray(T, dtype=float) for T in sensor_to_world])
         self.matrices = M
         self.R = np.ascontiguousarray(M[:, :3, :3])  # (S, 3, 3)
-        self.R_T = np.ascontiguousarray(np.transpose(self.R, (0, 2, 1)))
-        self.t = M[:, None, :3, 3].copy()  # (S, 1, 3)
-        self._t = np.ascontiguousarray(M[:, :3, 3])
+        self.t = np.ascontiguousarray(M[:, :3, 3])  # (S, 3)
         w, x, y, z = np.moveaxis(matrix_to_quat(M[:, :3, :3]), -1, 0)
         # q_world = q_sensor_to_world * q_joint, as a matrix product on the left.
         self.L = np.ascontiguousarray(np.stack(
             [np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
              np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], axis=1))  # (S, 4, 4)
-        self.left_T = np.ascontiguousarray(np.transpose(self.L, (0, 2, 1)))
         self._labels = np.zeros((len(M), 0), np.int64)
 
     def labels(self, k: int, n: int) -> np.ndarray:
@@ -69,20 +65,9 @@ class RigPoses:
         pos, quat = np.empty((N, J, 3)), np.empty((N, J, 4))
         at = 0
         for k, p, q in parts:
-            to_world(p, q, self.R[k], self._t[k], self.L[k], pos, quat, at)
+            to_world(p, q, self.R[k], self.t[k], self.L[k], pos, quat, at)
             at += len(p)
         return pos, quat
-
-    def sensor_to_world(self, k: int, pos_mm: np.ndarray, quat_wxyz: np.ndarray):
-        """(N, J, 3) positions and (N, J, 4) orientations of sensor k's bodies in the world."""
-        return self.to_world([(k, pos_mm, quat_wxyz)])
-
-    def positions(self, sensor: np.ndarray, pos_mm: np.ndarray) -> np.ndarray:
-        """(N, J, 3) positions of bodies of sensors `sensor` (N,) in the world."""
-        return pos_mm @ self.R_T[sensor] + self.t[sensor]
-
-    def orientations(self, sensor: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
-        return quat_wxyz @ self.left_T[sensor]
 
 
 class Group:
