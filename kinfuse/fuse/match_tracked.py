@@ -86,17 +86,6 @@ def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: n
     return d, dm
 
 
-def pair_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
-    """The same for N (prediction, body) pairs: pred, torso, torso_m (N, K, 3) -> d, dm (N,)."""
-    n = okf.sum(1)
-    diff = torso - pred
-    d = np.einsum("nk,nk->n", np.sqrt(np.einsum("nki,nki->nk", diff, diff)), okf)
-    diff = torso_m - pred
-    dm = np.einsum("nk,nk->n", np.sqrt(np.einsum("nki,nki->nk", diff, diff)), okf)
-    scale = np.where(n >= 2, 1.0 / np.maximum(n, 1), np.nan)
-    return d * scale, dm * scale
-
-
 class TrackedMatcher:
     name = "tracked"
 
@@ -189,20 +178,18 @@ class TrackedMatcher:
         if obs.n:
             keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
             free: list[int] = []
-            torsos = None
             if self.tracks:
                 dt = t - self.t
                 self._pred = np.empty_like(self.pos)
                 predict(self.pos, self.vel, self.t, t, _MAX_EXTRAPOLATION_USEC, self._pred)
                 if not self._steady(obs, keys, dt, members):
-                    torsos = self._torsos(obs)
-                    free = self._assign(t, obs, keys, dt, *torsos, members)
+                    free = self._assign(t, obs, keys, dt, *self._torsos(obs), members)
             else:
                 free = list(range(obs.n))
             if self._n_pending:
                 self._settle(t, members)
             if free:
-                clusters = self._cluster(obs, free, *(torsos or self._torsos(obs)))
+                clusters = self._cluster(obs, free)
                 if self.tracks and (t - self.t > self.recent_usec).any():
                     clusters = self._revive(t, obs, keys, clusters, members)
                 for tr, m in self._births(keys, clusters):
@@ -452,16 +439,18 @@ class TrackedMatcher:
         if a is not None:
             a[0].keys.discard(key)
 
-    def _cluster(self, obs, free, torso, torso_m, okf) -> list[list[int]]:
-        """The bodies nobody took, grouped into people: one body per sensor, torsos close."""
+    def _cluster(self, obs, free) -> list[list[int]]:
+        """The bodies nobody took, grouped into people: one body per sensor, torsos close (to
+        the cluster's first body, as reported or mirrored)."""
         clusters: list[list[int]] = []
+        d, dm = np.empty(1), np.empty(1)
         for n in free:
             best, best_cost = None, self.gate_mm
             for c in clusters:
                 if any(obs.sensor[m] == obs.sensor[n] for m in c):
                     continue
-                d, dm = pair_costs(torso[c[0]][None], torso[n][None], torso_m[n][None],
-                                   okf[n][None])
+                body_costs(obs.positions_mm, np.array([c[0]]), obs.positions_mm[n:n + 1],
+                           obs.confidence[n:n + 1], self.torso, self.torso_m, _LOW, d, dm)
                 cost = min(d[0], dm[0])
                 if cost < best_cost:
                     best, best_cost = c, cost
