@@ -12,7 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinfuse.fuse.kernels import facing_xy_into, lateral_costs, mirror_bodies
+from kinfuse.fuse.kernels import (
+    facing_sensor_cos_into,
+    facing_xy_into,
+    lateral_costs,
+    mirror_bodies,
+)
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
 
@@ -112,9 +117,9 @@ def facing_sensor_cos(pos_mm: np.ndarray, sensor_xy: np.ndarray,
     sensors (N, 2) on the floor. A tracker's mirror image of someone seen from behind faces
     its sensor (cosine near 1); a body labelled facing away (negative) was seen from behind
     and labelled right."""
-    to_sensor = sensor_xy - pos_mm[:, joint_set.pelvis_index, :2]
-    n = np.sqrt((to_sensor * to_sensor).sum(1))
-    return (facing_xy(pos_mm, joint_set) * to_sensor).sum(1) / np.maximum(n, 1e-9)
+    out = np.empty(len(pos_mm))
+    facing_sensor_cos_into(pos_mm, np.asarray(sensor_xy, float), *facing_joints(joint_set), out)
+    return out
 
 
 def seen_from_behind(pos_mm: np.ndarray, sensor_xy: np.ndarray, joint_set: JointSet,

@@ -355,6 +355,14 @@ def _facing_sensor_cos(X, n, left, right, top, pelvis, sx, sy):
 
 
 @kernel
+def facing_sensor_cos_into(X, sensor_xy, left, right, top, pelvis, out):
+    """out (N,): _facing_sensor_cos of bodies X (N, J, 3) towards sensors at sensor_xy (N, 2)."""
+    for n in range(X.shape[0]):
+        out[n] = _facing_sensor_cos(X, n, left, right, top, pelvis, sensor_xy[n, 0],
+                                    sensor_xy[n, 1])
+
+
+@kernel
 def mirror_model(X, members, sensor, sensor_xy, left, right, top, pelvis, mirror_cos, flipped,
                  settled):
     """The tracker's mirror images face their sensor: a member facing away from its sensor
