@@ -8,8 +8,9 @@ import numpy as np
 from kinfuse.fuse.flip import FlipDetector, seen_from_behind
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
+from kinfuse.fuse.pipeline import fuse_instant
 from kinfuse.fuse.synthetic import rest_pose
-from kinfuse.fuse.world import Observations, member_matrix
+from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import K4ABT32
 
 J = K4ABT32.n_joints
@@ -36,16 +37,7 @@ def _run(m: TrackedMatcher, frames):
                            np.stack([b[2] for b in bodies]) if n else np.zeros((0, J, 3)),
                            np.tile([1.0, 0, 0, 0], (n, J, 1)), np.full((n, J), 2, np.uint8),
                            np.zeros(n, bool))
-        groups = m.step(t, obs)
-        pos = conf = None
-        if groups:
-            members = member_matrix(groups)
-            ref, has = m.references(t, groups)
-            flipped = m.flips(obs, members, ref, has, flipper)
-            if flipped.any():
-                flipper.relabel(obs, members[flipped])
-            pos, _, conf = merger.merge(obs, members, ref, has)
-        m.update(t, groups, obs, pos, conf)
+        groups, pos, _, _ = fuse_instant(t, obs, m, flipper, merger)
         out.append({g.id: pos[i] for i, g in enumerate(groups) if g.output})
     return out
 

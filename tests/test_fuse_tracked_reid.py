@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
+from kinfuse.fuse.pipeline import fuse_instant
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.synthetic import rest_pose
-from kinfuse.fuse.world import Observations, member_matrix
+from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import K4ABT32, Confidence
 
 J = K4ABT32.n_joints
@@ -33,19 +35,13 @@ def _obs(bodies):
 
 
 def _run(m: TrackedMatcher, frames):
-    """Feed frames through step/merge/update; per frame the output {(sensor, body_id): id}."""
-    merger = Merger()
+    """Feed frames through matching, flip repair and merging; per frame the output {(sensor, body_id): id}."""
+    flipper, merger = FlipDetector(K4ABT32), Merger()
     out = []
     for k, bodies in enumerate(frames):
         t = k * FRAME
         obs = _obs(bodies)
-        groups = m.step(t, obs)
-        pos = conf = None
-        if groups:
-            members = member_matrix(groups)
-            ref, has = m.references(t, groups)
-            pos, _, conf = merger.merge(obs, members, ref, has)
-        m.update(t, groups, obs, pos, conf)
+        groups, _, _, _ = fuse_instant(t, obs, m, flipper, merger)
         out.append({(int(obs.sensor[n]), int(obs.body_id[n])): g.id
                     for g in groups if g.output for n in g.members})
     return out

@@ -205,6 +205,23 @@ def _inputs(t: int, obs: Observations, frames, sensors) -> dict[str, BodyFrame]:
     return out
 
 
+def fuse_instant(t: int, obs: Observations, matcher, flipper: FlipDetector, merger: Merger):
+    """One instant's bodies (in the world, filtered) -> the matcher's groups and their merged
+    positions (P, J, 3), orientations (P, J, 4) and confidences (P, J) (None without groups),
+    flips repaired in obs first; the matcher then takes the merged skeletons in."""
+    groups = matcher.step(t, obs)
+    pos = quat = conf = None
+    if groups:
+        members = member_matrix(groups)
+        ref, has_ref = matcher.references(t, groups)
+        flipped = matcher.flips(obs, members, ref, has_ref, flipper)
+        if flipped.any():
+            flipper.relabel(obs, members[flipped])
+        pos, quat, conf = merger.merge(obs, members, ref, has_ref)
+    matcher.update(t, groups, obs, pos, conf)
+    return groups, pos, quat, conf
+
+
 def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
          progress, with_inputs):
     J = js.n_joints
@@ -216,17 +233,7 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
     for t in clock:
         obs, frames = _gather(t, timelines, poses, filt, J)
         inputs = _inputs(t, obs, frames, sensors) if with_inputs else None
-        groups = m.step(t, obs)
-        if groups:
-            members = member_matrix(groups)
-            ref, has_ref = m.references(t, groups)
-            flipped = m.flips(obs, members, ref, has_ref, flipper)
-            if flipped.any():
-                flipper.relabel(obs, members[flipped])
-            pos, quat, conf = merger.merge(obs, members, ref, has_ref)
-        else:
-            pos = quat = conf = None
-        m.update(t, groups, obs, pos, conf)
+        groups, pos, quat, conf = fuse_instant(t, obs, m, flipper, merger)
         if obs.n:
             used += np.bincount(obs.sensor, minlength=S)
         out = [i for i, g in enumerate(groups) if g.output]
