@@ -35,7 +35,8 @@ def _obs(bodies):
 
 
 def _run(m: TrackedMatcher, frames):
-    """Feed frames through matching, flip repair and merging; per frame the output {(sensor, body_id): id}."""
+    """Feed frames through matching, flip repair and merging; per frame the output
+    {(sensor, body_id): id}."""
     flipper, merger = FlipDetector(K4ABT32), Merger()
     out = []
     for k, bodies in enumerate(frames):
