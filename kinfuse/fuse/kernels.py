@@ -36,16 +36,13 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
             for s in range(S):
                 n = members[p, s]
                 if n < 0:
-                    w0[s] = 0.0
-                    continue
+                    break  # padding is on the right
                 n_valid += 1
                 c = C[n, j]
                 if c > best:
                     best = c
                 w0[s] = weights[c]
                 w[s] = w0[s]
-            for s in range(n_valid, S):
-                w[s] = 0.0
             for _ in range(iterations):
                 den = rw
                 mx = rw * ref[p, j, 0]
