@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.fuse.kernels import (
+    LOW,
     facing_sensor_cos_into,
     facing_xy_into,
     lateral_costs,
@@ -20,8 +21,6 @@ from kinfuse.fuse.kernels import (
 )
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
-
-_LOW = int(Confidence.LOW)  # a plain int: kernels type an IntEnum slowly
 
 
 class FlipDetector:
@@ -54,7 +53,7 @@ class FlipDetector:
         if has_ref.any():
             d_norm, d_mirr = np.empty(members.shape), np.empty(members.shape)
             lateral_costs(obs.positions_mm, obs.confidence, members, ref_mm, self.lateral,
-                          self.lateral_mirrored, _LOW, d_norm, d_mirr)
+                          self.lateral_mirrored, LOW, d_norm, d_mirr)
             flipped = self._decide(d_norm, d_mirr) & valid & has_ref[:, None]
         todo = ~has_ref & (valid.sum(1) >= 2)
         if todo.any():

@@ -9,6 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.jit import kernel
+from kinfuse.skeleton import Confidence
+
+LOW = int(Confidence.LOW)  # levels go to kernels as plain ints: numba types an IntEnum slowly
 
 
 @kernel

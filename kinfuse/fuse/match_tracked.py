@@ -35,6 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy
 from kinfuse.fuse.kernels import (
+    LOW,
     any_close,
     body_costs,
     mirror_model,
@@ -47,7 +48,6 @@ from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
 
 _BIG = 1e9
-_LOW = int(Confidence.LOW)  # a plain int: kernels type an IntEnum slowly
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 
@@ -219,7 +219,7 @@ class TrackedMatcher:
             return False
         d, dm = np.empty(obs.n), np.empty(obs.n)
         body_costs(self._pred, rows, obs.positions_mm, obs.confidence, self.torso, self.torso_m,
-                   _LOW, d, dm)
+                   LOW, d, dm)
         c = np.fmin(d, dm)
         blind = np.isnan(c)
         if blind.any():  # too few torso joints: all confident joints; none: trust the link
@@ -238,7 +238,7 @@ class TrackedMatcher:
         """Pair distances over every confident joint, for bodies whose torso is not seen."""
         d, dm = np.empty(len(idx)), np.empty(len(idx))
         body_costs(self._pred, rows, obs.positions_mm[idx], obs.confidence[idx], self._joints,
-                   self.js.mirror, _LOW, d, dm)
+                   self.js.mirror, LOW, d, dm)
         return d, dm
 
     def _assign(self, t, obs, keys, dt, torso, torso_m, okf, members) -> list[int]:
@@ -450,7 +450,7 @@ class TrackedMatcher:
                 if any(obs.sensor[m] == obs.sensor[n] for m in c):
                     continue
                 body_costs(obs.positions_mm, np.array([c[0]]), obs.positions_mm[n:n + 1],
-                           obs.confidence[n:n + 1], self.torso, self.torso_m, _LOW, d, dm)
+                           obs.confidence[n:n + 1], self.torso, self.torso_m, LOW, d, dm)
                 cost = min(d[0], dm[0])
                 if cost < best_cost:
                     best, best_cost = c, cost
