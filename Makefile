@@ -6,7 +6,7 @@ KINFUSE := $(VENV)/bin/kinfuse
 STAMP := $(VENV)/.installed
 DEMO_OUT := demo_output
 
-.PHONY: demo test bench lint sample-data system-deps clean
+.PHONY: demo test bench bench-full lint sample-data system-deps clean
 
 # open3d's wheel links against libusb-1.0; install it when we can, else say what to install.
 system-deps:
@@ -32,8 +32,14 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check kinfuse tests benchmarks
 	$(VENV)/bin/lint-imports
 
+# `make bench`: the quick run, within 10 minutes on a 2-core machine; `make bench-full`: every
+# figure the issues' "Done when" needs, however long. Both print measurements and write
+# benchmarks/RESULTS.md (targets there, each section saying which run it is from).
 bench: $(STAMP)
 	$(PY) -m benchmarks.run
+
+bench-full: $(STAMP)
+	KINFUSE_BENCH_FULL=1 $(PY) -m benchmarks.run --full
 
 # The paper's set-up, simulated: 2 sensors ~90 degrees apart, calibration boxes, 2 people, 20 s of
 # body streams, depth once a second for the last 6 s (for ICP). Bit for bit the same every time.
