@@ -71,13 +71,8 @@ def _skeleton_floor(sim) -> tuple[float, float]:
     mean of an OU record of duration D keeps 2 tau / D (1 - tau / D (1 - exp(-D / tau))) of its
     variance (the best linear unbiased weighting gains ~4 % here)."""
     from kinfuse.calibrate.associate import associate
-    from kinfuse.calibrate.skeleton import (
-        _ou_mean_factor,
-        _track_segments,
-        centre_joints,
-        fit_rigid,
-        resolve_flips,
-    )
+    from kinfuse.calibrate.fit import centre_joints, fit_rigid, resolve_flips
+    from kinfuse.calibrate.skeleton import _ou_mean_factor, _track_segments
 
     m = sim.backend.tracking
     inputs = {i.sensor: i for i in _inputs(sim, depth=False)}

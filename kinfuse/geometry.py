@@ -1,6 +1,10 @@
-"""Rigid transforms, quaternions (w, x, y, z), Kabsch/Umeyama and rotation averaging.
+"""Rigid transforms, quaternions (w, x, y, z), Kabsch/Umeyama, rotation averaging, and the
+small SE(3) algebra of the pose graph and the plane fits: the one place for each of these.
 
 Everything is vectorised over leading axes; transforms are 4x4 with translation in mm.
+Rotation vectors and matrix <-> quaternion conversions go through scipy's Rotation (imported
+where used: scipy.spatial costs start-up time); quat_to_matrix and quat_multiply stay numpy
+because they run per joint on hot paths where Rotation's object construction costs more.
 """
 
 from __future__ import annotations
@@ -142,6 +146,56 @@ def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     """Rotation angle of (..., 3, 3) matrices in degrees."""
     c = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
     return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix: skew(v) @ u == np.cross(v, u)."""
+    v = np.asarray(v, dtype=float)
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def tangents(n: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal basis of the plane orthogonal to the unit vector n (right-handed)."""
+    n = np.asarray(n, dtype=float)
+    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    return np.stack([a, np.cross(n, a)])
+
+
+# --- SE(3) with the split perturbation [Exp(omega) | v] @ T (the pose graph's convention) --------
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """xi = (omega rad, v mm) -> [Exp(omega) | v]."""
+    from scipy.spatial.transform import Rotation
+
+    return make_transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:6])
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """The inverse of se3_exp: (rotation vector rad, translation mm)."""
+    from scipy.spatial.transform import Rotation
+
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """Ad(T) for the split convention: T [Exp(w)|v] T^-1 = [Exp(R w) | R v + t x (R w)] to first
+    order, i.e. a perturbation in T's source frame seen in its destination frame."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, :3] = skew(t) @ R
+    A[3:, 3:] = R
+    return A
+
+
+def move_information(info: np.ndarray, pivot_mm) -> np.ndarray:
+    """6x6 information given about a pivot (xi_c = (omega, v at the pivot)) -> about the origin."""
+    M = np.eye(6)
+    M[3:, :3] = skew(np.asarray(pivot_mm, float))  # v = v_c + c x omega
+    Mi = np.linalg.inv(M)
+    return Mi.T @ info @ Mi
 
 
 def transform_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:

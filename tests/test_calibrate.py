@@ -18,15 +18,10 @@ from kinfuse.calibrate import calibrate, graph
 from kinfuse.calibrate.api import relative_to_reference
 from kinfuse.calibrate.associate import associate, interpolate_track
 from kinfuse.calibrate.bodies import SensorBodies
+from kinfuse.calibrate.estimate import PairEstimate
+from kinfuse.calibrate.fit import centre_joints, fit_rigid, resolve_flips
 from kinfuse.calibrate.manual import pose_from_angles, read_poses
-from kinfuse.calibrate.skeleton import (
-    PairEstimate,
-    centre_joints,
-    estimate_skeleton,
-    estimate_skeleton_average,
-    fit_rigid,
-    resolve_flips,
-)
+from kinfuse.calibrate.skeleton import estimate_skeleton, estimate_skeleton_average
 from kinfuse.calibrate.sources import mkv_sensor
 from kinfuse.calibrate.world import find_floor, ransac_plane, world_from_reference
 from kinfuse.errors import CalibrationError, FormatError, UsageError

@@ -8,9 +8,16 @@ from scipy.spatial.transform import Rotation
 from test_calibrate_synth import look_at
 
 from kinfuse.calibrate import graph
+from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.planes import Plane, align_planes, match_planes, vertical_planes
-from kinfuse.calibrate.skeleton import PairEstimate
-from kinfuse.geometry import invert_transform, make_transform, transform_error
+from kinfuse.geometry import (
+    adjoint,
+    invert_transform,
+    make_transform,
+    se3_exp,
+    se3_log,
+    transform_error,
+)
 
 
 def _rel(poses, src, dst):
@@ -40,7 +47,7 @@ def test_edges_that_fix_different_directions_are_combined():
     # the second given the other way round (a <- b measured as b <- a): its information must
     # be carried over to the other frame
     fy_T = _moved(T, trans_mm=(40, 0, 0))
-    A = graph._adjoint(fy_T)
+    A = adjoint(fy_T)
     fy = PairEstimate("a", "b", invert_transform(fy_T), "icp",
                       information=A.T @ _info((0.01, 0.01, 0.01), (inf, 0.5, 0.5)) @ A)
     skel = PairEstimate("b", "a", _moved(T, (0.3, 0, 0.2), (30, -25, 20)), "skeleton",
@@ -119,7 +126,7 @@ def test_walls_seen_in_different_places_are_matched_as_planes():
     # the faces' own measurement: honest about what they fix (two face directions: rank 5)
     w = np.linalg.eigvalsh(fit.information)
     assert (w > 1e-9 * w.max()).sum() == 5
-    xi = graph._log(T @ invert_transform(fit.T_faces))
+    xi = se3_log(T @ invert_transform(fit.T_faces))
     assert xi @ fit.information @ xi < 25
 
 
@@ -132,6 +139,6 @@ def test_a_reversed_edge_carries_its_information():
     np.testing.assert_allclose(Tr, invert_transform(T), atol=1e-9)
     # a small perturbation of the edge, seen from both sides, has the same chi2
     xi = np.r_[np.radians([0.02, -0.05, 0.1]), [0.5, -3.0, 10.0]]
-    T2 = graph._exp(xi) @ T
-    xi_r = graph._log(invert_transform(T2) @ invert_transform(Tr))
+    T2 = se3_exp(xi) @ T
+    xi_r = se3_log(invert_transform(T2) @ invert_transform(Tr))
     assert xi_r @ info_r @ xi_r == pytest.approx(xi @ info @ xi, rel=1e-2)  # to first order

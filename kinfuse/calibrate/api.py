@@ -12,6 +12,7 @@ import numpy as np
 
 from kinfuse.calibrate import graph
 from kinfuse.calibrate.associate import associate
+from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.icp import (
     CROP_RADIUS_MM,
     FLOOR_TOLERANCE_DEG,
@@ -26,7 +27,7 @@ from kinfuse.calibrate.icp import (
     synchronised_person,
 )
 from kinfuse.calibrate.planes import vertical_planes
-from kinfuse.calibrate.skeleton import PairEstimate, estimate_skeleton, estimate_skeleton_average
+from kinfuse.calibrate.skeleton import estimate_skeleton, estimate_skeleton_average
 from kinfuse.calibrate.sources import SensorInput, group_inputs
 from kinfuse.calibrate.world import find_floor, spine_up, world_from_reference
 from kinfuse.errors import CalibrationError, UsageError

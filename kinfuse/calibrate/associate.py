@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kinfuse.calibrate.bodies import SensorBodies
-from kinfuse.calibrate.skeleton import centre_joints, fit_rigid, residuals_mm
+from kinfuse.calibrate.fit import centre_joints, fit_rigid, residuals_mm
 from kinfuse.errors import CalibrationError
 from kinfuse.geometry import quat_slerp
 from kinfuse.skeleton import Confidence

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinfuse.calibrate.skeleton import PairEstimate
+from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.errors import CalibrationError, UsageError
 from kinfuse.geometry import invert_transform, make_transform, rotation_chordal_mean
 

@@ -26,10 +26,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.planes import Plane
-from kinfuse.calibrate.skeleton import PairEstimate
 from kinfuse.errors import CalibrationError
-from kinfuse.geometry import invert_transform, make_transform, transform_error
+from kinfuse.geometry import (
+    adjoint,
+    invert_transform,
+    se3_exp,
+    se3_log,
+    skew,
+    tangents,
+    transform_error,
+)
 
 INFORMATION_CONVENTION = "left perturbation in the dst frame: xi = (omega rad, v mm)"
 LEVER_MM = 3000.0  # a rotation error of 1 rad moves a point at room distance by this much
@@ -62,33 +70,6 @@ class GraphSolution:
         return max((e["trans_mm"] for e in self.loop_closure), default=0.0)
 
 
-# --- SE(3) helpers: the split exponential [Exp(omega) | v] that matches the convention ---------
-
-
-def _exp(xi: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return make_transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:6])
-
-
-def _log(T: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
-def move_information(info: np.ndarray, pivot_mm) -> np.ndarray:
-    """Information given about a pivot (xi_c = (omega, v at the pivot)) -> about the origin."""
-    M = np.eye(6)
-    M[3:, :3] = _skew(np.asarray(pivot_mm, float))  # v = v_c + c x omega
-    Mi = np.linalg.inv(M)
-    return Mi.T @ info @ Mi
-
-
 def sigma_information(rot_sigma_deg: float, trans_sigma_mm: float) -> np.ndarray:
     """Isotropic information from rough 1-sigma values (for edges that carry no matrix)."""
     rot = np.radians(rot_sigma_deg if np.isfinite(rot_sigma_deg) and rot_sigma_deg > 0 else 1.0)
@@ -112,7 +93,7 @@ def _sqrt_info(info: np.ndarray) -> np.ndarray:
 def _position_sigma(cov6: np.ndarray, t_mm: np.ndarray) -> tuple[float, float]:
     """(rotation deg, position mm) 1-sigma (largest axis) of a pose whose left perturbation has
     covariance cov6; the position is that of the sensor's origin at t_mm."""
-    J = np.hstack([-_skew(t_mm), np.eye(3)])  # the origin moves by omega x t + v
+    J = np.hstack([-skew(t_mm), np.eye(3)])  # the origin moves by omega x t + v
     pos = J @ cov6 @ J.T
     rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov6[:3, :3])[-1], 0.0))))
     return rot, float(np.sqrt(max(np.linalg.eigvalsh(pos)[-1], 0.0)))
@@ -130,17 +111,6 @@ class _Pair:
     edges: list[PairEstimate]
 
 
-def _adjoint(T: np.ndarray) -> np.ndarray:
-    """Ad(T) for the split convention: T [Exp(w)|v] T^-1 = [Exp(R w) | R v + t x (R w)] to first
-    order, i.e. a perturbation in T's source frame seen in its destination frame."""
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, :3] = _skew(t) @ R
-    A[3:, 3:] = R
-    return A
-
-
 def fuse_pair(edges: list[PairEstimate], src: str, dst: str) -> _Pair:
     """One dst <- src estimate from several edges of the same pair (information-weighted)."""
     meas = [_oriented_to(e, src, dst) for e in edges]
@@ -150,9 +120,9 @@ def fuse_pair(edges: list[PairEstimate], src: str, dst: str) -> _Pair:
         for _ in range(10):  # the sum is quadratic near the solution: a step or two
             g = np.zeros(6)
             for Tm, info in meas:
-                g += info @ _log(T @ invert_transform(Tm))
+                g += info @ se3_log(T @ invert_transform(Tm))
             step = -np.linalg.lstsq(info_sum, g, rcond=1e-12)[0]
-            T = _exp(step) @ T
+            T = se3_exp(step) @ T
             if np.abs(step).max() < 1e-9:
                 break
     return _Pair(src, dst, T, info_sum, edges)
@@ -164,7 +134,7 @@ def _oriented_to(e: PairEstimate, src: str, dst: str) -> tuple[np.ndarray, np.nd
     # e measures src <- dst: invert it; its information moves from the src frame to dst's
     # (Exp(xi) T)^-1 = T^-1 Exp(-xi) = Exp(-Ad(T)^-1 xi) T^-1: the perturbation of the inverse
     # is xi' = -Ad(T)^-1 xi, so xi = -Ad(T) xi' and info' = Ad(T)' info Ad(T)
-    A = _adjoint(e.T)
+    A = adjoint(e.T)
     return invert_transform(e.T), A.T @ edge_information(e) @ A
 
 
@@ -240,7 +210,7 @@ def spanning_tree(sensors: list[str], reference: str, edges: list[PairEstimate],
 
 def _edge_residual(e: PairEstimate, P: dict[str, np.ndarray]) -> np.ndarray:
     predicted = invert_transform(P[e.dst]) @ P[e.src]
-    return _log(predicted @ invert_transform(e.T))
+    return se3_log(predicted @ invert_transform(e.T))
 
 
 def _floor_residual(f: FloorObservation, P: np.ndarray, n_w: np.ndarray, d_w: float,
@@ -250,12 +220,6 @@ def _floor_residual(f: FloorObservation, P: np.ndarray, n_w: np.ndarray, d_w: fl
     n = P[:3, :3] @ f.normal
     c = P[:3, :3] @ f.centroid_mm + P[:3, 3]
     return np.array([basis[0] @ n, basis[1] @ n, n_w @ c + d_w])
-
-
-def _tangents(n: np.ndarray) -> np.ndarray:
-    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
-    a /= np.linalg.norm(a)
-    return np.stack([a, np.cross(n, a)])
 
 
 def _floor_sqrt_info(f: FloorObservation, P: np.ndarray, basis: np.ndarray) -> np.ndarray:
@@ -291,7 +255,7 @@ def refine(sol: GraphSolution, edges: list[PairEstimate],
 
     def whitened(P, n_w, d_w):
         out = [L @ _edge_residual(e, P) for e, L in zip(edges, infos, strict=True)]
-        basis = _tangents(n_w) if floors else None
+        basis = tangents(n_w) if floors else None
         out += [_floor_sqrt_info(f, P[f.sensor], basis)
                 @ _floor_residual(f, P[f.sensor], n_w, d_w, basis) for f in floors]
         return np.concatenate(out) if out else np.zeros(0)
@@ -299,9 +263,9 @@ def refine(sol: GraphSolution, edges: list[PairEstimate],
     def perturbed(P, n_w, d_w, dx):
         Q = dict(P)
         for s, c in col.items():
-            Q[s] = _exp(dx[c:c + 6]) @ P[s]
+            Q[s] = se3_exp(dx[c:c + 6]) @ P[s]
         if floors:
-            basis = _tangents(n_w)
+            basis = tangents(n_w)
             a = dx[-3:]
             n2 = Rotation.from_rotvec(a[0] * basis[0] + a[1] * basis[1]).apply(n_w)
             return Q, n2, d_w + a[2]
@@ -352,7 +316,7 @@ def refine(sol: GraphSolution, edges: list[PairEstimate],
         err["chi2"] = float(res @ edge_information(e) @ res)
         out.edge_errors.append(err)
     if floors:
-        basis = _tangents(n_w)
+        basis = tangents(n_w)
         for f in floors:
             res = _floor_residual(f, P[f.sensor], n_w, d_w, basis)
             out.floor_errors.append({"sensor": f.sensor,

@@ -381,7 +381,8 @@ def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_fl
                  ) -> PlaneFit:
     """Gauss-Newton on SE(3) over matched vertical faces, the two floors, free-form surfaces
     seen at the same instant and a weak prior, re-matching the faces after each step."""
-    from kinfuse.calibrate.graph import _exp, _log
+    from kinfuse.geometry import se3_exp as _exp
+    from kinfuse.geometry import se3_log as _log
 
     T = np.array(T_start, float)
     if surfaces is not None:
