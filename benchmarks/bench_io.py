@@ -2,6 +2,13 @@
 readers' rates, the fused JSONL writer against orjson.dumps, and peak memory reading 1-minute vs
 10-minute streams (must not grow).
 
+Layouts: the same 6-body frames in kinfuse's own compact layout, in Python json.dumps' (spaces
+after separators), with keys shuffled, with 17-significant-digit floats, and with the optional
+fields missing: per-line cost of the reader (into the frame arrays) for each, against its own
+layout (target: within 20%), and against orjson.loads alone and the general path (orjson plus
+walking the lists into arrays, what any library that builds Python objects must do); msgspec's
+typed decoder is measured too when it is installed.
+
 Read rates are medians of repeated full reads of a file written by BodiesJsonlWriter (so the
 numbers include orjson parsing, validation and building the frame arrays). Peak memory is the
 ru_maxrss of a fresh subprocess that only opens and reads the stream.
@@ -113,6 +120,128 @@ def loads_rate(path: Path, repeats: int) -> float:
     return float(np.median(rates))
 
 
+def _shuffled(value, rng):
+    if isinstance(value, dict):
+        items = list(value.items())
+        rng.shuffle(items)
+        return {k: _shuffled(v, rng) for k, v in items}
+    return [_shuffled(v, rng) for v in value] if isinstance(value, list) else value
+
+
+def write_layouts(tmp: Path, n_frames: int) -> dict[str, Path]:
+    """The same 6-body frames in five layouts a valid body stream may have."""
+    own = tmp / "own.bodies.jsonl"
+    write_jsonl(own, 6, n_frames)
+    lines = own.read_bytes().splitlines()
+    header, recs = lines[0], [orjson.loads(line) for line in lines[1:]]
+    rng = np.random.default_rng(7)
+    rewrites = {
+        "json.dumps": lambda r: json.dumps(r),
+        "json.dumps, keys shuffled": lambda r: json.dumps(_shuffled(r, rng)),
+        "json.dumps, 17-digit floats": lambda r: json.dumps({**r, "bodies": [
+            {**b, "joint_positions": (np.array(b["joint_positions"]) / 3).tolist(),
+             "joint_orientations": (np.array(b["joint_orientations"]) / 3).tolist()}
+            for b in r["bodies"]]}),
+        "json.dumps, optional fields missing": lambda r: json.dumps({
+            "timestamp_usec": r["timestamp_usec"], "bodies": [
+                {"body_id": b["body_id"], "joint_positions": b["joint_positions"]}
+                for b in r["bodies"]]}),
+    }
+    paths = {"kinfuse's own": own}
+    for name, fn in rewrites.items():
+        paths[name] = tmp / f"{len(paths)}.bodies.jsonl"
+        paths[name].write_text(header.decode() + "\n" + "".join(fn(r) + "\n" for r in recs))
+    return paths
+
+
+def _general_reader(path: Path):
+    """The reader with its fast path off: orjson plus walking the lists into arrays."""
+    from kinfuse.io.body_lines import BodyLineParser
+
+    reader = BodiesJsonlReader(path)
+    reader_parse = BodyLineParser.parse
+    BodyLineParser.parse = lambda self, *a: None
+    try:
+        yield from reader
+    finally:
+        BodyLineParser.parse = reader_parse
+        reader.close()
+
+
+def _msgspec_loop(path: Path):
+    """msgspec's typed decoder into structs, then the same walk into arrays (None: absent)."""
+    try:
+        import msgspec
+    except ImportError:
+        return None
+
+    Body = msgspec.defstruct("Body", [
+        ("body_id", int), ("joint_positions", list[tuple[float, float, float]]),
+        ("joint_orientations", list[tuple[float, float, float, float]] | None, None),
+        ("joint_confidences", list[int] | None, None)])
+    Frame = msgspec.defstruct("Frame", [("timestamp_usec", int), ("bodies", list[Body]),
+                                        ("frame_id", int | None, None)])
+    decode = msgspec.json.Decoder(Frame).decode
+
+    def loop():
+        with open(path, "rb") as f:
+            f.readline()
+            for line in f:
+                fr = decode(line)
+                b = fr.bodies
+                pos = np.array([x.joint_positions for x in b], np.float64)
+                if b and b[0].joint_orientations is not None:
+                    np.array([x.joint_orientations for x in b], np.float64)
+                if b and b[0].joint_confidences is not None:
+                    np.array([x.joint_confidences for x in b], np.uint8)
+                yield pos
+    return loop
+
+
+def layout_costs(paths: dict[str, Path], n_frames: int, repeats: int) -> list[dict]:
+    """Median CPU microseconds per line, interleaved: the reader, orjson.loads alone, the
+    general path, msgspec; on each layout."""
+    def cost(make) -> float:
+        c0 = time.process_time()
+        n = sum(1 for _ in make())
+        assert n == n_frames
+        return (time.process_time() - c0) / n * 1e6
+
+    ways = {"reader": lambda p: lambda: BodiesJsonlReader(p),
+            "orjson.loads alone": lambda p: lambda: _loads_lines(p),
+            "orjson + arrays (general path)": lambda p: lambda: _general_reader(p)}
+    got: dict[tuple[str, str], list[float]] = {}
+    for _ in range(repeats):
+        for layout, path in paths.items():
+            for way, make in ways.items():
+                got.setdefault((layout, way), []).append(cost(make(path)))
+            ms = _msgspec_loop(path)
+            if ms is not None:
+                got.setdefault((layout, "msgspec typed + arrays"), []).append(cost(ms))
+    med = {k: float(np.median(v)) for k, v in got.items()}
+    own = med["kinfuse's own", "reader"]
+    rows = []
+    for layout in paths:
+        us = med[layout, "reader"]
+        row = {"name": f"JSONL read, 6 bodies, {layout} layout (CPU time)", "value": round(us, 1),
+               "unit": "us/line"}
+        if layout != "kinfuse's own":
+            row.update(target=f"<= {1.2 * own:.1f} (1.2x own)", ok=us <= 1.2 * own)
+        others = ", ".join(f"{way} {med[layout, way]:.1f}" for way in
+                           ("orjson.loads alone", "orjson + arrays (general path)",
+                            "msgspec typed + arrays") if (layout, way) in med)
+        row["note"] = f"{layout}: reader {us:.1f} us/line; {others} us/line"
+        rows.append(row)
+    return rows
+
+
+def _loads_lines(path: Path):
+    with open(path, "rb") as f:
+        f.readline()
+        for line in f:
+            yield orjson.loads(line)
+
+
 def _fused_frames(n_frames: int):
     """Fused frames of 6 people seen by two sensors (one relabelled body, one isolated)."""
     pool = _pool(6)
@@ -191,9 +320,8 @@ def run(quick: bool = False) -> list[dict]:
                 floor = loads_rate(path, repeats)
                 rows.append({"name": "JSONL read time vs orjson.loads of the same lines, "
                                      "6 bodies/frame", "value": round(floor / fps, 2), "unit": "x",
-                             "note": "JSONL read vs orjson.loads: the reader's lines in its own "
-                                     "layout take a strict compiled fast path "
-                                     "(kinfuse.io.body_lines): "
+                             "note": "JSONL read vs orjson.loads: lines of any layout take the "
+                                     "simdjson fast path (kinfuse.io.body_lines): "
                                      f"{1e6 / fps:.1f} us per 6-body line, reading and building "
                                      f"the arrays, vs {1e6 / floor:.1f} us for orjson.loads "
                                      "alone (which builds no arrays)"})
@@ -206,11 +334,13 @@ def run(quick: bool = False) -> list[dict]:
                      "value": round(1 / ours), "unit": "frames/s"})
         rows.append({"name": "fused JSONL write time vs orjson.dumps of the same records, "
                              "6 people/frame", "value": round(ours / theirs, 2), "unit": "x",
-                     "note": "fused JSONL write vs orjson.dumps: FusedJsonlWriter.write (numbers "
-                             "formatted by a compiled kernel, kinfuse.io.json_numbers) "
+                     "note": "fused JSONL write vs orjson.dumps: FusedJsonlWriter.write (orjson "
+                             "of the rounded numpy arrays, OPT_SERIALIZE_NUMPY) "
                              f"{ours * 1e6:.1f} us per frame vs {theirs * 1e6:.1f} us for "
                              "orjson.dumps of the same frames parsed back into Python objects, "
                              "both written to a file and flushed per line"})
+        rows += layout_costs(write_layouts(tmp, 300 if quick else 1000), 300 if quick else 1000,
+                             repeats)
         offline = tmp / "offline.json"
         write_offline_processor(offline, 2, n)
         rows.append({"name": "offline_processor JSON read, 2 bodies/frame (CPU time)",

@@ -1,6 +1,6 @@
-"""The fused and body-stream line writers: the compiled number formatting must give the JSON
-that orjson gives of the same records (same keys and order, the same doubles, -0.0 kept), and
-leave every frame it cannot write exactly to orjson."""
+"""The fused and body-stream line writers (orjson of the rounded arrays): valid, deterministic
+JSON whose numbers read back as exactly the rounded doubles (-0.0 kept), whatever the arrays'
+dtype or memory layout; NaN and infinities as null."""
 
 from __future__ import annotations
 
@@ -11,10 +11,8 @@ import orjson
 import pytest
 
 from kinfuse.io import bodies_jsonl, fused
-from kinfuse.io.base import frame_to_record
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter
-from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedReader, frame_record
-from kinfuse.io.json_numbers import bodies_text
+from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedReader
 from kinfuse.skeleton import K4ABT32, KINECT_V2_25, BodyFrame
 
 _NAMES = ["kinect_a", "b", 'quo"te', "back\\slash", "tab\t", "ünï", "", "x" * 40]
@@ -68,80 +66,76 @@ def _same_json(a, b, where="$"):
         assert a == b, where
 
 
-def _orjson_fused(frame: FusedFrame) -> bytes:
-    return orjson.dumps(frame_record(frame),
-                        option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_APPEND_NEWLINE)
-
-
-def test_fused_line_is_the_json_orjson_writes():
+def test_lines_are_deterministic_single_line_json():
     rng = np.random.default_rng(21)
-    for k in range(300):
+    for k in range(100):
         frame = _fused_frame(rng, K4ABT32 if k % 2 else KINECT_V2_25)
         line = fused.frame_line(frame)
-        # the compiled path was taken (every value here is finite and in range)
-        assert bodies_text(frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence,
-                           1, 5, fused._BODY_KEYS) is not None
         assert line.endswith(b"\n") and line.count(b"\n") == 1
-        _same_json(orjson.loads(line), orjson.loads(_orjson_fused(frame)))
+        assert fused.frame_line(frame) == line
+        rec = orjson.loads(line)
+        assert list(rec) == ["timestamp_usec", "bodies"]
+        for person, body in zip(range(frame.n_people), rec["bodies"], strict=True):
+            assert list(body) == ["id", "joint_positions", "joint_orientations",
+                                  "joint_confidences", "sources", "isolated", "relabelled"]
+            _same_json(body["joint_positions"], np.round(frame.positions_mm[person], 1).tolist())
+            _same_json(body["joint_orientations"], np.round(frame.quat_wxyz[person], 5).tolist())
+            assert body["joint_confidences"] == frame.confidence[person].tolist()
 
 
-def test_body_line_is_the_json_orjson_writes():
+def test_body_line_numbers_are_the_rounded_doubles():
     rng = np.random.default_rng(22)
-    for _ in range(300):
+    for _ in range(100):
         f = _fused_frame(rng)
         frame = BodyFrame(f.timestamp_usec, int(rng.integers(0, 10**6)), f.ids,
                           _values(rng, f.positions_mm.shape, 2), _values(rng, f.quat_wxyz.shape, 6),
                           f.confidence)
         line = bodies_jsonl.frame_line(frame)
-        assert bodies_text(frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence,
-                           2, 6, bodies_jsonl._BODY_KEYS) is not None
-        _same_json(orjson.loads(line), orjson.loads(
-            orjson.dumps(frame_to_record(frame), option=orjson.OPT_SERIALIZE_NUMPY)))
+        assert bodies_jsonl.frame_line(frame) == line and b"\n" not in line
+        rec = orjson.loads(line)
+        assert (rec["timestamp_usec"], rec["frame_id"]) == (frame.timestamp_usec, frame.frame_id)
+        _same_json([b["joint_positions"] for b in rec["bodies"]],
+                   np.round(frame.positions_mm, 2).tolist())
+        _same_json([b["joint_orientations"] for b in rec["bodies"]],
+                   np.round(frame.quat_wxyz, 6).tolist())
 
 
-@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, 1e14, -3e20, 1e300])
-def test_frames_it_cannot_write_exactly_are_orjsons(bad):
-    """NaN and infinities (orjson: null) and values too large for exact fixed-point digits:
-    the whole frame is written by orjson, byte for byte."""
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_values_are_written_as_null(bad):
     rng = np.random.default_rng(23)
     frame = _fused_frame(rng)
     while not frame.n_people:
         frame = _fused_frame(rng)
     frame.positions_mm[0, 3, 1] = bad
-    assert fused.frame_line(frame) == _orjson_fused(frame)
-    frame.positions_mm[0, 3, 1] = 0.0
-    frame.quat_wxyz[-1, 0, 0] = bad
-    assert fused.frame_line(frame) == _orjson_fused(frame)
-    if not np.isfinite(bad):
-        assert b"null" in fused.frame_line(frame)
+    assert orjson.loads(fused.frame_line(frame))["bodies"][0]["joint_positions"][3][1] is None
     body = BodyFrame(1, 2, frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence)
-    assert bodies_jsonl.frame_line(body) == orjson.dumps(
-        frame_to_record(body), option=orjson.OPT_SERIALIZE_NUMPY)
+    rec = orjson.loads(bodies_jsonl.frame_line(body))
+    assert rec["bodies"][0]["joint_positions"][3][1] is None
 
 
 def test_other_dtypes_and_layouts():
+    """Views, Fortran order, other dtypes: the same JSON as of C-contiguous copies."""
     rng = np.random.default_rng(24)
     frame = _fused_frame(rng)
     while frame.n_people < 2:
         frame = _fused_frame(rng)
     variants = [
-        dict(confidence=frame.confidence.astype(np.int64)),  # orjson's path
-        dict(positions_mm=frame.positions_mm.astype(np.float32)),  # rounds in float32: orjson's
-        dict(positions_mm=np.asfortranarray(frame.positions_mm)),  # copied, then compiled
+        dict(confidence=frame.confidence.astype(np.int64)),
+        dict(positions_mm=frame.positions_mm.astype(np.float32)),
+        dict(positions_mm=np.asfortranarray(frame.positions_mm)),
         dict(quat_wxyz=frame.quat_wxyz[:, :, ::-1][:, :, ::-1]),  # a strided view
         dict(ids=frame.ids.astype(np.int32)),
         dict(isolated=np.repeat(frame.isolated, 2)[::2]),
     ]
     for change in variants:
         f = FusedFrame(**{**frame.__dict__, **change})
-        # orjson itself refuses non-contiguous arrays: its reference is of contiguous copies
         ref = FusedFrame(**{**f.__dict__, **{k: np.ascontiguousarray(v)
                                              for k, v in change.items()}})
-        _same_json(orjson.loads(fused.frame_line(f)), orjson.loads(_orjson_fused(ref)))
-    listed = [[list(src) for src in person] for person in frame.sources]  # unhashable
-    f = FusedFrame(**{**frame.__dict__, "sources": listed})
-    assert fused.frame_line(f) == _orjson_fused(f)
-    with pytest.raises(ValueError):  # one sources list per person, as orjson's path demands
+        assert fused.frame_line(f) == fused.frame_line(ref)
+        b = BodyFrame(1, 2, f.ids, f.positions_mm, f.quat_wxyz, f.confidence)
+        r = BodyFrame(1, 2, ref.ids, ref.positions_mm, ref.quat_wxyz, ref.confidence)
+        assert bodies_jsonl.frame_line(b) == bodies_jsonl.frame_line(r)
+    with pytest.raises(ValueError):  # one sources list per person
         fused.frame_line(FusedFrame(**{**frame.__dict__, "sources": frame.sources[:-1]}))
 
 
@@ -166,8 +160,8 @@ def test_written_files_read_back(tmp_path):
         np.testing.assert_array_equal(b.relabelled, f.relabelled)
 
 
-def test_body_streams_written_by_the_kernel_take_the_fast_reader(tmp_path, monkeypatch):
-    """What the body writer writes is read back exactly, and by the compiled reader."""
+def test_body_streams_written_read_back_exactly_by_the_fast_reader(tmp_path, monkeypatch):
+    """What the body writer writes is read back exactly, every line by the simdjson path."""
     rng = np.random.default_rng(26)
     frames = []
     for i in range(40):
@@ -182,11 +176,10 @@ def test_body_streams_written_by_the_kernel_take_the_fast_reader(tmp_path, monke
     taken = []
     parse = bodies_jsonl.BodyLineParser.parse
     monkeypatch.setattr(bodies_jsonl.BodyLineParser, "parse",
-                        lambda self, line: taken.append(parse(self, line)) or taken[-1])
+                        lambda self, *a: taken.append(parse(self, *a)) or taken[-1])
     with BodiesJsonlReader(path) as r:
         back = list(r)
-    big = [f.n_bodies and np.abs(np.round(f.positions_mm, 2)).max() >= 2**53 / 100 for f in frames]
-    assert sum(t is not None for t in taken) == len(frames) - sum(big)
+    assert len(taken) == len(frames) and all(t is not None for t in taken)
     for f, b in zip(frames, back, strict=True):
         for got, want in ((b.positions_mm, np.round(f.positions_mm, 2)),
                           (b.quat_wxyz, np.round(f.quat_wxyz, 6))):

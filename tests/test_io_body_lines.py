@@ -1,8 +1,11 @@
-"""The strict fast path for body-stream lines: it must read exactly what the general path reads,
-and leave every line it does not take (or that is malformed) to the general path."""
+"""The simdjson fast path for body-stream lines: it takes any layout of the schema, must read
+exactly what the general path reads, and leave every line it does not take (or that is
+malformed) to the general path."""
 
 from __future__ import annotations
 
+import json
+import math
 import re
 
 import numpy as np
@@ -33,7 +36,7 @@ def _read(path, fast: bool, monkeypatch):
     """Every frame of a stream (or the FormatError it raises), by the fast or general path."""
     with monkeypatch.context() as m:
         if not fast:
-            m.setattr(BodyLineParser, "parse", lambda self, line: None)
+            m.setattr(BodyLineParser, "parse", lambda self, *a: None)
         try:
             with BodiesJsonlReader(path) as r:
                 frames = list(r)
@@ -71,22 +74,48 @@ def test_fast_path_reads_what_the_general_path_reads(tmp_path, monkeypatch, js):
     _same(_read(path, True, monkeypatch), _read(path, False, monkeypatch))
 
 
-def test_fast_path_takes_the_lines_our_writer_writes(tmp_path):
+def _shuffled(value, rng):
+    if isinstance(value, dict):
+        items = list(value.items())
+        rng.shuffle(items)
+        return {k: _shuffled(v, rng) for k, v in items}
+    return [_shuffled(v, rng) for v in value] if isinstance(value, list) else value
+
+
+def test_fast_path_takes_any_layout_of_the_schema(tmp_path):
+    """Our writer's lines, json.dumps' (spaces), shuffled keys, 17-digit floats, CRLF, no last
+    newline, missing optional fields, unknown scalar fields: all taken, all read alike."""
     rng = np.random.default_rng(4)
-    parser = BodyLineParser(32)
+    parser, general = BodyLineParser(32), _General(tmp_path, K4ABT32)
     path = tmp_path / "s.bodies.jsonl"
     with BodiesJsonlWriter(path, "s") as w:
-        for i in range(50):
-            f = _random_frame(rng, i)
-            f.positions_mm[...] = np.round(f.positions_mm, 0) + 0.25  # no exponents
-            f.quat_wxyz[...] = 0.5
-            w.write(f)
+        for i in range(30):
+            w.write(_random_frame(rng, i))
     lines = path.read_bytes().splitlines(keepends=True)[1:]
-    assert all(parser.parse(line) is not None for line in lines)
-    # and leaves other layouts to the general path
-    assert parser.parse(lines[0].replace(b",", b", ")) is None
-    assert parser.parse(lines[0].rstrip(b"\n")) is None
-    assert parser.parse(b'{"frame_id":0,"timestamp_usec":1,"bodies":[]}\n') is None
+    variants = []
+    for line in lines:
+        rec = orjson.loads(line)
+        variants += [line, json.dumps(rec).encode() + b"\n",
+                     json.dumps(_shuffled(rec, rng)).encode() + b"\r\n",
+                     json.dumps(rec, indent=None, separators=(" , ", " : ")).encode()]
+        full = {**rec, "extra": "x", "more": 5, "bodies": [
+            {**b, "joint_positions": (np.array(b["joint_positions"]) / 3).tolist()}
+            for b in rec["bodies"]]}
+        variants.append(json.dumps(full).encode())  # 17 significant digits
+        minimal = {"timestamp_usec": rec["timestamp_usec"], "bodies": [
+            {"body_id": b["body_id"], "joint_positions": b["joint_positions"]}
+            for b in rec["bodies"]]}
+        variants.append(orjson.dumps(minimal) + b"\n")
+    for line in variants:
+        fast = parser.parse(line)
+        assert fast is not None, line[:200]
+        _same_frame(fast, general(line))
+    # and leaves to the general path what it does not take
+    assert parser.parse(lines[0].replace(b"[", b"[null,", 1)) is None
+    assert parser.parse(b'{"timestamp_usec":1,"frame_id":0,"bodies":[],"more":[1]}') is None
+    assert parser.parse(b'{"timestamp_usec":1.0,"frame_id":0,"bodies":[]}') is None
+    assert parser.parse(b"[1, 2]") is None and parser.parse(b"{") is None
+    assert parser.parse(lines[0]) is not None  # after all that, the parser still works
 
 
 def _canonical_line(rng) -> bytes:
@@ -226,21 +255,21 @@ def _float_text(rng, short: bool) -> str:
 
 
 def _in_fast_domain(text: str, kind: str) -> bool:
-    """Whether the fast path must take this number (an oracle written independently)."""
+    """Whether the fast path must take this number (an oracle written independently): JSON's
+    number grammar (spaces around it are JSON whitespace), and a value simdjson holds
+    (integers in 64 bits, finite doubles)."""
+    text = text.strip(" ")
     match = _NUMBER.match(text)
     if not match:
         return False
-    whole, frac, exp = match.group(1), match.group(2) or "", match.group(3) or ""
     if kind == "conf":
-        return text in ("0", "1", "2", "3")
-    digits = ("" if whole == "0" else whole) + frac[1:]
-    if len(digits) > 18:
-        return False
+        return text in ("0", "-0", "1", "2", "3")
+    integral = not match.group(2) and not match.group(3)
     if kind == "int":
-        return not frac and not exp
-    mantissa = int(digits or "0")
-    e10 = (int(exp[1:]) if exp else 0) - len(frac[1:])
-    return mantissa == 0 or (mantissa <= 2**53 and -22 <= e10 <= 22)
+        return integral and -2**63 <= int(text) < 2**63
+    if integral:
+        return -2**63 <= int(text) < 2**64
+    return math.isfinite(float(text))
 
 
 def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
@@ -273,14 +302,15 @@ def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
     return line.encode(), take
 
 
-def _oddly_laid_out(rng, line: bytes) -> bytes:
-    """The same frame in a layout the fast path does not take (the general path may)."""
-    edits = [(b",", b", "), (b":", b": "), (b"\n", b"\r\n"), (b"\n", b""), (b"\n", b" \n"),
-             (b'"frame_id"', b'"frame_id" '), (b'"timestamp_usec"', b'"timestamp_usec" '),
-             (b"[", b"[ "), (b"]}", b"] }"), (b'{"timestamp_usec"', b'{"extra":1,"timestamp_usec"'),
-             (b'"joint_confidences"', b'"joint_confidences2"')]
-    old, new = edits[int(rng.integers(0, len(edits)))]
-    return line.replace(old, new, int(rng.integers(1, 3)))
+def _oddly_laid_out(rng, line: bytes) -> tuple[bytes, bool]:
+    """The same frame in another layout; and whether the fast path must still take it."""
+    edits = [(b",", b", ", True), (b":", b": ", True), (b"\n", b"\r\n", True), (b"\n", b"", True),
+             (b"\n", b" \n", True), (b'"frame_id"', b'"frame_id" ', True),
+             (b"[", b"[ ", True), (b"]}", b"] }", True),
+             (b'{"timestamp_usec"', b'{"extra":1,"timestamp_usec"', True),
+             (b'"joint_confidences"', b'"joint_confidences2"', False)]
+    old, new, take = edits[int(rng.integers(0, len(edits)))]
+    return line.replace(old, new, int(rng.integers(1, 3))), take
 
 
 class _General:
@@ -322,8 +352,9 @@ def test_fuzzed_lines_fast_path_is_the_general_path_bit_for_bit(tmp_path):
     for k in range(600):
         line, take = _line(rng, js.n_joints, [0, 0, 1, 2, 5][k % 5])
         if k % 7 == 6:
-            odd = _oddly_laid_out(rng, line)
-            line, take = odd, take and odd == line
+            odd, still = _oddly_laid_out(rng, line)
+            take = take and (still or odd == line)
+            line = odd
         fast = parser.parse(line)
         assert (fast is not None) == take, line  # the oracle: exactly the fast domain is taken
         if fast is not None:

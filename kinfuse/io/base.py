@@ -183,8 +183,9 @@ def _checked_frame(stream, bodies, timestamp_usec, frame_id, where, positions_sc
 def frame_to_record(frame: BodyFrame, extra: dict | None = None) -> dict:
     """A BodyFrame as the JSON-ready body-stream record (the offline_processor field names)."""
     # Round and convert the whole frame once; the per-body values are views into these.
-    pos = np.round(frame.positions_mm, 2)
-    quat = np.round(frame.quat_wxyz, 6)
+    # orjson serialises C-contiguous arrays only; np.round keeps a Fortran input's order
+    pos = np.ascontiguousarray(np.round(frame.positions_mm, 2))
+    quat = np.ascontiguousarray(np.round(frame.quat_wxyz, 6))
     conf = frame.confidence.astype(np.int64)
     bodies = [
         {

@@ -18,7 +18,6 @@ import orjson
 from kinfuse.errors import FormatError
 from kinfuse.io.base import AtomicOutput, BodyStream, StreamInfo, frame_from_bodies, frame_to_record
 from kinfuse.io.body_lines import BodyLineParser
-from kinfuse.io.json_numbers import bodies_text, body_keys
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 VERSION = 1
@@ -140,11 +139,11 @@ class BodiesJsonlReader(BodyStream):
         J = self.info.joint_set.n_joints
         path = self.path
         loads = orjson.loads
-        fast = BodyLineParser(J).parse  # lines in our writer's layout; None: the general path
+        fast = BodyLineParser(J).parse  # any layout; None: the general path
         lineno = 1
         for line in self._follow_lines() if self.follow else self.file:
             lineno += 1
-            frame = fast(line)
+            frame = fast(line, lineno - 2)
             if frame is not None:
                 self.frames_read += 1
                 yield frame
@@ -195,21 +194,10 @@ def header_record(sensor: str, joint_set_: JointSet = K4ABT32, frame: str = "dep
     return header
 
 
-_BODY_KEYS = body_keys(b'{"body_id":', b',"joint_positions":', b',"joint_orientations":',
-                       b',"joint_confidences":', b"}", b",")
-
-
 def frame_line(frame: BodyFrame) -> bytes:
-    """One frame as its JSONL line, without the newline (also the MCAP bodies payload): the
-    JSON orjson writes of frame_to_record (values equal as doubles), the numbers formatted by
-    a compiled kernel (kinfuse.io.json_numbers); frames with NaN or infinite joints (written as
-    null) or other dtypes go through orjson."""
-    done = bodies_text(frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence, 2, 6,
-                       _BODY_KEYS)
-    if done is None:
-        return orjson.dumps(frame_to_record(frame), option=orjson.OPT_SERIALIZE_NUMPY)
-    return b'{"timestamp_usec":%d,"frame_id":%d,"bodies":[%b]}' % (
-        int(frame.timestamp_usec), int(frame.frame_id), done[0])
+    """One frame as its JSONL line, without the newline (also the MCAP bodies payload): orjson
+    of frame_to_record (numpy arrays serialised natively, after rounding; NaN as null)."""
+    return orjson.dumps(frame_to_record(frame), option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 class BodiesJsonlWriter:

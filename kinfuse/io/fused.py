@@ -24,7 +24,6 @@ import orjson
 from kinfuse.errors import FormatError
 from kinfuse.geometry import matrix_to_quat
 from kinfuse.io.base import AtomicOutput
-from kinfuse.io.json_numbers import bodies_text, body_keys
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
 
 VERSION = 1
@@ -58,8 +57,9 @@ def header_record(joint_set_: JointSet, sensors: list[str], **extra) -> dict:
 
 def frame_record(frame: FusedFrame) -> dict:
     """A FusedFrame as its JSON-ready object (numpy arrays serialised by orjson)."""
-    pos = np.round(frame.positions_mm, 1)
-    quat = np.round(frame.quat_wxyz, 5)
+    # orjson serialises C-contiguous arrays only; np.round keeps a Fortran input's order
+    pos = np.ascontiguousarray(np.round(frame.positions_mm, 1))
+    quat = np.ascontiguousarray(np.round(frame.quat_wxyz, 5))
     conf = frame.confidence  # orjson writes integer arrays of any width alike
     if conf.dtype.kind not in "iu" or not conf.flags.c_contiguous:
         conf = conf.astype(np.int64)
@@ -73,65 +73,10 @@ def frame_record(frame: FusedFrame) -> dict:
             frame.relabelled.tolist(), strict=True)]}
 
 
-_BODY_KEYS = body_keys(b'{"id":', b',"joint_positions":', b',"joint_orientations":',
-                       b',"joint_confidences":', b',"sources":[', b",")
-_FLAGS = {(False, False): b'],"isolated":false,"relabelled":false}',
-          (True, False): b'],"isolated":true,"relabelled":false}',
-          (False, True): b'],"isolated":false,"relabelled":true}',
-          (True, True): b'],"isolated":true,"relabelled":true}'}
-_SOURCES: dict[tuple, bytes] = {}  # (sensor, body_id, relabelled) -> its JSON object
-_SUFFIXES: dict[tuple, bytes] = {}  # (sources, isolated, relabelled) -> a person's text after
-# "sources":[ ; people keep their sources over many frames, so these are mostly found
-
-
-def _source(source: tuple) -> bytes:
-    text = _SOURCES.get(source)
-    if text is None:
-        sensor, body_id, relabelled = source
-        text = orjson.dumps({"sensor": sensor, "body_id": body_id, "relabelled": True}
-                            if relabelled else {"sensor": sensor, "body_id": body_id},
-                            option=_NUMPY)
-        if len(_SOURCES) >= 4096:  # a bound, should ids never repeat
-            _SOURCES.clear()
-        _SOURCES[source] = text
-    return text
-
-
-def _suffix(key: tuple) -> bytes:
-    text = _SUFFIXES.get(key)
-    if text is None:
-        sources, isolated, relabelled = key
-        text = b",".join([_source(s) for s in sources]) + _FLAGS[isolated, relabelled]
-        if len(_SUFFIXES) >= 4096:
-            _SUFFIXES.clear()
-        _SUFFIXES[key] = text
-    return text
-
-
 def frame_line(frame: FusedFrame) -> bytes:
-    """One frame as its JSONL line, newline included: the same JSON as orjson writes of
-    frame_record (same keys and order, values equal as doubles, -0.0 kept), the numbers
-    formatted by a compiled kernel (kinfuse.io.json_numbers); frames it cannot take exactly
-    (NaN or infinite values, which orjson writes as null; other dtypes) go through orjson."""
-    done = None
-    if frame.isolated.dtype == bool and frame.relabelled.dtype == bool:
-        done = bodies_text(frame.ids, frame.positions_mm, frame.quat_wxyz, frame.confidence, 1,
-                           5, _BODY_KEYS)
-    if done is None or len(frame.sources) != len(done[1]):
-        return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
-    text, ends = done
-    try:
-        suffixes = [_suffix((tuple(s), i, r)) for s, i, r in zip(
-            frame.sources, frame.isolated.tolist(), frame.relabelled.tolist(), strict=True)]
-    except TypeError:  # an unhashable source: orjson's path says what it makes of it
-        return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
-    parts = [b'{"timestamp_usec":%d,"bodies":[' % int(frame.timestamp_usec)]
-    start = 0
-    for end, suffix in zip(ends, suffixes, strict=True):
-        parts += (text[start:end], suffix)
-        start = end
-    parts.append(b"]}\n")
-    return b"".join(parts)
+    """One frame as its JSONL line, newline included: orjson of frame_record (numpy arrays
+    serialised natively after rounding; NaN as null)."""
+    return orjson.dumps(frame_record(frame), option=_NUMPY | orjson.OPT_APPEND_NEWLINE)
 
 
 class FusedJsonlWriter:

@@ -10,6 +10,13 @@ comes after frames. So it is read in chunks by a small structural scanner (vecto
 numpy, strings and escapes respected) that hands out one frame object at a time; a first pass
 over the structure reads the small members and counts the frames before any frame is parsed.
 Memory is one chunk plus one frame, whatever the length of the capture.
+
+Why not a streaming JSON library: measured (2 bodies per frame, 3000 frames, one core), ijson's
+C backend yields frames (`items(f, "frames.item")`) at about the rate of this reader (5400-5800
+vs 5700-6100 frames/s), but the members after frames (joint_names, checked before any frame is
+used) need a second pass of its event parser over the whole file, and that alone costs 1.7x
+this reader's whole read: ijson would take ~2.7x as long. The vectorised scan here finds them
+without parsing numbers.
 """
 
 from __future__ import annotations
