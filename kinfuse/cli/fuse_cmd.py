@@ -16,17 +16,33 @@ PIPELINE_PANEL = "Pipeline"
 FILTER_PANEL = "Filters"
 
 
-def _parse_offsets(items: list[str]) -> dict[str, int]:
-    offsets = {}
+def _parse_offsets(items: list[str]) -> dict[str, int | str]:
+    offsets: dict[str, int | str] = {}
     for item in items:
+        if item == "auto":
+            offsets["*"] = "auto"
+            continue
         sensor, sep, value = item.partition("=")
         try:
             if not sep or not sensor:
                 raise ValueError
-            offsets[sensor] = int(value)
+            offsets[sensor] = "auto" if value == "auto" else int(value)
         except ValueError:
-            raise UsageError(f"--time-offset {item!r}: expected SENSOR=USEC, like sensor1=160") from None
+            raise UsageError(f"--time-offset {item!r}: expected SENSOR=USEC (like sensor1=160), "
+                             "SENSOR=auto or auto") from None
     return offsets
+
+
+def _offset_cells(t: dict | None) -> tuple[str, str]:
+    """The offset used (ms, "auto" when estimated) and the estimate ("?" when the motion could
+    not tell, "-" for the reference, whose clock is the master clock)."""
+    if not t:
+        return "-", "-"
+    used = f"{t['used_usec'] / 1000:+.1f}" + (" auto" if t.get("auto") else "")
+    est = t.get("estimated_usec")
+    if t.get("reason") == "reference":
+        return used, "-"
+    return used, "?" if est is None else f"{est / 1000:+.1f}"
 
 
 def _parse_weights(text: str | None):
@@ -43,11 +59,13 @@ def _parse_weights(text: str | None):
 
 def _summary_table(summary) -> Table:
     """Per sensor: frames read, bodies fused, frames interpolated, bodies dropped by the filters
-    (near / far / outside the area / weak), frames dropped for bad timestamps."""
+    (near / far / outside the area / weak), frames dropped for bad timestamps, the time offset
+    used and the one the people's motion gives (when they differ)."""
     table = Table(box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left",
                   title=f"fused {summary.frames} frames ({summary.duration_s:.1f} s), "
                         f"{summary.people} people, matcher {summary.matcher}")
-    for name in ("sensor", "frames", "bodies", "interp", "dropped n/f/a/w", "bad ts"):
+    for name in ("sensor", "frames", "bodies", "interp", "dropped n/f/a/w", "bad ts",
+                 "offset ms", "est ms"):
         table.add_column(name, justify="left" if name == "sensor" else "right",
                          style="bold cyan" if name == "sensor" else None)
     for sensor, s in summary.sensors.items():
@@ -55,7 +73,8 @@ def _summary_table(summary) -> Table:
         table.add_row(escape(sensor), str(s.get("frames", 0)), str(s.get("bodies_used", 0)),
                       str(s.get("interpolated", 0)),
                       f"{d.get('near', 0)}/{d.get('far', 0)}/{d.get('area', 0)}/{d.get('weak', 0)}",
-                      str(s.get("out_of_order", 0) + s.get("duplicates", 0)))
+                      str(s.get("out_of_order", 0) + s.get("duplicates", 0)),
+                      *_offset_cells(summary.time_offsets.get(sensor)))
     return table
 
 
@@ -79,7 +98,8 @@ def register(app: typer.Typer) -> None:
                                       rich_help_panel=PIPELINE_PANEL),
         time_offset: list[str] = typer.Option([], "--time-offset", metavar="SENSOR=USEC",
                                               help="Add USEC to a sensor's timestamps (overrides "
-                                              "its stream header); repeatable.",
+                                              "its stream header); SENSOR=auto or auto: the "
+                                              "offset the people's motion gives; repeatable.",
                                               rich_help_panel=PIPELINE_PANEL),
         max_gap: float = typer.Option(50.0, "--max-gap", metavar="MS", help="Longest gap between "
                                       "two frames of a sensor to interpolate across.",

@@ -20,6 +20,7 @@ from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
+from kinfuse.fuse.offsets import measure_offsets
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
 from kinfuse.io import detect_kind, open_stream, stream_sensors
@@ -49,6 +50,8 @@ class FuseSummary:
     last_usec: int | None = None
     sensors: dict[str, dict] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    # per sensor: the offset used and what the people's motion says it is (kinfuse.fuse.offsets)
+    time_offsets: dict[str, dict] = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -80,7 +83,7 @@ def fuse_streams(
     min_distance_mm: float = 500.0,
     max_range_mm: float | None = 6000.0,
     isolated: str = "confirm",
-    time_offsets: dict[str, int] | None = None,
+    time_offsets: dict[str, int | str] | str | None = None,
     follow: bool = False,
     with_inputs: bool = False,
     weights=None,
@@ -89,10 +92,16 @@ def fuse_streams(
     max_gap_ms: float = 50.0,
     min_confident_joints: int = 1,
     matcher_options: dict | None = None,
+    check_time: bool = True,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
-    stdout, or a .mcap). Returns a FuseSummary; raises FuseError/FormatError/UsageError."""
+    stdout, or a .mcap). Returns a FuseSummary; raises FuseError/FormatError/UsageError.
+
+    time_offsets: per sensor, usec to add to its timestamps (instead of its header's), or
+    "auto" (for one sensor, or as the whole argument for every sensor) to use the offset the
+    people's motion gives. check_time (files only): estimate every offset first and warn where
+    it disagrees with the one used by more than a frame."""
     if matcher not in MATCHERS:
         raise UsageError(f"unknown matcher {matcher!r} (choose {', '.join(MATCHERS)})")
     if isolated not in ISOLATED:
@@ -107,7 +116,12 @@ def fuse_streams(
         extrinsics = read_extrinsics(extrinsics)
     if area is not None:
         area = read_area(area) if isinstance(area, (str, Path)) else as_polygon(area)
+    if time_offsets == "auto":
+        time_offsets = {"*": "auto"}
     time_offsets = dict(time_offsets or {})
+    for s, v in time_offsets.items():
+        if not (v == "auto" or isinstance(v, (int, np.integer))):
+            raise UsageError(f"--time-offset {s}={v!r}: expected whole microseconds or auto")
     summary = FuseSummary(output=str(output), matcher=matcher)
     with contextlib.ExitStack() as stack:
         opened = _open_streams(streams, stack, follow)
@@ -121,7 +135,7 @@ def fuse_streams(
                 raise UsageError(
                     f"{s.info.path}: sensor {s.info.sensor!r} is not in the extrinsics"
                     f"{' ' + ext_path if ext_path else ''} (it has {', '.join(extrinsics.sensors)})")
-        unknown = sorted(set(time_offsets) - seen)
+        unknown = sorted(set(time_offsets) - seen - {"*"})
         if unknown:
             raise UsageError(f"--time-offset names unknown sensor(s) {', '.join(unknown)} "
                              f"(streams have {', '.join(sensors)})")
@@ -132,11 +146,10 @@ def fuse_streams(
                                 f"{opened[0].info.path} ({js.name}); fuse streams of one joint set")
         if reference is not None and reference not in sensors:
             raise UsageError(f"reference sensor {reference!r} is not among {', '.join(sensors)}")
-        timelines = [
-            SensorTimeline(s, time_offsets.get(s.info.sensor, s.info.time_offset_usec),
-                           max_gap_usec=int(max_gap_ms * 1000))
-            for s in opened
-        ]
+        offsets = _time_offsets(streams, opened, extrinsics, time_offsets, reference or sensors[0],
+                                follow, check_time, summary)
+        timelines = [SensorTimeline(s, offsets[s.info.sensor], max_gap_usec=int(max_gap_ms * 1000))
+                     for s in opened]
         poses = RigPoses([extrinsics.sensor_to_world[s] for s in sensors])
         filt = BodyFilter(js.pelvis_index, len(sensors), min_distance_mm, max_range_mm, area,
                           min_confident_joints)
@@ -165,6 +178,51 @@ def fuse_streams(
         _finish(summary, timelines, opened, filt, sensors, m, clock)
         writer.commit()
     return summary
+
+
+def _time_offsets(paths, opened, extrinsics, requested: dict, reference: str, follow: bool,
+                  check: bool, summary: FuseSummary) -> dict[str, int]:
+    """Each sensor's offset to use: --time-offset, else its header's; "auto" takes the estimate
+    from the people's motion. Estimates (files only: they are read twice) go into the summary,
+    with a warning where the offset used is more than a frame away from one."""
+    every = requested.get("*")
+    given = {s.info.sensor: s.info.time_offset_usec for s in opened}
+    auto = set()
+    for sensor in given:
+        v = requested.get(sensor, every)
+        if v == "auto":
+            auto.add(sensor)
+        elif v is not None:
+            given[sensor] = int(v)
+    auto.discard(reference)  # the reference's clock is the master clock
+    rereadable = not follow and all(
+        str(p[0] if isinstance(p, tuple) else p) != "-" for p in paths)
+    if auto and not rereadable:
+        raise UsageError("--time-offset auto needs body stream files (not stdin or --follow): "
+                         "they are read twice")
+    if not (check or auto) or not rereadable or len(given) < 2:
+        return given
+    with contextlib.ExitStack() as stack:
+        estimates = measure_offsets(_open_streams(paths, stack, False),
+                                    extrinsics.sensor_to_world, given, reference)
+    frame_usec = 1e6 / max(opened[0].info.rate_hz, 1.0)
+    for sensor, est in estimates.items():
+        used = given[sensor]
+        if sensor in auto:
+            if est.error_usec is None:
+                summary.warnings.append(f"sensor {sensor}: --time-offset auto could not estimate "
+                                        f"the offset ({est.reason}); kept {used} usec")
+            else:
+                used = est.estimated_usec
+        elif est.error_usec is not None and abs(est.error_usec) > frame_usec:
+            summary.warnings.append(
+                f"sensor {sensor}: its people move as if its time offset were "
+                f"{est.estimated_usec} usec, not {used} ({est.error_usec / 1000:+.0f} ms, more "
+                f"than a frame; from {est.pairs} track pairs against {reference}): check the "
+                f"offset, or pass --time-offset {sensor}={est.estimated_usec} or auto")
+        given[sensor] = used
+        summary.time_offsets[sensor] = dict(est.as_dict(), used_usec=used, auto=sensor in auto)
+    return given
 
 
 def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):

@@ -1,0 +1,309 @@
+"""Time sanity: each sensor's clock offset estimated from how the people it sees move.
+
+The same person moves the same way in every sensor at the same instant. For each sensor against
+the reference, every pair of tracks (one body id of each, placed in the world with the
+extrinsics) is compared over candidate lags: the other track is resampled (linear interpolation)
+at the reference's instants shifted by the lag, and the cost is the mean distance between the
+two, over features that do not change when a tracker swaps left and right (midline joints and
+the midpoints of each left/right pair: real trackers mirror people seen from behind, DESIGN.md).
+The lag that minimises the pooled cost of the pairs that look like one person, refined to
+2 ms, is the sensor's offset error; the estimate is trusted only where the cost curve has
+a clear minimum (someone standing still gives a flat curve and no estimate).
+
+Real behaviour relied on: hardware-synchronised Azure Kinects share a clock up to a constant
+offset (the header's, or --time-offset), so one lag per sensor explains the whole recording; a
+wrong offset shows as the same motion arriving early or late (issue 10: 1 s wrong merged
+silently, 200 ms wrong put the fused wrist 43 mm off the master's).
+
+Hand-written: scipy.signal.correlate needs uniformly sampled, gap-free, single-channel series;
+body tracks have gaps, id restarts and 3-D multi-joint samples, so the cost is computed directly
+(a few hundred lags x a few track pairs, vectorised over time and joints).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinfuse.errors import FormatError
+from kinfuse.skeleton import Confidence, JointSet
+
+DEFAULT_WINDOW_USEC = 30_000_000  # the first 30 s of each stream: enough motion, little reading
+DEFAULT_MAX_LAG_USEC = 3_000_000  # offsets beyond 3 s are not a wrong constant, they are a bug
+MIN_OVERLAP = 60  # samples (2 s at 30 Hz) a track pair must share to be compared
+PAIR_GATE_MM = 250.0  # one person in two calibrated sensors: midline features this close
+SMOOTH_SAMPLES = 5  # 1/6 s at 30 Hz: keeps squats and steps, drops per-frame tracker noise
+CLIP_MM = 500.0  # per-instant distances are clipped: one bad instant cannot dominate
+MIN_CONTRAST_MM = 15.0  # the cost at the best lag must be this far below the typical lag's
+
+
+@dataclass
+class OffsetEstimate:
+    """What the motion says about one sensor's offset against the reference.
+
+    given_usec: the offset the streams/--time-offset gave; error_usec: what to add to it (None
+    when the motion could not tell); pairs: track pairs that were one person; contrast_mm: how
+    far the best lag's cost is below the median lag's; cost_mm at the best lag."""
+
+    sensor: str
+    given_usec: int
+    error_usec: int | None = None
+    pairs: int = 0
+    contrast_mm: float = 0.0
+    cost_mm: float = float("nan")
+    reason: str = ""
+
+    @property
+    def estimated_usec(self) -> int | None:
+        return None if self.error_usec is None else self.given_usec + self.error_usec
+
+    def as_dict(self) -> dict:
+        return {"given_usec": self.given_usec, "estimated_usec": self.estimated_usec,
+                "error_usec": self.error_usec, "pairs": self.pairs,
+                "contrast_mm": round(self.contrast_mm, 1),
+                "cost_mm": None if np.isnan(self.cost_mm) else round(self.cost_mm, 1),
+                "reason": self.reason}
+
+
+# The joints that move most in squats, lunges, arm raises and steps, and the trunk (hands,
+# feet and face add little motion and most of the tracker's noise).
+_FEATURE_WORDS = ("pelvis", "spinebase", "spinechest", "spineshoulder", "neck", "head", "wrist",
+                  "elbow", "knee", "ankle", "shoulder", "hip")
+
+
+def mirror_free_features(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray]:
+    """Joint index pairs (a, b) whose midpoint is the same whichever way left and right are
+    labelled: midline joints with themselves, left/right pairs once (the joints of
+    _FEATURE_WORDS where the joint set has them, else all)."""
+    j = np.arange(joint_set.n_joints)
+    m = joint_set.mirror
+    keep = j <= m
+    names = [n.lower().replace("_", "") for n in joint_set.joint_names]
+    chosen = keep & np.array([any(w in n for w in _FEATURE_WORDS) for n in names])
+    if chosen.sum() >= 4:
+        keep = chosen
+    return j[keep], m[keep]
+
+
+class TrackRecorder:
+    """Collects, per body id, master times and mirror-free features (in the world) of one
+    sensor's first `window_usec` of frames."""
+
+    def __init__(self, joint_set: JointSet, sensor_to_world: np.ndarray,
+                 window_usec: int = DEFAULT_WINDOW_USEC):
+        self.a, self.b = mirror_free_features(joint_set)
+        T = np.asarray(sensor_to_world, float)
+        self.R, self.t = T[:3, :3], T[:3, 3]
+        self.window_usec = window_usec
+        self.first: int | None = None
+        self._rows: dict[int, list] = {}
+        self.frames = 0
+
+    def add(self, t_usec: int, ids: np.ndarray, positions_mm: np.ndarray,
+            confidence: np.ndarray) -> bool:
+        """Take one frame (times on the master clock); False once past the window."""
+        if self.first is None:
+            self.first = t_usec
+        if t_usec - self.first > self.window_usec:
+            return False
+        self.frames += 1
+        if not len(ids):
+            return True
+        ok = (confidence[:, self.a] >= Confidence.LOW) & (confidence[:, self.b] >= Confidence.LOW)
+        mid = 0.5 * (positions_mm[:, self.a] + positions_mm[:, self.b])
+        mid[~ok] = np.nan  # to the world in one product per track, in tracks()
+        for k, bid in enumerate(ids.tolist()):
+            self._rows.setdefault(bid, []).append((t_usec, mid[k]))
+        return True
+
+    def tracks(self, min_samples: int = MIN_OVERLAP) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(times (n,), features (n, F, 3)) per body id seen at least min_samples times."""
+        out = []
+        for rows in self._rows.values():
+            if len(rows) >= min_samples:
+                world = np.stack([r[1] for r in rows]) @ self.R.T + self.t
+                out.append((np.array([r[0] for r in rows], np.int64), _smooth(world)))
+        return out
+
+
+def _smooth(X: np.ndarray, width: int = SMOOTH_SAMPLES) -> np.ndarray:
+    """Box-filtered features (NaN-aware) over `width` samples. Both sides are smoothed alike, so
+    interpolating one of them between samples (a lag of part of a frame) no longer averages its
+    noise away more than the other's: without it the best lag leans to half a frame."""
+    ok = ~np.isnan(X)
+    k = np.ones(width)
+    num = np.apply_along_axis(np.convolve, 0, np.where(ok, X, 0.0), k, "same")
+    den = np.apply_along_axis(np.convolve, 0, ok.astype(float), k, "same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, np.nan)
+
+
+def _resample(t: np.ndarray, X: np.ndarray, q: np.ndarray, max_gap_usec: float) -> np.ndarray:
+    """X (n, F, 3) sampled at times t (increasing), linearly interpolated at q (m,); NaN outside
+    the track or across gaps longer than max_gap_usec."""
+    i = np.searchsorted(t, q, side="right")
+    inside = (i > 0) & (i < len(t))
+    i = np.clip(i, 1, len(t) - 1)
+    t0, t1 = t[i - 1], t[i]
+    inside &= (t1 - t0) <= max_gap_usec
+    w = ((q - t0) / np.maximum(t1 - t0, 1))[..., None, None]
+    out = X[i - 1] + w * (X[i] - X[i - 1])
+    out[~inside] = np.nan
+    return out
+
+
+def _pair_cost(ref, other, lags: np.ndarray, max_gap_usec: float, decimate: int = 1):
+    """Per lag: mean clipped feature distance between the reference track (every `decimate`-th
+    sample) and the other track shifted by the lag (other's time t - lag against reference time
+    t), and how many reference samples that covers."""
+    tr, Xr = ref
+    to, Xo = other
+    cost = np.full(len(lags), np.nan)
+    used = np.zeros(len(lags), np.int64)
+    lo, hi = to[0] + lags.min(), to[-1] + lags.max()
+    sel = (tr >= lo) & (tr <= hi)
+    if sel.sum() < MIN_OVERLAP:
+        return cost, used
+    tr, Xr = tr[sel][::decimate], Xr[sel][::decimate]
+    need = max(MIN_OVERLAP // decimate, 2)
+    for k, lag in enumerate(lags.tolist()):
+        Y = _resample(to, Xo, tr - lag, max_gap_usec)
+        d = np.sqrt(((Xr - Y) ** 2).sum(-1))  # (n, F), NaN where either is missing
+        ok = ~np.isnan(d)
+        cnt = ok.sum(1)
+        good = cnt > 0
+        n = int(good.sum())
+        if n >= need:
+            per_t = np.where(ok, d, 0.0).sum(1)[good] / cnt[good]
+            cost[k] = np.minimum(per_t, CLIP_MM).mean()
+            used[k] = n * decimate
+    return cost, used
+
+
+def _rough_min(ref, other, lags: np.ndarray, max_gap_usec: float) -> float:
+    """The smallest mean distance between the two tracks' centroids (every 10th reference
+    instant) over the lags, all lags at once: a cheap test of whether they can be one person."""
+    tr, Xr = ref
+    to, Xo = other
+    cr = np.nanmean(Xr[::10], axis=1, keepdims=True) if Xr.size else Xr
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: nothing confident
+        co = np.nanmean(Xo, axis=1, keepdims=True)
+        Y = _resample(to, co, tr[::10][None] - lags[:, None], max_gap_usec)  # (L, n, 1, 3)
+        d = np.sqrt(((cr[None] - Y) ** 2).sum(-1))[..., 0]  # (L, n)
+        ok = ~np.isnan(d)
+        n = ok.sum(1)
+        m = np.where(n >= max(MIN_OVERLAP // 10, 2),
+                     np.minimum(np.where(ok, d, 0.0), CLIP_MM).sum(1) / np.maximum(n, 1), np.inf)
+    return float(m.min()) if len(m) else np.inf
+
+
+def estimate_offset(ref_tracks, other_tracks, sensor: str, given_usec: int, period_usec: float,
+                    max_lag_usec: float = DEFAULT_MAX_LAG_USEC) -> OffsetEstimate:
+    """The lag (usec, to add to the other sensor's offset) that best lines up its tracks with the
+    reference's: a coarse search every frame over +-max_lag, then 2 ms steps around the best."""
+    est = OffsetEstimate(sensor, int(given_usec))
+    if not ref_tracks or not other_tracks:
+        est.reason = "no tracks long enough in both sensors"
+        return est
+    max_gap = 2.5 * period_usec
+    step = period_usec  # smoothed tracks: the cost changes little within a frame
+    n = int(max_lag_usec // step)
+    coarse = np.arange(-n, n + 1) * step
+    curves = []  # per plausible pair: (cost over the coarse lags, weight)
+    pairs = []
+    rough = coarse[::6]  # every 3 frames: a person moves < 0.1 m in between
+    for a in ref_tracks:
+        for b in other_tracks:
+            if _rough_min(a, b, rough, max_gap) > PAIR_GATE_MM + 100.0:
+                continue  # never near each other at any lag: two different people
+            c, used = _pair_cost(a, b, coarse, max_gap, decimate=4)
+            if np.isnan(c).all() or np.nanmin(c) > PAIR_GATE_MM:
+                continue
+            curves.append((c, used))
+            pairs.append((a, b))
+    if not curves:
+        est.reason = "no track pair close enough to be one person at any lag"
+        return est
+    pooled = _pool(curves)
+    if np.isnan(pooled).all():
+        est.reason = "no lag where the pairs overlap"
+        return est
+    k = int(np.nanargmin(pooled))
+    est.contrast_mm = float(np.nanmedian(pooled) - pooled[k])
+    est.pairs = len(pairs)
+    if est.contrast_mm < MIN_CONTRAST_MM:
+        est.reason = "too little motion to tell (the cost hardly changes with the lag)"
+        est.cost_mm = float(pooled[k])
+        return est
+    fine = coarse[k] + np.arange(-step, step + 1, 2000.0)
+    fc = _pool([_pair_cost(a, b, fine, max_gap) for a, b in pairs])
+    if np.isnan(fc).all():
+        best = coarse[k]
+        est.cost_mm = float(pooled[k])
+    else:
+        i = int(np.nanargmin(fc))
+        best = fine[i]
+        est.cost_mm = float(fc[i])
+    est.error_usec = int(round(best))
+    return est
+
+
+def _pool(curves) -> np.ndarray:
+    """Pairs' cost curves into one: per lag the sample-weighted mean over the pairs defined
+    there, each pair's cost capped at the pair gate (a wrong pair adds a constant, not a dip)."""
+    num = np.zeros(len(curves[0][0]))
+    den = np.zeros_like(num)
+    for c, used in curves:
+        ok = ~np.isnan(c)
+        num[ok] += np.minimum(c[ok], PAIR_GATE_MM) * used[ok]
+        den[ok] += used[ok]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, np.nan)
+
+
+def estimate_offsets(recorders: dict[str, TrackRecorder], given: dict[str, int], reference: str,
+                     period_usec: float,
+                     max_lag_usec: float = DEFAULT_MAX_LAG_USEC) -> dict[str, OffsetEstimate]:
+    """Every sensor's estimate against the reference (whose own error is 0 by definition)."""
+    ref_tracks = recorders[reference].tracks()
+    out = {reference: OffsetEstimate(reference, int(given.get(reference, 0)), 0,
+                                     reason="reference")}
+    for s, rec in recorders.items():
+        if s == reference:
+            continue
+        out[s] = estimate_offset(ref_tracks, rec.tracks(), s, int(given.get(s, 0)), period_usec,
+                                 max_lag_usec)
+    return out
+
+
+def measure_offsets(streams, sensor_to_world: dict, given: dict[str, int], reference: str,
+                    window_usec: int = DEFAULT_WINDOW_USEC,
+                    max_lag_usec: float = DEFAULT_MAX_LAG_USEC) -> dict[str, OffsetEstimate]:
+    """Read the first `window_usec` of each (freshly opened) body stream, on the master clock
+    with the `given` offsets, and estimate every sensor's offset error against `reference`."""
+    recorders: dict[str, TrackRecorder] = {}
+    period = None
+    for stream in streams:
+        info = stream.info
+        rec = recorders[info.sensor] = TrackRecorder(info.joint_set,
+                                                     sensor_to_world[info.sensor], window_usec)
+        off = int(given.get(info.sensor, 0))
+        step = 1e6 / info.rate_hz
+        first = last = None
+        try:
+            for i, f in enumerate(stream):
+                t = (int(f.timestamp_usec) if info.has_timestamps else int(round(i * step))) + off
+                if not rec.add(t, f.ids, f.positions_mm, f.confidence):
+                    break
+                first = t if first is None else first
+                last = t
+        except FormatError:
+            pass  # the frames before the damage still count; fusing reports the damage itself
+        if info.sensor == reference and rec.frames > 1:
+            period = (last - first) / (rec.frames - 1)
+    if period is None or not period > 0:
+        period = 1e6 / 30.0
+    return estimate_offsets(recorders, given, reference, period, max_lag_usec)
