@@ -1,17 +1,32 @@
-"""fuse: quality on simulated sessions with ground truth (both matchers), and speed.
+"""fuse: quality on simulated sessions with ground truth (every matcher), and speed.
 
-Quality bars (issue 5) on the simulator's `crowd` (3 sensors, 8 people) and `facing` (2 sensors
-facing each other, 3 people) scenes (seeds 1-3, 60 s each, the worst seed against each bar;
---quick: seed 1, 20 s), each fused with the true extrinsics by both matchers and scored with
-kinfuse.score (the code `inspect --truth` runs). The bars are the default `tracked` matcher's;
-`paper` (frame-to-frame ids by design) is measured beside it for comparison.
+Quality (issues 5 and 10). Scenes: `exercise` (one person exercising in place, 2 sensors ~45 deg
+apart), `stepback` (people walking backwards and forwards, turning in place), `facing` with 3
+people (2 sensors facing each other) and `crowd` (3 sensors, 8 people); each fused with the true
+extrinsics in two worlds, `floor` (the simulator's, z up) and `sensor` (the same poses with
+sensor0's camera frame as the world: y down, what a calibration without a floor gives), by every
+matcher: `tracked`, `paper` and, where fuse_streams has it, the paper's method as written
+(`paper-exact`). Scored with kinfuse.score (what `inspect --truth` runs):
+- mirrored_rate: % of fused person-frames closer to the left/right-swapped truth than to the
+  truth (the note gives the same rate of each sensor's own bodies);
+- MPJPE fused / single-sensor (mm), and tracked's over paper's (issue 10: tracked <= paper);
+- shin_std_ratio, forearm_std_ratio: the fused limb length's std over time (per person, worse
+  side) over the steadier sensor's (<= 1.1);
+- jitter_ratio: mean |second difference| of wrists and ankles over consecutive frames, fused over
+  the smoothest sensor's (< 1);
+- ids: distinct fused ids against true people, and id switches.
+Issue 5's bars (duplicates, misses, wrong merges, merge recall, id switches, MPJPE ratio) stay on
+crowd and facing (floor world, tracked). `make bench` (quick): seed 1, 20 s per scene (about two
+minutes of quality); `make bench-full`: seeds 1-3, 60 s, the worst seed against each bar.
 
 Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), pinned to
 one core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures
 the neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
 with orjson (interleaved in the same run, medians), with how much of fuse its own reading and
-writing take; peak memory (max RSS of a fresh process) for a 10-minute input against a 1-minute
-one (after a warm-up run, so that compiling numba kernels is not what is measured).
+writing take; the time check before fusing (kinfuse.fuse.offsets, a fixed cost per run: it reads
+the first 30 s of every stream) is measured on its own and left out of the per-frame figures;
+peak memory (max RSS of a fresh process) for a 10-minute input against a 1-minute one (after a
+warm-up run, so that compiling kernels is not what is measured).
 """
 
 from __future__ import annotations
@@ -34,10 +49,6 @@ QUALITY_BARS = [
     ("id_switches_per_person_minute", "<=", 0.2, "per person-minute"),
     ("mpjpe_ratio", "<=", 0.65, "x single-sensor"),
 ]
-
-
-def _ok(value, op, target):
-    return value <= target if op == "<=" else value >= target
 
 
 # --- speed -------------------------------------------------------------------------------------
@@ -91,11 +102,11 @@ def _stages(inputs: list[Path], fused: Path, out: Path) -> tuple[float, float]:
     return read, write
 
 
-def _fuse_once(inputs, extrinsics, out, matcher) -> tuple[float, int]:
+def _fuse_once(inputs, extrinsics, out, matcher, check_time=False) -> tuple[float, int]:
     from kinfuse.fuse import fuse_streams
 
     t0 = time.process_time()
-    summary = fuse_streams(inputs, extrinsics, out, matcher=matcher)
+    summary = fuse_streams(inputs, extrinsics, out, matcher=matcher, check_time=check_time)
     return time.process_time() - t0, summary.frames
 
 
@@ -148,8 +159,14 @@ def speed_rows(quick: bool) -> list[dict]:
                 read, write = _stages(inputs, fused, short / "rewritten.jsonl")
                 read_t.append(read)
                 write_t.append(write)
-            f_med, b_med, r_med, w_med = (sorted(x)[len(x) // 2]
-                                          for x in (fuse_t, base_t, read_t, write_t))
+            checked = [_fuse_once(inputs, ext, fused, matcher, check_time=True)[0]
+                       for _ in range(3)]
+            f_med, b_med, r_med, w_med, c_med = (sorted(x)[len(x) // 2]
+                                                 for x in (fuse_t, base_t, read_t, write_t, checked))
+            rows.append({"name": f"{matcher}: time check before fusing (fixed cost per run)",
+                         "value": round(max(c_med - f_med, 0.0), 3), "unit": "s",
+                         "note": f"{matcher}: fuse with the check {c_med:.2f} s, without "
+                                 f"{f_med:.2f} s ({frames} frames)"})
             fps = frames / f_med
             ratio = f_med / b_med
             rows.append({"name": f"{matcher}: fused frames/s (2 sensors x 6 people, JSONL)",
@@ -184,14 +201,14 @@ def speed_rows(quick: bool) -> list[dict]:
 # --- quality -----------------------------------------------------------------------------------
 
 
-def _write_sim_session(scene: str, seconds: float, seed: int, d: Path) -> list[Path]:
+def _write_sim_session(scene: str, seconds: float, seed: int, d: Path, **options) -> list[Path]:
     """A simulated session on disk: one body stream per sensor, truth and true extrinsics."""
     from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
     from kinfuse.io.extrinsics import write_extrinsics
     from kinfuse.io.truth import TruthWriter
     from kinfuse.record.sim import simulate
 
-    sim = simulate(scene, seed=seed, seconds=seconds, depth=False)
+    sim = simulate(scene, seed=seed, seconds=seconds, depth=False, **options)
     (d / "truth").mkdir(parents=True, exist_ok=True)
     paths = []
     for s in sim.sensor_ids:
@@ -207,59 +224,149 @@ def _write_sim_session(scene: str, seconds: float, seed: int, d: Path) -> list[P
     return paths
 
 
+def sensor_world(extrinsics, reference: str):
+    """The same rig with `reference`'s camera frame (x right, y down, z forward) as the world:
+    what a calibration without a floor gives. Scoring maps it back through the reference."""
+    import numpy as np
+
+    from kinfuse.io.extrinsics import Extrinsics
+
+    to_ref = np.linalg.inv(extrinsics.sensor_to_world[reference])
+    return Extrinsics({s: to_ref @ T for s, T in extrinsics.sensor_to_world.items()},
+                      {"frame": "sensor", "units": "mm", "reference": reference})
+
+
+# Scenes of issue 10 (people exercising in place, stepping back, two sensors facing each other
+# with three people) and issue 5's crowd; scenes this simulator does not have are skipped.
+SCENES = (("exercise", {}), ("stepback", {}), ("facing", {"people": 3}), ("crowd", {}))
+WORLDS = ("floor", "sensor")
 SEEDS = (1, 2, 3)
+ISSUE10_BARS = [  # (figure, op, target, unit): the worst seed against each
+    ("mirrored_rate", "<=", 0.01, "%"),
+    ("shin_std_ratio", "<=", 1.1, "x steadier sensor"),
+    ("forearm_std_ratio", "<=", 1.1, "x steadier sensor"),
+    ("jitter_ratio", "<", 1.0, "x smoothest sensor"),
+]
+
+
+def _matchers():
+    """(label, fuse_streams keywords) of every matcher variant this kinfuse has."""
+    import inspect
+
+    from kinfuse.fuse import fuse_streams
+
+    found = [("tracked", {"matcher": "tracked"}), ("paper", {"matcher": "paper"})]
+    if "paper_exact" in inspect.signature(fuse_streams).parameters:
+        found.append(("paper-exact", {"matcher": "paper", "paper_exact": True}))
+    return found
 
 
 def _worst(values: list[float], op: str) -> float:
-    return max(values) if op == "<=" else min(values)
+    return max(values) if op in ("<=", "<") else min(values)
+
+
+def _ok(value, op, target):
+    import math
+
+    if isinstance(value, float) and math.isnan(value):
+        return False
+    return {"<=": value <= target, "<": value < target, ">=": value >= target}[op]
+
+
+def _fmt_ids(f: dict) -> str:
+    return f"{f['people_out']} ids for {f['people_true']} people, {f['id_switches']} switches"
 
 
 def quality_rows(quick: bool) -> list[dict]:
-    """Per scene and matcher, each bar's worst value over the seeds (--quick: seed 1, 20 s)."""
+    """Per scene, world and matcher, each bar's worst value over the seeds (quick: seed 1, 20 s;
+    full: seeds 1-3, 60 s)."""
+    from kinfuse.errors import UsageError
     from kinfuse.fuse import fuse_streams
+    from kinfuse.io.extrinsics import read_extrinsics
     from kinfuse.score import score_fused
 
     seconds = 20.0 if quick else 60.0
     seeds = SEEDS[:1] if quick else SEEDS
+    matchers = _matchers()
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuse_q_"))
     try:
-        for scene in ("crowd", "facing"):
-            scores: dict[str, list[dict]] = {"tracked": [], "paper": []}
+        for scene, options in SCENES:
+            scores: dict[tuple[str, str], list[dict]] = {}
             n_sensors = 0
-            for seed in seeds:
-                d = tmp / f"{scene}_{seed}"
-                paths = _write_sim_session(scene, seconds, seed, d)
-                n_sensors = len(paths)
-                for matcher, found in scores.items():
-                    out = d / f"fused_{matcher}.jsonl"
-                    fuse_streams(paths, d / "truth" / "extrinsics.json", out, matcher=matcher)
-                    found.append(score_fused(out, d))
-                shutil.rmtree(d, ignore_errors=True)
-            for matcher, found in scores.items():
-                where = (f"{scene} ({n_sensors} sensors, {seconds:.0f} s, "
-                         f"{'seed' if len(seeds) == 1 else 'worst of seeds'} "
-                         f"{','.join(map(str, seeds))}), {matcher}")
-                for name, op, target, unit in QUALITY_BARS:
+            try:
+                for seed in seeds:
+                    d = tmp / f"{scene}_{seed}"
+                    paths = _write_sim_session(scene, seconds, seed, d, **options)
+                    n_sensors = len(paths)
+                    truth_ext = read_extrinsics(d / "truth" / "extrinsics.json")
+                    for world in WORLDS:
+                        ext = truth_ext if world == "floor" else sensor_world(
+                            truth_ext, paths[0].name.split(".")[0])
+                        for label, kw in matchers:
+                            out = d / f"fused_{world}_{label}.jsonl"
+                            summary = fuse_streams(paths, ext, out, **kw)
+                            f = score_fused(out, d)
+                            f["people_out"] = summary.people
+                            f["people_true"] = _true_people(d)
+                            scores.setdefault((world, label), []).append(f)
+                    shutil.rmtree(d, ignore_errors=True)
+            except UsageError as e:  # a scene this simulator does not have
+                rows.append({"name": f"{scene}: skipped", "value": "-", "unit": "",
+                             "note": str(e)})
+                continue
+            rows += _scene_rows(scene, n_sensors, seconds, seeds, scores, matchers)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
+
+
+def _true_people(d: Path) -> int:
+    from kinfuse.io.truth import TruthReader
+
+    with TruthReader(d / "truth" / "people.jsonl") as r:
+        return len(r.header.get("people", []))
+
+
+def _scene_rows(scene, n_sensors, seconds, seeds, scores, matchers) -> list[dict]:
+    rows = []
+    seed_text = (f"{'seed' if len(seeds) == 1 else 'worst of seeds'} "
+                 f"{','.join(map(str, seeds))}")
+    for world in WORLDS:
+        for label, _ in matchers:
+            found = scores[world, label]
+            where = f"{scene} ({n_sensors} sensors, {seconds:.0f} s, {seed_text}), {world} world, {label}"
+            for name, op, target, unit in ISSUE10_BARS:
+                value = _worst([f[name] for f in found], op)
+                shown, goal = (value * 100, target * 100) if unit == "%" else (value, target)
+                rows.append({"name": f"{where}: {name}", "value": round(shown, 3), "unit": unit,
+                             "target": f"{op} {goal:g}", "ok": _ok(value, op, target)})
+            if world == "floor" and scene in ("crowd", "facing") and label == "tracked":
+                for name, op, target, unit in QUALITY_BARS:  # issue 5's bars, as before
                     value = _worst([f[name] for f in found], op)
                     shown, goal = (value * 100, target * 100) if unit == "%" else (value, target)
                     rows.append({"name": f"{where}: {name}", "value": round(shown, 3),
                                  "unit": unit, "target": f"{op} {goal:g}",
                                  "ok": _ok(value, op, target)})
-                worst = max(found, key=lambda f: f["mpjpe_ratio"])
-                per_seed = "; ".join(
-                    f"seed {seed}: {f['person_frames']} person-frames "
-                    f"({f['multi_sensor_person_frames']} seen by several sensors), "
-                    f"{f['id_switches']} id switches, MPJPE {f['mpjpe_fused_mm']:.1f} / "
-                    f"{f['mpjpe_single_mm']:.1f} mm, flips repaired {f['flip_recall']:.1%} "
-                    f"(precision {f['flip_precision']:.1%}), mirrored output "
-                    f"{f['mirrored_rate']:.2%}" for seed, f in zip(seeds, found, strict=True))
-                rows.append({"name": f"{where}: MPJPE fused / single-sensor (worst ratio)",
-                             "value": f"{worst['mpjpe_fused_mm']:.1f} / "
-                                      f"{worst['mpjpe_single_mm']:.1f}", "unit": "mm",
-                             "note": f"{scene}, {matcher}: {per_seed}"})
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            per_seed = "; ".join(
+                f"seed {seed}: MPJPE {f['mpjpe_fused_mm']:.1f} / {f['mpjpe_single_mm']:.1f} mm, "
+                f"mirrored {f['mirrored_rate']:.2%} (sensors "
+                + ", ".join(f"{v:.1%}" for v in f["mirrored_single_rate"].values())
+                + f"), shin std {f['shin_std_ratio']:.2f}x, forearm {f['forearm_std_ratio']:.2f}x,"
+                f" jitter {f['jitter_fused_mm']:.1f} mm ({f['jitter_ratio']:.2f}x), "
+                f"relabelled {f['flip_precision']:.0%} right, {_fmt_ids(f)}"
+                for seed, f in zip(seeds, found, strict=True))
+            worst = max(found, key=lambda f: f["mpjpe_fused_mm"])
+            rows.append({"name": f"{where}: MPJPE fused / single-sensor (worst seed)",
+                         "value": f"{worst['mpjpe_fused_mm']:.1f} / {worst['mpjpe_single_mm']:.1f}",
+                         "unit": "mm", "note": f"{scene}, {world}, {label}: {per_seed}"})
+        if ("tracked" in dict(matchers)) and ("paper" in dict(matchers)):
+            tracked = [f["mpjpe_fused_mm"] for f in scores[world, "tracked"]]
+            paper = [f["mpjpe_fused_mm"] for f in scores[world, "paper"]]
+            ratio = max(t / p for t, p in zip(tracked, paper, strict=True))
+            rows.append({"name": f"{scene} ({seed_text}), {world} world: tracked MPJPE / paper "
+                                 "MPJPE (worst seed)", "value": round(ratio, 3), "unit": "x",
+                         "target": "<= 1", "ok": ratio <= 1.0})
     return rows
 
 

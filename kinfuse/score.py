@@ -12,8 +12,17 @@ instant) and per person seen by at least one sensor:
   confidence above NONE, next to the same figure for every sensor's own bodies (placed in the
   world with the true extrinsics, so calibration error is not held against a single sensor);
 - flips: of the sources the truth marks as mirrored, how many fuse relabelled (recall), and how
-  many relabellings were right (precision); mirrored_rate: fused bodies closer to the mirrored
-  truth than to the truth.
+  many relabellings were right (precision); mirrored_rate: fused bodies (one per person-frame)
+  closer to the mirrored truth than to the truth, next to the same rate of every sensor's own
+  bodies (mirrored_single_rate: how often the trackers themselves swap left and right);
+- bone stability: per true person, the standard deviation over time of the shin (knee-ankle)
+  and forearm (elbow-wrist) lengths, left and right, over frames where both joints are above
+  NONE, of the fused body and of each sensor's own bodies (people-weighted by frames);
+  `shin_std_ratio` / `forearm_std_ratio`: the fused std over the steadier sensor's, the worse
+  side (<= 1: fused limbs are no less stable than the best single view);
+- jitter: mean |second difference| (mm) of the wrist and ankle positions of a person over
+  three consecutive frames (each step one frame period), fused and per sensor;
+  `jitter_ratio`: the fused jitter over the smoothest sensor's (< 1: smoother than any sensor).
 """
 
 from __future__ import annotations
@@ -36,6 +45,85 @@ from kinfuse.io.truth import TruthReader
 from kinfuse.skeleton import Confidence
 
 TIME_TOLERANCE_USEC = 17_000  # half a 30 Hz frame
+
+# Bones whose length must not vary (rigid limbs) and the joints whose jitter is scored, by the
+# names of either joint set.
+_BONES = {"shin": (("KNEE", "ANKLE"), ("Knee", "Ankle")),
+          "forearm": (("ELBOW", "WRIST"), ("Elbow", "Wrist"))}
+_JITTER = (("WRIST", "ANKLE"), ("Wrist", "Ankle"))
+
+
+def _limb_joints(joint_set) -> tuple[dict[str, tuple[int, int]], list[int]]:
+    """{"shin_left": (knee, ankle), ...} and the wrist and ankle indices of a joint set."""
+    names = joint_set.joint_names
+    upper = "KNEE_LEFT" in names
+    bones = {}
+    for bone, (caps, camel) in _BONES.items():
+        a, b = caps if upper else camel
+        for side, suffix in (("left", "_LEFT" if upper else "Left"),
+                             ("right", "_RIGHT" if upper else "Right")):
+            if a + suffix in names and b + suffix in names:
+                bones[f"{bone}_{side}"] = (joint_set.index(a + suffix), joint_set.index(b + suffix))
+    jitter = [joint_set.index(n + sfx) for n in (_JITTER[0] if upper else _JITTER[1])
+              for sfx in (("_LEFT", "_RIGHT") if upper else ("Left", "Right")) if n + sfx in names]
+    return bones, jitter
+
+
+class _Limbs:
+    """Per (source, true person): times, bone lengths (NaN where a joint is NONE) and the jitter
+    joints' positions and confidences, gathered frame by frame, then summarised."""
+
+    def __init__(self, joint_set):
+        self.bones, self.jitter = _limb_joints(joint_set)
+        self._a = np.array([a for a, _ in self.bones.values()], np.int64)
+        self._b = np.array([b for _, b in self.bones.values()], np.int64)
+        self.rows: dict[tuple[str, int], list] = {}
+
+    def add(self, source: str, person: int, t_usec: int, pos: np.ndarray, conf: np.ndarray):
+        ok = (conf[self._a] > Confidence.NONE) & (conf[self._b] > Confidence.NONE)
+        length = np.where(ok, np.linalg.norm(pos[self._a] - pos[self._b], axis=1), np.nan)
+        jit = np.where((conf[self.jitter] > Confidence.NONE)[:, None], pos[self.jitter], np.nan)
+        self.rows.setdefault((source, person), []).append((t_usec, length, jit))
+
+    def summary(self, frame_usec: float) -> dict:
+        """{"bone_std_mm": {bone: {source: std}}, "jitter_mm": {source: mean}}."""
+        std_num: dict = {}
+        std_den: dict = {}
+        jit_sum: dict = {}
+        jit_n: dict = {}
+        for (source, _), rows in self.rows.items():
+            rows.sort(key=lambda r: r[0])
+            t = np.array([r[0] for r in rows], np.int64)
+            L = np.stack([r[1] for r in rows])  # (n, bones)
+            for k, bone in enumerate(self.bones):
+                x = L[:, k][~np.isnan(L[:, k])]
+                if len(x) >= 10:
+                    key = (bone, source)
+                    std_num[key] = std_num.get(key, 0.0) + float(x.std()) * len(x)
+                    std_den[key] = std_den.get(key, 0) + len(x)
+            if len(t) >= 3:
+                X = np.stack([r[2] for r in rows])  # (n, K, 3)
+                dt = np.diff(t)
+                steady = (np.abs(dt[:-1] - frame_usec) < 0.25 * frame_usec) & (
+                    np.abs(dt[1:] - frame_usec) < 0.25 * frame_usec)
+                d2 = np.linalg.norm(X[2:] - 2 * X[1:-1] + X[:-2], axis=2)[steady]  # (m, K)
+                d2 = d2[~np.isnan(d2)]
+                jit_sum[source] = jit_sum.get(source, 0.0) + float(d2.sum())
+                jit_n[source] = jit_n.get(source, 0) + len(d2)
+        bone_std: dict[str, dict[str, float]] = {}
+        for (bone, source), n in std_den.items():
+            bone_std.setdefault(bone, {})[source] = round(std_num[bone, source] / n, 2)
+        jitter = {s: round(jit_sum[s] / n, 2) for s, n in jit_n.items() if n}
+        return {"bone_std_mm": bone_std, "jitter_mm": jitter}
+
+
+def _ratio_to_best(per_source: dict, fused_key: str = "fused") -> float:
+    """The fused figure over the smallest single-sensor one (NaN when either is missing)."""
+    fused = per_source.get(fused_key)
+    singles = [v for k, v in per_source.items() if k != fused_key and v == v]
+    if fused is None or not singles or min(singles) <= 0:
+        return math.nan
+    return round(fused / min(singles), 4)
 
 
 def session_files(session_dir) -> dict:
@@ -123,6 +211,7 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
     t_first = t_last = None
     with FusedReader(fused_path) as fused, TruthReader(files["people"]) as truth:
         mirror = truth.joint_set.mirror
+        limbs = _Limbs(truth.joint_set)
         if fused.info.joint_set is not truth.joint_set:
             raise FormatError(fused_path, "line 1", f"joint set {fused.info.joint_set.name} "
                               f"differs from the truth's {truth.joint_set.name}")
@@ -140,9 +229,13 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
             prev_t = tf.timestamp_usec
             t_first = tf.timestamp_usec if t_first is None else t_first
             t_last = tf.timestamp_usec
-            _score_frame(frame, tf, mirror, c, err_fused, last_id)
+            _score_frame(frame, tf, mirror, c, err_fused, last_id, limbs)
     frame_s = (float(np.median(period)) if period else 33_333) / 1e6
-    single = _single_sensor_errors(files, t_first, t_last, tolerance_usec)
+    mirrored_single: Counter = Counter()
+    single = _single_sensor_errors(files, t_first, t_last, tolerance_usec, limbs, mirror,
+                                   mirrored_single)
+    stability = limbs.summary(frame_s * 1e6)
+    bone_ratios = {bone: _ratio_to_best(v) for bone, v in stability["bone_std_mm"].items()}
     seen = c["person_frames"]
     multi = c["multi_person_frames"]
     person_minutes = seen * frame_s / 60
@@ -175,11 +268,24 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
         "flip_precision": rate(c["flips_repaired"], c["relabelled_sources"])
         if c["relabelled_sources"] else 1.0,
         "mirrored_rate": rate(c["mirrored"], c["scored_bodies"]),
+        "mirrored_single_rate": {s: round(rate(mirrored_single[s], mirrored_single[s, "n"]), 4)
+                                 for s in single},
+        "shin_std_ratio": _worst_ratio(bone_ratios, "shin"),
+        "forearm_std_ratio": _worst_ratio(bone_ratios, "forearm"),
+        "bone_std_mm": stability["bone_std_mm"],
+        "jitter_fused_mm": stability["jitter_mm"].get("fused", math.nan),
+        "jitter_single_mm": {s: v for s, v in stability["jitter_mm"].items() if s != "fused"},
+        "jitter_ratio": _ratio_to_best(stability["jitter_mm"]),
         "unknown_sources": c["unknown_sources"],
     }
 
 
-def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict):
+def _worst_ratio(ratios: dict, bone: str) -> float:
+    found = [v for k, v in ratios.items() if k.startswith(bone + "_") and v == v]
+    return max(found) if found else math.nan
+
+
+def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict, limbs: _Limbs):
     owner_of: dict[tuple[str, int], int] = {}
     truth_sources: dict[int, set] = {}
     flipped: set[tuple[str, int]] = set()
@@ -237,8 +343,11 @@ def _score_frame(frame, tf, mirror, c: Counter, err_fused: list, last_id: dict):
             if any({(s, bid) for s, bid, _ in frame.sources[b]} >= srcs for b, _ in mine):
                 c["fully_merged"] += 1
         if pid in owners:  # the id of the body that is mostly this person (kept if a duplicate)
-            ranked = sorted((-n, int(frame.ids[b])) for n, b in owners[pid])  # most sources,
-            ids = [fid for _, fid in ranked]  # then the oldest (smallest) id
+            ranked = sorted((-n, int(frame.ids[b]), b) for n, b in owners[pid])  # most sources,
+            ids = [fid for _, fid, _ in ranked]  # then the oldest (smallest) id
+            b = ranked[0][2]
+            limbs.add("fused", pid, int(frame.timestamp_usec), frame.positions_mm[b],
+                      frame.confidence[b])
             if pid in last_id and last_id[pid] not in ids:
                 c["id_switches"] += 1
                 last_id[pid] = ids[0]
@@ -261,8 +370,11 @@ def _frames_between(stream, lo_usec: int, hi_usec: int):
             yield t, f
 
 
-def _single_sensor_errors(files, t_first, t_last, tol) -> dict[str, list[float]]:
-    """Per sensor, the joint error of each of its bodies the truth ties to a person."""
+def _single_sensor_errors(files, t_first, t_last, tol, limbs: _Limbs, mirror: np.ndarray,
+                          mirrored: Counter) -> dict[str, list[float]]:
+    """Per sensor, the joint error of each of its bodies the truth ties to a person (their limbs
+    go to `limbs`; mirrored[sensor] counts bodies closer to the mirrored truth, of
+    mirrored[sensor, "n"])."""
     out: dict[str, list[float]] = {}
     if t_first is None or not files["extrinsics"].exists():
         return out
@@ -274,7 +386,7 @@ def _single_sensor_errors(files, t_first, t_last, tol) -> dict[str, list[float]]
         errs = out.setdefault(sensor, [])
         with open_stream(path, sensor=sensor) as stream, TruthReader(files["people"]) as truth:
             frames = _frames_between(stream, t_first - tol, t_last + tol)
-            for (_, f), tf in _nearest(truth, frames, lambda x: x[0], tol):
+            for (t, f), tf in _nearest(truth, frames, lambda x: x[0], tol):
                 if tf is None or not f.n_bodies:
                     continue
                 person_of = {tf.sources[i].get(sensor): i for i in range(len(tf.person_ids))}
@@ -282,7 +394,14 @@ def _single_sensor_errors(files, t_first, t_last, tol) -> dict[str, list[float]]
                 for k, bid in enumerate(f.ids.tolist()):
                     row = person_of.get(bid)
                     if row is not None:
-                        errs.append(_joint_error(world[k], f.confidence[k], tf.positions_mm[row]))
+                        truth_pos = tf.positions_mm[row]
+                        e = _joint_error(world[k], f.confidence[k], truth_pos)
+                        errs.append(e)
+                        mirrored[sensor, "n"] += 1
+                        mirrored[sensor] += _joint_error(world[k], f.confidence[k],
+                                                         truth_pos[mirror]) < e
+                        limbs.add(sensor, int(tf.person_ids[row]), int(t), world[k],
+                                  f.confidence[k])
     return out
 
 
