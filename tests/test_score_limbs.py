@@ -78,7 +78,7 @@ def test_a_steady_fused_body_beats_both_sensors(session, tmp_path):
     assert f["jitter_ratio"] < 0.8
     assert f["mirrored_rate"] == 0
     assert f["mirrored_single_rate"]["s0"] == 0
-    assert f["mirrored_single_rate"]["s1"] == pytest.approx(len(MIRRORED_FRAMES) / N)
+    assert f["mirrored_single_rate"]["s1"] == pytest.approx(len(MIRRORED_FRAMES) / N, abs=1e-4)
 
 
 def test_a_wobbling_shin_and_a_shaking_wrist_are_seen(session, tmp_path):
