@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.errors import FormatError
-from kinfuse.fuse.kernels import filter_codes
 from kinfuse.io.base import read_json
 
 
@@ -43,6 +42,20 @@ def inside_polygon(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return np.count_nonzero(crosses & (x < x_at), axis=1) % 2 == 1
 
 
+def filter_codes(pelvis, conf, min_d2, max_d2, min_joints) -> np.ndarray | None:
+    """Why each body (pelvis (N, 3) in its sensor's frame, confidences (N, J)) is dropped, its
+    first reason: 1 too near, 2 too far, 4 fewer than min_joints confident joints; 0 kept
+    (3, outside the area, is the caller's). None when every body is kept (the common case,
+    decided in a few array operations)."""
+    if not len(pelvis):
+        return None
+    d2 = np.einsum("ni,ni->n", pelvis, pelvis)
+    n_conf = np.count_nonzero(conf, axis=1)
+    if d2.min() >= min_d2 and d2.max() <= max_d2 and n_conf.min() >= min_joints:
+        return None
+    return np.where(d2 < min_d2, 1, np.where(d2 > max_d2, 2, np.where(n_conf < min_joints, 4, 0)))
+
+
 class BodyFilter:
     """Thresholds; `keep` returns a mask over one instant's bodies (all sensors) and counts what
     it dropped per sensor in `dropped[reason]` (arrays indexed by sensor)."""
@@ -66,15 +79,17 @@ class BodyFilter:
         The pelvis in the sensor frame (N, 3) may be given instead of pos_sensor_mm. Returns
         the mask of bodies kept, or None when all are."""
         p = pos_sensor_mm[:, self.pelvis] if pelvis_sensor_mm is None else pelvis_sensor_mm
-        codes = np.empty(len(p), np.int64)
-        dropped = filter_codes(p, confidence, self.min_d2, self.max_d2,
-                               max(self.min_confident_joints, 0), codes)
+        codes = filter_codes(p, confidence, self.min_d2, self.max_d2,
+                             max(self.min_confident_joints, 0))
+        if codes is None:
+            if self.area is None:
+                return None  # keep all
+            codes = np.zeros(len(p), np.int64)
         if self.area is not None:
             out = ~inside_polygon(pos_world_mm[:, self.pelvis, :2], self.area)
             # outside the area ranks after too near / too far, before too weak
-            dropped += int(np.count_nonzero(out & (codes == 0)))
             codes[out & ((codes == 0) | (codes == 4))] = 3
-        if not dropped:
+        if not codes.any():
             return None  # keep all
         for code, reason in enumerate(self.REASONS, start=1):
             self.dropped[reason] += np.bincount(sensor[codes == code], minlength=self.n_sensors)

@@ -12,15 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from kinfuse.fuse.kernels import (
-    LOW,
-    facing_sensor_cos_into,
-    facing_xy_into,
-    lateral_costs,
-    mirror_bodies,
-)
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
+
+_LOW = int(Confidence.LOW)
 
 
 class FlipDetector:
@@ -51,9 +46,8 @@ class FlipDetector:
         valid = members >= 0
         flipped = np.zeros(members.shape, bool)
         if has_ref.any():
-            d_norm, d_mirr = np.empty(members.shape), np.empty(members.shape)
-            lateral_costs(obs.positions_mm, obs.confidence, members, ref_mm, self.lateral,
-                          self.lateral_mirrored, LOW, d_norm, d_mirr)
+            d_norm, d_mirr = lateral_costs(obs.positions_mm, obs.confidence, members, ref_mm,
+                                           self.lateral, self.lateral_mirrored)
             flipped = self._decide(d_norm, d_mirr) & valid & has_ref[:, None]
         todo = ~has_ref & (valid.sum(1) >= 2)
         if todo.any():
@@ -81,8 +75,28 @@ class FlipDetector:
 
     def relabel(self, obs: Observations, which: np.ndarray) -> None:
         """Swap left and right of the observations `which` (indices) in place."""
-        mirror_bodies(np.asarray(which, np.int64), self.mirror, obs.positions_mm, obs.quat_wxyz,
-                      obs.confidence, obs.relabelled)
+        which = np.asarray(which, np.int64)
+        swap = (which[:, None], self.mirror)
+        obs.positions_mm[which] = obs.positions_mm[swap]
+        obs.quat_wxyz[which] = obs.quat_wxyz[swap]
+        obs.confidence[which] = obs.confidence[swap]
+        obs.relabelled[which] = True
+
+
+def lateral_costs(X, C, members, ref, lateral, lateral_m):
+    """For each member members[p, s] (-1: padding, costs 0): the mean distance (P, S) between
+    its lateral joints and those of the reference skeleton ref[p], over joints confident in
+    both labellings, with the body as reported (first) and mirrored (second)."""
+    P, S = members.shape
+    L = len(lateral)
+    both = np.concatenate((lateral, lateral_m))
+    at = (members[..., None], both)  # padding (-1) reads the last body: masked below
+    ok = (C[at] >= _LOW).reshape(P, S, 2, L).all(2)
+    ok &= (members >= 0)[..., None]
+    diff = X[at].reshape(P, S, 2, L, 3) - ref[:, None, None, lateral]
+    d = np.einsum("psmk,psk->psm", np.sqrt(np.einsum("psmki,psmki->psmk", diff, diff)), ok)
+    d /= np.maximum(np.count_nonzero(ok, axis=2), 1)[..., None]
+    return d[..., 0], d[..., 1]
 
 
 _FACING_JOINTS: dict[str, tuple] = {}
@@ -105,9 +119,37 @@ def facing_joints(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray, int, int
 def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
     """Horizontal facing directions (P, 2) of skeletons (P, J, 3) in a z-up world: the cross
     product of the right-to-left hip and shoulder axis with the spine's up direction."""
-    out = np.empty((len(pos_mm), 2))
-    facing_xy_into(pos_mm, *facing_joints(joint_set), out)
-    return out
+    return _facing(pos_mm, *facing_joints(joint_set))
+
+
+def _facing(X, left, right, top, pelvis) -> np.ndarray:
+    """Horizontal facing direction (N, 2) of skeletons X (N, J, 3) in a z-up world: the cross
+    product of the right-to-left axis (summed over the joint pairs left/right) with the
+    pelvis-to-top direction, normalised."""
+    f = _facing_raw(X.take(_facing_sel(left, right, top, pelvis), 1), len(left))
+    return f / np.maximum(np.sqrt(np.square(f) @ _ONES2), 1e-9)[:, None]
+
+
+def _facing_sel(left, right, top, pelvis) -> np.ndarray:
+    return np.concatenate((left, right, [top, pelvis]))
+
+
+def _facing_raw(Y, k) -> np.ndarray:
+    """Unnormalised horizontal facing (N, 2) from Y (N, 2 k + 2, 3): k left joints, their k
+    right counterparts, the top and the pelvis."""
+    lat = Y[:, 0] - Y[:, k]  # (N, 3) right to left, summed over the pairs
+    for i in range(1, k):
+        lat += Y[:, i] - Y[:, k + i]
+    up = Y[:, -2] - Y[:, -1]
+    # (lat x up) on the floor: x = ly uz - lz uy, y = lz ux - lx uz
+    f = lat.take(_CROSS_A, 1)
+    f *= up.take(_CROSS_B, 1)
+    f -= lat.take(_CROSS_C, 1) * up.take(_CROSS_D, 1)
+    return f
+
+
+_CROSS_A, _CROSS_B, _CROSS_C, _CROSS_D = [1, 2], [2, 0], [2, 0], [1, 2]
+_ONES2 = np.ones(2)
 
 
 def facing_sensor_cos(pos_mm: np.ndarray, sensor_xy: np.ndarray,
@@ -116,9 +158,52 @@ def facing_sensor_cos(pos_mm: np.ndarray, sensor_xy: np.ndarray,
     sensors (N, 2) on the floor. A tracker's mirror image of someone seen from behind faces
     its sensor (cosine near 1); a body labelled facing away (negative) was seen from behind
     and labelled right."""
-    out = np.empty(len(pos_mm))
-    facing_sensor_cos_into(pos_mm, np.asarray(sensor_xy, float), *facing_joints(joint_set), out)
-    return out
+    return _facing_sensor_cos(pos_mm, None, np.asarray(sensor_xy, float),
+                              *facing_joints(joint_set))
+
+
+def _facing_sensor_cos(X, idx, sensor_xy, left, right, top, pelvis) -> np.ndarray:
+    """facing_sensor_cos of bodies X[idx] (all of X with idx None)."""
+    sel = _facing_sel(left, right, top, pelvis)
+    Y = (X if idx is None else X.take(idx, 0)).take(sel, 1)
+    f = _facing_raw(Y, len(left))
+    to = sensor_xy - Y[:, -1, :2]
+    # f / max(|f|, 1e-9) . to / max(|to|, 1e-9)
+    n2 = np.maximum(np.square(f) @ _ONES2, 1e-18)
+    n2 *= np.maximum(np.square(to) @ _ONES2, 1e-18)
+    f *= to
+    return (f @ _ONES2) / np.sqrt(n2)
+
+
+def mirror_model(X, members, sensor, sensor_xy, joints, mirror_cos, flipped):
+    """The tracker's mirror images face their sensor: a member facing away from its sensor
+    (cosine <= mirror_cos) cannot be the mirrored one. Per group, when the repair's labelling
+    (flipped (P, S), in place) is impossible and the turned one is not, turn it. Returns how
+    many groups turned and which groups (P,) someone facing away pins the labelling of.
+    joints: facing_joints of the joint set."""
+    valid = members >= 0
+    if members.min() >= 0:
+        idx = members.ravel()
+        away = (_facing_sensor_cos(X, idx, sensor_xy.take(sensor.take(idx), 0), *joints)
+                <= mirror_cos).reshape(members.shape)
+    else:
+        idx = members[valid]
+        away = np.zeros(members.shape, bool)
+        away[valid] = _facing_sensor_cos(X, idx, sensor_xy.take(sensor.take(idx), 0),
+                                         *joints) <= mirror_cos
+    if not away.any():
+        return 0, np.zeros(len(members), bool)
+    # A few groups: plain Python on lists beats a dozen small array calls.
+    settled = []
+    turned = 0
+    for p, (a_row, f_row) in enumerate(zip(away.tolist(), flipped.tolist(), strict=True)):
+        bad_flip = any(a and f for a, f in zip(a_row, f_row, strict=True))  # the repair's
+        bad_keep = any(a and not f for a, f in zip(a_row, f_row, strict=True))  # the other
+        if bad_flip and not bad_keep:
+            flipped[p] ^= valid[p]
+            turned += 1
+        settled.append(any(a_row) and not (bad_flip and bad_keep))
+    return turned, np.array(settled, bool)
 
 
 def seen_from_behind(pos_mm: np.ndarray, sensor_xy: np.ndarray, joint_set: JointSet,

@@ -15,7 +15,6 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from kinfuse.fuse.flip import FacingCheck
-from kinfuse.fuse.kernels import group_distances
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import JointSet
 
@@ -62,6 +61,25 @@ def match_steps(D: np.ndarray, threshold: float, previous: np.ndarray) -> list[t
             for b, g in bottleneck_assignment(sub, mask):
                 pairs[rb[b]] = rg[g]
     return sorted(pairs.items())
+
+
+def group_distances(pelvis, group_of, n_groups, lo, hi, label):
+    """Paper matching of bodies lo..hi against the groups formed by bodies 0..lo (group_of):
+    D (hi - lo, G) distances from each body's pelvis to each group's mean pelvis; previous
+    (hi - lo, G) marks the groups holding a body that had the body's label (>= 0) in the
+    previous frame."""
+    g = group_of[:lo]
+    counts = np.bincount(g, minlength=n_groups).astype(float)
+    centres = np.stack([np.bincount(g, pelvis[:lo, i], n_groups) for i in range(3)], 1)
+    centres /= counts[:, None]
+    diff = pelvis[lo:hi, None] - centres[None]
+    D = np.sqrt(np.einsum("bgi,bgi->bg", diff, diff))
+    previous = np.zeros(D.shape, bool)
+    mine = label[lo:hi]
+    same = (mine[:, None] == label[None, :lo]) & (mine >= 0)[:, None]  # (B, lo)
+    b, m = np.nonzero(same)
+    previous[b, g[m]] = True
+    return D, previous
 
 
 def bottleneck_assignment(D: np.ndarray, allowed: np.ndarray) -> list[tuple[int, int]]:
@@ -115,9 +133,7 @@ class PaperMatcher:
             if hi == lo:
                 continue
             if groups:
-                D = np.empty((hi - lo, len(groups)))
-                previous = np.empty(D.shape, bool)
-                group_distances(pelvis, group_of, len(groups), lo, hi, label, D, previous)
+                D, previous = group_distances(pelvis, group_of, len(groups), lo, hi, label)
                 taken = set()
                 for i, j in match_steps(D, self.threshold_mm, previous):
                     groups[j].append(lo + i)

@@ -24,8 +24,8 @@ too. With sensor poses (`sensor_to_world`), a labelling that would make a body f
 its sensor the mirror image is impossible (a tracker's mirror images face the sensor).
 
 Track state lives in arrays (positions (T, J, 3), velocities, times, descriptors) so a frame
-costs a few vectorised operations and compiled passes (kinfuse.fuse.kernels) whatever the number
-of people; Track objects only hold the bookkeeping.
+costs a few vectorised numpy operations whatever the number of people; Track objects only hold
+the bookkeeping.
 """
 
 from __future__ import annotations
@@ -33,16 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy
-from kinfuse.fuse.kernels import (
-    LOW,
-    any_close,
-    body_costs,
-    mirror_model,
-    predict,
-    track_flips,
-    update_tracks,
-)
+from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy, mirror_model
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -50,6 +41,7 @@ from kinfuse.skeleton import Confidence, JointSet
 _BIG = 1e9
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
+_LOW = int(Confidence.LOW)
 
 
 class Track:
@@ -69,6 +61,76 @@ class Track:
         self.unsure = True  # left/right labelling taken from few bodies, not yet confirmed
         self.votes = 0  # while unsure: checks in a row facing the way they walk (< 0: against)
         self.known = False  # their descriptor has enough samples (refreshed only now and then)
+
+
+def predict(pos, vel, seen, t, max_usec) -> np.ndarray:
+    """Where each track's skeleton pos (T, J, 3) is at time t: moved by its velocity (T, 3) for
+    the time since it was seen, at most max_usec."""
+    dt = np.minimum(t - seen, max_usec)
+    return pos + (vel * dt[:, None])[:, None]
+
+
+def body_costs(pred, rows, X, C, joints, mirrored, min_conf=_LOW):
+    """For each body n: the mean distance between the predicted skeleton pred[rows[n]] and the
+    body X[n] over `joints` confident (C >= min_conf) in the body, with the body as reported
+    (d, joints against joints) and mirrored (dm, joints against mirrored); NaN where fewer
+    than 2 joints are confident."""
+    K = len(joints)
+    P = pred[rows[:, None], joints]  # (N, K, 3)
+    ok = C[:, joints] >= min_conf
+    k = np.count_nonzero(ok, axis=1)
+    # both labellings in one pass: (N, 2, K, 3) against the prediction
+    diff = X[:, np.concatenate((joints, mirrored))].reshape(len(X), 2, K, 3) - P[:, None]
+    d = np.einsum("nmk,nk->nm", np.sqrt(np.einsum("nmki,nmki->nmk", diff, diff)), ok)
+    d *= np.where(k >= 2, 1.0 / np.maximum(k, 1), np.nan)[:, None]
+    return d[:, 0], d[:, 1]
+
+
+def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf, seen):
+    """Take fused skeletons P (G, J, 3), C (G, J) into tracks rows (G,) (-1: not a track yet),
+    in place: velocity smoothed from the pelvis step (from rest after a hide longer than
+    recent_usec, clipped to max_speed mm/usec), skeleton, confidences and time last seen."""
+    if rows.min() < 0:
+        g = np.nonzero(rows >= 0)[0]
+        if not len(g):
+            return
+        rows, P, C = rows[g], P[g], C[g]
+    dt = t - seen[rows]
+    v = 0.7 * vel[rows] + (P[:, pelvis] - pos[rows, pelvis]) * (0.3 / np.maximum(dt, 1))[:, None]
+    s2 = np.einsum("ni,ni->n", v, v)
+    if s2.max() > max_speed * max_speed:
+        fast = s2 > max_speed * max_speed
+        v[fast] *= (max_speed / np.sqrt(s2[fast]))[:, None]
+    if dt.max() > recent_usec:
+        v[dt > recent_usec] = 0.0
+    vel[rows] = v
+    pos[rows] = P
+    conf[rows] = C
+    seen[rows] = t
+
+
+def any_close(P, joint, gate_mm) -> bool:
+    """Whether two of the skeletons P (G, J, 3) have `joint` closer than gate_mm."""
+    x = P[:, joint]
+    diff = x[:, None] - x[None]
+    # every skeleton is at distance 0 from itself: more than G close pairs means two people
+    return np.count_nonzero(np.einsum("abi,abi->ab", diff, diff) < gate_mm * gate_mm) > len(x)
+
+
+def track_flips(members, d, dm, has_ref, ratio, min_gain_mm):
+    """Flip repair against the tracks: member n of a group with a reference is flipped when its
+    torso distance as mirrored dm[n] beats the reported d[n] clearly (dm < ratio d and
+    dm < d - min_gain_mm; NaN: not measured, not flipped). Returns the flipped members
+    (P, S), agree (P,) (two or more members and none flipped) and how many groups have no
+    reference and two or more members."""
+    valid = members >= 0
+    dn, dmn = d[members], dm[members]  # padding (-1) reads the last body: masked below
+    flipped = dmn < np.minimum(ratio * dn, dn - min_gain_mm)
+    flipped &= valid
+    flipped &= has_ref[:, None]
+    several = np.count_nonzero(valid, axis=1) >= 2
+    agree = has_ref & several & ~flipped.any(1)
+    return flipped, agree, int(np.count_nonzero(several & ~has_ref))
 
 
 def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: np.ndarray):
@@ -180,8 +242,7 @@ class TrackedMatcher:
             free: list[int] = []
             if self.tracks:
                 dt = t - self.t
-                self._pred = np.empty_like(self.pos)
-                predict(self.pos, self.vel, self.t, t, _MAX_EXTRAPOLATION_USEC, self._pred)
+                self._pred = predict(self.pos, self.vel, self.t, t, _MAX_EXTRAPOLATION_USEC)
                 if not self._steady(obs, keys, dt, members):
                     free = self._assign(t, obs, keys, dt, *self._torsos(obs), members)
             else:
@@ -217,9 +278,8 @@ class TrackedMatcher:
         rows = np.array(rows)
         if dt[rows].max() > self.recent_usec:
             return False
-        d, dm = np.empty(obs.n), np.empty(obs.n)
-        body_costs(self._pred, rows, obs.positions_mm, obs.confidence, self.torso, self.torso_m,
-                   LOW, d, dm)
+        d, dm = body_costs(self._pred, rows, obs.positions_mm, obs.confidence, self.torso,
+                           self.torso_m)
         c = np.fmin(d, dm)
         blind = np.isnan(c)
         if blind.any():  # too few torso joints: all confident joints; none: trust the link
@@ -236,10 +296,8 @@ class TrackedMatcher:
 
     def _all_joint_pairs(self, obs, idx, rows):
         """Pair distances over every confident joint, for bodies whose torso is not seen."""
-        d, dm = np.empty(len(idx)), np.empty(len(idx))
-        body_costs(self._pred, rows, obs.positions_mm[idx], obs.confidence[idx], self._joints,
-                   self.js.mirror, LOW, d, dm)
-        return d, dm
+        return body_costs(self._pred, rows, obs.positions_mm[idx], obs.confidence[idx],
+                          self._joints, self.js.mirror)
 
     def _assign(self, t, obs, keys, dt, torso, torso_m, okf, members) -> list[int]:
         """The general frame: per sensor, Hungarian over all active tracks; then bodies nobody
@@ -443,14 +501,15 @@ class TrackedMatcher:
         """The bodies nobody took, grouped into people: one body per sensor, torsos close (to
         the cluster's first body, as reported or mirrored)."""
         clusters: list[list[int]] = []
-        d, dm = np.empty(1), np.empty(1)
+        first = np.zeros(1, np.int64)
         for n in free:
             best, best_cost = None, self.gate_mm
             for c in clusters:
                 if any(obs.sensor[m] == obs.sensor[n] for m in c):
                     continue
-                body_costs(obs.positions_mm, np.array([c[0]]), obs.positions_mm[n:n + 1],
-                           obs.confidence[n:n + 1], self.torso, self.torso_m, LOW, d, dm)
+                first[0] = c[0]
+                d, dm = body_costs(obs.positions_mm, first, obs.positions_mm[n:n + 1],
+                                   obs.confidence[n:n + 1], self.torso, self.torso_m)
                 cost = min(d[0], dm[0])
                 if cost < best_cost:
                     best, best_cost = c, cost
@@ -510,9 +569,8 @@ class TrackedMatcher:
               has_ref: np.ndarray, detector) -> np.ndarray:
         """(P, S) flipped members: from the torso distances to the track as reported and
         mirrored that matching measured; new people by the detector's vote."""
-        flipped, agree = np.empty(members.shape, bool), np.empty(len(members), bool)
-        todo = track_flips(members, self._d, self._dm, has_ref, detector.ratio,
-                           detector.min_gain_mm, flipped, agree)
+        flipped, agree, todo = track_flips(members, self._d, self._dm, has_ref, detector.ratio,
+                                           detector.min_gain_mm)
         if self._n_unsure:
             # Two sensors or more agreeing with the track, none relabelled: its labelling is right.
             for i in np.nonzero(agree)[0].tolist():
@@ -530,10 +588,9 @@ class TrackedMatcher:
         makes a body mirrored which faces away from its sensor (as reported) is impossible;
         if the repair's is, and the other one is not, turn the group. Someone seen from
         behind and reported so settles their track's labelling."""
-        settled = np.empty(len(members), bool)
-        self.turned_by_sensor += mirror_model(
-            obs.positions_mm, members, obs.sensor, self._sensor_xy, *self._facing_joints,
-            self.mirror_cos, flipped, settled)
+        turned, settled = mirror_model(obs.positions_mm, members, obs.sensor, self._sensor_xy,
+                                       self._facing_joints, self.mirror_cos, flipped)
+        self.turned_by_sensor += turned
         if self._n_unsure and settled.any():
             for i in np.nonzero(settled)[0].tolist():
                 self._persons[i].unsure = False

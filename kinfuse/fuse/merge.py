@@ -6,6 +6,9 @@ consensus (the weighted mean of the sources and the person's predicted skeleton)
 down-weighted by a Cauchy factor 1 / (1 + (r / sigma)^2), so one bad joint cannot drag
 the merge. Orientations are sign-aligned weighted quaternion means (always a valid rotation).
 Joints where every weight is 0 keep confidence NONE (their position is the plain mean).
+
+Plain numpy over every group, source and joint of the instant at once: a few dozen array calls
+per instant whatever the number of people.
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.errors import UsageError
-from kinfuse.fuse.kernels import merge_groups
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import DEFAULT_WEIGHTS
 
@@ -41,8 +43,74 @@ class Merger:
         P, J = len(members), obs.positions_mm.shape[1]
         if has_ref is None:
             ref_mm, has_ref = np.zeros((P, J, 3)), np.zeros(P, bool)
-        pos, quat, conf = np.empty((P, J, 3)), np.empty((P, J, 4)), np.empty((P, J), np.uint8)
-        merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members, self.weights,
-                     ref_mm, has_ref, self.ref_weight, self._inv_sigma2, self.iterations,
-                     pos, quat, conf)
-        return pos, quat, conf
+        return merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members,
+                            self.weights, ref_mm, has_ref, self.ref_weight, self._inv_sigma2,
+                            self.iterations)
+
+
+def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2, iterations):
+    """The merged skeleton of each group members[p] (indices into X (N, J, 3), Q (N, J, 4),
+    C (N, J) uint8; padded with -1 on the right): positions (P, J, 3), orientations (P, J, 4),
+    confidences (P, J).
+
+    Per joint: weights[C] of each member, down-weighted by 1 / (1 + r^2 inv_sigma2) with r the
+    distance to the consensus (the weighted mean of the members and, where has_ref[p], ref[p]
+    with weight ref_weight), `iterations` times; position = weighted mean (the plain mean, with
+    confidence NONE, where every weight is 0); orientation = the weighted mean of the
+    quaternions sign-aligned to the first member's, normalised (the first member's if that
+    vanishes); confidence = the members' highest."""
+    # Small arrays: every numpy call costs about a microsecond whatever its size, so the steps
+    # below are written to make few calls (take, not fancy indexing; sums over the last axis
+    # as products with ones, which numpy does faster than .sum(-1)).
+    if members.min() < 0:  # padding points at the group's first member, with no weight
+        valid = members >= 0
+        idx = np.where(valid, members, members[:, :1])
+        Cm = C.take(idx, 0)
+        w0 = weights.take(Cm) * valid[..., None]
+    else:
+        valid, idx = None, members
+        Cm = C.take(idx, 0)
+        w0 = weights.take(Cm)  # (P, S, J)
+    Xm = X.take(idx, 0)  # (P, S, J, 3)
+    w = w0
+    if iterations:
+        rw = (ref_weight * has_ref)[:, None]  # (P, 1)
+        rref = rw[..., None] * ref
+        for _ in range(iterations):
+            den = w.sum(1)
+            den += rw
+            m = (w[..., None] * Xm).sum(1)
+            m += rref
+            m /= np.maximum(den, 1e-12)[..., None]
+            r = Xm - m[:, None]
+            r *= r
+            r2 = r @ _ONES3  # squared distances to the consensus (P, S, J)
+            r2 *= inv_sigma2
+            r2 += 1.0
+            w = w0 / r2
+    wn = w.sum(1)  # (P, J)
+    pos = (w[..., None] * Xm).sum(1)
+    conf = Cm.max(1)  # padding repeats a member: the same highest
+    if wn.min() > 0.0:
+        pos /= wn[..., None]
+    else:  # nobody confident: the plain mean, and say so
+        some = wn > 0.0
+        n = members.shape[1] if valid is None else valid.sum(1)[:, None, None]
+        mean = (Xm.sum(1) if valid is None else (valid[..., None, None] * Xm).sum(1)) / n
+        pos = np.where(some[..., None], pos / np.where(some, wn, 1.0)[..., None], mean)
+        conf[~some] = 0
+    Qm = Q.take(idx, 0)  # (P, S, J, 4)
+    # sign-aligned to the first member's (q and -q are one rotation); -0.0 counts as aligned
+    dot = (Qm * Qm[:, :1]) @ _ONES4
+    dot += 0.0
+    a = (np.copysign(w, dot)[..., None] * Qm).sum(1)
+    norm = np.sqrt((a * a) @ _ONES4)
+    if norm.min() < 1e-12:
+        tiny = norm < 1e-12
+        a[tiny] = Qm[:, 0][tiny]
+        norm[tiny] = 1.0
+    a /= norm[..., None]
+    return pos, a, conf
+
+
+_ONES3, _ONES4 = np.ones(3), np.ones(4)

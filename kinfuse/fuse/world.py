@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinfuse.fuse.kernels import to_world
 from kinfuse.geometry import matrix_to_quat
 
 
@@ -36,7 +35,7 @@ class Observations:
 
 class RigPoses:
     """Every sensor's sensor_to_world, stacked: one instant's bodies of all sensors go to the
-    world in one compiled pass per sensor (`to_world`)."""
+    world in two matrix products per sensor (`to_world`)."""
 
     def __init__(self, sensor_to_world: list[np.ndarray]):
         M = np.stack([np.asarray(T, dtype=float) for T in sensor_to_world])
@@ -45,9 +44,12 @@ class RigPoses:
         self.t = np.ascontiguousarray(M[:, :3, 3])  # (S, 3)
         w, x, y, z = np.moveaxis(matrix_to_quat(M[:, :3, :3]), -1, 0)
         # q_world = q_sensor_to_world * q_joint, as a matrix product on the left.
-        self.L = np.ascontiguousarray(np.stack(
+        L = np.stack(
             [np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
-             np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], axis=1))  # (S, 4, 4)
+             np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], axis=1)  # (S, 4, 4)
+        # Transposed once, so that a body's rows multiply on the right: x R^T + t, q L^T.
+        self.RT = np.ascontiguousarray(self.R.transpose(0, 2, 1))
+        self.LT = np.ascontiguousarray(L.transpose(0, 2, 1))
         self._labels = np.zeros((len(M), 0), np.int64)
 
     def labels(self, k: int, n: int) -> np.ndarray:
@@ -65,8 +67,13 @@ class RigPoses:
         pos, quat = np.empty((N, J, 3)), np.empty((N, J, 4))
         at = 0
         for k, p, q in parts:
-            to_world(p, q, self.R[k], self.t[k], self.L[k], pos, quat, at)
-            at += len(p)
+            # as (n J, 3) @ (3, 3): one small matrix product, not n J of them
+            n = len(p) * J
+            out = pos.reshape(-1, 3)[at:at + n]
+            np.matmul(p.reshape(n, 3), self.RT[k], out=out)
+            out += self.t[k]
+            np.matmul(q.reshape(n, 4), self.LT[k], out=quat.reshape(-1, 4)[at:at + n])
+            at += n
         return pos, quat
 
 
