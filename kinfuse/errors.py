@@ -30,6 +30,13 @@ class CalibrationError(KinfuseError):
     """Calibration could not produce trustworthy extrinsics; says what to record instead."""
 
 
+class CalibrationInputError(CalibrationError):
+    """The streams cannot be calibrated as given (no co-visible person, a time offset, mirrored
+    or broken streams): bad input, says what to record or fix."""
+
+    exit_code = 2
+
+
 class FuseError(KinfuseError):
     """Fusion could not run on the given streams."""
 

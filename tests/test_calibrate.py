@@ -16,8 +16,8 @@ from test_calibrate_synth import (
 
 from kinfuse.calibrate import calibrate, graph
 from kinfuse.calibrate.api import relative_to_reference
-from kinfuse.calibrate.associate import associate, interpolate_track
-from kinfuse.calibrate.bodies import SensorBodies
+from kinfuse.calibrate.associate import associate
+from kinfuse.calibrate.bodies import SensorBodies, interpolate_track
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.fit import centre_joints, fit_rigid, resolve_flips
 from kinfuse.calibrate.manual import pose_from_angles, read_poses
@@ -105,8 +105,11 @@ def test_the_reference_person_is_found_among_other_bodies_and_new_ids(walk):
     t0, pos0, q0, conf0 = session["k0"]
     F = len(t)
     # k1 loses the person half way and re-finds them under a new id; a second person (a static
-    # bystander who shuffles) is in both views with unrelated ids.
+    # bystander who shuffles) is in both views with unrelated ids for 70% of the time: the
+    # walker, co-visible the whole time under two ids, is the reference person, never mixed
+    # with the bystander.
     ids1 = np.where(np.arange(F) < F // 2, 7, 8)
+    there = np.arange(F) < 0.7 * F
     rng = np.random.default_rng(5)
     other_w = np.tile(np.array([[1500.0, 1500.0, 0]]), (F, 1)) + rng.normal(0, 5, (F, 3))
     from test_calibrate_synth import TEMPLATE_MM
@@ -116,16 +119,17 @@ def test_the_reference_person_is_found_among_other_bodies_and_new_ids(walk):
         W2S = invert_transform(T)
         o = apply_transform(W2S, other_world)
         for k in range(F):
-            yield BodyFrame(int(tt[k]), k, np.array([ids[k], other_id]),
-                            np.stack([p[k], o[k]]), np.stack([qq[k], qq[k]]),
-                            np.stack([cc[k], cc[k]]))
+            n = 2 if there[k] else 1
+            yield BodyFrame(int(tt[k]), k, np.array([ids[k], other_id])[:n],
+                            np.stack([p[k], o[k]])[:n], np.stack([qq[k], qq[k]])[:n],
+                            np.stack([cc[k], cc[k]])[:n])
 
     a = SensorBodies.from_frames("k1", K4ABT32, frames(t, pos, q, conf, ids1, poses["k1"], 3))
     b = SensorBodies.from_frames("k0", K4ABT32, frames(t0, pos0, q0, conf0, np.ones(F, int),
                                                        poses["k0"], 9))
     corr = associate(a, b)
     used = {(s, d) for s, d, _ in corr.track_pairs}
-    assert (7, 1) in used and (8, 1) in used and (3, 1) not in used and (7, 9) not in used
+    assert used == {(7, 1), (8, 1)}
     rot, trans = transform_error(estimate_skeleton(corr, K4ABT32).T, _truth(poses, "k1"))
     assert rot < 0.3 and trans < 25  # the slow per-sensor bias (15 mm) limits translation
     with pytest.raises(CalibrationError, match="no body with id 42"):
@@ -143,9 +147,13 @@ def test_bad_input_says_what_to_record(walk):
     short = _bodies("k1", t[:20], pos[:20], q[:20], conf[:20])
     with pytest.raises(CalibrationError, match=r"only \d+ frames.*record longer"):
         associate(short, b)
+    # a person standing in place is not degenerate: 32 joints span a volume
     still, poses = make_session(seconds=10, still=True, seed=4)
-    with pytest.raises(CalibrationError, match="hardly moved.*walking"):
-        associate(_bodies("k1", *still["k1"]), _bodies("k0", *still["k0"]))
+    est = estimate_skeleton(associate(_bodies("k1", *still["k1"]), _bodies("k0", *still["k0"])),
+                            K4ABT32)
+    rot, _ = transform_error(est.T, _truth(poses, "k1"))
+    assert rot < 0.5 and max(est.info["sigma_rot_deg_xyz"]) < 0.5
+    assert min(est.info["joint_spread_mm"]) > 30
 
 
 # --- pose graph ----------------------------------------------------------------------------------
@@ -293,10 +301,12 @@ def test_floor_world_from_skeletons_only_warns(tmp_path):
 
 
 def test_failed_calibration_writes_nothing(tmp_path):
-    session, _ = make_session(seconds=10, still=True, seed=8)
+    session, _ = make_session(seconds=10, seed=8)
+    t, pos, q, conf = session["k1"]
     out = tmp_path / "extrinsics.json"
-    with pytest.raises(CalibrationError, match="hardly moved"):
-        calibrate(write_streams(tmp_path, session), output=out)
+    with pytest.raises(CalibrationError, match=r"look (0.99|1.00|1.01) s apart"):
+        calibrate(write_streams(tmp_path, dict(session, k1=(t + 1_000_000, pos, q, conf))),
+                  output=out)
     assert not out.exists() and not list(tmp_path.glob("extrinsics*"))
     with pytest.raises(CalibrationError, match="only one sensor"):
         calibrate(write_streams(tmp_path, {"k0": session["k0"]}), output=out)

@@ -29,12 +29,15 @@ def test_cli_writes_extrinsics_report_and_table(tmp_path):
 
 
 def test_cli_bad_input_is_one_error_line_and_no_file(tmp_path):
-    session, _ = make_session(seconds=10, still=True, seed=22)
+    session, _ = make_session(seconds=10, seed=22)
+    t, pos, q, conf = session["k1"]
+    session["k1"] = (t - 700_000, pos, q, conf)  # k1's clock is 0.7 s behind
     paths = [str(p) for p in write_streams(tmp_path, session)]
     out = tmp_path / "extrinsics.json"
     res = CliRunner().invoke(app, ["calibrate", *paths, "-o", str(out)])
-    assert res.exit_code == 1
-    assert "error:" in res.output and "hardly moved" in res.output
+    assert res.exit_code == 2
+    assert "error:" in res.output and "look 0.70 s apart" in res.output
+    assert len(res.output.strip().splitlines()) == 1
     assert "Traceback" not in res.output
     assert not out.exists()
     res = CliRunner().invoke(app, ["calibrate", *paths, "-o", str(out), "--method", "nope"])

@@ -55,15 +55,18 @@ def two_sensor_poses(angle_deg: float = 90.0, distance_mm: float = 3000.0,
 
 
 def walk_path(seconds: float = 20.0, rate_hz: float = 30.0, radius_mm: float = 900.0,
-              still: bool = False):
-    """Times (usec) and pelvis-level positions / headings of a person walking a figure eight."""
+              still: bool = False, aperiodic: bool = False):
+    """Times (usec) and pelvis-level positions / headings of a person walking a figure eight
+    (with `aperiodic`, at a varying pace: a periodic walk looks the same 10 s later, and
+    mirrored 5 s later, which no time-offset or mirror test can tell apart)."""
     t = np.arange(0, seconds, 1 / rate_hz)
     if still:
         xy = np.zeros((len(t), 2)) + [100, 50]
         heading = np.full(len(t), 0.3)
     else:
         w = 2 * np.pi / 10.0
-        xy = np.stack([radius_mm * np.sin(w * t), radius_mm * np.sin(w * t) * np.cos(w * t)], 1)
+        ph = w * t + (0.9 * np.sin(2 * np.pi * t / 23.0) + 0.4 * t / 10 if aperiodic else 0.0)
+        xy = np.stack([radius_mm * np.sin(ph), radius_mm * np.sin(ph) * np.cos(ph)], 1)
         v = np.gradient(xy, axis=0)
         heading = np.arctan2(v[:, 0], v[:, 1])  # angle of body forward (+y) toward +x
     return (t * 1e6).astype(np.int64), xy, heading
@@ -119,7 +122,8 @@ def sensor_bodies(world_pos, body_R, sensor_to_world, rng, noise_mm=12.0, bias_m
 
 
 def make_session(seconds=20.0, angle_deg=90.0, seed=0, still=False, noise_mm=12.0,
-                 bias_mm=15.0, n_sensors=2, poses=None, time_shift_usec=None, flips=None):
+                 bias_mm=15.0, n_sensors=2, poses=None, time_shift_usec=None, flips=None,
+                 aperiodic=False):
     """Synthetic bodies for every sensor: {sensor: (t_usec, pos, quat, conf)}, true poses.
 
     `flips`, when a dict, receives each sensor's (F,) flipped-frame flags."""
@@ -130,7 +134,7 @@ def make_session(seconds=20.0, angle_deg=90.0, seed=0, still=False, noise_mm=12.
         else:
             poses = {f"k{i}": look_at((3200 * np.cos(a), 3200 * np.sin(a), 1600), (0, 0, 900))
                      for i, a in enumerate(np.linspace(0, 2 * np.pi, n_sensors, endpoint=False))}
-    t_usec, xy, heading = walk_path(seconds, still=still)
+    t_usec, xy, heading = walk_path(seconds, still=still, aperiodic=aperiodic)
     world_pos, body_R = world_joints(xy, heading, t_usec / 1e6)
     out = {}
     for i, (name, T) in enumerate(poses.items()):

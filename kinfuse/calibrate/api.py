@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import itertools
 import re
 import time
 from dataclasses import dataclass, field
@@ -11,7 +10,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kinfuse.calibrate import graph
-from kinfuse.calibrate.associate import associate
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.icp import (
     CROP_RADIUS_MM,
@@ -26,9 +24,10 @@ from kinfuse.calibrate.icp import (
     static_depth,
     synchronised_person,
 )
+from kinfuse.calibrate.pairs import skeleton_pairs
 from kinfuse.calibrate.planes import vertical_planes
-from kinfuse.calibrate.skeleton import estimate_skeleton, estimate_skeleton_average
-from kinfuse.calibrate.sources import SensorInput, group_inputs
+from kinfuse.calibrate.selfcheck import check_loops
+from kinfuse.calibrate.sources import SensorInput, apply_time_offsets, group_inputs
 from kinfuse.calibrate.world import find_floor, spine_up, world_from_reference
 from kinfuse.errors import CalibrationError, UsageError
 from kinfuse.geometry import invert_transform
@@ -78,7 +77,8 @@ class CalibrationResult:
 
 def calibrate(inputs, method: str = "auto", reference: str | None = None, world: str = "floor",
               body=None, report=None, progress=None, output=None, board=(9, 6),
-              square_mm: float | None = None, icp_backend: str = "kinfuse") -> CalibrationResult:
+              square_mm: float | None = None, icp_backend: str = "kinfuse",
+              time_offsets: dict[str, int] | None = None) -> CalibrationResult:
     """Calibrate every sensor of `inputs` into one world frame.
 
     inputs: paths (body streams, MKV recordings, capture MCAPs, or session directories written
@@ -92,7 +92,9 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
     to write the extrinsics JSON (only when calibration succeeded). progress(done, total, note).
     board / square_mm: checkerboard inner corners and square size. icp_backend: kinfuse (the
     floor + yaw/position refinement) or open3d / small_gicp (whole 6-DOF registration, kept for
-    the comparison in benchmarks/bench_calibrate.py). Raises CalibrationError (nothing written)
+    the comparison in benchmarks/bench_calibrate.py). time_offsets: {sensor: usec} added to
+    that sensor's timestamps instead of its stream header's offset (as `fuse --time-offset`).
+    Raises CalibrationError (nothing written)
     when the inputs cannot give trustworthy extrinsics, saying what to record instead.
     """
     t0 = time.perf_counter()
@@ -111,7 +113,8 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
         result = calibrate_checkerboard(inputs, reference, board, square_mm, world, progress)
     else:
         result = _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
-                                   want_report=report is not None)
+                                   want_report=report is not None,
+                                   time_offsets=time_offsets or {})
     result.seconds = time.perf_counter() - t0
     if report is not None:
         from kinfuse.calibrate.report import draw_report
@@ -141,8 +144,9 @@ def _body_filter(body, reference: str) -> dict[str, int]:
 
 
 def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
-                      want_report) -> CalibrationResult:
+                      want_report, time_offsets) -> CalibrationResult:
     sensors_in = _inputs(inputs, progress)
+    apply_time_offsets(sensors_in, time_offsets)
     names = list(sensors_in)
     if len(names) < 2:
         raise CalibrationError(f"only one sensor in the inputs ({', '.join(names) or 'none'}); "
@@ -168,36 +172,15 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
     bodies = {s: v.bodies for s, v in sensors_in.items()}
     wanted = _body_filter(body, reference)
 
-    # 1. pairwise skeleton estimates (the later sensor of each pair is the source)
+    # 1. pairwise skeleton estimates (the later sensor of each pair is the source), checked
     order = [reference] + [n for n in names if n != reference]
-    pairs = list(itertools.combinations(order, 2))
-    edges: list[PairEstimate] = []
-    corrs = {}
-    reasons: dict[str, list[str]] = {n: [] for n in names}
-    errors = []
-    estimator = estimate_skeleton_average if method == "skeleton-average" else estimate_skeleton
-    for k, (dst, src) in enumerate(pairs):
-        progress(k, len(pairs), f"skeletons {src}->{dst}")
-        try:
-            if method == "skeleton-average" and not (bodies[src].has_orientations
-                                                     and bodies[dst].has_orientations):
-                raise CalibrationError(
-                    f"sensors {src} and {dst}: skeleton-average needs joint orientations, which "
-                    "the body streams do not carry; use --method skeleton")
-            corr = associate(bodies[src], bodies[dst], wanted.get(src), wanted.get(dst))
-            est = estimator(corr, bodies[dst].joint_set)
-        except CalibrationError as e:
-            errors.append(str(e))
-            reasons[src].append(str(e))
-            reasons[dst].append(str(e))
-            continue
-        corrs[(src, dst)] = corr
-        edges.append(est)
-    progress(len(pairs), len(pairs), "pose graph")
+    edges, corrs, reasons, errors = skeleton_pairs(bodies, order, method, wanted, progress)
+    progress(1, 1, "pose graph")
     if not edges and len(names) == 2:
-        raise CalibrationError(errors[0])
+        raise errors[0]
     reason_text = {n: "; ".join(dict.fromkeys(r)) for n, r in reasons.items() if r}
     sol = graph.solve(order, reference, edges, reason_text)
+    warnings += [w for e in edges for w in e.warnings] + check_loops(sol.loop_closure)
     start_poses = dict(sol.sensor_to_ref)
     icp_results = {}
     clouds = {}
@@ -279,10 +262,15 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
         if s in sol.sigmas:  # what the edges' information says about this pose (1 sigma)
             d["sigma_rot_deg"] = round(sol.sigmas[s]["rot_deg"], 4)
             d["sigma_trans_mm"] = round(sol.sigmas[s]["trans_mm"], 2)
+            # per axis of the reference sensor's frame (x right, y down, z forward)
+            d["sigma_rot_deg_xyz"] = [round(float(v), 4) for v in sol.sigmas[s]["rot_deg_xyz"]]
+            d["sigma_trans_mm_xyz"] = [round(float(v), 2) for v in sol.sigmas[s]["trans_mm_xyz"]]
         d["warnings"] = [w for w in warnings if re.search(rf"(^|[^\w-]){re.escape(s)}([^\w-]|$)", w)]
         info = next(x for x in edges if {x.src, x.dst} == {s, parent[s]}).info
-        if "flipped_frames" in info:
-            d["flipped_frames"] = info["flipped_frames"]
+        for key in ("flipped_frames", "median_residual_mm", "joint_spread_mm",
+                    "halves_rot_deg", "halves_trans_mm"):
+            if key in info:
+                d[key] = round(info[key], 2) if isinstance(info[key], float) else info[key]
         diagnostics[s] = d
     used = {"skeleton": "skeleton", "skeleton-average": "skeleton-average", "icp": "icp"}[method]
     result = CalibrationResult(

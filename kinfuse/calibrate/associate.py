@@ -3,9 +3,10 @@ their joints at common instants.
 
 Body ids are per sensor, so a person's identity across sensors is not given: every pair of tracks
 that overlaps in time is a candidate, and a candidate is the same person only if a rigid
-transform explains its motion. The seed is the consistently co-visible pair with the most frames
-whose pelvis actually moved; every other track pair that agrees with the seed's transform (the
-same person re-entering with a new id, or a second person) is added.
+transform explains its motion. The reference person is the consistently co-visible pair with the
+most frames; other track pairs are added only when they are that person under another id (a
+re-entry: never at the same time as a chosen track) and agree with the seed's transform. Whether
+the person moved does not matter: 32 joints of a body span a volume (see skeleton.conditioning).
 """
 
 from __future__ import annotations
@@ -14,16 +15,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinfuse.calibrate.bodies import SensorBodies
+from kinfuse.calibrate.bodies import MAX_GAP_USEC, SensorBodies, interpolate_track
+from kinfuse.calibrate.conditioning import check_spread, joint_spread_mm
+from kinfuse.calibrate.diagnose import diagnose, explain
 from kinfuse.calibrate.fit import centre_joints, fit_rigid, residuals_mm
-from kinfuse.errors import CalibrationError
-from kinfuse.geometry import quat_slerp
+from kinfuse.errors import CalibrationInputError
 from kinfuse.skeleton import Confidence
 
-MAX_GAP_USEC = 50_000  # farther than this from a sample of the other sensor: no interpolation
 MIN_PAIR_FRAMES = 15  # a candidate track pair needs half a second together
 MIN_FRAMES = 30  # a sensor pair needs one second of co-visible frames in all
-MIN_PATH_STD_MM = 200.0  # the pelvis must move: principal std of its path
 SEED_RESIDUAL_MM = 80.0  # a candidate's median centre-joint residual under its own fit
 AGREE_RESIDUAL_MM = 120.0  # another candidate's median residual under the seed transform
 
@@ -51,29 +51,6 @@ class Correspondence:
     def joint_weights(self, min_conf: int = Confidence.MEDIUM) -> np.ndarray:
         """(F, J) 1 where both sensors report the joint at `min_conf` or better, else 0."""
         return ((self.src_conf >= min_conf) & (self.dst_conf >= min_conf)).astype(float)
-
-
-def interpolate_track(bodies: SensorBodies, rows: slice, t_query: np.ndarray,
-                      max_gap_usec: int = MAX_GAP_USEC):
-    """One track sampled at `t_query`: positions linearly, orientations by slerp, confidence the
-    lower of the two neighbours. Returns (valid (Q,), pos (Q, J, 3), quat (Q, J, 4), conf (Q, J))."""
-    t = bodies.t_usec[rows]
-    hi = np.clip(np.searchsorted(t, t_query, side="left"), 0, len(t) - 1)
-    lo = np.clip(hi - 1, 0, len(t) - 1)
-    exact = t[hi] == t_query
-    lo = np.where(exact, hi, lo)
-    t0, t1 = t[lo], t[hi]
-    valid = exact | ((t0 <= t_query) & (t_query <= t1)
-                     & (t_query - t0 <= max_gap_usec) & (t1 - t_query <= max_gap_usec))
-    span = np.where(t1 > t0, t1 - t0, 1)
-    a = np.where(exact, 0.0, (t_query - t0) / span)
-    P = bodies.positions_mm[rows]
-    Q = bodies.quat_wxyz[rows].astype(np.float64)
-    C = bodies.confidence[rows]
-    pos = P[lo] + a[:, None, None] * (P[hi] - P[lo])
-    quat = quat_slerp(Q[lo], Q[hi], np.broadcast_to(a[:, None], Q[lo].shape[:2]))
-    conf = np.minimum(C[lo], C[hi])
-    return valid, pos, quat, conf
 
 
 @dataclass
@@ -115,11 +92,45 @@ def _candidates(src: SensorBodies, dst: SensorBodies, src_ids, dst_ids, max_gap_
     return out
 
 
-def path_std_mm(pelvis_mm: np.ndarray) -> float:
-    """Principal standard deviation of a pelvis path (how far the person moved)."""
-    if len(pelvis_mm) < 2:
-        return 0.0
-    return float(np.sqrt(np.linalg.eigvalsh(np.cov(pelvis_mm.T))[-1]))
+def _same_person(c: _Candidate, chosen: list[_Candidate]) -> bool:
+    """Whether `c` can be the chosen person under another id: a re-entry, never at the same
+    time as a chosen track pair (one person is one track per sensor at a time; a pair that
+    overlaps a chosen one in time is another person, or the same track paired twice)."""
+    return all(min(c.t[-1], o.t[-1]) < max(c.t[0], o.t[0]) for o in chosen)
+
+
+def _person(seed, scored, dst: SensorBodies, centre: np.ndarray) -> list[_Candidate]:
+    """The seed's track pair and every other that is the same person under other ids: never at
+    the same time as a chosen one, and moving as the seed's transform says."""
+    c0, T_seed, _ = seed
+    chosen = [c0]
+    for c, _T, _med in sorted(scored, key=lambda s: -s[0].n):
+        if c is c0 or not _same_person(c, chosen):
+            continue
+        d_pos = dst.positions_mm[c.dst_rows]
+        w = ((c.src_conf[:, centre] >= Confidence.MEDIUM)
+             & (dst.confidence[c.dst_rows][:, centre] >= Confidence.MEDIUM))
+        r = residuals_mm(T_seed, c.src_pos[:, centre], d_pos[:, centre])
+        if w.any() and np.median(r[w]) <= AGREE_RESIDUAL_MM:
+            chosen.append(c)
+    return chosen
+
+
+def _frozen_tracks(b: SensorBodies) -> list[int]:
+    """Tracks of 10 or more samples whose joints never change: a live tracker's noise is ~10 mm
+    (DESIGN.md), so identical positions over a third of a second are a repeated frame."""
+    out = []
+    for i in b.track_ids():
+        rows = b.track(int(i))
+        P = b.positions_mm[rows]
+        if len(P) >= 10 and np.ptp(P, axis=0).max() < 1e-3:
+            out.append(int(i))
+    return out
+
+
+def _span(b: SensorBodies) -> str:
+    """When a sensor saw bodies, in seconds of the common clock."""
+    return f"{b.sensor} has bodies {b.t_usec.min() / 1e6:.1f}-{b.t_usec.max() / 1e6:.1f} s"
 
 
 def _quick_fit(src_mm, dst_mm, w):
@@ -133,73 +144,83 @@ def associate(src: SensorBodies, dst: SensorBodies, src_body: int | None = None,
               min_frames: int = MIN_FRAMES) -> Correspondence:
     """Find the reference person in both sensors and pair their joints at dst's timestamps.
 
-    Raises CalibrationError when no person is seen by both sensors at once, too few frames
-    remain, or the person did not move (a degenerate pose set).
+    Raises CalibrationInputError when no person is seen by both sensors at once, too few frames
+    remain, or no pair fits rigidly (then saying whether a time offset, mirrored streams or two
+    different people explain it).
     """
     js = dst.joint_set
     if src.joint_set.name != js.name:
-        raise CalibrationError(f"sensors {src.sensor} and {dst.sensor} use different joint sets "
-                               f"({src.joint_set.name}, {js.name})")
+        raise CalibrationInputError(f"sensors {src.sensor} and {dst.sensor} use different joint "
+                                    f"sets ({src.joint_set.name}, {js.name})")
     for s in (src, dst):
         if s.n_rows == 0:
-            raise CalibrationError(
-                f"sensor {s.sensor}: no bodies in its body stream; record a person walking "
-                "through the area both sensors see")
+            raise CalibrationInputError(
+                f"sensor {s.sensor}: no bodies in its body stream; record one person in the "
+                "area both sensors see (2 s standing is enough)")
+        if s.non_finite == s.n_rows * js.n_joints:
+            raise CalibrationInputError(
+                f"sensor {s.sensor}: every joint position of its {s.n_rows} body samples is NaN "
+                "or infinite; re-export the stream from the body tracker's output")
+        if not (s.confidence >= Confidence.MEDIUM).any():
+            raise CalibrationInputError(
+                f"sensor {s.sensor}: every joint of its {s.n_rows} body samples is NONE or LOW "
+                "confidence: nothing to calibrate on; re-run body tracking on that recording")
+        frozen = _frozen_tracks(s)
+        if len(frozen) == len(s.track_ids()):
+            raise CalibrationInputError(
+                f"sensor {s.sensor}: its bodies never move (body {frozen[0]} reports the same "
+                "joint positions in every frame): the tracker or the writer repeated one frame; "
+                "re-record or re-export that stream")
     centre = centre_joints(js)
     src_ids = [src_body] if src_body is not None else src.track_ids()
     dst_ids = [dst_body] if dst_body is not None else dst.track_ids()
     for sid, s in ((src_body, src), (dst_body, dst)):
         if sid is not None and sid not in set(s.track_ids().tolist()):
-            raise CalibrationError(f"sensor {s.sensor}: no body with id {sid} "
+            raise CalibrationInputError(f"sensor {s.sensor}: no body with id {sid} "
                                    f"(ids seen: {', '.join(map(str, s.track_ids()[:20]))})")
     cands = _candidates(src, dst, src_ids, dst_ids, max_gap_usec, centre)
     pair = f"sensors {src.sensor} and {dst.sensor}"
     if not cands:
-        raise CalibrationError(
-            f"{pair}: no person is seen by both at the same time; record one person walking "
-            "for 30-40 s through the area both sensors see (check the streams' time offsets)")
+        raise CalibrationInputError(
+            f"{pair}: no person is seen by both at the same time ({_span(src)}, {_span(dst)}); "
+            "record one person where both sensors see them, or fix the streams' clocks "
+            "(--time-offset SENSOR=USEC)")
     total = sum(c.n for c in cands)
     if total < min_frames:
-        raise CalibrationError(
+        raise CalibrationInputError(
             f"{pair}: only {total} frames with a person seen by both (need {min_frames}); "
-            "record longer, 30-40 s of one person walking in the shared area")
-    pel = js.pelvis_index
+            "record longer: 2 s or more of one person in the shared area")
     scored = []
     for c in cands:
         d_pos = dst.positions_mm[c.dst_rows]
         w = ((c.src_conf[:, centre] >= Confidence.MEDIUM)
              & (dst.confidence[c.dst_rows][:, centre] >= Confidence.MEDIUM)).astype(float)
-        spread = path_std_mm(d_pos[:, pel])
         T, med = _quick_fit(c.src_pos[:, centre], d_pos[:, centre], w)
-        scored.append((c, spread, T, med))
-    moving = [s for s in scored if s[1] >= MIN_PATH_STD_MM]
-    if not moving:
-        best = max(s[1] for s in scored)
-        raise CalibrationError(
-            f"{pair}: the person seen by both hardly moved (pelvis path spread {best:.0f} mm, "
-            f"need {MIN_PATH_STD_MM:.0f}); a person standing still gives a degenerate pose set: "
-            "record them walking around the shared area for 30-40 s")
-    plausible = [s for s in moving if s[3] <= SEED_RESIDUAL_MM]
-    if not plausible:
-        best = min(s[3] for s in moving)
-        raise CalibrationError(
-            f"{pair}: no body seen by both moves rigidly consistent between them (best median "
-            f"residual {best:.0f} mm); check that the streams are time-synchronised and that one "
-            "person walks alone in the shared area")
-    seed, _, T_seed, _ = max(plausible, key=lambda s: (s[0].n, -s[3]))
-    chosen = []
-    for c, _spread, _T, _med in scored:
-        d_pos = dst.positions_mm[c.dst_rows]
-        w = ((c.src_conf[:, centre] >= Confidence.MEDIUM)
-             & (dst.confidence[c.dst_rows][:, centre] >= Confidence.MEDIUM))
-        r = residuals_mm(T_seed, c.src_pos[:, centre], d_pos[:, centre])
-        if c is seed or (w.any() and np.median(r[w]) <= AGREE_RESIDUAL_MM):
-            chosen.append(c)
+        scored.append((c, T, med))
+    plausible = [s for s in scored if s[2] <= SEED_RESIDUAL_MM]
+    if not plausible:  # say why: joints on a line, a time offset, mirrored streams, two people
+        c, _T, _med = max(scored, key=lambda s: s[0].n)
+        for b, pos, conf in ((src, c.src_pos, c.src_conf),
+                             (dst, dst.positions_mm[c.dst_rows], dst.confidence[c.dst_rows])):
+            check_spread(*joint_spread_mm(pos, conf >= Confidence.MEDIUM), pair, b.sensor)
+        m = diagnose(src, src.track(c.src_id), dst, dst.track(c.dst_id))
+        raise CalibrationInputError(explain(m, pair, src))
+    # the reference person: the one co-visible the longest (its re-entries under new ids
+    # counted), not the one that moved most; ties go to the better fit
+    groups = [_person(s, scored, dst, centre) for s in plausible]
+    k = max(range(len(groups)), key=lambda i: (sum(c.n for c in groups[i]), -plausible[i][2]))
+    seed, T_seed, _ = plausible[k]
+    chosen = groups[k]
+    # a time offset can leave the centre joints plausible (a person exercising in place): test
+    # the seed at its best lags whatever its residual
+    m = diagnose(src, src.track(seed.src_id), dst, dst.track(seed.dst_id), mirror=False)
+    if m.offset:
+        raise CalibrationInputError(explain(m, pair, src))
     n = sum(c.n for c in chosen)
     if n < min_frames:
-        raise CalibrationError(
+        raise CalibrationInputError(
             f"{pair}: only {n} frames with the person seen by both (need {min_frames}); "
-            "record longer, 30-40 s of walking in the shared area")
+            "record longer: 2 s or more of one person in the shared area")
     rows = np.concatenate([c.dst_rows for c in chosen])
     return Correspondence(
         src=src.sensor, dst=dst.sensor,

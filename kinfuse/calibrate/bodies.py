@@ -6,7 +6,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kinfuse.geometry import quat_slerp
 from kinfuse.skeleton import BodyFrame, JointSet
+
+MAX_GAP_USEC = 50_000  # farther than this from a sample of the other sensor: no interpolation
 
 
 @dataclass
@@ -27,6 +30,7 @@ class SensorBodies:
     has_orientations: bool = True
     time_offset_usec: int = 0
     warnings: list = field(default_factory=list)
+    non_finite: int = 0  # joints whose position was NaN or infinite (set to NONE confidence)
 
     @property
     def n_rows(self) -> int:
@@ -66,8 +70,16 @@ class SensorBodies:
         q = np.concatenate(quat)[order]
         # Readers fill missing orientations with the identity: then there is nothing to average.
         has_q = not np.allclose(q[..., 0], 1.0)
-        return cls(sensor, joint_set, t[order], body_id[order], np.concatenate(pos)[order], q,
-                   np.concatenate(conf)[order], n_frames, has_q, int(time_offset_usec))
+        P = np.concatenate(pos)[order].astype(np.float64)
+        C = np.concatenate(conf)[order].astype(np.uint8)
+        # a joint without a finite position is not seen, whatever its confidence says
+        bad = ~np.isfinite(P).all(axis=-1)
+        C[bad] = 0
+        P[bad] = 0.0
+        out = cls(sensor, joint_set, t[order], body_id[order], P, q, C, n_frames, has_q,
+                  int(time_offset_usec))
+        out.non_finite = int(bad.sum())
+        return out
 
 
 def frames_of(bodies: SensorBodies, t_usec: int) -> BodyFrame:
@@ -75,3 +87,26 @@ def frames_of(bodies: SensorBodies, t_usec: int) -> BodyFrame:
     m = bodies.t_usec == t_usec
     return BodyFrame(int(t_usec), 0, bodies.body_id[m], bodies.positions_mm[m],
                      bodies.quat_wxyz[m].astype(float), bodies.confidence[m])
+
+
+def interpolate_track(bodies: SensorBodies, rows: slice, t_query: np.ndarray,
+                      max_gap_usec: int = MAX_GAP_USEC):
+    """One track sampled at `t_query`: positions linearly, orientations by slerp, confidence the
+    lower of the two neighbours. Returns (valid (Q,), pos (Q, J, 3), quat (Q, J, 4), conf (Q, J))."""
+    t = bodies.t_usec[rows]
+    hi = np.clip(np.searchsorted(t, t_query, side="left"), 0, len(t) - 1)
+    lo = np.clip(hi - 1, 0, len(t) - 1)
+    exact = t[hi] == t_query
+    lo = np.where(exact, hi, lo)
+    t0, t1 = t[lo], t[hi]
+    valid = exact | ((t0 <= t_query) & (t_query <= t1)
+                     & (t_query - t0 <= max_gap_usec) & (t1 - t_query <= max_gap_usec))
+    span = np.where(t1 > t0, t1 - t0, 1)
+    a = np.where(exact, 0.0, (t_query - t0) / span)
+    P = bodies.positions_mm[rows]
+    Q = bodies.quat_wxyz[rows].astype(np.float64)
+    C = bodies.confidence[rows]
+    pos = P[lo] + a[:, None, None] * (P[hi] - P[lo])
+    quat = quat_slerp(Q[lo], Q[hi], np.broadcast_to(a[:, None], Q[lo].shape[:2]))
+    conf = np.minimum(C[lo], C[hi])
+    return valid, pos, quat, conf

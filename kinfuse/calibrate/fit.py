@@ -7,6 +7,8 @@ relabelled where the mirrored labelling fits better. fit_rigid trims outlier joi
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from kinfuse.errors import CalibrationError
@@ -45,6 +47,13 @@ def _centred_kabsch(src, dst, w):
     return T, cs, cd
 
 
+def _frame_median(r: np.ndarray) -> np.ndarray:
+    """Per-frame median of the usable joints' residuals (NaN where none is usable)."""
+    with warnings.catch_warnings():  # frames without a usable joint: NaN, said once below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(r, axis=1)
+
+
 def fit_rigid(src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray, iterations: int = 8,
               joint_weights: bool = False, centre_frames: bool = False,
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -76,8 +85,7 @@ def fit_rigid(src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray, itera
             off_thr = max(TRIM_FACTOR * np.median(offset[has]), 3 * MIN_TRIM_MM) if has.any() \
                 else np.inf
             rf = np.where(usable, shape, np.nan)
-            with np.errstate(all="ignore"):
-                frame_med = np.nanmedian(rf, axis=1)
+            frame_med = _frame_median(rf)
             frame_ok = (np.nan_to_num(frame_med, nan=np.inf) <= thr) & (offset <= off_thr)
             r = shape
         else:
@@ -87,8 +95,7 @@ def fit_rigid(src_mm: np.ndarray, dst_mm: np.ndarray, weights: np.ndarray, itera
             thr = max(TRIM_FACTOR * med, MIN_TRIM_MM)
             # A frame whose typical joint is off (flip, wrong person, time glitch) goes whole.
             rf = np.where(usable, r, np.nan)
-            with np.errstate(all="ignore"):
-                frame_med = np.nanmedian(rf, axis=1)
+            frame_med = _frame_median(rf)
             frame_ok = np.nan_to_num(frame_med, nan=np.inf) <= thr
         new = usable & (r <= thr) & frame_ok[:, None]
         if joint_weights:

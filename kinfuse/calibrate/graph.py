@@ -90,11 +90,16 @@ def _sqrt_info(info: np.ndarray) -> np.ndarray:
     return (V * np.sqrt(np.clip(w, 0, None))).T
 
 
+def _position_cov(cov6: np.ndarray, t_mm: np.ndarray) -> np.ndarray:
+    """3x3 covariance of a sensor's origin at t_mm whose pose has left-perturbation cov6."""
+    J = np.hstack([-skew(t_mm), np.eye(3)])  # the origin moves by omega x t + v
+    return J @ cov6 @ J.T
+
+
 def _position_sigma(cov6: np.ndarray, t_mm: np.ndarray) -> tuple[float, float]:
     """(rotation deg, position mm) 1-sigma (largest axis) of a pose whose left perturbation has
     covariance cov6; the position is that of the sensor's origin at t_mm."""
-    J = np.hstack([-skew(t_mm), np.eye(3)])  # the origin moves by omega x t + v
-    pos = J @ cov6 @ J.T
+    pos = _position_cov(cov6, t_mm)
     rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov6[:3, :3])[-1], 0.0))))
     return rot, float(np.sqrt(max(np.linalg.eigvalsh(pos)[-1], 0.0)))
 
@@ -325,8 +330,12 @@ def refine(sol: GraphSolution, edges: list[PairEstimate],
     if n_x:
         cov = np.linalg.pinv(H)
         for s, c in col.items():
-            rot, pos = _position_sigma(cov[c:c + 6, c:c + 6], P[s][:3, 3])
-            out.sigmas[s] = {"rot_deg": rot, "trans_mm": pos}
+            c6 = cov[c:c + 6, c:c + 6]
+            rot, pos = _position_sigma(c6, P[s][:3, 3])
+            out.sigmas[s] = {
+                "rot_deg": rot, "trans_mm": pos,
+                "rot_deg_xyz": np.degrees(np.sqrt(np.clip(np.diag(c6[:3, :3]), 0, None))),
+                "trans_mm_xyz": np.sqrt(np.clip(np.diag(_position_cov(c6, P[s][:3, 3])), 0, None))}
     return out
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinfuse.calibrate.conditioning import axis_sigmas, check_sigmas, check_spread, joint_spread_mm
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.fit import centre_joints, fit_rigid, residuals_mm, resolve_flips
 from kinfuse.errors import CalibrationError
@@ -213,6 +214,9 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
 
     both = (corr.src_conf >= min_conf) & (corr.dst_conf >= min_conf)
     conf_w = np.minimum(DEFAULT_WEIGHTS[corr.src_conf], DEFAULT_WEIGHTS[corr.dst_conf]) * both
+    pair = f"sensors {corr.src} and {corr.dst}"
+    spread, axes = joint_spread_mm(corr.src_mm, both)
+    check_spread(spread, axes, pair, corr.src)
     centre = centre_joints(joint_set)
     T0, _ = fit_rigid(corr.src_mm[:, centre], corr.dst_mm[:, centre], conf_w[:, centre])
     src, w, flipped = resolve_flips(T0, corr.src_mm, corr.dst_mm, conf_w, joint_set.mirror)
@@ -241,13 +245,20 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
     rms = float(np.sqrt(np.mean(r[inl] ** 2)))
     frames = int(inl.any(axis=1).sum())
     rot_s, trans_s = _sigmas(src, inl, rms)
+    rot_xyz, pos_xyz = axis_sigmas(info_c, pivot, T[:3, 3])
+    notes = check_sigmas(rot_xyz, pos_xyz, pair, corr.dst, frames)
     est = PairEstimate(
         corr.src, corr.dst, T, "skeleton", frames_used=frames, points_used=int(inl.sum()),
         residual_rms_mm=rms, rot_sigma_deg=rot_s, trans_sigma_mm=trans_s,
         info={"flipped_frames": int(flipped.sum()), "frames_paired": corr.n_frames,
               "joints_trimmed": int((w > 0).sum() - inl.sum()),
-              "body_pairs": [list(p) for p in corr.track_pairs]},
-        information=move_information(info_c, pivot),
+              "body_pairs": [list(p) for p in corr.track_pairs],
+              # every confident joint, trimmed or not: what a misfit shows (diagnose.py)
+              "median_residual_mm": float(np.median(r[w > 0])),
+              "joint_spread_mm": [round(float(v), 1) for v in spread],
+              "sigma_rot_deg_xyz": [round(float(v), 4) for v in rot_xyz],
+              "sigma_pos_mm_xyz": [round(float(v), 2) for v in pos_xyz]},
+        information=move_information(info_c, pivot), warnings=notes,
     )
     est.info["orientations_used"] = oriented is not None
     if frames < 0.5 * corr.n_frames:

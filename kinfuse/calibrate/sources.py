@@ -310,6 +310,24 @@ def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
     return out
 
 
+def apply_time_offsets(sensors: dict[str, SensorInput], offsets: dict[str, int]) -> None:
+    """Replace the stream offsets of the named sensors (body times and depth alike)."""
+    unknown = sorted(set(offsets) - set(sensors))
+    if unknown:
+        from kinfuse.errors import UsageError
+
+        raise UsageError(f"--time-offset names unknown sensor(s) {', '.join(unknown)} "
+                         f"(inputs have {', '.join(sensors)})")
+    for name, off in offsets.items():
+        s = sensors[name]
+        b = s.bodies
+        if b is not None:
+            b.t_usec = b.t_usec - b.time_offset_usec + int(off)
+            b.time_offset_usec = int(off)
+        if s.depth is not None and hasattr(s.depth, "time_offset_usec"):
+            s.depth.time_offset_usec = int(off)
+
+
 def _mcap_has_depth(reader, sensor: str) -> bool:
     has = getattr(reader, "has_depth", None)
     if callable(has):

@@ -18,6 +18,27 @@ def _board(text: str) -> tuple[int, int]:
     return cols, rows
 
 
+def _pairs(option: str, items: list[str], single_ok: bool = False) -> dict[str, int] | int | None:
+    """SENSOR=INT items as a dict; with `single_ok`, one bare INT is returned as such."""
+    from kinfuse.errors import UsageError
+
+    if single_ok and len(items) == 1 and "=" not in items[0]:
+        try:
+            return int(items[0])
+        except ValueError:
+            pass
+    out = {}
+    for item in items:
+        sensor, sep, value = item.partition("=")
+        try:
+            if not sep or not sensor:
+                raise ValueError
+            out[sensor] = int(value)
+        except ValueError:
+            raise UsageError(f"{option} {item!r}: expected SENSOR=INTEGER, like k1=160") from None
+    return out or None
+
+
 def _fmt(v, digits=1) -> str:
     if v is None:
         return "-"
@@ -55,8 +76,14 @@ def render(result) -> None:
     sig = {s: d for s, d in ext.diagnostics.items() if "sigma_trans_mm" in d}
     if sig:
         worst = max(sig, key=lambda s: sig[s]["sigma_trans_mm"])
+        d = sig[worst]
+        axes = ""
+        if "sigma_rot_deg_xyz" in d:
+            axes = (f" (x/y/z of {result.reference}: "
+                    f"{'/'.join(f'{v:.2f}' for v in d['sigma_rot_deg_xyz'])} deg, "
+                    f"{'/'.join(f'{v:.1f}' for v in d['sigma_trans_mm_xyz'])} mm)")
         console.info(f"uncertainty (1 sigma, from the pose graph): worst {worst} "
-                     f"{sig[worst]['sigma_rot_deg']:.2f} deg / {sig[worst]['sigma_trans_mm']:.1f} mm")
+                     f"{d['sigma_rot_deg']:.2f} deg / {d['sigma_trans_mm']:.1f} mm{axes}")
     if result.loop_closure:
         worst = max(result.loop_closure, key=lambda e: e["rot_deg"])
         console.info(f"loop closure: worst {worst['rot_deg']:.2f} deg / "
@@ -89,8 +116,14 @@ def register(app: typer.Typer) -> None:
         world: str = typer.Option("floor", "--world",
                                   help="floor (z up, origin on the floor under the reference) or "
                                   "sensor (the reference sensor's frame)."),
-        body: int = typer.Option(None, "--body",
-                                 help="Body id of the reference person in the reference sensor."),
+        body: list[str] = typer.Option(
+            [], "--body", metavar="[SENSOR=]ID",
+            help="Body id of the reference person: SENSOR=ID per sensor (repeatable), or one ID "
+            "for the reference sensor. Default: the person both see the longest."),
+        time_offset: list[str] = typer.Option(
+            [], "--time-offset", metavar="SENSOR=USEC",
+            help="Add USEC to a sensor's timestamps (overrides its stream header), as for "
+            "fuse; repeatable."),
         report: Path = typer.Option(None, "--report", help="Write the calibration picture (PNG)."),
         board: str = typer.Option("9x6", "--board", help="Checkerboard inner corners COLSxROWS."),
         square_mm: float = typer.Option(None, "--square-mm", help="Checkerboard square size."),
@@ -106,7 +139,9 @@ def register(app: typer.Typer) -> None:
 
         with console.progress("calibrating") as update:
             result = calibrate(inputs, method=method, reference=reference, world=world,
-                               body=body, report=report, progress=update, output=output,
+                               body=_pairs("--body", body, single_ok=True), report=report,
+                               progress=update, output=output,
+                               time_offsets=_pairs("--time-offset", time_offset),
                                board=_board(board), square_mm=square_mm,
                                icp_backend=icp_backend)
         render(result)
