@@ -86,7 +86,7 @@ def _parse_devices(text: str | None) -> list[int] | None:
 
 def _backend(device, devices, recordings, scene, seed, sensors, people, seconds, depth_mode,
              color, color_format, fps, no_sync, master, sync_delay, body_tracking, processing_mode,
-             no_depth, depth_fps, no_ir, depth_from):
+             no_depth, depth_fps, no_ir, depth_from, clock_offsets=None):
     if device == "k4a":
         from kinfuse.record.k4a import K4aBackend
 
@@ -105,7 +105,21 @@ def _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
 
     return SimBackend(scene=scene or "paper", seed=seed, sensors=sensors, people=people,
                       seconds=seconds, depth=not no_depth, depth_fps=depth_fps, ir=not no_ir,
-                      depth_from_s=depth_from)
+                      depth_from_s=depth_from, clock_offsets=clock_offsets)
+
+
+def _parse_clock_offsets(items: list[str]) -> dict[str, int]:
+    """--clock-offset SENSOR=USEC (repeatable) -> {sensor: usec}."""
+    offsets = {}
+    for item in items:
+        sensor, sep, value = item.partition("=")
+        try:
+            offsets[sensor.strip()] = int(value)
+        except ValueError:
+            sep = ""
+        if not sep or not sensor.strip():
+            raise UsageError(f"--clock-offset {item!r}: expected SENSOR=USEC, e.g. sensor1=200000")
+    return offsets
 
 
 def register(app: typer.Typer) -> None:
@@ -145,7 +159,9 @@ def register(app: typer.Typer) -> None:
         sync_delay: int = typer.Option(160, "--sync-delay", help="Subordinate delay step in us "
                                        "(a multiple of 160).", rich_help_panel=LIVE_PANEL),
         scene: str = typer.Option(None, "--scene", help="paper (2 sensors, 1 person, calibration "
-                                  "objects), crowd, facing, room4, walk.", rich_help_panel=SIM_PANEL),
+                                  "objects), crowd, facing, room4, walk, exercise (1 person "
+                                  "exercising in place), standing, exercise2 (+ a bystander "
+                                  "seen by sensor0 only), stepback.", rich_help_panel=SIM_PANEL),
         seed: int = typer.Option(0, "--seed", help="Random seed; a seed gives identical files.",
                                  rich_help_panel=SIM_PANEL),
         sensors: int = typer.Option(None, "--sensors", min=1, help="Number of virtual sensors.",
@@ -161,6 +177,11 @@ def register(app: typer.Typer) -> None:
                                          rich_help_panel=SIM_PANEL),
         no_ir: bool = typer.Option(False, "--no-ir", help="No IR track (halves the MKV size).",
                                    rich_help_panel=SIM_PANEL),
+        clock_offset: list[str] = typer.Option([], "--clock-offset", metavar="SENSOR=USEC",
+                                               help="Shift that sensor's device timestamps by "
+                                               "USEC without the files saying so (unsynchronised "
+                                               "clocks); truth/ keeps the true alignment. "
+                                               "Repeatable.", rich_help_panel=SIM_PANEL),
     ):
         """Record a session: per sensor an MKV and a body stream, plus session.json.
 
@@ -177,9 +198,12 @@ def register(app: typer.Typer) -> None:
             raise UsageError(f"--device {device!r}: one of {', '.join(DEVICES)}")
         if recordings and device != "playback":
             raise UsageError("recordings to replay need --device playback")
+        if clock_offset and device != "sim":
+            raise UsageError("--clock-offset is for the simulated rig (--device sim)")
         backend = _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
                            depth_mode, color, color_format, fps, no_sync, master, sync_delay,
-                           body_tracking, processing_mode, no_depth, depth_fps, no_ir, depth_from)
+                           body_tracking, processing_mode, no_depth, depth_fps, no_ir, depth_from,
+                           _parse_clock_offsets(clock_offset))
         show = console.console.is_terminal and not console.state["quiet"]
         roles: dict[str, str] = {}
         live = Live(console=console.console, refresh_per_second=4, transient=True) if show else None

@@ -14,16 +14,19 @@ Two ways in:
   `.depth_captures(sensor)`, `.info`. For tests and benchmarks, e.g.
   `sim = simulate("crowd", seed=1, seconds=3, depth=False)`.
 
-Scenes (scenes.py): paper, crowd, facing, room4, walk; `sensors`/`people` take a count or
+Scenes (scenes.py): paper, crowd, facing, room4, walk, and the real exercise rig's exercise,
+standing, exercise2, stepback (exercise.py moves people in place); `sensors`/`people` take a count or
 explicit poses / walkers.PersonSpec lists, `seconds` the duration. The run is deterministic:
 one seed gives byte-identical streams and truth; body streams are the same with or without depth.
 
 Timing: 30 Hz master clock; sensor 0 is MASTER, sensor i SUBORDINATE captures 160 * i us later
-(its device timestamps are master time + delay). Bodies come with every capture, an IMU sample
+(its device timestamps are master time + delay); `clock_offsets={sensor: usec}` shifts a sensor's
+device clock without declaring it. Bodies come with every capture, an IMU sample
 (accelerometer reading gravity in the sensor's accelerometer axes) too, depth and IR every
 `30 / depth_fps`-th frame.
 
-Modules: scene (room meshes, obstacles), walkers (paths, pauses, social force), body
+Modules: scene (room meshes, obstacles), walkers (paths, pauses, social force), exercise
+(activities in place: exercising, standing, stepping back), body
 (proportions, gait, joint frames, meshes), rig (virtual sensors, sync, IMU), tracking (body
 tracker error model), depth (ray-cast depth and IR), scenes (named set-ups), backend, simulate.
 """

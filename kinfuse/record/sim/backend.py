@@ -41,6 +41,12 @@ class SimBackend(Backend):
     0, skipping those before `depth_from_s` (e.g. only once the paper scene's person stands by
     the boxes, to keep a session small); body frames and an IMU sample come with every capture. `tracking` and `depth_model`
     replace the error models' parameters, `room` the scene's room.
+
+    clock_offsets: sensor id -> microseconds added to that sensor's device timestamps (bodies,
+    depth, IMU, the MKV start offset) with nothing in the files saying so, as a rig with
+    unsynchronised clocks or a wrong time offset records; the truth keeps the true alignment
+    (master time). With a negative offset every clock starts later by as much, so no device
+    time is negative.
     """
 
     name = "sim"
@@ -51,7 +57,7 @@ class SimBackend(Backend):
                  depth: bool = True, depth_fps: float = 2.0, ir: bool = True,
                  depth_from_s: float = 0.0,
                  tracking: TrackingModel | None = None, depth_model: DepthModel | None = None,
-                 room: Room | None = None):
+                 room: Room | None = None, clock_offsets: dict[str, int] | None = None):
         if depth and not 0 < depth_fps <= FPS:
             raise UsageError(f"depth_fps must be in (0, {FPS}], got {depth_fps}")
         self.scene_name, self.seed = scene, int(seed)
@@ -63,7 +69,16 @@ class SimBackend(Backend):
         rng_scene = self._rng(0)
         self.setup = build_scene(scene, rng_scene, sensors, people, seconds, room)
         raw, cal = factory_calibration()
-        self.rig = [VirtualSensor(i, T, cal, raw, self.seed)
+        offsets = {str(k): int(v) for k, v in (clock_offsets or {}).items()}
+        ids = [f"sensor{i}" for i in range(len(self.setup.sensor_poses))]
+        unknown = sorted(set(offsets) - set(ids))
+        if unknown:
+            raise UsageError(f"clock offset for unknown sensor(s) {', '.join(unknown)} "
+                             f"(this rig has {', '.join(ids)})")
+        self.clock_base_usec = max([0] + [-v for v in offsets.values()])
+        self.clock_offsets = offsets
+        self.rig = [VirtualSensor(i, T, cal, raw, self.seed,
+                                  offsets.get(ids[i], 0) + self.clock_base_usec)
                     for i, T in enumerate(self.setup.sensor_poses)]
         self.sensors = [s.spec() for s in self.rig]
         self.person_ids = list(range(1, len(self.setup.people) + 1))
@@ -98,7 +113,7 @@ class SimBackend(Backend):
         setup, rig, P = self.setup, self.rig, len(self.setup.people)
         shapes = BodyShapes.draw([p.height_mm for p in setup.people], self._rng(2))
         crowd = Crowd(setup.room, setup.people, self._rng(1), dt_s=1 / FPS,
-                      stride_mm=shapes.stride_mm)
+                      stride_mm=shapes.stride_mm, seconds=setup.seconds)
         trackers = [SensorTracker(P, self._sensor_rng(i, 0), self.tracking, 1 / FPS)
                     for i in range(len(rig))]
         depth_rngs = [self._sensor_rng(i, 1) for i in range(len(rig))]
@@ -119,14 +134,14 @@ class SimBackend(Backend):
             verts, tris = meshes(joints, state.heading_rad, shapes)
             scene = raycaster(static, verts, tris)
             fwd, _ = body_axes(state.heading_rad)
-            t_master = frame_time_usec(k)
+            t_master = frame_time_usec(k) + self.clock_base_usec
             render_depth = (self.depth and k % self.depth_every == 0
                             and k >= self.depth_from_frame)
             captures = []
             sources: list[dict[str, int]] = [{} for _ in range(P)]
             flipped: list[list[str]] = [[] for _ in range(P)]
             for i, s in enumerate(rig):
-                ts = t_master + s.delay_usec
+                ts = t_master + s.delay_usec + s.clock_offset_usec - self.clock_base_usec
                 lead = vel * (s.delay_usec * 1e-6)  # where everyone is at this sensor's instant
                 jw = joints + lead
                 R = s.world_to_sensor[:3, :3]

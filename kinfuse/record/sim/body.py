@@ -2,8 +2,10 @@
 orientations built from the bones, and capsule-like meshes for ray casting.
 
 Everything is vectorised over people. Local body axes are forward f, left l, up u (world z); a
-pose is built in those axes from the gait phase and amplitude (0 standing, 1 walking), then
-placed at the person's floor position and heading.
+pose is built in those axes from the gait phase and amplitude (0 standing, 1 walking) plus, for
+people exercising in place, the state's Posture (extra hip, knee, trunk, shoulder and elbow
+angles; planted feet keep their place on the floor while the hips move), then placed at the
+person's floor position and heading.
 
 Joint orientation convention (k4abt style, right-handed, columns of the rotation are the joint's
 axes in the parent frame): X along the bone towards the joint's child (leaf joints continue their
@@ -140,6 +142,7 @@ def pose(state: CrowdState, shapes: BodyShapes) -> np.ndarray:
     L = shapes.lengths
     P = len(state.xy_mm)
     phi, a = state.phase_rad, state.gait_amp
+    ex = state.posture  # None keeps the walking model exactly as it was
     local = np.zeros((P, J, 3))  # (forward, left, up) relative to the floor point under the pelvis
 
     def setj(name, v):
@@ -152,9 +155,12 @@ def pose(state: CrowdState, shapes: BodyShapes) -> np.ndarray:
     sway = 20.0 * a * np.sin(phi)
     pelvis = col(sway) * Lf
     twist_p = -_d(5.0) * a * np.sin(phi)
-    for side, s, leg_phase in (("LEFT", 1.0, phi), ("RIGHT", -1.0, phi + np.pi)):
+    for k, (side, s, leg_phase) in enumerate((("LEFT", 1.0, phi), ("RIGHT", -1.0, phi + np.pi))):
         theta = _d(25.0) * a * np.sin(leg_phase)
         knee_flex = _d(4.0) + a * _d(55.0) * np.maximum(0.0, np.cos(leg_phase + 0.35)) ** 2
+        if ex is not None:
+            theta = theta + ex.hip_flex[:, k]
+            knee_flex = knee_flex + ex.knee_flex[:, k]
         foot_pitch = _d(20.0) + a * _d(25.0) * np.maximum(0.0, -np.sin(leg_phase)) ** 2
         lat = L["hip_lat"] * s
         hip = pelvis + col(-lat * np.sin(twist_p)) * F + col(lat * np.cos(twist_p)) * Lf \
@@ -170,6 +176,8 @@ def pose(state: CrowdState, shapes: BodyShapes) -> np.ndarray:
     setj("PELVIS", pelvis)
 
     lean = _d(2.0) + _d(5.0) * a
+    if ex is not None:
+        lean = lean + ex.trunk_lean
     up_c = np.stack([np.sin(lean), np.zeros(P), np.cos(lean)], axis=1)
     fwd_c = np.stack([np.cos(lean), np.zeros(P), -np.sin(lean)], axis=1)
     twist_s = _d(4.0) * a * np.sin(phi)
@@ -189,15 +197,23 @@ def pose(state: CrowdState, shapes: BodyShapes) -> np.ndarray:
         setj(f"EYE_{side}", head + H * (0.045 * F + s * 0.018 * Lf + 0.012 * U))
         setj(f"EAR_{side}", head + H * (-0.005 * F + s * 0.045 * Lf))
 
-    for side, s, arm_phase in (("LEFT", 1.0, phi + np.pi), ("RIGHT", -1.0, phi)):
+    for k, (side, s, arm_phase) in enumerate((("LEFT", 1.0, phi + np.pi), ("RIGHT", -1.0, phi))):
         swing = np.sin(arm_phase)
         alpha = _d(20.0) * a * swing
         beta = _d(10.0) + a * (_d(10.0) + _d(20.0) * np.maximum(0.0, swing))
         clav = chest + col(s * L["clav_lat"]) * left_t + col(L["clav_up"]) * up_c
         shoulder = chest + col(s * L["shoulder_lat"]) * left_t + col(L["shoulder_up"]) * up_c
 
-        elbow = shoulder + col(L["upper_arm"]) * _arm_dir(alpha, s, fwd_t, left_t, up_c)
-        d_fore = _arm_dir(alpha + beta, s, fwd_t, left_t, up_c)
+        if ex is None:
+            elbow = shoulder + col(L["upper_arm"]) * _arm_dir(alpha, s, fwd_t, left_t, up_c)
+            d_fore = _arm_dir(alpha + beta, s, fwd_t, left_t, up_c)
+        else:
+            alpha = alpha + ex.arm_flex[:, k]
+            beta = beta + ex.elbow_flex[:, k]
+            abduct = col(_d(7.0) + ex.arm_abduct[:, k])
+            elbow = shoulder + col(L["upper_arm"]) * _arm_dir(alpha, s, fwd_t, left_t, up_c,
+                                                              abduct)
+            d_fore = _arm_dir(alpha + beta, s, fwd_t, left_t, up_c, abduct)
         wrist = elbow + col(L["forearm"]) * d_fore
         hand = wrist + col(L["hand"]) * d_fore
         thumb_dir = d_fore + 0.6 * fwd_t - 0.3 * s * left_t
@@ -210,6 +226,9 @@ def pose(state: CrowdState, shapes: BodyShapes) -> np.ndarray:
         setj(f"HANDTIP_{side}", hand + col(L["handtip"]) * d_fore)
         setj(f"THUMB_{side}", wrist + col(L["thumb"]) * thumb_dir)
 
+    if ex is not None:  # planted feet stay over the floor point; the hips move instead
+        ankles_f = local[:, [_I["ANKLE_LEFT"], _I["ANKLE_RIGHT"]], 0]
+        local[:, :, 0] -= np.sum(ex.plant * ankles_f, axis=1)[:, None]
     # Stand on the floor: the lower ankle at ankle height, no toe below a few mm.
     ankles = local[:, [_I["ANKLE_LEFT"], _I["ANKLE_RIGHT"]], 2].min(axis=1)
     toes = local[:, [_I["FOOT_LEFT"], _I["FOOT_RIGHT"]], 2].min(axis=1)
@@ -223,11 +242,11 @@ def pose(state: CrowdState, shapes: BodyShapes) -> np.ndarray:
 
 
 def _arm_dir(angle, side, fwd, left, up, abduct=np.radians(7.0)) -> np.ndarray:
-    """Unit arm direction flexed `angle` forward from hanging, abducted outwards, in the
-    trunk's axes (P, 3) each."""
+    """Unit arm direction flexed `angle` forward from hanging, abducted outwards (a scalar or
+    (P, 1)), in the trunk's axes (P, 3) each."""
     c = np.cos(abduct)
-    return ((np.sin(angle) * c)[:, None] * fwd + side * np.sin(abduct) * left
-            - (np.cos(angle) * c)[:, None] * up)
+    return ((np.sin(angle)[:, None] * c) * fwd + side * np.sin(abduct) * left
+            - (np.cos(angle)[:, None] * c) * up)
 
 
 def _sagittal(angle: np.ndarray, abduct: float) -> np.ndarray:

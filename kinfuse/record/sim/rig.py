@@ -4,7 +4,8 @@ A sensor's pose is `sensor_to_world` (4x4, mm) of its depth camera frame (x righ
 z forward). All virtual sensors share the real factory calibration shipped next to this module
 (NFOV unbinned, 640x576); they differ in serial number, pose and wired-sync role: sensor 0 is
 MASTER, sensor i > 0 SUBORDINATE with a delay of 160 * i microseconds, and all of them stamp
-captures with the master's clock (capture time = master frame time + delay).
+captures with the master's clock (capture time = master frame time + delay), unless a
+`clock_offset_usec` shifts one sensor's device clock (a rig whose clocks are not synchronised).
 """
 
 from __future__ import annotations
@@ -91,6 +92,8 @@ class VirtualSensor:
     calibration: CameraCalibration
     calibration_json: bytes
     seed: int = 0
+    # Added to every device timestamp and not declared anywhere (an unsynchronised clock).
+    clock_offset_usec: int = 0
     id: str = field(init=False)
     serial: str = field(init=False)
 
@@ -121,7 +124,8 @@ class VirtualSensor:
             depth_mode=DEPTH_MODE, color_mode="OFF", fps=FPS,
             wired_sync_mode="MASTER" if self.index == 0 else "SUBORDINATE",
             subordinate_delay_usec=self.delay_usec, depth_delay_usec=0,
-            start_offset_usec=START_USEC + self.delay_usec, body_tracking=True,
+            start_offset_usec=START_USEC + self.delay_usec + self.clock_offset_usec,
+            body_tracking=True,
         )
 
     @cached_property

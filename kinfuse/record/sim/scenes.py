@@ -8,6 +8,14 @@
 - room4:  4 sensors in the corners of a 5 x 5 m room, 1 person walking in the middle
           (multi-sensor calibration).
 - walk:   2 sensors ~90 degrees apart, 1 person walking 36 s (skeleton-based calibration).
+- exercise:  the real exercise rig of issues 9/10: 2 sensors on stands ~45 degrees apart, 2.3-2.9
+          m from one person who exercises in place for 45 s (squats, reverse lunges, arm raises,
+          arm work, steps back and forth, small turns; pelvis path spread ~100 mm).
+- standing:  the same rig, the person standing almost still (natural sway) for 30 s.
+- exercise2: as exercise plus a second person standing and shifting ~2 m away, in the view of
+          sensor0 only.
+- stepback:  the same rig, 2 people side by side who walk backwards and forwards and turn in
+          place (seen from behind), 40 s.
 `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
 or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs; `room` replaces the room.
 """
@@ -20,7 +28,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from kinfuse.errors import UsageError
-from kinfuse.record.sim.rig import wall_mounts
+from kinfuse.record.sim.rig import look_at, wall_mounts
 from kinfuse.record.sim.scene import Box, Room
 from kinfuse.record.sim.walkers import PersonSpec, Waypoint
 
@@ -45,6 +53,8 @@ class _Scene:
     people: Callable[[Room, int, float, np.random.Generator, list[np.ndarray]], list[PersonSpec]]
     aim_xy: tuple[float, float] | None = None  # where the sensors look (default: the centre)
     aim_z_mm: float = 900.0
+    # Free-standing sensors (room, n, rng) -> poses, instead of wall mounts at `angles`.
+    mount: Callable[[Room, int, np.random.Generator], list[np.ndarray]] | None = None
 
 
 def _wanderers(room, n, seconds, rng, region=None, avoid=()) -> list[PersonSpec]:
@@ -104,6 +114,113 @@ def _room_people(room, n, seconds, rng, poses):
     return _wanderers(room, n, seconds, rng)
 
 
+# -- exercise, standing, exercise2, stepback: the real two-Kinect exercise rig --------------------
+
+# The person's spot and the direction they face (towards the rig, -y); the sensors stand on
+# tripods 2.3-2.9 m in front of them, ~45 degrees apart, as in the real sets.
+_EX_HOME = np.array([3000.0, 3600.0])
+_EX_FACING_DEG = -90.0
+_EX_ROOM = Room(6000.0, 6000.0, 2700.0, (
+    Box((1700.0, 4300.0), (1200.0, 400.0, 450.0), 15.0, "bench"),
+    Box((4300.0, 4500.0), (600.0, 450.0, 1100.0), -10.0, "cabinet"),
+    Box((3300.0, 5500.0), (900.0, 500.0, 800.0), 0.0, "sideboard"),
+))
+
+
+def _tripods(room, n, rng, home=_EX_HOME, spacing_deg=45.0, distance=(2300.0, 2900.0)):
+    """n sensors on stands around `home`, `spacing_deg` apart, facing the person."""
+    poses = []
+    for i in range(n):
+        ang = np.radians(_EX_FACING_DEG + spacing_deg * (i - (n - 1) / 2)
+                         + rng.uniform(-3.0, 3.0))
+        r = rng.uniform(*distance)
+        xy = home + r * np.array([np.cos(ang), np.sin(ang)])
+        xy = np.clip(xy, 250.0, [room.width_mm - 250.0, room.depth_mm - 250.0])
+        aim = np.r_[home + rng.uniform(-100.0, 100.0, 2), rng.uniform(850.0, 1000.0)]
+        poses.append(look_at([xy[0], xy[1], rng.uniform(1500.0, 1800.0)], aim,
+                             rng.uniform(-1.5, 1.5)))
+    return poses
+
+
+def _rig_middle(poses) -> tuple[float, float]:
+    mid = np.mean([T[:2, 3] for T in poses], axis=0)
+    return float(mid[0]), float(mid[1])
+
+
+def _performer(xy, activity, poses) -> PersonSpec:
+    return PersonSpec(start_xy=(float(xy[0]), float(xy[1])), wander_s=0.0, activity=activity,
+                      face_xy=_rig_middle(poses))
+
+
+def _exercise_people(room, n, seconds, rng, poses, activity="exercise"):
+    people = [_performer(_EX_HOME, activity, poses)]
+    for k in range(1, n):  # more exercisers side by side, 1.2 m apart
+        side = 1200.0 * ((k + 1) // 2) * (1 if k % 2 else -1)
+        people.append(_performer(_EX_HOME + np.array([side, 0.0]), activity, poses))
+    return people
+
+
+def _standing_people(room, n, seconds, rng, poses):
+    return _exercise_people(room, n, seconds, rng, poses, "stand")
+
+
+def _horizontal_angle_deg(T: np.ndarray, xy) -> tuple[float, float]:
+    """(angle off the optical axis in the horizontal plane, horizontal distance) of a floor point
+    seen from sensor pose T."""
+    axis = T[:2, 2] / np.linalg.norm(T[:2, 2])
+    d = np.asarray(xy, float) - T[:2, 3]
+    dist = float(np.linalg.norm(d))
+    return float(np.degrees(np.arccos(np.clip(axis @ d / dist, -1.0, 1.0)))), dist
+
+
+def one_view_spot(room, poses, home, radius_mm=(1600.0, 2400.0)) -> np.ndarray:
+    """A free floor point ~2 m from `home` that sensor 0 sees (< 30 degrees off its axis
+    horizontally, 1.3-3.4 m deep, 15 degrees or more beside the person) and no other sensor
+    does: more than 45 degrees off its axis (NFOV half-angle 37.5 plus a body's width) or more
+    than 4.1 m deep (NFOV depth ends at 3.86 m: no depth, no body). Ranked by the worst margin."""
+    home = np.asarray(home, float)
+    to_home = home - poses[0][:2, 3]
+    best, best_margin = None, -np.inf
+    for r in np.linspace(*radius_mm, 9):
+        for a in np.radians(np.arange(0.0, 360.0, 2.0)):
+            q = home + r * np.array([np.cos(a), np.sin(a)])
+            if not room.is_free(q, 600.0)[0]:
+                continue
+            ang0, dist0 = _horizontal_angle_deg(poses[0], q)
+            z0 = dist0 * np.cos(np.radians(ang0))
+            to_q = q - poses[0][:2, 3]
+            sep = np.degrees(np.arccos(np.clip(
+                to_q @ to_home / (np.linalg.norm(to_q) * np.linalg.norm(to_home)), -1.0, 1.0)))
+            if sep < 15.0:
+                continue
+            margins = [30.0 - ang0, (z0 - 1300.0) / 25.0, (3400.0 - z0) / 25.0]
+            for T in poses[1:]:
+                ang, dist = _horizontal_angle_deg(T, q)
+                margins.append(max(ang - 45.0, (dist * np.cos(np.radians(ang)) - 4100.0) / 25.0))
+            if min(margins) > best_margin:
+                best, best_margin = q, min(margins)
+    if best is None or best_margin < 0:
+        raise UsageError("no floor spot seen by sensor0 only: move the sensors apart")
+    return best
+
+
+def _exercise2_people(room, n, seconds, rng, poses):
+    people = _exercise_people(room, max(n - 1, 1), seconds, rng, poses)
+    spot = one_view_spot(room, poses, _EX_HOME)
+    bystander = PersonSpec(start_xy=(float(spot[0]), float(spot[1])), wander_s=0.0,
+                           activity="shift", face_xy=tuple(float(v) for v in _EX_HOME))
+    return people + [bystander] if n >= 2 else people
+
+
+_STEPBACK_HOME = np.array([3000.0, 3400.0])
+
+
+def _stepback_people(room, n, seconds, rng, poses):
+    # Side by side 1.3 m apart (clear of each other while turning), facing the rig.
+    offsets = [0.0] if n == 1 else list(np.linspace(-650.0, 650.0, n) * (1 if n < 3 else 1.5))
+    return [_performer(_STEPBACK_HOME + np.array([dx, 0.0]), "stepback", poses) for dx in offsets]
+
+
 SCENES: dict[str, _Scene] = {
     "paper": _Scene(Room(6000.0, 6000.0, 2700.0, _PAPER_BOXES), tuple(_PAPER_C),
                     lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
@@ -124,6 +241,15 @@ SCENES: dict[str, _Scene] = {
         Box((3300.0, 3300.0), (400.0, 400.0, 700.0), 45.0, "box"),)), (3000.0, 3000.0),
         lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
         2, 1, 36.0, _central_people),
+    "exercise": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 45.0, _exercise_people,
+                       mount=_tripods),
+    "standing": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 30.0, _standing_people,
+                       mount=_tripods),
+    "exercise2": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 2, 45.0, _exercise2_people,
+                        mount=_tripods),
+    "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
+                       mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
+                                                           distance=(2200.0, 2500.0))),
 }
 
 
@@ -145,8 +271,11 @@ def build_scene(name: str, rng: np.random.Generator,
         n = sc.n_sensors if sensors is None else int(sensors)
         if not 1 <= n <= 8:
             raise UsageError(f"the simulator places 1 to 8 sensors, got {n}")
-        poses = wall_mounts(sc.room, sc.angles(n), sc.center_xy, rng, target_z_mm=sc.aim_z_mm,
-                            aim_xy=sc.aim_xy)
+        if sc.mount is not None:
+            poses = sc.mount(sc.room, n, rng)
+        else:
+            poses = wall_mounts(sc.room, sc.angles(n), sc.center_xy, rng,
+                                target_z_mm=sc.aim_z_mm, aim_xy=sc.aim_xy)
     else:
         poses = [np.asarray(T, float) for T in sensors]
         if not poses:

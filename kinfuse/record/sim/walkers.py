@@ -1,7 +1,8 @@
 """People moving on the floor: waypoints, pauses, a social-force model to avoid each other.
 
 Each person follows a `PersonSpec`: wander between random free waypoints for `wander_s` seconds,
-then walk the scripted `route`, then stand at its last point. A `Crowd` steps everyone at the
+then walk the scripted `route`, then stand at its last point; or, with an `activity`, stay at
+`start_xy` facing `face_xy` and perform it (exercise.py: exercising, standing, stepping back). A `Crowd` steps everyone at the
 body-stream rate and exposes floor position, velocity, heading and gait phase as arrays over
 people; the body model (body.py) turns that into joints. Units: mm, seconds, radians.
 """
@@ -12,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kinfuse.record.sim.exercise import Performers, Posture
 from kinfuse.record.sim.scene import Room
 
 RADIUS_MM = 260.0  # a person's footprint for avoidance
@@ -40,6 +42,8 @@ class PersonSpec:
     start_heading_deg: float = 0.0
     pause_range_s: tuple[float, float] = (0.5, 3.0)  # pauses at random waypoints
     wander_region: tuple[float, float, float, float] | None = None  # x0, y0, x1, y1 mm
+    activity: str | None = None  # exercise.ACTIVITIES: perform in place instead of walking
+    face_xy: tuple[float, float] | None = None  # where a performer faces at home
 
 
 @dataclass
@@ -51,6 +55,7 @@ class CrowdState:
     heading_rad: np.ndarray  # (P,) direction the body faces, from +x towards +y
     phase_rad: np.ndarray  # (P,) gait cycle phase
     gait_amp: np.ndarray  # (P,) 0 standing .. 1 walking at full speed
+    posture: Posture | None = None  # exercise poses; None when nobody performs
 
 
 @dataclass
@@ -74,6 +79,7 @@ class Crowd:
     dt_s: float = 1 / 30
     stride_mm: np.ndarray | None = None  # (P,) full gait cycle length, set by the body model
     t_s: float = 0.0
+    seconds: float = 60.0  # how long performers' programs run
     _goals: list[_Goal] = field(default_factory=list, init=False)
     _route_pos: list[int] = field(default_factory=list, init=False)
 
@@ -89,15 +95,33 @@ class Crowd:
             self.stride_mm = np.full(P, 1400.0)
         self._route_pos = [0] * P
         self._goals = [self._next_goal(i) for i in range(P)]
+        self.performers = None
+        self.posture = None
+        acts = [i for i, p in enumerate(self.people) if p.activity]
+        if acts:  # their own generator: the walkers' draws stay as they were
+            rng = np.random.default_rng(self.rng.integers(2**63))
+            headings = []
+            for i in acts:
+                face = self.people[i].face_xy
+                d = (np.subtract(face, self.xy[i]) if face is not None else
+                     np.array([np.cos(self.heading[i]), np.sin(self.heading[i])]))
+                headings.append(float(np.arctan2(d[1], d[0])))
+            self.performers = Performers(acts, [self.people[i].activity for i in acts],
+                                         self.xy[acts], headings, self.seconds, rng, self.dt_s)
+            self.heading[acts] = headings
+            self.posture = Posture.zeros(P)
 
     def state(self) -> CrowdState:
         return CrowdState(self.xy.copy(), self.vel.copy(), self.heading.copy(),
-                          self.phase.copy(), self.amp.copy())
+                          self.phase.copy(), self.amp.copy(),
+                          None if self.posture is None else self.posture.copy())
 
     # -- goals -----------------------------------------------------------------------------------
 
     def _next_goal(self, i: int) -> _Goal:
         spec = self.people[i]
+        if spec.activity:  # performers are moved by their program (exercise.py)
+            return _Goal(self.xy[i].copy(), float("inf"), None, False, arrived=True)
         if self.t_s < spec.wander_s:
             p = self.room.random_free_point(self.rng, 600.0, spec.wander_region)
             return _Goal(p, float(self.rng.uniform(*spec.pause_range_s)), None, True)
@@ -153,7 +177,30 @@ class Crowd:
         self.amp += (np.clip(speed / 1200.0, 0.0, 1.0) - self.amp) * min(1.0, dt / 0.3)
         self.phase = (self.phase + 2 * np.pi * speed * dt / self.stride_mm) % (2 * np.pi)
         self.t_s += dt
+        if self.performers is not None:
+            self._perform()
         return self.state()
+
+    def _perform(self):
+        """Performers: floor point, heading and posture from their programs; the gait runs with
+        the speed along the facing direction (backwards when stepping back)."""
+        dt, idx = self.dt_s, self.performers.indices
+        xy, heading, postures = self.performers.at(self.t_s)
+        vel = (xy - self.xy[idx]) / dt
+        f = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        v_fwd = np.sum(vel * f, axis=1)
+        speed = np.linalg.norm(vel, axis=1)
+        # Small steps and sway are not gait: only a real step (> 150 mm/s) swings the legs.
+        target = np.clip((speed - 150.0) / 1050.0, 0.0, 1.0)
+        amp = self.amp[idx] + (target - self.amp[idx]) * min(1.0, dt / 0.2)
+        self.phase[idx] = (self.phase[idx] + 2 * np.pi * v_fwd * dt / self.stride_mm[idx]) \
+            % (2 * np.pi)
+        self.xy[idx], self.vel[idx], self.heading[idx], self.amp[idx] = xy, vel, heading, amp
+        P = self.posture
+        for n, (i, p) in enumerate(zip(idx, postures, strict=True)):
+            for k, v in p.items():
+                getattr(P, k)[i] = v
+            P.plant[i] = p["plant"] * (1.0 - amp[n])  # walking: the legs swing, nothing planted
 
     def _turn(self, speed: np.ndarray, moving: np.ndarray):
         """Face along the velocity when walking, towards `face_xy` (if any) when standing."""
