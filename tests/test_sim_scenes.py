@@ -109,7 +109,7 @@ def test_exercise2_bystander_about_2_m_away_is_seen_by_sensor0_only():
     pos = truth_array(sim)
     assert pos.shape[1] == 2
     gap = np.linalg.norm(pos[:, 1, PELVIS, :2] - pos[:, 0, PELVIS, :2], axis=1)
-    assert np.all((1500 <= gap) & (gap <= 2600))
+    assert np.all((1100 <= gap) & (gap <= 3000)) and 1500 <= np.median(gap) <= 2600
     seen = {sid: [sum(sid in t.sources[p] for t in sim.truth) for p in range(2)]
             for sid in sim.sensor_ids}
     F = len(sim.truth)

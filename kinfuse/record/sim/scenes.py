@@ -121,7 +121,7 @@ def _room_people(room, n, seconds, rng, poses):
 _EX_HOME = np.array([3000.0, 3600.0])
 _EX_FACING_DEG = -90.0
 _EX_ROOM = Room(6000.0, 6000.0, 2700.0, (
-    Box((1700.0, 4300.0), (1200.0, 400.0, 450.0), 15.0, "bench"),
+    Box((4700.0, 3200.0), (1200.0, 400.0, 450.0), 80.0, "bench"),
     Box((4300.0, 4500.0), (600.0, 450.0, 1100.0), -10.0, "cabinet"),
     Box((3300.0, 5500.0), (900.0, 500.0, 800.0), 0.0, "sideboard"),
 ))
@@ -173,7 +173,7 @@ def _horizontal_angle_deg(T: np.ndarray, xy) -> tuple[float, float]:
     return float(np.degrees(np.arccos(np.clip(axis @ d / dist, -1.0, 1.0)))), dist
 
 
-def one_view_spot(room, poses, home, radius_mm=(1600.0, 2400.0)) -> np.ndarray:
+def one_view_spot(room, poses, home, radius_mm=(1500.0, 2600.0)) -> np.ndarray:
     """A free floor point ~2 m from `home` that sensor 0 sees (< 30 degrees off its axis
     horizontally, 1.3-3.4 m deep, 15 degrees or more beside the person) and no other sensor
     does: more than 45 degrees off its axis (NFOV half-angle 37.5 plus a body's width) or more
@@ -181,7 +181,7 @@ def one_view_spot(room, poses, home, radius_mm=(1600.0, 2400.0)) -> np.ndarray:
     home = np.asarray(home, float)
     to_home = home - poses[0][:2, 3]
     best, best_margin = None, -np.inf
-    for r in np.linspace(*radius_mm, 9):
+    for r in np.linspace(*radius_mm, 12):
         for a in np.radians(np.arange(0.0, 360.0, 2.0)):
             q = home + r * np.array([np.cos(a), np.sin(a)])
             if not room.is_free(q, 600.0)[0]:
@@ -210,6 +210,19 @@ def _exercise2_people(room, n, seconds, rng, poses):
     bystander = PersonSpec(start_xy=(float(spot[0]), float(spot[1])), wander_s=0.0,
                            activity="shift", face_xy=tuple(float(v) for v in _EX_HOME))
     return people + [bystander] if n >= 2 else people
+
+
+def _tripods_one_view(room, n, rng):
+    """The exercise rig, drawn again (rarely needed) until a bystander spot seen by sensor0
+    only exists."""
+    for _ in range(20):
+        poses = _tripods(room, n, rng)
+        try:
+            one_view_spot(room, poses, _EX_HOME)
+        except UsageError:
+            continue
+        return poses
+    return poses
 
 
 _STEPBACK_HOME = np.array([3000.0, 3400.0])
@@ -246,7 +259,7 @@ SCENES: dict[str, _Scene] = {
     "standing": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 30.0, _standing_people,
                        mount=_tripods),
     "exercise2": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 2, 45.0, _exercise2_people,
-                        mount=_tripods),
+                        mount=_tripods_one_view),
     "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
                        mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
                                                            distance=(2200.0, 2500.0))),
