@@ -45,5 +45,9 @@ class RecordError(KinfuseError):
     """Recording failed: device, disk or simulator trouble."""
 
 
+class OutputError(KinfuseError):
+    """An output could not be written (disk full, I/O error); names the file and the reason."""
+
+
 class DependencyError(KinfuseError):
     """An optional dependency (pyk4a, the body tracking SDK, ...) is missing."""

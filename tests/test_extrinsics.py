@@ -33,6 +33,7 @@ def write_doc(tmp_path, doc):
 
 def test_round_trip(tmp_path, extrinsics):
     path = tmp_path / "out" / "extrinsics.json"
+    path.parent.mkdir()
     write_extrinsics(path, extrinsics)
     back = read_extrinsics(path)
     assert back.sensors == ["north", "south"]
@@ -41,7 +42,7 @@ def test_round_trip(tmp_path, extrinsics):
     assert back.world == extrinsics.world
     assert back.diagnostics["south"] == {"rms_mm": 12.5, "method": "skeleton", "pairs": 412}
     assert back.diagnostics["north"] == {}
-    assert not (tmp_path / "out" / "extrinsics.json.partial").exists()
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["extrinsics.json"]
     doc = orjson.loads(path.read_bytes())
     assert doc["kinfuse"] == "extrinsics" and doc["version"] == 1
     south = np.array(doc["sensors"]["south"]["sensor_to_world"])

@@ -226,7 +226,7 @@ def test_failure_leaves_no_complete_looking_output(session, tmp_path):
     with pytest.raises(FormatError, match="line 51"):
         fuse_streams([paths[0], bad], ext, out)
     assert not out.exists()
-    assert (tmp_path / "o.jsonl.partial").exists()  # what was fused before the damage is kept
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s1.bodies.jsonl"]  # no temporary left
 
 
 def test_options_are_checked(session, tmp_path):

@@ -9,13 +9,14 @@ import typer
 from typer.core import TyperGroup
 
 from kinfuse import __version__
-from kinfuse.cli import console
+from kinfuse.cli import console, signals
 from kinfuse.errors import KinfuseError
 
 
 class KinfuseGroup(TyperGroup):
     """Turns a KinfuseError anywhere below into one red line and its exit status (2 bad input,
-    1 failed operation). Unexpected exceptions keep their traceback."""
+    1 failed operation); a signal into one line and 130 / 143; a closed stdout (`| head`) into a
+    normal end. Unexpected exceptions keep their traceback."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -23,6 +24,30 @@ class KinfuseGroup(TyperGroup):
         except KinfuseError as e:
             console.error(str(e))
             ctx.exit(e.exit_code)
+        except BrokenPipeError:
+            _quiet_stdout()
+            ctx.exit(0)
+        except KeyboardInterrupt as e:
+            signum = getattr(e, "signum", None)
+            console.error(f"interrupted ({signals.name(signum)})")
+            ctx.exit(signals.exit_code(signum))
+
+
+def _quiet_stdout() -> None:
+    """The reader of stdout went away: point stdout at /dev/null, so that the interpreter's
+    last flush does not fail again (the recipe in Python's signal documentation)."""
+    import os
+
+    try:
+        sys.stdout.flush()
+    except (BrokenPipeError, ValueError):
+        pass
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # stdout without a descriptor (a test runner's buffer)
+        pass
 
 
 app = typer.Typer(
@@ -65,8 +90,10 @@ _register()
 
 
 def main() -> None:
+    signals.install()
     try:
         app()
-    except KeyboardInterrupt:
-        console.error("interrupted")
-        sys.exit(130)
+    except KeyboardInterrupt as e:  # a signal before or after a command ran
+        signum = getattr(e, "signum", None)
+        console.error(f"interrupted ({signals.name(signum)})")
+        sys.exit(signals.exit_code(signum))

@@ -130,17 +130,18 @@ def register(app: typer.Typer) -> None:
 
         An .mcap output opens in Foxglove: people in 3D, sensor poses, optionally the inputs.
         """
+        from kinfuse.cli import signals
         from kinfuse.fuse import fuse_streams
 
         if with_inputs and not output.lower().endswith(".mcap"):
             raise UsageError("--with-inputs needs an .mcap output")
-        with console.progress("fusing") as update:
+        with console.progress("fusing") as update, signals.cooperative() as stop:
             summary = fuse_streams(
                 [str(s) for s in streams], extrinsics, output, matcher=matcher, rate_hz=rate,
                 area=area, min_distance_mm=min_distance, max_range_mm=max_range or None,
                 isolated=isolated, time_offsets=_parse_offsets(time_offset), follow=follow,
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
-                reference=reference, max_gap_ms=max_gap)
+                reference=reference, max_gap_ms=max_gap, stop=stop)
         for w in summary.warnings:
             console.warn(escape(w))
         if not console.state["quiet"]:
@@ -150,3 +151,8 @@ def register(app: typer.Typer) -> None:
             if output.lower().endswith(".mcap"):
                 console.info("open it in Foxglove (File > Open local file) and add a 3D panel "
                              "showing /fused/scene")
+        if summary.interrupted or signals.requested():
+            signum = signals.state.signum
+            console.error(f"interrupted ({signals.name(signum)}) after {summary.frames} frames; "
+                          f"{'stdout' if output == '-' else output} holds them, complete")
+            raise typer.Exit(signals.exit_code(signum))

@@ -52,6 +52,7 @@ class FuseSummary:
     warnings: list[str] = field(default_factory=list)
     # per sensor: the offset used and what the people's motion says it is (kinfuse.fuse.offsets)
     time_offsets: dict[str, dict] = field(default_factory=dict)
+    interrupted: bool = False  # stop() asked to end early; the output holds the frames so far
 
     @property
     def duration_s(self) -> float:
@@ -93,6 +94,7 @@ def fuse_streams(
     min_confident_joints: int = 1,
     matcher_options: dict | None = None,
     check_time: bool = True,
+    stop: Callable[[], bool] | None = None,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
@@ -101,7 +103,8 @@ def fuse_streams(
     time_offsets: per sensor, usec to add to its timestamps (instead of its header's), or
     "auto" (for one sensor, or as the whole argument for every sensor) to use the offset the
     people's motion gives. check_time (files only): estimate every offset first and warn where
-    it disagrees with the one used by more than a frame."""
+    it disagrees with the one used by more than a frame. `stop()`, polled after each output
+    frame, ends the run early with a complete output (summary.interrupted)."""
     if matcher not in MATCHERS:
         raise UsageError(f"unknown matcher {matcher!r} (choose {', '.join(MATCHERS)})")
     if isolated not in ISOLATED:
@@ -171,7 +174,7 @@ def fuse_streams(
         clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
         try:
             _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
-                 progress, with_inputs)
+                 progress, with_inputs, stop)
         except BaseException:
             writer.abandon()
             raise
@@ -281,7 +284,7 @@ def fuse_instant(t: int, obs: Observations, matcher, flipper: FlipDetector, merg
 
 
 def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
-         progress, with_inputs):
+         progress, with_inputs, stop=None):
     J = js.n_joints
     S = len(sensors)
     used = np.zeros(S, np.int64)
@@ -310,6 +313,9 @@ def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js,
         summary.last_usec = t
         if progress is not None and summary.frames % 30 == 0:
             progress(summary.frames, None, f"{len(out)} people")
+        if stop is not None and stop():
+            summary.interrupted = True
+            break
     summary.people = len(ids_seen)
     for k, s in enumerate(sensors):
         summary.sensors[s] = {"bodies_used": int(used[k])}

@@ -91,12 +91,14 @@ def plot_top_view(paths, out_png, progress=None) -> Path:
     ax.set_title("kinfuse: top view")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=8, markerscale=6)
+    from kinfuse.io.output import Output
+
     out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(out)
+    try:
+        with Output(out) as f:
+            fig.savefig(f, format="png", dpi=110, bbox_inches="tight")
+    finally:
+        plt.close(fig)
     return out
 
 

@@ -28,6 +28,8 @@ def detect_kind(path) -> str:
         return "mcap"
     if suffix == ".skeleton":
         return "ntu"
+    if not Path(p).is_file() and not Path(p).is_dir():  # a FIFO or device: it cannot be read
+        return "bodies_jsonl"  # twice, so it is what a pipe carries, as stdin ("-") is
     try:
         with open(p, "rb") as f:
             head = f.read(4096)

@@ -1,16 +1,15 @@
-"""What every body-stream reader shares: stream metadata, frame parsing, atomic output files."""
+"""What every body-stream reader shares: stream metadata, frame parsing."""
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from itertools import chain
 from math import isfinite
-from pathlib import Path
 
 import numpy as np
 
 from kinfuse.errors import FormatError
+from kinfuse.io.output import Output
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
@@ -217,43 +216,5 @@ def read_json(path):
         raise FormatError(path, f"byte {e.pos}", f"not valid JSON ({e.msg})") from None
 
 
-class AtomicOutput:
-    """Write to `<path>.partial`, rename to `path` only when closed without error.
-
-    An interrupted or failed run leaves the `.partial` file (nothing is lost) but never a file
-    that looks complete. `path` of "-" writes to stdout directly.
-    """
-
-    def __init__(self, path, mode: str = "wb"):
-        self.path = str(path)
-        self.stdout = self.path == "-"
-        if self.stdout:
-            import sys
-
-            self.tmp_path = None
-            self.file = sys.stdout.buffer if "b" in mode else sys.stdout
-        else:
-            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
-            self.tmp_path = self.path + ".partial"
-            self.file = open(self.tmp_path, mode)
-
-    def __enter__(self):
-        return self.file
-
-    def commit(self):
-        if self.stdout:
-            self.file.flush()
-            return
-        if not self.file.closed:
-            self.file.close()
-            os.replace(self.tmp_path, self.path)
-
-    def abandon(self):
-        if not self.stdout and not self.file.closed:
-            self.file.close()
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.commit()
-        else:
-            self.abandon()
+# Kept for the writers that import it from here; the implementation is kinfuse.io.output.
+AtomicOutput = Output

@@ -207,7 +207,7 @@ class BodiesJsonlWriter:
     def __init__(self, path, sensor: str, joint_set_: JointSet = K4ABT32,
                  frame: str = "depth_camera", time_offset_usec: int | None = None, **extra):
         self.joint_set = joint_set_
-        self.out = AtomicOutput(path)
+        self.out = AtomicOutput(path, keep_partial=True)  # a recording keeps every frame
         self.file = self.out.file
         self.frames_written = 0
         self.file.write(orjson.dumps(header_record(sensor, joint_set_, frame, time_offset_usec,

@@ -9,7 +9,8 @@ import orjson
 
 from kinfuse.errors import FormatError
 from kinfuse.geometry import is_rigid
-from kinfuse.io.base import AtomicOutput, read_json
+from kinfuse.io.base import read_json
+from kinfuse.io.output import Output
 
 VERSION = 1
 
@@ -71,6 +72,6 @@ def write_extrinsics(path, extrinsics: Extrinsics) -> None:
             for s, T in extrinsics.sensor_to_world.items()
         },
     }
-    with AtomicOutput(path) as f:
+    with Output(path) as f:
         f.write(orjson.dumps(doc, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY))
         f.write(b"\n")

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from kinfuse.errors import FormatError
+from kinfuse.errors import FormatError, UsageError
 from kinfuse.geometry import matrix_to_quat
-from kinfuse.io.base import AtomicOutput
+from kinfuse.io.output import Output
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
 
 VERSION = 1
@@ -80,11 +80,11 @@ def frame_line(frame: FusedFrame) -> bytes:
 
 
 class FusedJsonlWriter:
-    """Fused JSONL to a file (atomically, see AtomicOutput) or "-" for stdout; flushed per frame
+    """Fused JSONL to a file (atomically, see kinfuse.io.output) or "-" for stdout; flushed per frame
     so a consumer (jq, a follower) sees each frame as it is fused."""
 
     def __init__(self, path, joint_set_: JointSet, sensors: list[str], **header_extra):
-        self.out = AtomicOutput(path)
+        self.out = Output(path)
         self.file = self.out.file
         self.frames_written = 0
         self.file.write(orjson.dumps(header_record(joint_set_, sensors, **header_extra)) + b"\n")
@@ -316,6 +316,9 @@ def scene_entities(t_usec: int, prefix: str, ids, positions_mm: np.ndarray,
     return entities
 
 
+_MCAP_END_USEC = 2**64 // 1000
+
+
 class FusedMcapWriter:
     """A fused MCAP, written atomically; `write(frame, inputs)` takes the fused frame and,
     with `with_inputs`, {sensor: BodyFrame in world} of the same instant."""
@@ -328,7 +331,7 @@ class FusedMcapWriter:
 
         if str(path) == "-":
             raise FormatError(path, None, "MCAP cannot go to stdout; give an .mcap file name")
-        self.out = AtomicOutput(path)
+        self.out = Output(path)
         self.js = joint_set_
         self.sensors = list(sensors)
         self.poses = poses
@@ -380,6 +383,9 @@ class FusedMcapWriter:
 
     def write(self, frame: FusedFrame, inputs: dict[str, BodyFrame] | None = None) -> None:
         t = frame.timestamp_usec
+        if not 0 <= t < _MCAP_END_USEC:  # MCAP log times are unsigned 64-bit ns
+            raise UsageError(f"{self.out.path}: master time {t} us cannot be an MCAP log time "
+                             "(0 to 2^64 ns); shift the sensors' clocks with --time-offset")
         if not self._tf_written:
             self._add(self.ch_tf, t, self._transforms(t))
             self._tf_written = True

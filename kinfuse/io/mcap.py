@@ -25,8 +25,9 @@ import numpy as np
 import orjson
 
 from kinfuse.errors import FormatError
-from kinfuse.io.base import AtomicOutput, BodyStream, StreamInfo
+from kinfuse.io.base import BodyStream, StreamInfo
 from kinfuse.io.bodies_jsonl import frame_from_record, frame_line
+from kinfuse.io.output import Output
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 BODIES_SCHEMA = "kinfuse.BodyFrame"
@@ -108,7 +109,7 @@ class McapCaptureWriter:
         self.path = str(path)
         if self.path == "-":
             raise ValueError("an MCAP capture needs a seekable file, not stdout")
-        self.out = AtomicOutput(self.path)
+        self.out = Output(self.path, keep_partial=True)  # a crash keeps the chunks written
         self.writer = Writer(self.out.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library=f"kinfuse {__version__}")
         self.flush_interval_usec = flush_interval_usec

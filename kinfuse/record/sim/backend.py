@@ -184,6 +184,7 @@ class SimBackend(Backend):
     def finish(self, session_dir) -> dict:
         """Write truth/extrinsics.json and truth/people.jsonl; return their session paths."""
         out = Path(session_dir)
+        (out / "truth").mkdir(parents=True, exist_ok=True)  # outputs never create directories
         write_extrinsics(out / "truth" / "extrinsics.json", self.extrinsics())
         with TruthWriter(out / "truth" / "people.jsonl", [s.id for s in self.rig],
                          self.person_ids) as writer:
