@@ -19,7 +19,7 @@ Issue 5's bars (duplicates, misses, wrong merges, merge recall, id switches, MPJ
 crowd and facing (floor world, tracked). `make bench` (quick): seed 1, 20 s per scene (about two
 minutes of quality); `make bench-full`: seeds 1-3, 60 s, the worst seed against each bar.
 
-Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, kinfuse.fuse.synthetic), pinned to
+Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, tests/synthetic.py), pinned to
 one core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures
 the neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
 with orjson (interleaved in the same run, medians), with how much of fuse its own reading and
@@ -139,7 +139,7 @@ def _one_core():
 
 
 def speed_rows(quick: bool) -> list[dict]:
-    from kinfuse.fuse.synthetic import make_rig, write_session
+    from tests.synthetic import make_rig, write_session
 
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="bench_fuse_"))

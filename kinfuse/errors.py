@@ -37,10 +37,6 @@ class CalibrationInputError(CalibrationError):
     exit_code = 2
 
 
-class FuseError(KinfuseError):
-    """Fusion could not run on the given streams."""
-
-
 class RecordError(KinfuseError):
     """Recording failed: device, disk or simulator trouble."""
 

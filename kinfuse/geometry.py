@@ -2,9 +2,9 @@
 small SE(3) algebra of the pose graph and the plane fits: the one place for each of these.
 
 Everything is vectorised over leading axes; transforms are 4x4 with translation in mm.
-Rotation vectors and matrix <-> quaternion conversions go through scipy's Rotation (imported
-where used: scipy.spatial costs start-up time); quat_to_matrix and quat_multiply stay numpy
-because they run per joint on hot paths where Rotation's object construction costs more.
+Rotation vectors go through scipy's Rotation (imported where used: scipy.spatial costs ~0.7 s of
+start-up); matrix_to_quat, quat_to_matrix and quat_multiply stay numpy: fuse needs them without
+paying that import, and per joint on hot paths Rotation's object construction costs more.
 """
 
 from __future__ import annotations
@@ -76,12 +76,30 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) to unit quaternions (..., 4) with w >= 0."""
-    from scipy.spatial.transform import Rotation
+    """Rotation matrices (..., 3, 3) to unit quaternions (..., 4) with w >= 0.
 
+    numpy, not scipy's Rotation: fuse calls it once per run (the sensor poses), and importing
+    scipy.spatial costs ~0.7 s of a short fuse's start-up. The same method as Rotation's
+    from_matrix: the nearest rotation first (SVD: extrinsics files hold rounded, slightly
+    non-orthonormal matrices), then per matrix the largest of 4w^2, 4x^2, 4y^2, 4z^2 (from the
+    trace and diagonal) gives that component stably, the rest come from the off-diagonal sums
+    and differences, and the result is normalised."""
     R = np.asarray(R, dtype=float)
-    xyzw = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
-    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+    U, _, Vt = np.linalg.svd(R.reshape(-1, 3, 3))
+    U[:, :, 2] *= np.sign(np.linalg.det(U @ Vt))[:, None]  # a proper rotation
+    M = U @ Vt
+    m = M.reshape(-1, 9).T  # m[3 * row + col]
+    trace = m[0] + m[4] + m[8]
+    big = np.stack([trace, m[0], m[4], m[8]], 1).argmax(1)
+    # each case's unnormalised (w, x, y, z), scaled by 4 * that component
+    cases = np.stack([
+        np.stack([1 + trace, m[7] - m[5], m[2] - m[6], m[3] - m[1]], 1),
+        np.stack([m[7] - m[5], 1 + 2 * m[0] - trace, m[1] + m[3], m[2] + m[6]], 1),
+        np.stack([m[2] - m[6], m[1] + m[3], 1 + 2 * m[4] - trace, m[5] + m[7]], 1),
+        np.stack([m[3] - m[1], m[2] + m[6], m[5] + m[7], 1 + 2 * m[8] - trace], 1),
+    ], 1)
+    q = cases[np.arange(len(M)), big]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q.reshape(R.shape[:-2] + (4,))
 

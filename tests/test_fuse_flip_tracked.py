@@ -4,12 +4,12 @@ behind are trusted, and new or revived people are turned around when they walk b
 from __future__ import annotations
 
 import numpy as np
+from synthetic import rest_pose
 
 from kinfuse.fuse.flip import FlipDetector, seen_from_behind
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.pipeline import fuse_instant
-from kinfuse.fuse.synthetic import rest_pose
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import K4ABT32
 

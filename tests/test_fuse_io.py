@@ -7,11 +7,11 @@ import json
 import numpy as np
 import orjson
 import pytest
+from synthetic import make_rig, write_session
 from typer.testing import CliRunner
 
 from kinfuse.cli.app import app
 from kinfuse.fuse import fuse_streams
-from kinfuse.fuse.synthetic import make_rig, write_session
 from kinfuse.io import open_stream
 from kinfuse.io.fused import FusedFrame, FusedReader, frame_line, frame_record
 from kinfuse.io.mcap import McapCaptureWriter

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic import make_rig, write_session
 
 from kinfuse.errors import UsageError
 from kinfuse.fuse import fuse_streams
 from kinfuse.fuse.offsets import estimate_offset, mirror_free_features
-from kinfuse.fuse.synthetic import make_rig, write_session
 from kinfuse.io import open_stream
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.score import score_fused

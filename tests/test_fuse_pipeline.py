@@ -7,10 +7,10 @@ import json
 import numpy as np
 import orjson
 import pytest
+from synthetic import make_rig, write_session
 
 from kinfuse.errors import FormatError, UsageError
 from kinfuse.fuse import fuse_streams
-from kinfuse.fuse.synthetic import make_rig, write_session
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.io.extrinsics import read_extrinsics
 from kinfuse.io.fused import FusedReader

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+from synthetic import rest_pose
 
 from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.pipeline import fuse_instant
-from kinfuse.fuse.synthetic import rest_pose
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import K4ABT32
 

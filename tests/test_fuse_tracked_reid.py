@@ -4,13 +4,13 @@ person is (kinfuse.fuse.reid and TrackedMatcher's revival)."""
 from __future__ import annotations
 
 import numpy as np
+from synthetic import rest_pose
 
 from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.pipeline import fuse_instant
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
-from kinfuse.fuse.synthetic import rest_pose
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import K4ABT32, Confidence
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic import rest_pose
 
 from kinfuse.fuse.filters import BodyFilter, inside_polygon
 from kinfuse.fuse.flip import FacingCheck, FlipDetector, facing_xy
 from kinfuse.fuse.match_paper import bottleneck_assignment, match_steps
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.sync import Clock, SensorTimeline, interpolate
-from kinfuse.fuse.synthetic import rest_pose
 from kinfuse.fuse.world import Group, Observations, RigPoses, member_matrix
 from kinfuse.geometry import make_transform, matrix_to_quat, quat_multiply
 from kinfuse.io.base import BodyStream, StreamInfo

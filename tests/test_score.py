@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from synthetic import rest_pose
 
 from kinfuse.errors import FormatError, UsageError
-from kinfuse.fuse.synthetic import rest_pose
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.io.extrinsics import Extrinsics, write_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter

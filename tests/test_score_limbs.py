@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from synthetic import rest_pose
 
-from kinfuse.fuse.synthetic import rest_pose
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.io.extrinsics import Extrinsics, write_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 
-import click
 import typer
 from typer.core import TyperGroup
 
@@ -18,7 +17,7 @@ class KinfuseGroup(TyperGroup):
     1 failed operation); a signal into one line and 130 / 143; a closed stdout (`| head`) into a
     normal end. Unexpected exceptions keep their traceback."""
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
         except KinfuseError as e:

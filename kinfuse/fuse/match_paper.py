@@ -12,8 +12,8 @@ paper's isolated skeletons). Output ids follow (sensor, body_id) from one frame 
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from kinfuse.fuse.assign import linear_sum_assignment
 from kinfuse.fuse.flip import FacingCheck
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import JointSet

@@ -31,8 +31,8 @@ the bookkeeping.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from kinfuse.fuse.assign import linear_sum_assignment
 from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy, mirror_model
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.world import Group, Observations

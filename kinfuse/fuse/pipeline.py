@@ -98,7 +98,7 @@ def fuse_streams(
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
-    stdout, or a .mcap). Returns a FuseSummary; raises FuseError/FormatError/UsageError.
+    stdout, or a .mcap). Returns a FuseSummary; raises FormatError/UsageError.
 
     time_offsets: per sensor, usec to add to its timestamps (instead of its header's), or
     "auto" (for one sensor, or as the whole argument for every sensor) to use the offset the

@@ -1,0 +1,279 @@
+"""What a user sees: wall clock of the real `kinfuse` command, start-up included.
+
+- Start-up: `kinfuse --help`, `--version`, `fuse` of a 3-frame input and `inspect` of a 3-frame
+  body stream, each against `python -c "import numpy, typer, orjson"` (interleaved, medians).
+- First run after a fresh install: a new venv (`python -m venv`) whose site-packages holds a
+  fresh copy of the kinfuse package (what a non-editable install puts there, no __pycache__)
+  and a .pth to the shared environment's packages for the dependencies; HOME and
+  XDG_CACHE_HOME point to empty folders (numba's user cache, matplotlib's, ~/.cache) and
+  PYTHONPYCACHEPREFIX to an empty folder, so no bytecode cache of kinfuse or of any
+  dependency is used: every module compiles from source, as after an install that kept no
+  caches. The first `fuse` (and `inspect`) against the second, warm one, in the same venv.
+  The OS file cache is not emptied (that needs root and says nothing about kinfuse).
+- Files from another writer: a 2-sensor x 6-person crowd session (20 s; `make bench-full`:
+  5 minutes) re-written by Python's json.dumps (spaces after separators): wall clock of
+  `kinfuse fuse` on it against an orjson parse+write loop over the same files (a fresh
+  interpreter that parses every input line and writes every fused record) and against the
+  same content in kinfuse's own layout. Peak RSS of `fuse` on 1 minute vs 5 minutes (full).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+ROOT = Path(__file__).resolve().parent.parent
+BASELINE = [sys.executable, "-c", "import numpy, typer, orjson"]
+STARTUP_TARGETS = {"--help": 2.0, "--version": 2.0, "fuse, 3 frames": 3.0,
+                   "inspect, 3-frame body stream": 3.0}
+
+_LOOP = """
+import sys, orjson
+inputs, fused, out = sys.argv[1:-2], sys.argv[-2], sys.argv[-1]
+with open(fused, "rb") as f:
+    header = f.readline()
+    records = [orjson.loads(line) for line in f]
+files = [open(p, "rb") for p in inputs]
+with open(out, "wb") as o:
+    o.write(header)
+    for f in files:
+        f.readline()
+    for rec in records:
+        for f in files:
+            line = f.readline()
+            if line:
+                orjson.loads(line)
+        o.write(orjson.dumps(rec) + b"\\n")
+        o.flush()
+"""
+
+
+_PYCACHE = {"dir": None}  # where the warm runs keep bytecode (set by run)
+
+
+def _env() -> dict:
+    """The environment of a warm run: this checkout first on the path, bytecode written and
+    reused as on a user's machine (PYTHONDONTWRITEBYTECODE, which a test shell may set, is
+    dropped), into a temporary prefix rather than the checkout."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for k in ("KINFUSE_BENCH_FULL", "PYTHONDONTWRITEBYTECODE"):
+        env.pop(k, None)
+    if _PYCACHE["dir"]:
+        env["PYTHONPYCACHEPREFIX"] = str(_PYCACHE["dir"])
+    return env
+
+
+def kinfuse(*args) -> list[str]:
+    return [sys.executable, "-m", "kinfuse", *map(str, args)]
+
+
+def wall(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
+    """(wall seconds, peak RSS MB) of one run of cmd; it must succeed."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env or _env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, cwd=tempfile.gettempdir())
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    seconds = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.decode()[-2000:]}")
+    return seconds, usage.ru_maxrss / 1024.0
+
+
+def medians(cmds: dict[str, list[str]], repeats: int, env: dict | None = None) -> dict:
+    """Median wall seconds per command, the commands interleaved (the machine is shared)."""
+    got: dict[str, list[float]] = {k: [] for k in cmds}
+    for cmd in cmds.values():  # a warm-up round: file cache, caches of compiled code
+        wall(cmd, env)
+    for _ in range(repeats):
+        for k, cmd in cmds.items():
+            got[k].append(wall(cmd, env)[0])
+    return {k: float(np.median(v)) for k, v in got.items()}
+
+
+def record(out: Path, seconds: float, people: int, seed: int = 3) -> Path:
+    subprocess.run(kinfuse("--quiet", "record", "--device", "sim", "--scene", "crowd",
+                           "--sensors", 2, "--people", people, "--seconds", seconds,
+                           "--seed", seed, "--no-depth", "--no-ir", "--out", out, "--force"),
+                   env=_env(), check=True, capture_output=True)
+    return out
+
+
+def cut(session: Path, out: Path, start: int, frames: int) -> list[Path]:
+    """Each sensor's body stream cut to its header and `frames` frames from `start`."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for p in sorted(session.glob("*.bodies.jsonl")):
+        lines = p.read_bytes().splitlines(keepends=True)
+        (out / p.name).write_bytes(b"".join(lines[:1] + lines[1 + start:1 + start + frames]))
+        paths.append(out / p.name)
+    return paths
+
+
+def rewrite_json_dumps(paths: list[Path], out: Path) -> list[Path]:
+    """The same streams as Python's json.dumps writes them (", " and ": " separators)."""
+    out.mkdir(parents=True, exist_ok=True)
+    done = []
+    for p in paths:
+        with open(p, "rb") as src, open(out / p.name, "w") as dst:
+            for line in src:
+                dst.write(json.dumps(orjson.loads(line)) + "\n")
+        done.append(out / p.name)
+    return done
+
+
+def startup_rows(small: list[Path], extrinsics: Path, tmp: Path, repeats: int) -> list[dict]:
+    cmds = {"python -c 'import numpy, typer, orjson'": BASELINE,
+            "--help": kinfuse("--help"), "--version": kinfuse("--version"),
+            "fuse, 3 frames": kinfuse("--quiet", "fuse", *small, "-e", extrinsics, "-o",
+                                      tmp / "small.fused.jsonl"),
+            "inspect, 3-frame body stream": kinfuse("inspect", small[0])}
+    med = medians(cmds, repeats)
+    base = med.pop("python -c 'import numpy, typer, orjson'")
+    rows = [{"name": "start-up baseline: python -c 'import numpy, typer, orjson' (wall)",
+             "value": round(base, 2), "unit": "s"}]
+    for name, seconds in med.items():
+        ratio = seconds / base
+        target = STARTUP_TARGETS[name]
+        rows.append({"name": f"kinfuse {name} (wall)", "value": round(seconds, 2), "unit": "s"})
+        rows.append({"name": f"kinfuse {name} / baseline", "value": round(ratio, 2), "unit": "x",
+                     "target": f"<= {target:g}", "ok": ratio <= target})
+    rows[0]["note"] = (f"start-up: wall clock of the real command (python -m kinfuse ...) in a "
+                       f"fresh process, median of {repeats} interleaved runs after one warm-up "
+                       "round, against the baseline in the same rounds")
+    return rows
+
+
+def fresh_venv(tmp: Path, pip_bytecode: bool) -> tuple[list[str], dict]:
+    """A new venv with a fresh copy of kinfuse and empty caches: (python -m kinfuse, env).
+
+    pip_bytecode: as pip leaves an install (it compiles the installed modules' bytecode; the
+    dependencies keep theirs); else no bytecode cache of anything (a private empty
+    PYTHONPYCACHEPREFIX)."""
+    venv = tmp / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig."
+                                "get_paths()['purelib'])"], check=True, capture_output=True,
+                               text=True).stdout.strip())
+    shutil.copytree(ROOT / "kinfuse", site / "kinfuse",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    # the dependencies as this environment has them installed (their files, not their caches)
+    (site / "shared_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    home = tmp / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("PYTHONPATH", "KINFUSE_BENCH_FULL", "PYTHONDONTWRITEBYTECODE")}
+    env.update(HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"))
+    env.pop("NUMBA_CACHE_DIR", None)
+    if pip_bytecode:
+        subprocess.run([str(python), "-m", "compileall", "-q", str(site / "kinfuse")],
+                       check=True, env=env)
+    else:
+        env["PYTHONPYCACHEPREFIX"] = str(tmp / "pycache")
+    return [str(python), "-m", "kinfuse"], env
+
+
+def fresh_install_rows(small: list[Path], extrinsics: Path, tmp: Path) -> list[dict]:
+    rows = []
+    for kind, pip_bytecode in (("as pip installs it", True), ("no bytecode caches", False)):
+        for name, args in (("fuse, 3 frames", ["--quiet", "fuse", *small, "-e", extrinsics,
+                                                "-o", tmp / "fresh.fused.jsonl"]),
+                           ("inspect, 3-frame body stream", ["inspect", small[0]])):
+            where = tmp / f"{kind}-{name}".replace(" ", "_").replace(",", "")
+            where.mkdir()
+            cmd, env = fresh_venv(where, pip_bytecode)
+            cmd = cmd + [str(a) for a in args]
+            first = wall(cmd, env)[0]
+            warm = float(np.median([wall(cmd, env)[0] for _ in range(2)]))
+            ratio = first / warm
+            rows.append({"name": f"fresh install ({kind}): first {name} / warm", "value":
+                         round(ratio, 2), "unit": "x", "target": "<= 2", "ok": ratio <= 2.0,
+                         "note": f"fresh install ({kind}), {name}: first run {first:.2f} s, "
+                                 f"warm (same venv, median of 2) {warm:.2f} s"})
+    rows[0]["note"] += (
+        ". A fresh install is a new venv (python -m venv) with a fresh copy of the kinfuse "
+        "package and a .pth to this environment's installed dependencies; HOME and "
+        "XDG_CACHE_HOME are empty folders (numba's user cache, matplotlib's, ~/.cache). 'as "
+        "pip installs it': kinfuse's bytecode compiled as pip does at install, the "
+        "dependencies' bytecode as pip compiled it; 'no bytecode caches': an empty "
+        "PYTHONPYCACHEPREFIX, so every module of kinfuse and of its dependencies compiles "
+        "from source on the first run. The OS file cache is warm.")
+    return rows
+
+
+def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict]:
+    """fuse of json.dumps-written files vs the orjson loop and vs kinfuse's own layout."""
+    extrinsics = session / "truth" / "extrinsics.json"
+    own = sorted(session.glob("*.bodies.jsonl"))
+    dumps = rewrite_json_dumps(own, tmp / "dumps")
+    fused = tmp / "own.fused.jsonl"
+    cmds = {"json.dumps": kinfuse("--quiet", "fuse", *dumps, "-e", extrinsics, "-o",
+                                  tmp / "dumps.fused.jsonl"),
+            "own": kinfuse("--quiet", "fuse", *own, "-e", extrinsics, "-o", fused)}
+    wall(cmds["own"])  # the fused output the loop writes
+    cmds["orjson loop"] = [sys.executable, "-c", _LOOP, *map(str, dumps), str(fused),
+                           str(tmp / "loop.jsonl")]
+    med = medians(cmds, repeats)
+    frames = sum(1 for _ in open(fused, "rb")) - 1
+    vs_loop = med["json.dumps"] / med["orjson loop"]
+    vs_own = med["json.dumps"] / med["own"]
+    return [
+        {"name": f"{label}, json.dumps layout: kinfuse fuse (wall)",
+         "value": round(med["json.dumps"], 2), "unit": "s",
+         "note": f"{label}: 2 sensors x 6 people, {frames} fused frames; kinfuse fuse "
+                 f"{frames / med['json.dumps']:.0f} frames/s wall on json.dumps files, "
+                 f"{frames / med['own']:.0f} on kinfuse's own layout; the orjson loop "
+                 f"(fresh interpreter: parse every input line, write every fused record) "
+                 f"{med['orjson loop']:.2f} s; medians of {repeats} interleaved runs"},
+        {"name": f"{label}: fuse (json.dumps files) / orjson parse+write loop", "value":
+         round(vs_loop, 2), "unit": "x", "target": "<= 2 (stretch 1.3)", "ok": vs_loop <= 2.0},
+        {"name": f"{label}: fuse of json.dumps files / of kinfuse's own layout",
+         "value": round(vs_own, 2), "unit": "x", "target": "<= 1.2", "ok": vs_own <= 1.2},
+    ]
+
+
+def memory_rows(session: Path, tmp: Path) -> list[dict]:
+    extrinsics = session / "truth" / "extrinsics.json"
+    one = cut(session, tmp / "one_minute", 0, 60 * 30)
+    peaks = {}
+    for label, paths in (("1 min", one), ("5 min", sorted(session.glob("*.bodies.jsonl")))):
+        peaks[label] = wall(kinfuse("--quiet", "fuse", *paths, "-e", extrinsics, "-o",
+                                    tmp / "mem.fused.jsonl"))[1]
+    ratio = peaks["5 min"] / peaks["1 min"]
+    return [{"name": f"fuse peak RSS, {k} (2 sensors x 6 people)", "value": round(v, 1),
+             "unit": "MB"} for k, v in peaks.items()] + [
+        {"name": "fuse peak RSS, 5 min / 1 min", "value": round(ratio, 3), "unit": "x",
+         "target": "<= 1.2", "ok": ratio <= 1.2,
+         "note": "peak RSS: ru_maxrss of the fuse process (os.wait4)"}]
+
+
+def run(quick: bool = True) -> list[dict]:
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="kinfuse-bench-startup-") as tmp:
+        tmp = Path(tmp)
+        _PYCACHE["dir"] = tmp / "pycache"
+        short = record(tmp / "short", 12, 6)
+        small = cut(short, tmp / "small", 300, 3)
+        extrinsics = short / "truth" / "extrinsics.json"
+        rows += startup_rows(small, extrinsics, tmp, 5 if quick else 9)
+        rows += fresh_install_rows(small, extrinsics, tmp)
+        rows += layout_rows(short, tmp / "l12", 3, "crowd 12 s")
+        if not quick:
+            long = record(tmp / "long", 300, 6)
+            (tmp / "l300").mkdir()
+            rows += layout_rows(long, tmp / "l300", 3, "crowd 5 min")
+            rows += memory_rows(long, tmp)
+        _PYCACHE["dir"] = None
+    return rows
