@@ -17,11 +17,12 @@ from test_calibrate_synth import (
 from kinfuse.calibrate import calibrate, graph
 from kinfuse.calibrate.api import relative_to_reference
 from kinfuse.calibrate.associate import associate
+from kinfuse.calibrate.average import estimate_skeleton_average
 from kinfuse.calibrate.bodies import SensorBodies, interpolate_track
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.fit import centre_joints, fit_rigid, resolve_flips
 from kinfuse.calibrate.manual import pose_from_angles, read_poses
-from kinfuse.calibrate.skeleton import estimate_skeleton, estimate_skeleton_average
+from kinfuse.calibrate.skeleton import estimate_skeleton
 from kinfuse.calibrate.sources import mkv_sensor
 from kinfuse.calibrate.world import find_floor, ransac_plane, world_from_reference
 from kinfuse.errors import CalibrationError, FormatError, UsageError
@@ -87,16 +88,39 @@ def test_flip_repair_finds_the_frames_seen_mirrored():
     assert est.info["flipped_frames"] == pytest.approx(truth.sum(), rel=0.05)
 
 
-def test_skeleton_average_gives_a_plausible_estimate(walk):
+def test_skeleton_average_is_within_twice_the_skeleton_error(walk):
     session, poses = walk
     a, b = (_bodies(n, *session[n]) for n in ("k1", "k0"))
     corr = associate(a, b)
     avg = estimate_skeleton_average(corr, K4ABT32)
+    skel = estimate_skeleton(corr, K4ABT32)
     assert avg.method == "skeleton-average"
     rot, trans = transform_error(avg.T, _truth(poses, "k1"))
-    # white orientation noise averages out here; real SDK orientations are biased per joint
-    assert rot < 3.0 and trans < 100
+    rot_s, trans_s = transform_error(skel.T, _truth(poses, "k1"))
+    assert rot < max(2 * rot_s, 0.3) and trans < 2 * trans_s
     assert avg.points_used > 10000
+
+
+def test_skeleton_average_rejects_mirrored_joint_frames_and_refuses_noise(walk):
+    from scipy.spatial.transform import Rotation
+
+    session, poses = walk
+    a, b = (_bodies(n, *session[n]) for n in ("k1", "k0"))
+    corr = associate(a, b)
+    rng = np.random.default_rng(3)
+    bad = rng.random(corr.dst_quat.shape[:2]) < 0.25  # a quarter of the joint frames turned
+    turn = Rotation.from_rotvec(np.pi * np.array([0, 0, 1.0]))  # 180 deg: a mirrored frame
+    q = corr.dst_quat.copy()
+    xyzw = (turn * Rotation.from_quat(q[bad][:, [1, 2, 3, 0]])).as_quat()
+    q[bad] = xyzw[:, [3, 0, 1, 2]]
+    from dataclasses import replace
+
+    avg = estimate_skeleton_average(replace(corr, dst_quat=q), K4ABT32)
+    assert 0.6 < avg.info["rotations_kept"] < 0.8
+    assert transform_error(avg.T, _truth(poses, "k1"))[0] < 0.5
+    noise = Rotation.random(int(np.prod(q.shape[:2])), random_state=4).as_quat()[:, [3, 0, 1, 2]]
+    with pytest.raises(CalibrationError, match="do not agree on one rotation"):
+        estimate_skeleton_average(replace(corr, dst_quat=noise.reshape(q.shape)), K4ABT32)
 
 
 def test_the_reference_person_is_found_among_other_bodies_and_new_ids(walk):

@@ -14,10 +14,11 @@ from __future__ import annotations
 import itertools
 
 from kinfuse.calibrate.associate import associate
+from kinfuse.calibrate.average import estimate_skeleton_average
 from kinfuse.calibrate.diagnose import PLAUSIBLE_MM, diagnose, explain
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.selfcheck import check_halves
-from kinfuse.calibrate.skeleton import estimate_skeleton, estimate_skeleton_average
+from kinfuse.calibrate.skeleton import estimate_skeleton
 from kinfuse.errors import CalibrationError, CalibrationInputError
 
 

@@ -1,5 +1,6 @@
-"""Skeleton-based pair calibration: robust weighted Kabsch over co-visible joints, and the paper's
-per-joint transform averaging kept for comparison.
+"""Skeleton-based pair calibration (`--method skeleton`): robust weighted Kabsch over co-visible
+joints, with an honest 6x6 information for the pose graph. The paper's per-joint averaging is
+average.py.
 
 Left/right swaps (a body seen from behind reported as facing the sensor) do not move the joints
 on the body's centre line, so the first fit uses only those; each frame is then relabelled where
@@ -15,8 +16,7 @@ import numpy as np
 from kinfuse.calibrate.conditioning import axis_sigmas, check_sigmas, check_spread, joint_spread_mm
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.fit import centre_joints, fit_rigid, residuals_mm, resolve_flips
-from kinfuse.errors import CalibrationError
-from kinfuse.geometry import make_transform, move_information, quat_to_matrix, rotation_chordal_mean
+from kinfuse.geometry import make_transform, move_information, quat_to_matrix
 from kinfuse.skeleton import Confidence, JointSet
 
 HAC_BIN_USEC = 200_000  # frames are summed in bins this long for the long-run covariances
@@ -265,33 +265,3 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
         est.warnings.append(f"{corr.src}->{corr.dst}: only {frames} of {corr.n_frames} paired "
                             "frames survived trimming")
     return est
-
-
-def estimate_skeleton_average(corr, joint_set: JointSet, min_conf: int = Confidence.MEDIUM,
-                              ) -> PairEstimate:
-    """The paper's variant: every joint at `min_conf` or better in both sensors gives a full
-    transform from its orientation and position; rotations by the chordal L2 mean (Hartley et
-    al. 2013), translations by their plain mean. No trimming, by design."""
-    w = (corr.src_conf >= min_conf) & (corr.dst_conf >= min_conf)
-    if w.sum() < 3:
-        raise CalibrationError(f"sensors {corr.src} and {corr.dst}: no joint seen at MEDIUM "
-                               "confidence or better by both")
-    Ra = quat_to_matrix(corr.src_quat[w])  # joint -> src
-    Rb = quat_to_matrix(corr.dst_quat[w])  # joint -> dst
-    Rj = Rb @ np.swapaxes(Ra, -1, -2)  # src -> dst, one per joint sample
-    R = rotation_chordal_mean(Rj)
-    tj = corr.dst_mm[w] - np.einsum("kij,kj->ki", Rj, corr.src_mm[w])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = tj.mean(axis=0)
-    r = residuals_mm(T, corr.src_mm, corr.dst_mm)[w]
-    rms = float(np.sqrt(np.mean(r**2)))
-    n = int(w.sum())
-    return PairEstimate(
-        corr.src, corr.dst, T, "skeleton-average", frames_used=int(w.any(axis=1).sum()),
-        points_used=n, residual_rms_mm=rms,
-        rot_sigma_deg=float(np.degrees(np.sqrt(np.mean(np.sum(
-            (Rj - R) ** 2, axis=(1, 2))) / 2) / np.sqrt(max(n / 10, 1)))),
-        trans_sigma_mm=float(np.std(tj, axis=0).mean() / np.sqrt(max(n / 10, 1))),
-        info={"frames_paired": corr.n_frames, "body_pairs": [list(p) for p in corr.track_pairs]},
-    )
