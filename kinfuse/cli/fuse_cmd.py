@@ -88,9 +88,14 @@ def register(app: typer.Typer) -> None:
                                         help="Sensor poses (from `kinfuse calibrate`)."),
         output: str = typer.Option("-", "--output", "-o",
                                    help="fused.jsonl, fused.mcap (Foxglove), or - for JSONL on stdout."),
-        matcher: str = typer.Option("tracked", "--matcher", help="tracked (persistent people, "
+        matcher: str = typer.Option(None, "--matcher", help="tracked (persistent people, "
                                     "default) or paper (the four steps of the paper).",
                                     rich_help_panel=PIPELINE_PANEL),
+        paper_exact: bool = typer.Option(False, "--paper-exact", help="The paper's method as "
+                                         "written (implies --matcher paper): no flip repair, no "
+                                         "facing check, isolated people included, a plain "
+                                         "confidence-weighted mean.",
+                                         rich_help_panel=PIPELINE_PANEL),
         rate: float = typer.Option(None, "--rate", help="Output rate in Hz (default: one frame per "
                                    "frame of the reference sensor).", rich_help_panel=PIPELINE_PANEL),
         reference: str = typer.Option(None, "--reference", help="Sensor whose frames clock the "
@@ -104,9 +109,9 @@ def register(app: typer.Typer) -> None:
         max_gap: float = typer.Option(50.0, "--max-gap", metavar="MS", help="Longest gap between "
                                       "two frames of a sensor to interpolate across.",
                                       rich_help_panel=PIPELINE_PANEL),
-        isolated: str = typer.Option("confirm", "--isolated", help="People seen by one sensor "
-                                     "only: include at once, confirm over a few frames first, or "
-                                     "drop.", rich_help_panel=PIPELINE_PANEL),
+        isolated: str = typer.Option(None, "--isolated", help="People seen by one sensor "
+                                     "only: include at once, confirm over a few frames first "
+                                     "(default), or drop.", rich_help_panel=PIPELINE_PANEL),
         weights: str = typer.Option(None, "--weights", metavar="N,L,M,H", help="Merge weights per "
                                     "confidence level (default 0,0.25,0.5,1).",
                                     rich_help_panel=PIPELINE_PANEL),
@@ -137,11 +142,13 @@ def register(app: typer.Typer) -> None:
             raise UsageError("--with-inputs needs an .mcap output")
         with console.progress("fusing") as update, signals.cooperative() as stop:
             summary = fuse_streams(
-                [str(s) for s in streams], extrinsics, output, matcher=matcher, rate_hz=rate,
+                [str(s) for s in streams], extrinsics, output,
+                matcher=matcher or ("paper" if paper_exact else "tracked"), rate_hz=rate,
                 area=area, min_distance_mm=min_distance, max_range_mm=max_range or None,
                 isolated=isolated, time_offsets=_parse_offsets(time_offset), follow=follow,
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
-                reference=reference, max_gap_ms=max_gap, stop=stop)
+                reference=reference, max_gap_ms=max_gap, stop=stop,
+                paper_exact=paper_exact)
         for w in summary.warnings:
             console.warn(escape(w))
         if not console.state["quiet"]:

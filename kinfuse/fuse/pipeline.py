@@ -83,7 +83,7 @@ def fuse_streams(
     area=None,
     min_distance_mm: float = 500.0,
     max_range_mm: float | None = 6000.0,
-    isolated: str = "confirm",
+    isolated: str | None = None,
     time_offsets: dict[str, int | str] | str | None = None,
     follow: bool = False,
     with_inputs: bool = False,
@@ -95,6 +95,7 @@ def fuse_streams(
     matcher_options: dict | None = None,
     check_time: bool = True,
     stop: Callable[[], bool] | None = None,
+    paper_exact: bool = False,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
@@ -104,9 +105,22 @@ def fuse_streams(
     "auto" (for one sensor, or as the whole argument for every sensor) to use the offset the
     people's motion gives. check_time (files only): estimate every offset first and warn where
     it disagrees with the one used by more than a frame. `stop()`, polled after each output
-    frame, ends the run early with a complete output (summary.interrupted)."""
+    frame, ends the run early with a complete output (summary.interrupted).
+
+    isolated: include, confirm (default) or drop. paper_exact (matcher paper): the paper's method
+    as kinfuse.fuse.match_paper reads it: no flip repair, no facing check, isolated people
+    included, the merge a plain confidence-weighted mean."""
     if matcher not in MATCHERS:
         raise UsageError(f"unknown matcher {matcher!r} (choose {', '.join(MATCHERS)})")
+    if paper_exact:
+        if matcher != "paper":
+            raise UsageError(f"--paper-exact is the paper matcher's method, not {matcher!r}'s "
+                             "(use --matcher paper)")
+        if isolated not in (None, "include"):
+            raise UsageError(f"--paper-exact includes isolated people (the paper reports them); "
+                             f"--isolated {isolated} contradicts it")
+        isolated = "include"
+    isolated = "confirm" if isolated is None else isolated
     if isolated not in ISOLATED:
         raise UsageError(f"--isolated must be one of {', '.join(ISOLATED)}, got {isolated!r}")
     if rate_hz is not None and not rate_hz > 0:
@@ -125,7 +139,7 @@ def fuse_streams(
     for s, v in time_offsets.items():
         if not (v == "auto" or isinstance(v, (int, np.integer))):
             raise UsageError(f"--time-offset {s}={v!r}: expected whole microseconds or auto")
-    summary = FuseSummary(output=str(output), matcher=matcher)
+    summary = FuseSummary(output=str(output), matcher="paper-exact" if paper_exact else matcher)
     with contextlib.ExitStack() as stack:
         opened = _open_streams(streams, stack, follow)
         sensors = [s.info.sensor for s in opened]
@@ -159,11 +173,15 @@ def fuse_streams(
         options = dict(matcher_options or {})
         if matcher == "tracked":  # where the sensors stand tells which labelling can be a mirror
             options.setdefault("sensor_to_world", [extrinsics.sensor_to_world[s] for s in sensors])
+        if paper_exact:
+            options.setdefault("facing_check", False)
         m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **options)
-        flipper = FlipDetector(js)
-        merger = Merger(weights)
+        # paper-exact: no flip repair; the paper's weighted mean, no consensus down-weighting
+        flipper = None if paper_exact else FlipDetector(js)
+        merger = Merger(weights, iterations=0, ref_weight=0.0) if paper_exact else Merger(weights)
         # the world and poses go along so that a reader (and scoring) knows the frame
-        header = {"matcher": matcher, "world": extrinsics.world,
+        header = {"matcher": matcher, **({"paper_exact": True} if paper_exact else {}),
+                  "world": extrinsics.world,
                   "sensor_to_world": {s: np.round(extrinsics.sensor_to_world[s], 6).tolist()
                                       for s in sensors}}
         if str(output).lower().endswith(".mcap"):
@@ -266,18 +284,21 @@ def _inputs(t: int, obs: Observations, frames, sensors) -> dict[str, BodyFrame]:
     return out
 
 
-def fuse_instant(t: int, obs: Observations, matcher, flipper: FlipDetector, merger: Merger):
+def fuse_instant(t: int, obs: Observations, matcher, flipper: FlipDetector | None,
+                 merger: Merger):
     """One instant's bodies (in the world, filtered) -> the matcher's groups and their merged
     positions (P, J, 3), orientations (P, J, 4) and confidences (P, J) (None without groups),
-    flips repaired in obs first; the matcher then takes the merged skeletons in."""
+    flips repaired in obs first (unless flipper is None); the matcher then takes the merged
+    skeletons in."""
     groups = matcher.step(t, obs)
     pos = quat = conf = None
     if groups:
         members = member_matrix(groups)
         ref, has_ref = matcher.references(t, groups)
-        flipped = matcher.flips(obs, members, ref, has_ref, flipper)
-        if flipped.any():
-            flipper.relabel(obs, members[flipped])
+        if flipper is not None:
+            flipped = matcher.flips(obs, members, ref, has_ref, flipper)
+            if flipped.any():
+                flipper.relabel(obs, members[flipped])
         pos, quat, conf = merger.merge(obs, members, ref, has_ref)
     matcher.update(t, groups, obs, pos, conf)
     return groups, pos, quat, conf
