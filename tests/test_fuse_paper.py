@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from synthetic import make_rig, rest_pose, write_session
 from typer.testing import CliRunner
 
 from kinfuse.cli.app import app
@@ -16,7 +17,6 @@ from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.match_paper import PaperMatcher, bottleneck_assignment, match_steps
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.pipeline import fuse_instant
-from kinfuse.fuse.synthetic import make_rig, rest_pose, write_session
 from kinfuse.fuse.world import Observations
 from kinfuse.score import score_fused
 from kinfuse.skeleton import K4ABT32
