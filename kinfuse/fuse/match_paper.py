@@ -21,10 +21,11 @@ as the paper states it, and how it is read here:
     is smallest (ties broken by the total), solved exactly (`bottleneck_assignment`).
 Bodies left unmatched start groups of their own (the paper's isolated skeletons).
 
-The paper gives no thresholds. `threshold_mm` = 400: about the closest two people's pelvises come
-when they stand side by side (a pelvis is about 350-400 mm wide), and well above how far apart
-two calibrated sensors put one person's pelvis (the SDK's pelvis from two sides differs by a few
-cm; the paper saw skeleton-based calibration cause "ambiguities", which is what steps 2-4 are for).
+The paper gives no thresholds. `threshold_mm` = 400: two people's pelvis joints are hardly ever
+closer than a shoulder width (about 400 mm), even standing side by side, while one person's pelvis
+as two calibrated sensors report it differs by the calibration error plus the tracker's pelvis
+error, centimetres with a good calibration (the paper saw a poor, skeleton-based calibration
+cause "ambiguities", which is what steps 2-4 are for).
 
 Output ids (the paper defines none): a group takes the id most of its bodies had in the previous
 frame (by sensor and body id), if it was near there; otherwise, because a sensor's tracker gives
@@ -47,6 +48,8 @@ Differences from the paper, all of them:
   orthonormal (PAPER.md step 4): always a valid rotation, the nearest rotation to the averaged
   axes when the weights are equal, and within 0.1 degree of it for sources up to 30 degrees
   apart (0.8 at 60; measured on random pairs with the paper's weights).
+- A joint that every source reports with confidence NONE (weight 0) is their plain mean, with
+  confidence NONE (the paper's weighted mean is undefined there).
 - The filters (too near a sensor, outside the area; kinfuse adds a maximum range, 0 turns it
   off) and the time alignment (interpolation) are the pipeline's, as in the paper.
 """
