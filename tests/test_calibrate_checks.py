@@ -231,3 +231,41 @@ def test_cli_time_offset_and_body_options(tmp_path, walk):
     assert res.exit_code == 2 and "no body with id 4" in res.output
     res = CliRunner().invoke(app, ["calibrate", *paths, "-o", str(out), "--time-offset", "k9=1"])
     assert res.exit_code == 2 and "unknown sensor" in res.output
+
+
+def test_manual_poses_are_checked_before_writing(tmp_path):
+    import json
+
+    from kinfuse.errors import FormatError
+
+    poses = tmp_path / "poses.json"
+    out = tmp_path / "extrinsics.json"
+    poses.write_text(json.dumps({"sensors": {"a": {"position_mm": [0, 0, 1.8]},
+                                             "b": {"position_mm": [3, 2, 1.8]}}}))
+    with pytest.raises(FormatError, match=r"sensors\.b.*not metres"):
+        calibrate(poses, method="manual", output=out)
+    assert not out.exists()
+    poses.write_text(json.dumps({"sensors": {"a": {"position_mm": [0, 0, 1800]},
+                                             "b": {"position_mm": [3000, 2000, 1800]}}}))
+    r = calibrate(poses, method="manual", output=out)
+    assert out.exists() and r.sensors == ["a", "b"]
+
+
+def test_checkerboard_refuses_a_sensor_bumped_between_views():
+    from test_calibrate_icp import _board_image, _pinhole
+    from test_calibrate_synth import look_at
+
+    from kinfuse.calibrate.bodies import SensorBodies
+    from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+
+    intr = _pinhole()
+    board = look_at((0, 0, 1200), (0, -1000, 1200))
+    a = look_at((-500, -1300, 1300), (0, 0, 1100))
+    b = look_at((600, -1200, 1250), (0, 0, 1150))
+    b2 = look_at((600, -1200, 1250), (250, 0, 1150))  # b turned ~7 deg half way
+    views = {"a": [a] * 6, "b": [b] * 3 + [b2] * 3}
+    inputs = [SensorInput(n, SensorBodies.from_frames(n, K4ABT32, []), depth=ArrayDepthSource(
+        n, [], intr, ir=[(k * 33333, _board_image(intr, T, board, (8, 6), 80.0))
+                         for k, T in enumerate(v)])) for n, v in views.items()]
+    with pytest.raises(CalibrationError, match="first and second half.*did a sensor move"):
+        calibrate(inputs, method="checkerboard", board=(8, 6), square_mm=80.0, world="sensor")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import re
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,12 +25,13 @@ from kinfuse.calibrate.icp import (
 )
 from kinfuse.calibrate.pairs import skeleton_pairs
 from kinfuse.calibrate.planes import vertical_planes
+from kinfuse.calibrate.result import CalibrationResult
 from kinfuse.calibrate.selfcheck import check_loops
-from kinfuse.calibrate.sources import SensorInput, apply_time_offsets, group_inputs
-from kinfuse.calibrate.world import find_floor, spine_up, world_from_reference
+from kinfuse.calibrate.sources import SensorInput, apply_time_offsets, sensor_inputs
+from kinfuse.calibrate.world import spine_up, world_transform
 from kinfuse.errors import CalibrationError, UsageError
 from kinfuse.geometry import invert_transform
-from kinfuse.io.extrinsics import Extrinsics, write_extrinsics
+from kinfuse.io.extrinsics import Extrinsics
 from kinfuse.skeleton import Confidence
 
 METHODS = ("auto", "skeleton", "skeleton-average", "icp", "checkerboard", "manual")
@@ -39,40 +39,8 @@ WORLDS = ("floor", "sensor")
 DEPTH_STRIDE = 2  # every other row and column: 4x fewer points, still ~5 mm spacing at 3 m
 MAX_DEPTH_FRAMES = 40  # per sensor; spread over the recording
 MIN_DEPTH_GAP_USEC = 200_000
-FLOOR_FRAMES = 3
 ICP_ROUNDS = 2
 MAX_FLOOR_HEIGHT_MM = 150.0  # a sensor's floor this far from the reference's is another plane
-
-
-@dataclass
-class CalibrationResult:
-    """What calibrate() found: the extrinsics (with per-sensor diagnostics) and how it got there."""
-
-    extrinsics: Extrinsics
-    reference: str
-    method: str
-    pairs: list[dict] = field(default_factory=list)
-    loop_closure: list[dict] = field(default_factory=list)
-    floor: dict | None = None
-    warnings: list[str] = field(default_factory=list)
-    seconds: float = 0.0
-    output: str | None = None
-    report: str | None = None
-    # every edge after the joint solve: rot_deg, trans_mm, chi2 (r' Omega r); see graph.py
-    edges: list[dict] = field(default_factory=list)
-    # for the report picture: per sensor, cropped clouds in the sensor frame and the skeleton
-    # start poses; the final poses are in `extrinsics`.
-    clouds: dict = field(default_factory=dict, repr=False)
-    start_poses: dict = field(default_factory=dict, repr=False)
-    skeletons: dict = field(default_factory=dict, repr=False)
-
-    @property
-    def sensors(self) -> list[str]:
-        return self.extrinsics.sensors
-
-    def write(self, path) -> None:
-        write_extrinsics(path, self.extrinsics)
-        self.output = str(path)
 
 
 def calibrate(inputs, method: str = "auto", reference: str | None = None, world: str = "floor",
@@ -126,15 +94,6 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
     return result
 
 
-def _inputs(inputs, progress) -> dict[str, SensorInput]:
-    items = list(inputs)
-    if items and all(isinstance(i, SensorInput) for i in items):
-        return {i.sensor: i for i in items}
-    if not items:
-        raise UsageError("no inputs: give the body streams (and MKVs for ICP) of two or more sensors")
-    return group_inputs(items, progress)
-
-
 def _body_filter(body, reference: str) -> dict[str, int]:
     if body is None:
         return {}
@@ -145,7 +104,7 @@ def _body_filter(body, reference: str) -> dict[str, int]:
 
 def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
                       want_report, time_offsets) -> CalibrationResult:
-    sensors_in = _inputs(inputs, progress)
+    sensors_in = sensor_inputs(inputs, progress)
     apply_time_offsets(sensors_in, time_offsets)
     names = list(sensors_in)
     if len(names) < 2:
@@ -432,53 +391,6 @@ def _load_clouds(sensors_in, corrs, progress) -> dict[str, SensorCloud]:
         cloud.to_points = functools.partial(_strided_points, intr=intr)
         out[name] = cloud
     return out
-
-
-def world_transform(ref: SensorInput, world: str):
-    """(world <- reference, world description, floor info, warnings) for --world."""
-    if world == "sensor":
-        return np.eye(4), {"frame": "sensor", "reference": ref.sensor, "units": "mm"}, None, []
-    floor = _floor(ref)
-    info = {"source": floor.source, "inliers": floor.inliers, "rms_mm": floor.rms_mm,
-            "height_of_reference_mm": float(floor.d_mm)}
-    doc = {"frame": "floor", "reference": ref.sensor, "units": "mm", "up": "+z",
-           "origin": "floor below the reference sensor",
-           "x": "reference view direction on the floor", "floor": floor.source}
-    return world_from_reference(floor), doc, info, list(floor.warnings)
-
-
-def _floor(ref: SensorInput):
-    """The floor in the reference sensor's frame from its depth, IMU and skeletons."""
-    from kinfuse.camera import depth_to_points
-
-    b = ref.bodies
-    feet, spine = None, None
-    if b is not None and b.n_rows:
-        js = b.joint_set
-        feet_idx = [i for i, n in enumerate(js.joint_names) if n.upper().startswith("FOOT")]
-        conf_ok = b.confidence[:, feet_idx] >= Confidence.MEDIUM
-        feet = b.positions_mm[:, feet_idx][conf_ok]
-        spine = spine_up(b.positions_mm, b.confidence, js)
-    gravity_up = None
-    points = None
-    if ref.depth is not None:
-        g = ref.depth.gravity_down()
-        if g is not None:
-            gravity_up = -np.asarray(g, dtype=float)
-        intr = ref.depth.intrinsics()
-        chunks = []
-        for _, depth in ref.depth.frames():
-            chunks.append(depth_to_points(depth, intr, stride=4))
-            if len(chunks) >= FLOOR_FRAMES:
-                break
-        if chunks:
-            points = np.concatenate(chunks)
-    floor = find_floor(points, gravity_up, spine, feet)
-    if gravity_up is not None and spine is not None and float(gravity_up @ spine) < 0.5:
-        floor.warnings.append(
-            f"sensor {ref.sensor}: the IMU's up and the people's spines disagree by "
-            f"{np.degrees(np.arccos(np.clip(gravity_up @ spine, -1, 1))):.0f} deg")
-    return floor
 
 
 def _skeleton_samples(bodies, corrs, reference: str, n: int = 6) -> dict[str, np.ndarray]:

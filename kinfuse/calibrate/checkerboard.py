@@ -10,9 +10,26 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinfuse.calibrate import graph
 from kinfuse.calibrate.estimate import PairEstimate
+from kinfuse.calibrate.result import CalibrationResult
+from kinfuse.calibrate.selfcheck import (
+    REFUSE_DEG,
+    REFUSE_MM,
+    WARN_DEG,
+    WARN_MM,
+    check_loops,
+)
+from kinfuse.calibrate.sources import sensor_inputs
+from kinfuse.calibrate.world import world_transform
 from kinfuse.errors import CalibrationError, UsageError
-from kinfuse.geometry import invert_transform, make_transform, rotation_chordal_mean
+from kinfuse.geometry import (
+    invert_transform,
+    make_transform,
+    rotation_chordal_mean,
+    transform_error,
+)
+from kinfuse.io.extrinsics import Extrinsics
 
 SYNC_TOLERANCE_USEC = 20_000
 MIN_BOARD_FRAMES = 3
@@ -94,25 +111,41 @@ def estimate_pair(src: str, dst: str, seen: dict, tolerance_usec: int = SYNC_TOL
             f"sensors {src} and {dst}: the board was seen by both at once in {len(Ts)} frames "
             f"(need {MIN_BOARD_FRAMES}); hold it still where both sensors see its front")
     Ts = np.array(Ts)
-    R = rotation_chordal_mean(Ts[:, :3, :3])
-    t = np.median(Ts[:, :3, 3], axis=0)
-    T = make_transform(R, t)
-    spread = np.linalg.norm(Ts[:, :3, 3] - t, axis=1)
-    return PairEstimate(src, dst, T, "checkerboard", frames_used=len(Ts),
-                        points_used=len(Ts) * 0, residual_rms_mm=float(np.sqrt(np.mean(spread**2))),
-                        rot_sigma_deg=0.2 / np.sqrt(len(Ts)), trans_sigma_mm=5 / np.sqrt(len(Ts)))
+    T = _mean_pose(Ts)
+    spread = np.linalg.norm(Ts[:, :3, 3] - T[:3, 3], axis=1)
+    est = PairEstimate(src, dst, T, "checkerboard", frames_used=len(Ts),
+                       points_used=len(Ts) * 0, residual_rms_mm=float(np.sqrt(np.mean(spread**2))),
+                       rot_sigma_deg=0.2 / np.sqrt(len(Ts)), trans_sigma_mm=5 / np.sqrt(len(Ts)))
+    # self-check: the board poses of the first and the second half of the frames must give one
+    # transform (a board seen at 1-2 m fixes a pair to ~1 mm and 0.1 deg; a sensor bumped, a
+    # board flipped 180 deg between views or corners found on the wrong board do not)
+    half = len(Ts) // 2
+    if half >= 2:
+        rot, trans = transform_error(_mean_pose(Ts[:half]), _mean_pose(Ts[half:]))
+        est.info.update(halves_rot_deg=round(rot, 3), halves_trans_mm=round(trans, 1))
+        what = (f"sensors {src} and {dst}: the board's first and second half of the frames give "
+                f"poses {rot:.2f} deg / {trans:.0f} mm apart")
+        if rot > REFUSE_DEG or trans > REFUSE_MM:
+            raise CalibrationError(f"{what} (refused above {REFUSE_DEG:.0f} deg / "
+                                   f"{REFUSE_MM:.0f} mm): did a sensor move, or the board flip? "
+                                   "Hold one board still where both sensors see its front")
+        if rot > WARN_DEG or trans > WARN_MM:
+            est.warnings.append(f"{what}: check the result before use")
+    return est
+
+
+def _mean_pose(Ts: np.ndarray) -> np.ndarray:
+    """Chordal mean rotation and median translation of per-frame transforms (K, 4, 4)."""
+    return make_transform(rotation_chordal_mean(Ts[:, :3, :3]), np.median(Ts[:, :3, 3], axis=0))
 
 
 def calibrate_checkerboard(inputs, reference, board, square_mm, world, progress):
-    from kinfuse.calibrate import graph
-    from kinfuse.calibrate.api import CalibrationResult, _inputs, world_transform
-    from kinfuse.io.extrinsics import Extrinsics
 
     if square_mm is None or square_mm <= 0:
         raise UsageError("--method checkerboard needs the board's square size (--square-mm)")
     if len(board) != 2 or min(board) < 2:
         raise UsageError(f"board must be inner corners COLSxROWS (both >= 2), got {board}")
-    sensors_in = _inputs(inputs, progress)
+    sensors_in = sensor_inputs(inputs, progress)
     names = list(sensors_in)
     if len(names) < 2:
         raise CalibrationError("checkerboard calibration needs the recordings of two or more sensors")
@@ -141,6 +174,7 @@ def calibrate_checkerboard(inputs, reference, board, square_mm, world, progress)
     if not edges and len(names) == 2:
         raise CalibrationError(next(iter(reasons.values())))
     sol = graph.solve(order, reference, edges, reasons)
+    warnings_pairs = [w for e in edges for w in e.warnings] + check_loops(sol.loop_closure)
     diagnostics = {reference: {"method": "reference"}}
     parent = {c: p for p, c in sol.tree_edges}
     for s in order[1:]:
@@ -149,8 +183,9 @@ def calibrate_checkerboard(inputs, reference, board, square_mm, world, progress)
                           "frames_used": e.frames_used,
                           "residual_rms_mm": round(e.residual_rms_mm, 2),
                           "reprojection_rms_px": round(float(np.mean(seen[s][2])), 3),
-                          "warnings": []}
+                          "warnings": [w for w in warnings_pairs if s in w]}
     world_from_ref, world_doc, floor_info, warnings = world_transform(sensors_in[reference], world)
     poses = {s: world_from_ref @ sol.sensor_to_ref[s] for s in order}
     return CalibrationResult(Extrinsics(poses, world_doc, diagnostics), reference, "checkerboard",
-                             loop_closure=sol.loop_closure, floor=floor_info, warnings=warnings)
+                             loop_closure=sol.loop_closure, floor=floor_info,
+                             warnings=warnings_pairs + warnings)

@@ -16,8 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from kinfuse.calibrate.result import CalibrationResult
 from kinfuse.errors import FormatError, UsageError
 from kinfuse.geometry import is_rigid, make_transform
+from kinfuse.io.extrinsics import Extrinsics
 
 # camera axes (x right, y down, z forward) -> the level world pose looking along +x
 R0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -97,14 +99,33 @@ def read_poses(path) -> dict[str, np.ndarray]:
     return poses
 
 
+MIN_APART_MM = 50.0  # two sensors cannot hang closer than their own housings (103 x 39 mm)
+MAX_APART_MM = 100_000.0  # no room-scale rig spans 100 m: the numbers are not millimetres
+
+
+def check_poses(path, poses: dict[str, np.ndarray]) -> None:
+    """The self-check of measured poses: a rig whose sensors share a spot (a copied entry, or
+    metres typed for millimetres) or span more than a building is refused, naming the keys."""
+    names = list(poses)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            d = float(np.linalg.norm(poses[a][:3, 3] - poses[b][:3, 3]))
+            if d < MIN_APART_MM:
+                raise FormatError(path, f"sensors.{b}", f"is {d:.0f} mm from sensors.{a}: two "
+                                  "sensors cannot share a spot (a copied entry? positions are "
+                                  "in mm, not metres)")
+            if d > MAX_APART_MM:
+                raise FormatError(path, f"sensors.{b}", f"is {d / 1000:.0f} m from sensors.{a}: "
+                                  "positions are in mm")
+
+
 def calibrate_manual(inputs, reference=None):
-    from kinfuse.calibrate.api import CalibrationResult
-    from kinfuse.io.extrinsics import Extrinsics
 
     items = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
     if len(items) != 1:
         raise UsageError("--method manual takes one poses file (JSON or YAML)")
     poses = read_poses(items[0])
+    check_poses(items[0], poses)
     reference = reference or next(iter(poses))
     if reference not in poses:
         raise UsageError(f"reference sensor {reference!r} is not in {items[0]}")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from kinfuse.calibrate.bodies import SensorBodies
-from kinfuse.errors import CalibrationError, FormatError
+from kinfuse.errors import CalibrationError, FormatError, UsageError
 
 
 class DepthSource:
@@ -357,3 +357,13 @@ def mkv_sensor(path: str, serial: str | None, known: set[str]) -> str:
     if stem in known:
         return stem
     return serial or stem
+
+
+def sensor_inputs(inputs, progress=None) -> dict[str, SensorInput]:
+    """SensorInputs by sensor from paths (grouped, see the module docstring) or given ones."""
+    items = list(inputs)
+    if items and all(isinstance(i, SensorInput) for i in items):
+        return {i.sensor: i for i in items}
+    if not items:
+        raise UsageError("no inputs: give the body streams (and MKVs for ICP) of two or more sensors")
+    return group_inputs(items, progress)

@@ -9,16 +9,22 @@ neither, the people's mean spine direction (approximate, and said so).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from kinfuse.errors import CalibrationError
 from kinfuse.geometry import make_transform
+from kinfuse.skeleton import Confidence
+
+if TYPE_CHECKING:
+    from kinfuse.calibrate.sources import SensorInput
 
 RANSAC_HYPOTHESES = 400
 RANSAC_INLIER_MM = 20.0
 MAX_TILT_DEG = 35.0  # the floor normal must lie this close to the hinted up direction
 FOOT_ABOVE_FLOOR_MM = 40.0
+FLOOR_FRAMES = 3  # depth frames of the reference sensor searched for the floor
 MIN_HEIGHT_MM = 200.0  # the floor is at least this far below the sensor  # foot joints sit about this high above the floor
 
 
@@ -154,3 +160,50 @@ def world_from_reference(floor: Floor) -> np.ndarray:
     y = np.cross(z, x)
     R = np.stack([x, y, z])  # rows: world axes in the reference frame
     return make_transform(R, -R @ origin)
+
+
+def world_transform(ref: SensorInput, world: str):
+    """(world <- reference, world description, floor info, warnings) for --world."""
+    if world == "sensor":
+        return np.eye(4), {"frame": "sensor", "reference": ref.sensor, "units": "mm"}, None, []
+    floor = _floor(ref)
+    info = {"source": floor.source, "inliers": floor.inliers, "rms_mm": floor.rms_mm,
+            "height_of_reference_mm": float(floor.d_mm)}
+    doc = {"frame": "floor", "reference": ref.sensor, "units": "mm", "up": "+z",
+           "origin": "floor below the reference sensor",
+           "x": "reference view direction on the floor", "floor": floor.source}
+    return world_from_reference(floor), doc, info, list(floor.warnings)
+
+
+def _floor(ref: SensorInput):
+    """The floor in the reference sensor's frame from its depth, IMU and skeletons."""
+    from kinfuse.camera import depth_to_points
+
+    b = ref.bodies
+    feet, spine = None, None
+    if b is not None and b.n_rows:
+        js = b.joint_set
+        feet_idx = [i for i, n in enumerate(js.joint_names) if n.upper().startswith("FOOT")]
+        conf_ok = b.confidence[:, feet_idx] >= Confidence.MEDIUM
+        feet = b.positions_mm[:, feet_idx][conf_ok]
+        spine = spine_up(b.positions_mm, b.confidence, js)
+    gravity_up = None
+    points = None
+    if ref.depth is not None:
+        g = ref.depth.gravity_down()
+        if g is not None:
+            gravity_up = -np.asarray(g, dtype=float)
+        intr = ref.depth.intrinsics()
+        chunks = []
+        for _, depth in ref.depth.frames():
+            chunks.append(depth_to_points(depth, intr, stride=4))
+            if len(chunks) >= FLOOR_FRAMES:
+                break
+        if chunks:
+            points = np.concatenate(chunks)
+    floor = find_floor(points, gravity_up, spine, feet)
+    if gravity_up is not None and spine is not None and float(gravity_up @ spine) < 0.5:
+        floor.warnings.append(
+            f"sensor {ref.sensor}: the IMU's up and the people's spines disagree by "
+            f"{np.degrees(np.arccos(np.clip(gravity_up @ spine, -1, 1))):.0f} deg")
+    return floor
