@@ -27,7 +27,7 @@ def test_playback_prints_the_summary_and_refuses_to_overwrite(tmp_path, data_dir
     rec = str(data_dir / "recording.mkv")
     result = runner.invoke(app, ["record", "--out", str(out), "--from", rec])
     assert result.exit_code == 0, result.output
-    assert "001514394512" in result.stdout and "standalone" in result.stdout
+    assert "recording" in result.stdout and "standalone" in result.stdout  # named by its file
     assert "no body tracking" in result.output
     assert session(out)["device_backend"] == "playback"
     again = runner.invoke(app, ["record", "--out", str(out), rec])  # positional recordings too

@@ -7,6 +7,7 @@ import pytest
 from fake_pyk4a import build_fake_k4abt
 
 from kinfuse.errors import FormatError, UsageError
+from kinfuse.inspect.summary import summarize_mkv
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader
 from kinfuse.io.mkv import MkvReader
 from kinfuse.io.mkv_writer import MkvWriter
@@ -30,10 +31,14 @@ def sdk(tmp_path_factory):
     return K4abtSdk(str(lib), str(lib))
 
 
-def make_recording(path, calibration, serial, n=6, start_usec=500_000, sync="STANDALONE", step=33_333):
+def make_recording(path, calibration, serial, n=6, start_usec=500_000, sync="STANDALONE", step=33_333,
+                   missing=()):
+    """n captures `step` apart at a 30 fps device; the ones in `missing` are not written."""
     with MkvWriter(path, calibration, serial, depth_mode="NFOV_2X2BINNED", fps=30, ir=True, imu=True,
                    wired_sync_mode=sync, start_offset_ns=start_usec * 1000) as w:
         for k in range(n):
+            if k in missing:
+                continue
             ts = start_usec + k * step
             depth = np.full(SHAPE, 1200, np.uint16)
             depth[0, :3] = (k % 4, 7, 40 + k)
@@ -47,7 +52,7 @@ def test_real_recording_replays_depth_ir_imu(tmp_path, data_dir):
     src = data_dir / "recording.mkv"
     out = tmp_path / "s"
     summary = record_session(PlaybackBackend([src]), out)
-    sid = "001514394512"
+    sid = "recording"  # the input's name, not its serial (001514394512)
     assert summary.sensors[sid]["frames"] == 1
     assert any("no body tracking" in n for n in summary.notes)
     assert any("colour track (MJPG_720P) not copied" in n for n in summary.notes)
@@ -74,11 +79,11 @@ def test_offline_body_tracking_over_two_files(tmp_path, data_dir, sdk):
             if cap.depth is not None:
                 order.append((cap.sensor, cap.timestamp_usec))
     # merged by time since each file's own start, not by raw device time
-    assert order[:4] == [("SA", 500_000), ("SB", 9_000_000), ("SA", 533_333), ("SB", 9_033_333)]
+    assert order[:4] == [("a", 500_000), ("b", 9_000_000), ("a", 533_333), ("b", 9_033_333)]
 
     out = tmp_path / "s"
     summary = record_session(PlaybackBackend([a, b], k4abt_sdk=sdk), out)
-    for sid, n in (("SA", 6), ("SB", 5)):
+    for sid, n in (("a", 6), ("b", 5)):
         with BodiesJsonlReader(out / f"{sid}.bodies.jsonl") as r:
             frames = list(r)
         assert len(frames) == n  # offline: every capture tracked
@@ -92,7 +97,7 @@ def test_offline_body_tracking_over_two_files(tmp_path, data_dir, sdk):
 
 def test_stop_flag_and_dropped_frames(tmp_path, data_dir):
     calib = (data_dir / "calibration.json").read_bytes()
-    a = make_recording(tmp_path / "a.mkv", calib, "SA", n=10, step=66_666)  # every other frame lost
+    a = make_recording(tmp_path / "a.mkv", calib, "SA", n=10, missing={2, 4, 5})
     count = {"n": 0}
 
     def stop():
@@ -100,8 +105,40 @@ def test_stop_flag_and_dropped_frames(tmp_path, data_dir):
         return count["n"] > 4
 
     summary = record_session(PlaybackBackend([a]), tmp_path / "s", stop=stop)
-    assert summary.interrupted and summary.sensors["SA"]["frames"] == 4
-    assert summary.sensors["SA"]["dropped"] == 3
+    assert summary.interrupted and summary.sensors["a"]["frames"] == 4  # frames 0, 1, 3, 6
+    assert summary.sensors["a"]["dropped"] == 3
+    full = record_session(PlaybackBackend([a]), tmp_path / "t")
+    assert full.sensors["a"]["dropped"] == 3  # and what inspect says of the same file
+    assert summarize_mkv(a)["dropped_frames"] == 3
+
+
+def test_a_sparse_cadence_is_not_a_drop(tmp_path, data_dir):
+    """A 30 fps device recorded at one depth frame a second: no drops, as `kinfuse inspect`
+    says; a real gap still counts against that cadence."""
+    calib = (data_dir / "calibration.json").read_bytes()
+    a = make_recording(tmp_path / "a.mkv", calib, "SA", n=8, step=1_000_000, missing={5})
+    summary = record_session(PlaybackBackend([a]), tmp_path / "s")
+    assert summary.sensors["a"]["frames"] == 7
+    assert summary.sensors["a"]["dropped"] == summarize_mkv(a)["dropped_frames"] == 1
+
+
+def test_outputs_are_named_by_the_inputs_sensor_names(tmp_path, data_dir):
+    calib = (data_dir / "calibration.json").read_bytes()
+    left = make_recording(tmp_path / "left.mkv", calib, "SA")
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    other = make_recording(rec / "cam-2.mkv", calib, "SB")
+    (rec / "session.json").write_bytes(orjson.dumps(
+        {"kinfuse": "session", "sensors": [{"id": "kitchen", "mkv": "cam-2.mkv"}]}))
+    summary = record_session(PlaybackBackend([left, other]), tmp_path / "s")
+    assert set(summary.sensors) == {"left", "kitchen"}  # file stem; id from the session.json
+    assert (tmp_path / "s" / "kitchen.mkv").is_file() and (tmp_path / "s" / "left.mkv").is_file()
+    # the same stem twice: the serials tell them apart
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    same = make_recording(twin / "left.mkv", calib, "SB")
+    summary = record_session(PlaybackBackend([left, same]), tmp_path / "u")
+    assert set(summary.sensors) == {"SA", "SB"}
 
 
 def test_bad_input(tmp_path, data_dir):
@@ -113,3 +150,27 @@ def test_bad_input(tmp_path, data_dir):
     src = data_dir / "recording.mkv"
     with pytest.raises(UsageError, match="twice"):
         PlaybackBackend([src, src])
+
+
+def test_replaying_sample_data_reports_what_inspect_reports(tmp_path):
+    """`kinfuse record --from sensor0.mkv --from sensor1.mkv`: per sensor (named as in the
+    session) the frames, 0 dropped and the fps that `kinfuse inspect` gives for the same files."""
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    from kinfuse.cli.app import app
+
+    sample = Path(__file__).parents[1] / "sample_data"
+    result = CliRunner().invoke(app, ["record", "--device", "playback", "-o", str(tmp_path / "r"),
+                                      "--from", str(sample / "sensor0.mkv"),
+                                      "--from", str(sample / "sensor1.mkv")],
+                                env={"COLUMNS": "80"})
+    assert result.exit_code == 0, result.output
+    for sensor in ("sensor0", "sensor1"):
+        facts = summarize_mkv(sample / f"{sensor}.mkv")
+        row = next(line.split() for line in result.stdout.splitlines()
+                   if line.split()[:1] == [sensor])
+        fps, frames, drop = row[2:5] if row[1] == "master" else row[3:6]  # "sub +160us"
+        assert float(fps) == facts["mean_fps"] and int(frames) == facts["frames"]
+        assert int(drop) == facts["dropped_frames"] == 0

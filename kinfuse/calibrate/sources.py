@@ -265,7 +265,14 @@ def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
     for i, p in enumerate(paths):
         if progress:
             progress(i, len(paths), Path(p).name)
-        kind = detect_kind(p)
+        try:
+            kind = detect_kind(p)
+        except FormatError as e:
+            # Measured poses are the one calibrate input that is not a recording: say how to pass them.
+            if Path(p).suffix.lower() in (".yaml", ".yml", ".json") and Path(p).is_file():
+                raise FormatError(p, e.where, f"{e.expected}; if it holds measured sensor poses, "
+                                  "add --method manual") from None
+            raise
         if kind == "mkv":
             mkvs.append(p)
         elif kind == "mcap":

@@ -9,13 +9,21 @@ from typer.core import TyperGroup
 
 from kinfuse import __version__
 from kinfuse.cli import console, signals
+from kinfuse.cli.helptext import HelpMixin, add_global_options
 from kinfuse.errors import KinfuseError
 
 
-class KinfuseGroup(TyperGroup):
+class KinfuseGroup(HelpMixin, TyperGroup):
     """Turns a KinfuseError anywhere below into one red line and its exit status (2 bad input,
     1 failed operation); a signal into one line and 130 / 143; a closed stdout (`| head`) into a
-    normal end. Unexpected exceptions keep their traceback."""
+    normal end. Unexpected exceptions keep their traceback. Every subcommand also takes the
+    global options (cli/helptext.py)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._fix_help()
+        for command in self.commands.values():
+            add_global_options(self.params, command)
 
     def invoke(self, ctx: typer.Context):
         try:

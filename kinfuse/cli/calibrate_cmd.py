@@ -8,6 +8,9 @@ from pathlib import Path
 import typer
 
 from kinfuse.cli import console
+from kinfuse.cli.helptext import KinfuseCommand
+
+BOARD_PANEL = "Checkerboard (--method checkerboard)"
 
 
 def _board(text: str) -> tuple[int, int]:
@@ -48,7 +51,7 @@ def _fmt(v, digits=1) -> str:
 
 
 def render(result) -> None:
-    """The summary table (stdout) and the warnings (stderr)."""
+    """The summary table (stdout, not with -q) and the warnings (stderr)."""
     from rich import box
     from rich.table import Table
 
@@ -72,7 +75,8 @@ def render(result) -> None:
         if icp:
             row += [_fmt(d.get("icp_fitness"), 2), _fmt(d.get("icp_inlier_rmse_mm"), 1)]
         table.add_row(*row, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}")
-    console.out.print(table)
+    if not console.state["quiet"]:  # -q: errors and warnings only, like every other command
+        console.out.print(table)
     sig = {s: d for s, d in ext.diagnostics.items() if "sigma_trans_mm" in d}
     if sig:
         worst = max(sig, key=lambda s: sig[s]["sigma_trans_mm"])
@@ -98,22 +102,24 @@ def render(result) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("calibrate")
+    @app.command("calibrate", cls=KinfuseCommand)
     def calibrate_cmd(
         inputs: list[Path] = typer.Argument(
-            ..., help="A session directory written by `kinfuse record` (its session.json lists "
+            ..., metavar="INPUT", show_default=False,
+            help="A session directory written by `kinfuse record` (its session.json lists "
             "every sensor's MKV and body stream; all are used), or body streams, MKV "
             "recordings and capture MCAPs of two or more sensors (grouped by sensor id: stream "
             "header, session.json serial map, file stem); for --method manual, one poses file "
             "(JSON/YAML)."),
-        output: Path = typer.Option(..., "--output", "-o", help="Extrinsics JSON to write."),
+        output: Path = typer.Option(..., "--output", "-o", metavar="FILE",
+                                    help="Extrinsics JSON to write."),
         method: str = typer.Option(
-            "auto", "--method", "-m",
-            help="auto (icp when every sensor has depth, else skeleton) | skeleton | "
-            "skeleton-average | icp | checkerboard | manual."),
-        reference: str = typer.Option(None, "--reference", "-r",
+            "auto", "--method", "-m", metavar="NAME",
+            help="auto (icp when every sensor has depth, else skeleton), skeleton, "
+            "skeleton-average, icp, checkerboard or manual."),
+        reference: str = typer.Option(None, "--reference", "-r", metavar="SENSOR",
                                       help="Sensor that anchors the world (default: the first)."),
-        world: str = typer.Option("floor", "--world",
+        world: str = typer.Option("floor", "--world", metavar="FRAME",
                                   help="floor (z up, origin on the floor under the reference) or "
                                   "sensor (the reference sensor's frame)."),
         body: list[str] = typer.Option(
@@ -124,16 +130,27 @@ def register(app: typer.Typer) -> None:
             [], "--time-offset", metavar="SENSOR=USEC",
             help="Add USEC to a sensor's timestamps (overrides its stream header), as for "
             "fuse; repeatable."),
-        report: Path = typer.Option(None, "--report", help="Write the calibration picture (PNG)."),
-        board: str = typer.Option("9x6", "--board", help="Checkerboard inner corners COLSxROWS."),
-        square_mm: float = typer.Option(None, "--square-mm", help="Checkerboard square size."),
+        report: Path = typer.Option(None, "--report", metavar="PNG",
+                                    help="Write the calibration picture: the point clouds before "
+                                    "and after refinement, the residuals."),
+        board: str = typer.Option("9x6", "--board", metavar="COLSxROWS",
+                                  help="Checkerboard inner corners.", rich_help_panel=BOARD_PANEL),
+        square_mm: float = typer.Option(None, "--square-mm", metavar="MM",
+                                        help="Checkerboard square size.",
+                                        rich_help_panel=BOARD_PANEL),
         icp_backend: str = typer.Option("kinfuse", "--icp-backend", hidden=True),
     ):
         """Calibrate the sensors into one world frame and write extrinsics.json.
 
-        `kinfuse calibrate SESSION_DIR -o extrinsics.json` calibrates a recorded session: ICP
-        on every sensor's depth (started from the skeletons) when each MKV has depth, else the
-        skeletons alone.
+        On a recorded session: ICP on every sensor's depth (started from the skeletons) when
+        each MKV has depth, else the skeletons alone. Nothing is written when calibration fails;
+        the error says what to record instead.
+
+        \b
+        Examples:
+          kinfuse calibrate sample_data -o extrinsics.json --report calibration.png
+          kinfuse calibrate sample_data/*.bodies.jsonl -o skel.json --method skeleton
+          kinfuse calibrate examples/poses.yaml -o measured.json --method manual
         """
         from kinfuse.calibrate import calibrate
 

@@ -10,6 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from kinfuse.cli import console
+from kinfuse.cli.helptext import KinfuseCommand
 from kinfuse.errors import UsageError
 
 PIPELINE_PANEL = "Pipeline"
@@ -79,26 +80,26 @@ def _summary_table(summary) -> Table:
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("fuse")
+    @app.command("fuse", cls=KinfuseCommand)
     def fuse(
         streams: list[Path] = typer.Argument(
-            ..., help="Body streams (.bodies.jsonl, offline_processor .json, NTU .skeleton, capture "
+            ..., metavar="STREAM", show_default=False, help="Body streams (.bodies.jsonl, offline_processor .json, NTU .skeleton, capture "
                       ".mcap with all its sensors); '-' reads a body stream JSONL from stdin."),
-        extrinsics: Path = typer.Option(..., "--extrinsics", "-e",
+        extrinsics: Path = typer.Option(..., "--extrinsics", "-e", metavar="FILE",
                                         help="Sensor poses (from `kinfuse calibrate`)."),
-        output: str = typer.Option("-", "--output", "-o",
+        output: str = typer.Option("-", "--output", "-o", metavar="FILE",
                                    help="fused.jsonl, fused.mcap (Foxglove), or - for JSONL on stdout."),
-        matcher: str = typer.Option(None, "--matcher", help="tracked (persistent people, "
-                                    "default) or paper (the four steps of the paper).",
-                                    rich_help_panel=PIPELINE_PANEL),
+        matcher: str = typer.Option(None, "--matcher", metavar="NAME",
+                                    help="tracked (persistent people, default) or paper (the four "
+                                    "steps of the paper).", rich_help_panel=PIPELINE_PANEL),
         paper_exact: bool = typer.Option(False, "--paper-exact", help="The paper's method as "
                                          "written (implies --matcher paper): no flip repair, no "
                                          "facing check, isolated people included, a plain "
                                          "confidence-weighted mean.",
                                          rich_help_panel=PIPELINE_PANEL),
-        rate: float = typer.Option(None, "--rate", help="Output rate in Hz (default: one frame per "
+        rate: float = typer.Option(None, "--rate", metavar="HZ", help="Output rate in Hz (default: one frame per "
                                    "frame of the reference sensor).", rich_help_panel=PIPELINE_PANEL),
-        reference: str = typer.Option(None, "--reference", help="Sensor whose frames clock the "
+        reference: str = typer.Option(None, "--reference", metavar="SENSOR", help="Sensor whose frames clock the "
                                       "output (default: the first stream).",
                                       rich_help_panel=PIPELINE_PANEL),
         time_offset: list[str] = typer.Option([], "--time-offset", metavar="SENSOR=USEC",
@@ -109,13 +110,13 @@ def register(app: typer.Typer) -> None:
         max_gap: float = typer.Option(50.0, "--max-gap", metavar="MS", help="Longest gap between "
                                       "two frames of a sensor to interpolate across.",
                                       rich_help_panel=PIPELINE_PANEL),
-        isolated: str = typer.Option(None, "--isolated", help="People seen by one sensor "
-                                     "only: include at once, confirm over a few frames first "
-                                     "(default), or drop.", rich_help_panel=PIPELINE_PANEL),
+        isolated: str = typer.Option(None, "--isolated", metavar="MODE", help="People seen by one "
+                                     "sensor only: include at once, confirm over a few frames "
+                                     "first (default), or drop.", rich_help_panel=PIPELINE_PANEL),
         weights: str = typer.Option(None, "--weights", metavar="N,L,M,H", help="Merge weights per "
                                     "confidence level (default 0,0.25,0.5,1).",
                                     rich_help_panel=PIPELINE_PANEL),
-        area: Path = typer.Option(None, "--area", help='Tracking area on the floor: {"polygon_mm": '
+        area: Path = typer.Option(None, "--area", metavar="FILE", help='Tracking area on the floor: {"polygon_mm": '
                                   '\\[\\[x, y], ...]} in world mm.', rich_help_panel=FILTER_PANEL),
         min_distance: float = typer.Option(500.0, "--min-distance", metavar="MM",
                                            help="Drop bodies closer than this to their sensor.",
@@ -130,10 +131,14 @@ def register(app: typer.Typer) -> None:
     ):
         """Match and merge the skeletons of every sensor into one list of people per instant.
 
-        Fused JSONL (a header line, then one frame per line) goes to stdout by default:
-        `kinfuse fuse a.bodies.jsonl b.bodies.jsonl -e extrinsics.json | jq`
+        Fused JSONL (a header line, then one frame per line) goes to stdout by default. An
+        .mcap output opens in Foxglove: people in 3D, sensor poses, optionally the inputs.
 
-        An .mcap output opens in Foxglove: people in 3D, sensor poses, optionally the inputs.
+        \b
+        Examples (extrinsics.json from the first example of `kinfuse calibrate`):
+          kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json | jq -c .bodies
+          kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.jsonl
+          kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.mcap
         """
         from kinfuse.cli import signals
         from kinfuse.fuse import fuse_streams

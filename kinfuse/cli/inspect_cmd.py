@@ -8,6 +8,7 @@ import typer
 from rich.table import Table
 
 from kinfuse.cli import console
+from kinfuse.cli.helptext import KinfuseCommand
 from kinfuse.errors import UsageError
 
 # Shown first, in this order; everything else follows alphabetically.
@@ -63,28 +64,34 @@ def _score_table(path: str, figures: dict) -> Table:
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("inspect")
+    @app.command("inspect", cls=KinfuseCommand)
     def inspect_cmd(
-        paths: list[Path] = typer.Argument(..., help="Files or session directories: body streams "
+        paths: list[Path] = typer.Argument(..., metavar="PATH", show_default=False, help="Files or session directories: body streams "
                                            "(.bodies.jsonl, offline_processor .json, NTU .skeleton), "
                                            ".mkv, .mcap, extrinsics .json, fused .jsonl."),
         as_json: bool = typer.Option(False, "--json", help="One JSON object per input per line on stdout."),
-        plot: Path = typer.Option(None, "--plot", help="Write a top-view PNG: sensors with fields of "
+        plot: Path = typer.Option(None, "--plot", metavar="PNG", help="Write a top-view PNG: sensors with fields of "
                                   "view, body trajectories per sensor or person."),
-        truth: Path = typer.Option(None, "--truth", help="A simulated session directory: score the "
+        truth: Path = typer.Option(None, "--truth", metavar="DIR", help="A simulated session directory: score the "
                                    "fused file(s) against its ground truth."),
-        fail_if: list[str] = typer.Option([], "--fail-if", help="With --truth: exit 1 when a figure "
+        fail_if: list[str] = typer.Option([], "--fail-if", metavar="RULE", help="With --truth: exit 1 when a figure "
                                           "crosses a bound, e.g. 'duplicate_rate>0.005'. Repeatable."),
     ):
         """Summarise files before trusting them: timing, gaps, bodies, confidences, modes, poses.
 
-        Examples: [bold]kinfuse inspect session/[/bold] · [bold]kinfuse inspect a.mkv --json | jq .serial[/bold]
-        · [bold]kinfuse inspect fused.jsonl --truth session/ --fail-if 'duplicate_rate>0.005'[/bold]
+        \b
+        Examples:
+          kinfuse inspect sample_data
+          kinfuse inspect sample_data/sensor0.mkv --json | jq .serial
+          kinfuse inspect sample_data --plot top_view.png
+          kinfuse inspect fused.jsonl --truth sample_data --fail-if 'id_switches>5'
         """
-        from kinfuse.inspect import inspect_path, plot_top_view
+        from kinfuse.inspect import inspect_path, plot_inputs, plot_top_view
 
         if fail_if and truth is None:
             raise UsageError("--fail-if needs --truth SESSION_DIR")
+        if plot is not None:
+            plot_inputs(paths)  # nothing to draw: say so before printing any table
         summaries = []
         with console.progress("reading") as update:
             for p in paths:

@@ -13,10 +13,13 @@ from rich.markup import escape
 from rich.table import Table
 
 from kinfuse.cli import console
+from kinfuse.cli.helptext import KinfuseCommand
 from kinfuse.errors import UsageError
 
 DEVICES = ("k4a", "playback", "sim")
 LIVE_PANEL = "Live devices (--device k4a)"
+PLAYBACK_PANEL = "Playback (--device playback)"
+TRACKING_PANEL = "Body tracking (live and playback)"
 SIM_PANEL = "Simulated rig (--device sim)"
 
 
@@ -36,7 +39,8 @@ def _stats_table(stats: dict, roles: dict, title: str | None = None, final: bool
         mkv = get("mkv_bytes") or 0
         body = get("bodies_bytes") or 0
         duration = get("duration_s")
-        fps = get("frames") / duration if final and duration > 0 else (0.0 if final else get("fps"))
+        # frames over the time they span, as `kinfuse inspect` counts it: 6 frames 1 s apart are 1 fps
+        fps = ((get("frames") - 1) / duration if duration > 0 else 0.0) if final else get("fps")
         table.add_row(
             sid, roles.get(sid, ""), f"{fps:.1f}", str(get("frames")),
             str(get("dropped")), str(seen) if tracked else "off",
@@ -123,58 +127,75 @@ def _parse_clock_offsets(items: list[str]) -> dict[str, int]:
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("record")
+    @app.command("record", cls=KinfuseCommand)
     def record_cmd(
-        out: Path = typer.Option(..., "--out", "-o", help="Session directory to create."),
-        seconds: float = typer.Option(None, "--seconds", "-s", min=0.0,
-                                      help="Stop after this many seconds of device time (default: until "
-                                      "Ctrl-C, the end of the recordings, or the scene's length)."),
-        device: str = typer.Option(None, "--device", "-d", help="k4a (live), playback or sim. Default: "
-                                   "playback with --from, sim with --scene, else k4a."),
+        out: Path = typer.Option(..., "--out", "-o", metavar="DIR",
+                                 help="Session directory to create."),
+        seconds: float = typer.Option(None, "--seconds", "-s", min=0.0, metavar="SEC",
+                                      help="Stop after this many seconds of device time (default: "
+                                      "until Ctrl-C, the end of the recordings, or the scene's "
+                                      "length)."),
+        device: str = typer.Option(None, "--device", "-d", metavar="NAME",
+                                   help="k4a (live), playback or sim. Default: playback with "
+                                   "--from, sim with --scene, else k4a."),
         force: bool = typer.Option(False, "--force", help="Replace an existing session in --out."),
-        recordings: list[Path] = typer.Argument(None, show_default=False, metavar="[FILE.mkv]...",
+        recordings: list[Path] = typer.Argument(None, show_default=False, metavar="FILE.mkv",
                                                 help="More recordings to replay (like --from)."),
-        from_: list[Path] = typer.Option([], "--from", help="An MKV recording to replay; repeatable.",
-                                         rich_help_panel="Playback (--device playback)"),
-        body_tracking: bool = typer.Option(True, "--body-tracking/--no-body-tracking",
-                                           help="Track bodies with the Azure Kinect Body Tracking SDK "
-                                           "when it is installed (live and playback)."),
-        processing_mode: str = typer.Option("gpu", "--processing-mode",
-                                            help="Body tracking on gpu, cuda, tensorrt, directml or cpu."),
-        devices: str = typer.Option(None, "--devices", help="Device indices to record, e.g. 0,2 "
-                                    "(default: all connected).", rich_help_panel=LIVE_PANEL),
-        depth_mode: str = typer.Option(None, "--depth-mode", help="NFOV_UNBINNED (default), "
-                                       "NFOV_2X2BINNED, WFOV_2X2BINNED, WFOV_UNBINNED, PASSIVE_IR, OFF.",
+        from_: list[Path] = typer.Option([], "--from", metavar="FILE.mkv",
+                                         help="An MKV recording to replay; repeatable.",
+                                         rich_help_panel=PLAYBACK_PANEL),
+        no_body_tracking: bool = typer.Option(False, "--no-body-tracking",
+                                              help="Do not track bodies, even when the Azure "
+                                              "Kinect Body Tracking SDK is installed (it runs "
+                                              "live and on playback when it is).",
+                                              rich_help_panel=TRACKING_PANEL),
+        processing_mode: str = typer.Option("gpu", "--processing-mode", metavar="MODE",
+                                            help="Body tracking on gpu, cuda, tensorrt, directml "
+                                            "or cpu.", rich_help_panel=TRACKING_PANEL),
+        devices: str = typer.Option(None, "--devices", metavar="LIST",
+                                    help="Device indices to record, e.g. 0,2 (default: all "
+                                    "connected).", rich_help_panel=LIVE_PANEL),
+        depth_mode: str = typer.Option(None, "--depth-mode", metavar="MODE",
+                                       help="NFOV_UNBINNED (default), NFOV_2X2BINNED, "
+                                       "WFOV_2X2BINNED, WFOV_UNBINNED, PASSIVE_IR, OFF.",
                                        rich_help_panel=LIVE_PANEL),
-        color: str = typer.Option("OFF", "--color", help="Colour resolution: OFF, 720P, 1080P, 1440P, "
-                                  "1536P, 2160P, 3072P.", rich_help_panel=LIVE_PANEL),
-        color_format: str = typer.Option("MJPG", "--color-format", help="MJPG, BGRA32, NV12 or YUY2.",
+        color: str = typer.Option("OFF", "--color", metavar="RES",
+                                  help="Colour resolution: OFF, 720P, 1080P, 1440P, 1536P, 2160P, "
+                                  "3072P.", rich_help_panel=LIVE_PANEL),
+        color_format: str = typer.Option("MJPG", "--color-format", metavar="FMT",
+                                         help="MJPG, BGRA32, NV12 or YUY2.",
                                          rich_help_panel=LIVE_PANEL),
-        fps: int = typer.Option(None, "--fps", help="5, 15 or 30 (default 30).", rich_help_panel=LIVE_PANEL),
+        fps: int = typer.Option(None, "--fps", metavar="N", help="5, 15 or 30 (default 30).",
+                                rich_help_panel=LIVE_PANEL),
         no_sync: bool = typer.Option(False, "--no-sync", help="Record every device standalone, "
                                      "ignoring sync cables.", rich_help_panel=LIVE_PANEL),
-        master: int = typer.Option(None, "--master", help="Device index of the sync master, for "
-                                   "hardware that does not report its sync jacks (the others become "
-                                   "subordinates).", rich_help_panel=LIVE_PANEL),
-        sync_delay: int = typer.Option(160, "--sync-delay", help="Subordinate delay step in us "
-                                       "(a multiple of 160).", rich_help_panel=LIVE_PANEL),
-        scene: str = typer.Option(None, "--scene", help="paper (2 sensors, 1 person, calibration "
-                                  "objects), crowd, facing, room4, walk, exercise (1 person "
-                                  "exercising in place), standing, exercise2 (+ a bystander "
-                                  "seen by sensor0 only), stepback.", rich_help_panel=SIM_PANEL),
-        seed: int = typer.Option(0, "--seed", help="Random seed; a seed gives identical files.",
+        master: int = typer.Option(None, "--master", metavar="N",
+                                   help="Device index of the sync master, for hardware that does "
+                                   "not report its sync jacks (the others become subordinates).",
+                                   rich_help_panel=LIVE_PANEL),
+        sync_delay: int = typer.Option(160, "--sync-delay", metavar="USEC",
+                                       help="Subordinate delay step (a multiple of 160).",
+                                       rich_help_panel=LIVE_PANEL),
+        scene: str = typer.Option(None, "--scene", metavar="NAME",
+                                  help="paper (2 sensors, 1 person, calibration objects), crowd, "
+                                  "facing, room4, walk, exercise (1 person exercising in place), "
+                                  "standing, exercise2 (+ a bystander seen by sensor0 only), "
+                                  "stepback.", rich_help_panel=SIM_PANEL),
+        seed: int = typer.Option(0, "--seed", metavar="N",
+                                 help="Random seed; a seed gives identical files.",
                                  rich_help_panel=SIM_PANEL),
-        sensors: int = typer.Option(None, "--sensors", min=1, help="Number of virtual sensors.",
-                                    rich_help_panel=SIM_PANEL),
-        people: int = typer.Option(None, "--people", min=0, help="Number of people walking.",
-                                   rich_help_panel=SIM_PANEL),
+        sensors: int = typer.Option(None, "--sensors", min=1, metavar="N",
+                                    help="Number of virtual sensors.", rich_help_panel=SIM_PANEL),
+        people: int = typer.Option(None, "--people", min=0, metavar="N",
+                                   help="Number of people walking.", rich_help_panel=SIM_PANEL),
         no_depth: bool = typer.Option(False, "--no-depth", help="Body streams only, no depth "
                                       "rendering (fast).", rich_help_panel=SIM_PANEL),
-        depth_fps: float = typer.Option(2.0, "--depth-fps", help="Depth frames rendered per second.",
+        depth_fps: float = typer.Option(2.0, "--depth-fps", metavar="HZ",
+                                        help="Depth frames rendered per second.",
                                         rich_help_panel=SIM_PANEL),
-        depth_from: float = typer.Option(0.0, "--depth-from", min=0.0, help="Render depth only from "
-                                         "this many seconds in (keeps sessions small).",
-                                         rich_help_panel=SIM_PANEL),
+        depth_from: float = typer.Option(0.0, "--depth-from", min=0.0, metavar="SEC",
+                                         help="Render depth only from this many seconds in "
+                                         "(keeps sessions small).", rich_help_panel=SIM_PANEL),
         no_ir: bool = typer.Option(False, "--no-ir", help="No IR track (halves the MKV size).",
                                    rich_help_panel=SIM_PANEL),
         clock_offset: list[str] = typer.Option([], "--clock-offset", metavar="SENSOR=USEC",
@@ -187,6 +208,12 @@ def register(app: typer.Typer) -> None:
 
         Ctrl-C (or SIGTERM) stops cleanly: every file is finished and kept. Simulated sessions
         also get ground truth in truth/.
+
+        \b
+        Examples:
+          kinfuse record --device sim --scene paper -s 5 --no-depth -o sim_session
+          kinfuse record -o replay sample_data/sensor0.mkv sample_data/sensor1.mkv
+          kinfuse record -o session --seconds 60    # needs a Kinect (all connected)
         """
         from kinfuse.record.session import record_session
 
@@ -202,8 +229,8 @@ def register(app: typer.Typer) -> None:
             raise UsageError("--clock-offset is for the simulated rig (--device sim)")
         backend = _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
                            depth_mode, color, color_format, fps, no_sync, master, sync_delay,
-                           body_tracking, processing_mode, no_depth, depth_fps, no_ir, depth_from,
-                           _parse_clock_offsets(clock_offset))
+                           not no_body_tracking, processing_mode, no_depth, depth_fps, no_ir,
+                           depth_from, _parse_clock_offsets(clock_offset))
         show = console.console.is_terminal and not console.state["quiet"]
         roles: dict[str, str] = {}
         live = Live(console=console.console, refresh_per_second=4, transient=True) if show else None
@@ -226,7 +253,9 @@ def register(app: typer.Typer) -> None:
                     live.stop()
         roles = {sid: _role(s["wired_sync_mode"], s["subordinate_delay_usec"])
                  for sid, s in summary.sensors.items()}
-        console.out.print(_stats_table(summary.sensors, roles, f"session {summary.session_dir}", final=True))
+        if not console.state["quiet"]:
+            console.out.print(_stats_table(summary.sensors, roles, f"session {summary.session_dir}",
+                                           final=True))
         for note in summary.notes:
             console.warn(escape(note))
         if summary.truth:

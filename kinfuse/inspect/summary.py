@@ -16,7 +16,7 @@ def inspect_path(path, progress=None) -> list[dict]:
     directory gives one per file it holds."""
     p = Path(path)
     if p.is_dir():
-        files = sorted(f for f in p.rglob("*") if f.is_file() and _inspectable(f))
+        files = sorted(f for f in p.rglob("*") if f.is_file() and inspectable(f))
         if not files:
             raise FormatError(p, None, "directory holds no kinfuse, MKV or MCAP files")
         return [s for f in files for s in inspect_path(f, progress)]
@@ -36,7 +36,7 @@ def inspect_path(path, progress=None) -> list[dict]:
     return [summarize_stream(p, progress=progress)]
 
 
-def _inspectable(f: Path) -> bool:
+def inspectable(f: Path) -> bool:
     name = f.name
     if name.endswith(".partial") or name == "session.json":
         return False

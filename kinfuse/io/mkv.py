@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import struct
+from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -47,6 +48,7 @@ class TrackInfo:
     cut_blocks: int = 0  # a block the cut went through
     first_ts: int | None = None  # block timestamps, in TimecodeScale units
     last_ts: int | None = None
+    times: array = field(default_factory=lambda: array("q"))  # every block's, 8 bytes each
 
     @property
     def fourcc(self) -> str:
@@ -289,6 +291,7 @@ def _count_block(f, st: Structure, eid: int, start: int, end: int, cluster_ts: i
     t.blocks += 1
     t.first_ts = ts if t.first_ts is None else min(t.first_ts, ts)
     t.last_ts = ts if t.last_ts is None else max(t.last_ts, ts)
+    t.times.append(ts)
 
 
 def _open_av(path, structure: Structure | None = None):
@@ -400,6 +403,16 @@ class MkvReader:
         self.warnings.append(
             f"{self.path}: file is cut at byte {st.file_size} (inside the {st.cut_in} at byte "
             f"{st.cut_at}); reading the frames before the damage")
+
+    def frame_period_usec(self, track_name: str) -> float | None:
+        """The median interval between a track's frames: the cadence the file was recorded at,
+        which a gap is measured against (the fps tag is the device's nominal rate, and a
+        recording may keep fewer frames than that). None with fewer than two frames."""
+        t = next((x for x in self.structure.tracks.values() if x.name == track_name), None)
+        if t is None or len(t.times) < 2:
+            return None
+        d = np.diff(np.unique(np.frombuffer(t.times, dtype=np.int64)))
+        return float(np.median(d)) * self.structure.timecode_scale_ns / 1000.0
 
     def lost_frames(self, track_name: str) -> int:
         """Frames of a track lost to truncation: the block the cut went through plus, when the

@@ -5,7 +5,8 @@ order, with the factory calibration, modes and sync role each file carries, so t
 writer produces a kinfuse session from them. With the Body Tracking SDK installed (see
 kinfuse.record.k4abt) each file's captures are tracked offline, which is how to get body streams
 for recordings made with k4arecorder; nothing is dropped, the tracker is waited for. Without the
-SDK the session has no body streams, said in `notes`. Colour tracks are not copied.
+SDK the session has no body streams, said in `notes`. Colour tracks are not copied. Each output
+is named by its input's sensor name (its id in a session.json beside it, else the file stem).
 """
 
 from __future__ import annotations
@@ -48,11 +49,8 @@ class PlaybackBackend(Backend):
         readers = self._opened
         for path in self.paths:
             readers.append(MkvReader(path))  # FormatError names a missing or broken file
-        serials = [r.serial for r in readers]
-        unique = len(set(serials)) == len(serials) and all(serials)
         sdk = self._tracking_sdk()
-        for path, r in zip(self.paths, readers, strict=True):
-            sid = r.serial if unique else path.name.split(".", 1)[0]
+        for sid, r in zip(_sensor_names(self.paths, readers), readers, strict=True):
             if sid in self._readers:
                 raise UsageError(f"two recordings would both be sensor {sid!r}: rename one file")
             if r.calibration_json is None:
@@ -101,7 +99,11 @@ class PlaybackBackend(Backend):
         """One file's captures with the IMU samples up to each capture's time attached."""
         imu = r.iter_imu()
         pending = np.empty((0, 8))
-        period = 1e6 / max(next(s.fps for s in self.sensors if s.id == sid), 1)
+        # Drops are gaps against the cadence the file was recorded at (the same rule as
+        # `kinfuse inspect`): a recording may keep fewer depth frames than the device's fps tag
+        # says (a 30 fps device recorded at 1 depth frame a second drops nothing).
+        period = r.frame_period_usec("DEPTH") or 1e6 / max(
+            next(s.fps for s in self.sensors if s.id == sid), 1)
         last = None
         for ts, depth, ir in r.captures():
             while pending.size == 0 or pending[-1, 0] <= ts * 1000:
@@ -111,7 +113,8 @@ class PlaybackBackend(Backend):
                 pending = np.concatenate([pending, chunk])
             now = pending[:, 0] <= ts * 1000
             samples, pending = pending[now], pending[~now]
-            dropped = 0 if last is None else max(0, int(round((ts - last) / period)) - 1)
+            gap = 0 if last is None else ts - last
+            dropped = int(round(gap / period)) - 1 if gap > 1.5 * period else 0
             last = ts
             if depth is None:
                 continue  # an IR frame without its depth: nothing to replay
@@ -153,6 +156,29 @@ class PlaybackBackend(Backend):
     def session_info(self) -> dict:
         return {"recordings": [str(p) for p in self.paths],
                 "body_tracking": any(s.body_tracking for s in self.sensors)}
+
+
+def _session_ids(directory: Path) -> dict[str, str]:
+    """MKV file name -> sensor id, from a kinfuse session.json in `directory` (if any)."""
+    import json
+
+    try:
+        doc = json.loads((directory / "session.json").read_text())
+        return {s["mkv"]: s["id"] for s in doc.get("sensors", []) if s.get("mkv") and s.get("id")}
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return {}  # not a kinfuse session (or not one we can read): names come from the files
+
+
+def _sensor_names(paths: list[Path], readers: list[MkvReader]) -> list[str]:
+    """Each input's sensor name: its id in the session.json beside it, else the file's stem
+    (sensor0.mkv -> sensor0); the serial only when two stems are the same."""
+    names = [_session_ids(p.parent).get(p.name) or p.name.split(".", 1)[0] for p in paths]
+    if len(set(names)) == len(names):
+        return names
+    serials = [r.serial for r in readers]
+    if all(serials) and len(set(serials)) == len(serials):
+        return serials
+    return names  # open() names the clash
 
 
 __all__ = ["PlaybackBackend"]

@@ -1,0 +1,118 @@
+"""Every example in README.md and in each command's --help runs green against sample_data/.
+
+Examples are the lines starting with `kinfuse ` in the README's ```sh blocks and in the
+"Examples" block of `kinfuse <command> --help` (rendered at 80 columns, as a user sees it). They
+run in order (README first, then record, calibrate, fuse, inspect help) in one scratch directory
+holding sample_data/ and examples/, through bash with pipefail, so that the outputs of one
+(extrinsics.json, fused.jsonl) feed the next as they would for a user pasting them. An example
+marked "# needs a Kinect" or "# needs a running publisher" is skipped; the test says which.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from kinfuse.cli.app import app
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMANDS = ("record", "calibrate", "fuse", "inspect")
+MARKERS = ("needs a Kinect", "needs a running publisher")  # examples that need what CI lacks
+
+
+def readme_examples(text: str) -> list[str]:
+    out, in_sh = [], False
+    for line in text.splitlines():
+        if line.startswith("```"):
+            in_sh = line.strip() in ("```sh", "```bash", "```console") and not in_sh
+            continue
+        if in_sh and line.startswith("kinfuse "):
+            out.append(line.strip())
+    return out
+
+
+def help_text(command: str | None, columns: int = 80) -> str:
+    args = ([command] if command else []) + ["--help"]
+    result = CliRunner().invoke(app, args, env={"COLUMNS": str(columns), "TERM": "dumb"})
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+def help_examples(text: str) -> list[str]:
+    """The `kinfuse ...` lines of the help's Examples block (before the first option panel)."""
+    body = text.split("╭", 1)[0]
+    return [line.strip() for line in body.splitlines() if line.strip().startswith("kinfuse ")]
+
+
+def all_examples() -> list[tuple[str, str]]:
+    found = [("README.md", e) for e in readme_examples((ROOT / "README.md").read_text())]
+    for command in COMMANDS:
+        found += [(f"kinfuse {command} --help", e) for e in help_examples(help_text(command))]
+    return found
+
+
+@pytest.fixture(scope="module")
+def scratch(tmp_path_factory):
+    """A directory like the repository root for a user: sample_data/, examples/, and `kinfuse`
+    on PATH (this checkout's package, through this interpreter)."""
+    work = tmp_path_factory.mktemp("examples")
+    for name in ("sample_data", "examples"):
+        (work / name).symlink_to(ROOT / name, target_is_directory=True)
+    bin_dir = work / ".bin"
+    bin_dir.mkdir()
+    wrapper = bin_dir / "kinfuse"
+    wrapper.write_text(f'#!/bin/sh\nexec "{sys.executable}" -m kinfuse "$@"\n')
+    wrapper.chmod(0o755)
+    env = dict(os.environ, PATH=f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+               COLUMNS="80", KINFUSE_K4ABT_LIB=str(work / "no-body-tracking-sdk.so"))
+    return work, env
+
+
+def run_example(command: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", "-o", "pipefail", "-c", command], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_every_command_has_runnable_examples():
+    for command in COMMANDS:
+        examples = help_examples(help_text(command))
+        runnable = [e for e in examples if not any(m in e for m in MARKERS)]
+        assert runnable, f"`kinfuse {command} --help` has no example that runs without hardware"
+    assert len(readme_examples((ROOT / "README.md").read_text())) >= 10
+
+
+def test_a_broken_example_fails(scratch):
+    """The harness can fail: a bad option, a missing input, a failure inside a pipe."""
+    work, env = scratch
+    for broken in ("kinfuse inspect sample_data --no-such-option",
+                   "kinfuse fuse sample_data/*.bodies.jsonl -e no-such-extrinsics.json",
+                   "kinfuse inspect no-such-file.mkv --json | jq .serial"):
+        assert run_example(broken, work, env).returncode != 0, broken
+
+
+def test_readme_and_help_examples_run(scratch):
+    work, env = scratch
+    done: set[str] = set()
+    failures, skipped = [], []
+    for source, example in all_examples():
+        if any(m in example for m in MARKERS):
+            skipped.append(example)
+            continue
+        command = re.sub(r"\s+#[^'\"]*$", "", example)  # without its trailing comment
+        if command in done:  # the README and --help share some examples: same command, same result
+            continue
+        done.add(command)
+        result = run_example(example, work, env)
+        if result.returncode != 0 or "Traceback" in result.stderr:
+            tail = "\n".join(result.stderr.strip().splitlines()[-5:])
+            failures.append(f"{source}: {example}\n  exit {result.returncode}: {tail}")
+    assert not failures, "examples that fail when pasted:\n" + "\n".join(failures)
+    assert len(done) >= 10
+    assert all(re.search(r"needs a (Kinect|running publisher)", s) for s in skipped)
