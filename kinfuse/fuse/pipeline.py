@@ -25,7 +25,7 @@ from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
 from kinfuse.io import detect_kind, open_stream, stream_sensors
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
-from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter
+from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
 from kinfuse.skeleton import BodyFrame
 
 MATCHERS = {"tracked": TrackedMatcher, "paper": PaperMatcher}
@@ -185,8 +185,10 @@ def fuse_streams(
                   "sensor_to_world": {s: np.round(extrinsics.sensor_to_world[s], 6).tolist()
                                       for s in sensors}}
         if str(output).lower().endswith(".mcap"):
+            clock = find_wall_clock([s.info.path for s in opened], reference or sensors[0])
             writer = FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
-                                                           for s in sensors}, with_inputs, **header)
+                                                           for s in sensors}, with_inputs,
+                                     clock=clock, **header)
         else:
             writer = FusedJsonlWriter(output, js, sensors, **header)
         clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)

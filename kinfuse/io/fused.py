@@ -11,6 +11,13 @@ MCAP: /fused/bodies (json, the same frame objects), /fused/scene (foxglove.Scene
 per joint and a line list of bones per person, metres, one colour per id), /world/sensors
 (foxglove.FrameTransforms, the sensor poses) and, optionally, /inputs/<sensor>/bodies and
 /inputs/<sensor>/scene: each sensor's own bodies in the world frame, for comparison.
+
+MCAP clock: log times (and the Foxglove messages' timestamps) are UTC when the session's
+wall-clock start is known (`find_wall_clock`: session.json's start_time_utc beside the streams,
+else the DateUTC of the sensor's MKV), as the session start plus device time since the first
+frame; the kinfuse payloads keep device time (`timestamp_usec`). Without either, log time is
+device time. The metadata record "kinfuse.clock" says which, and from where. Profile "kinfuse"
+(custom: json messages, jsonschema schemas, Foxglove's for the 3D topics).
 """
 
 from __future__ import annotations
@@ -28,6 +35,80 @@ from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
 
 VERSION = 1
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
+MCAP_PROFILE = "kinfuse"
+
+
+@dataclass(frozen=True)
+class WallClock:
+    """UTC of one device instant: log time = utc_ns + (device time - device_usec) * 1000."""
+
+    utc_ns: int
+    device_usec: int
+    source: str  # the file it comes from
+
+    def log_ns(self, t_usec: int) -> int:
+        return self.utc_ns + (int(t_usec) - self.device_usec) * 1000
+
+
+def _utc_ns(text: str) -> int:
+    from datetime import datetime, timezone
+
+    t = datetime.fromisoformat(text.strip().replace("Z", "+00:00"))
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=timezone.utc)
+    return int(round(t.timestamp() * 1e6)) * 1000
+
+
+def _session_clock(directory: Path, sensor: str | None) -> WallClock | None:
+    path = directory / "session.json"
+    try:
+        doc = orjson.loads(path.read_bytes())
+        utc = _utc_ns(doc["start_time_utc"])
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, orjson.JSONDecodeError):
+        return None  # no session, or not one that says when it started
+    starts = {s.get("id"): s.get("first_timestamp_usec", s.get("start_offset_usec"))
+              for s in doc.get("sensors", []) if isinstance(s, dict)}
+    starts = {k: int(v) for k, v in starts.items() if isinstance(v, (int, float))}
+    if not starts:
+        return None
+    # the session started when its first frame was taken: that sensor's first device time
+    device = starts.get(sensor, min(starts.values()))
+    return WallClock(utc, device, str(path))
+
+
+def _mkv_clock(path: Path) -> WallClock | None:
+    """k4arecorder writes the Matroska DateUTC (FFmpeg's creation_time): when the recording
+    started, i.e. at the device time of its first block (K4A_START_OFFSET_NS)."""
+    if not path.is_file():
+        return None
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            md = dict(c.metadata)
+        return WallClock(_utc_ns(md["creation_time"]), int(md.get("K4A_START_OFFSET_NS", 0)) // 1000,
+                         str(path))
+    except (OSError, ValueError, KeyError, av.error.FFmpegError):
+        return None
+
+
+def find_wall_clock(stream_paths, sensor: str | None = None) -> WallClock | None:
+    """When the session of these body streams started, in UTC, and at which device time of
+    `sensor` (the one whose clock the fused output keeps): from session.json beside a stream,
+    else from the sensor's MKV beside it (<sensor>.mkv, or the stream's own stem). None when
+    neither says (bare body streams, stdin)."""
+    dirs = [Path(p).parent for p in stream_paths if str(p) != "-"]
+    for d in dict.fromkeys(dirs):
+        clock = _session_clock(d, sensor)
+        if clock is not None:
+            return clock
+    for p in (Path(p) for p in stream_paths if str(p) != "-"):
+        stem = p.name.split(".", 1)[0]
+        for name in dict.fromkeys([f"{sensor}.mkv" if sensor else None, f"{stem}.mkv"]):
+            clock = _mkv_clock(p.parent / name) if name else None
+            if clock is not None:
+                return clock
+    return None
 
 
 @dataclass
@@ -270,6 +351,21 @@ _IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
                   "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 
 
+def _clock_metadata(clock: WallClock | None) -> dict[str, str]:
+    if clock is None:
+        return {"log_time": "device", "payload_time": "device",
+                "note": "no session.json or MKV start time beside the inputs: log times are the "
+                        "sensors' device time (since the device started), not a date"}
+    from datetime import datetime, timezone
+
+    utc = datetime.fromtimestamp(clock.utc_ns / 1e9, tz=timezone.utc)
+    return {"log_time": "utc", "payload_time": "device", "source": clock.source,
+            "utc_at_device_time": utc.isoformat(timespec="microseconds").replace("+00:00", "Z"),
+            "device_time_usec": str(clock.device_usec),
+            "note": "log time = utc_at_device_time + (device time - device_time_usec); "
+                    "timestamp_usec in /fused/bodies and /inputs/*/bodies stays device time"}
+
+
 def _time(usec: int) -> dict:
     return {"sec": int(usec // 1_000_000), "nsec": int(usec % 1_000_000) * 1000}
 
@@ -324,9 +420,11 @@ class FusedMcapWriter:
     with `with_inputs`, {sensor: BodyFrame in world} of the same instant."""
 
     def __init__(self, path, joint_set_: JointSet, sensors: list[str],
-                 poses: dict[str, np.ndarray], with_inputs: bool = False, **header_extra):
-        """poses: sensor_to_world per sensor; header_extra goes into the header (it may hold
-        its own "sensor_to_world", as the pipeline's does)."""
+                 poses: dict[str, np.ndarray], with_inputs: bool = False,
+                 clock: WallClock | None = None, **header_extra):
+        """poses: sensor_to_world per sensor; clock: the session's wall-clock start (log times
+        in UTC), None for device time; header_extra goes into the header (it may hold its own
+        "sensor_to_world", as the pipeline's does)."""
         from mcap.writer import Writer
 
         if str(path) == "-":
@@ -337,8 +435,10 @@ class FusedMcapWriter:
         self.poses = poses
         self.with_inputs = with_inputs
         self.frames_written = 0
+        self.clock = clock
         self.writer = Writer(self.out.file)
-        self.writer.start(profile="", library="kinfuse")
+        self.writer.start(profile=MCAP_PROFILE, library="kinfuse")
+        self.writer.add_metadata("kinfuse.clock", _clock_metadata(clock))
         header = orjson.dumps(header_record(joint_set_, sensors, **header_extra)).decode()
 
         schema_ids = {}
@@ -364,9 +464,13 @@ class FusedMcapWriter:
                 )
         self._tf_written = False
 
+    def _stamp_usec(self, t_usec: int) -> int:
+        """Device time -> the time the Foxglove messages carry (UTC when the clock is known)."""
+        return self.clock.log_ns(t_usec) // 1000 if self.clock else int(t_usec)
+
     def _add(self, channel: int, t_usec: int, obj) -> None:
-        """One message: obj is a JSON-ready object or its JSON text."""
-        ns = int(t_usec) * 1000
+        """One message at device time t_usec: obj is a JSON-ready object or its JSON text."""
+        ns = self.clock.log_ns(t_usec) if self.clock else int(t_usec) * 1000
         data = obj if isinstance(obj, bytes) else orjson.dumps(obj, option=_NUMPY)
         self.writer.add_message(channel, log_time=ns, publish_time=ns, data=data)
 
@@ -387,13 +491,13 @@ class FusedMcapWriter:
             raise UsageError(f"{self.out.path}: master time {t} us cannot be an MCAP log time "
                              "(0 to 2^64 ns); shift the sensors' clocks with --time-offset")
         if not self._tf_written:
-            self._add(self.ch_tf, t, self._transforms(t))
+            self._add(self.ch_tf, t, self._transforms(self._stamp_usec(t)))
             self._tf_written = True
         self._add(self.ch_bodies, t, frame_line(frame)[:-1])  # the JSONL line's object
         colors = _PALETTE[frame.ids % len(_PALETTE)]
         self._add(self.ch_scene, t, {"deletions": [], "entities": scene_entities(
-            t, "person/", frame.ids.tolist(), frame.positions_mm, frame.confidence, self.js,
-            colors)})
+            self._stamp_usec(t), "person/", frame.ids.tolist(), frame.positions_mm,
+            frame.confidence, self.js, colors)})
         if self.with_inputs and inputs:
             for k, s in enumerate(self.sensors):
                 f = inputs.get(s)
@@ -408,7 +512,7 @@ class FusedMcapWriter:
                 self._add(ch_b, t, rec)
                 grey = np.tile(0.5 + 0.4 * _PALETTE[k % len(_PALETTE)] * 0.5, (f.n_bodies, 1))
                 self._add(ch_s, t, {"deletions": [], "entities": scene_entities(
-                    t, f"{s}/", f.ids.tolist(), f.positions_mm, f.confidence, self.js, grey,
+                    self._stamp_usec(t), f"{s}/", f.ids.tolist(), f.positions_mm, f.confidence, self.js, grey,
                     joint_size_m=0.03, thickness_m=0.008, alpha=0.6, labels=False)})
         self.frames_written += 1
 
