@@ -487,7 +487,7 @@ class FusedMcapWriter:
 
     def write(self, frame: FusedFrame, inputs: dict[str, BodyFrame] | None = None) -> None:
         t = frame.timestamp_usec
-        if not 0 <= t < _MCAP_END_USEC:  # MCAP log times are unsigned 64-bit ns
+        if not 0 <= self._stamp_usec(t) < _MCAP_END_USEC:  # MCAP log times are unsigned 64-bit ns
             raise UsageError(f"{self.out.path}: master time {t} us cannot be an MCAP log time "
                              "(0 to 2^64 ns); shift the sensors' clocks with --time-offset")
         if not self._tf_written:
