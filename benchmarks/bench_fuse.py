@@ -16,7 +16,7 @@ matcher: `tracked`, `paper` and, where fuse_streams has it, the paper's method a
   the smoothest sensor's (< 1);
 - ids: distinct fused ids against true people, and id switches.
 Issue 5's bars (duplicates, misses, wrong merges, merge recall, id switches, MPJPE ratio) stay on
-crowd and facing (floor world, tracked). `make bench` (quick): seed 1, 20 s per scene (about two
+crowd and facing (floor world, tracked). `make bench` (quick): seed 1, 15 s per scene (about two
 minutes of quality); `make bench-full`: seeds 1-3, 60 s, the worst seed against each bar.
 
 Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, tests/synthetic.py), pinned to
@@ -278,14 +278,14 @@ def _fmt_ids(f: dict) -> str:
 
 
 def quality_rows(quick: bool) -> list[dict]:
-    """Per scene, world and matcher, each bar's worst value over the seeds (quick: seed 1, 20 s;
+    """Per scene, world and matcher, each bar's worst value over the seeds (quick: seed 1, 15 s;
     full: seeds 1-3, 60 s)."""
     from kinfuse.errors import UsageError
     from kinfuse.fuse import fuse_streams
     from kinfuse.io.extrinsics import read_extrinsics
     from kinfuse.score import score_fused
 
-    seconds = 20.0 if quick else 60.0
+    seconds = 15.0 if quick else 60.0  # quick: about two minutes for the four scenes
     seeds = SEEDS[:1] if quick else SEEDS
     matchers = _matchers()
     rows = []
@@ -370,8 +370,24 @@ def _scene_rows(scene, n_sensors, seconds, seeds, scores, matchers) -> list[dict
     return rows
 
 
+MEANING = (
+    "What the quality figures mean (kinfuse.score, as `inspect --truth` prints them): "
+    "mirrored_rate, % of fused person-frames closer to the left/right-swapped truth than to the "
+    "truth (the note gives each sensor's own rate: how often its tracker swaps); MPJPE, mean "
+    "error of the confident joints (mm), fused / the sensors' own bodies placed with the true "
+    "poses; tracked/paper MPJPE, the tracked matcher's over the paper matcher's on the same "
+    "input (<= 1: tracked no less accurate); shin_std_ratio / forearm_std_ratio, the std over "
+    "time of the fused limb's length (per person, the worse side) over the steadier sensor's "
+    "(<= 1.1); jitter_ratio, the mean |second difference| of wrist and ankle positions over "
+    "consecutive frames, fused over the smoothest sensor's (< 1); ids, distinct fused ids for "
+    "the true people and id switches. Worlds: floor = the simulator's z-up world; sensor = the "
+    "same poses with sensor0's camera frame (y down) as the world. paper-exact appears once "
+    "fuse_streams has the paper's method as written.")
+
+
 def run(quick: bool = False) -> list[dict]:
-    return quality_rows(quick) + speed_rows(quick)
+    return ([{"name": "fuse quality: what the figures mean", "value": "-", "unit": "",
+              "note": MEANING}] + quality_rows(quick) + speed_rows(quick))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
-"""Left/right labelling of people the tracked matcher has little history of: bodies seen from
-behind are trusted, and new or revived people are turned around when they walk backwards."""
+"""Left/right labelling in the tracked matcher: the face, the sensors' sides and the track's
+history decide; walking direction does not (people step back)."""
 
 from __future__ import annotations
 
@@ -16,12 +16,22 @@ from kinfuse.skeleton import K4ABT32
 J = K4ABT32.n_joints
 FRAME = 33_333
 HIP_LEFT = K4ABT32.index("HIP_LEFT")
+UP = np.array([0.0, 0.0, 1.0])
+FACE = [K4ABT32.index(n) for n in ("NOSE", "EYE_LEFT", "EYE_RIGHT")]
 
 
-def _body(xy, rng, mirrored=False) -> np.ndarray:
-    """The rest skeleton (facing +y) at xy, jittered; mirrored: left and right labels swapped."""
+def _body(xy, rng, mirrored=False, face_too=True) -> np.ndarray:
+    """The rest skeleton (facing +y) at xy, jittered. mirrored: as a tracker that took the back
+    for the front reports it: left and right labels swapped and, with face_too, the face put
+    on the back of the head (so face and torso agree: the face cannot tell)."""
     pose = rest_pose() + [xy[0], xy[1], 0.0] + rng.normal(0.0, 5.0, (J, 3))
-    return pose[K4ABT32.mirror] if mirrored else pose
+    if not mirrored:
+        return pose
+    m = pose[K4ABT32.mirror]
+    if face_too:
+        head = m[K4ABT32.index("HEAD")]
+        m[FACE, :2] = 2 * head[:2] - m[FACE, :2]
+    return m
 
 
 def _run(m: TrackedMatcher, frames):
@@ -50,20 +60,37 @@ def _left_hip_x(frame_out) -> float:
 def test_seen_from_behind_is_about_the_labelling_and_the_sensor():
     rng = np.random.default_rng(1)
     body = _body((0, 2000), rng)[None]  # facing +y
-    behind, front = np.array([[0.0, 0.0]]), np.array([[0.0, 4000.0]])
-    assert seen_from_behind(body, behind, K4ABT32).tolist() == [True]
-    assert seen_from_behind(body, front, K4ABT32).tolist() == [False]
+    behind, front = np.array([[0.0, 0.0, 1500]]), np.array([[0.0, 4000.0, 1500]])
+    assert seen_from_behind(body, behind, UP, K4ABT32).tolist() == [True]
+    assert seen_from_behind(body, front, UP, K4ABT32).tolist() == [False]
     # A mirror image of someone seen from behind faces the sensor: not trusted.
     mirrored = body[:, K4ABT32.mirror]
-    assert seen_from_behind(mirrored, behind, K4ABT32).tolist() == [False]
-    side = np.array([[3000.0, 2000.0]])
-    assert seen_from_behind(body, side, K4ABT32).tolist() == [False]
+    assert seen_from_behind(mirrored, behind, UP, K4ABT32).tolist() == [False]
+    side = np.array([[3000.0, 2000.0, 1500]])
+    assert seen_from_behind(body, side, UP, K4ABT32).tolist() == [False]
+    # The same in a world whose up is -y (a camera frame): rotate everything.
+    R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # z up -> -y up
+    assert seen_from_behind(body @ R.T, behind @ R.T, R @ UP, K4ABT32).tolist() == [True]
+    assert seen_from_behind(body @ R.T, front @ R.T, R @ UP, K4ABT32).tolist() == [False]
+
+
+def test_a_body_whose_face_shows_the_swap_is_relabelled_at_once():
+    """A tracker swapping only the labels leaves the face in front: the torso labelled facing
+    backwards and the face disagree, so the body is relabelled from the first frame, with no
+    sensor pose and no history."""
+    rng = np.random.default_rng(5)
+    frames = [[(0, 1, _body((0, 2000), rng, mirrored=k < 20, face_too=False))] for k in range(40)]
+    out = _run(TrackedMatcher(K4ABT32, 1, up=UP), frames)
+    assert all(_left_hip_x(f) < 0 for f in out if f)
+    # Without an up from the extrinsics, it comes from the people (their spines point up).
+    out = _run(TrackedMatcher(K4ABT32, 1), frames)
+    assert all(_left_hip_x(f) < 0 for f in out if f)
 
 
 def test_a_track_started_mirrored_follows_a_body_seen_from_behind():
     """Sensor 0 stands behind a person who stands still; their first 20 frames come mirrored
-    (the track takes that labelling), then correct. Without the sensor's pose the repair keeps
-    relabelling the correct body to fit the track; with it, the track is turned instead."""
+    (face and all: the track takes that labelling), then correct. With the sensor's pose the
+    track is turned at once (a body facing away from its sensor cannot be a mirror image)."""
     rng = np.random.default_rng(2)
     frames = [[(0, 1, _body((0, 2000), rng, mirrored=k < 20))] for k in range(60)]
     sensor = np.eye(4)
@@ -72,23 +99,41 @@ def test_a_track_started_mirrored_follows_a_body_seen_from_behind():
     aware = _run(TrackedMatcher(K4ABT32, 1, sensor_to_world=[sensor]), frames)
     # Truth: the left hip is at -x. Mirrored output has it at +x.
     assert _left_hip_x(blind[10]) > 0 and _left_hip_x(aware[10]) > 0  # nobody can know yet
-    assert _left_hip_x(blind[-1]) > 0  # stuck mirrored
     assert all(_left_hip_x(f) < 0 for f in aware[21:])
+    # Without the pose the repair first relabels the correct body to fit the track, whose
+    # fused face then points against its torso: a few checks later the track is turned too.
+    assert all(_left_hip_x(f) < 0 for f in blind[35:])
 
 
-def test_a_new_person_labelled_backwards_is_turned_once_they_walk():
-    """A new person, seen by one sensor mirrored all along, strolls along +y (they face +y,
-    360 mm/s, slower than a long-known person's facing check needs): the fused skeleton faces
-    backwards, so the track is turned around and the repair relabels."""
+def test_people_stepping_back_are_not_turned_around():
+    """Someone walking backwards (they face +y and move along -y at 500 mm/s, as people
+    stepping back between exercises do), reported right by the sensor: their labelling stays,
+    whether the face is seen or not (issue 10: a facing-versus-walking rule turned them)."""
     rng = np.random.default_rng(3)
-    frames = [[(0, 1, _body((0, 1500 + 12.0 * k), rng, mirrored=True))] for k in range(60)]
-    out = _run(TrackedMatcher(K4ABT32, 1), frames)
-    assert _left_hip_x(out[3]) > 0  # as reported
-    turned = [k for k in range(3, 60) if _left_hip_x(out[k]) < 0]
-    assert turned and turned[0] < 30 and turned == list(range(turned[0], 60))
-    # Walking the way they face, nothing is turned.
-    ahead = [[(0, 1, _body((0, 1500 + 12.0 * k), rng))] for k in range(60)]
-    assert all(_left_hip_x(f) < 0 for f in _run(TrackedMatcher(K4ABT32, 1), ahead)[3:])
+    frames = [[(0, 1, _body((0, 3500 - 16.7 * k), rng))] for k in range(90)]
+    assert all(_left_hip_x(f) < 0 for f in _run(TrackedMatcher(K4ABT32, 1, up=UP), frames)[3:])
+    faceless = []  # the nose where the ears are: no face direction
+    ears = [K4ABT32.index("EAR_LEFT"), K4ABT32.index("EAR_RIGHT")]
+    for fr in frames:
+        body = fr[0][2].copy()
+        body[K4ABT32.index("NOSE")] = body[ears].mean(0)
+        faceless.append([(0, 1, body)])
+    m = TrackedMatcher(K4ABT32, 1, up=UP)
+    out = _run(m, faceless)
+    assert all(_left_hip_x(f) < 0 for f in out[3:]) and m.turned_by_face == 0
+
+
+def test_a_track_labelled_mirrored_is_turned_when_its_face_disagrees():
+    """The track's labelling came mirrored (face and all, so nothing could tell); later the
+    same body comes with its face in front but still label-swapped: the face evidence turns
+    the track, and it stays turned once the tracker reports the body right."""
+    rng = np.random.default_rng(6)
+    frames = ([[(0, 1, _body((0, 2000), rng, mirrored=True))] for _ in range(20)]
+              + [[(0, 1, _body((0, 2000), rng, mirrored=True, face_too=False))] for _ in range(10)]
+              + [[(0, 1, _body((0, 2000), rng))] for _ in range(20)])
+    out = _run(TrackedMatcher(K4ABT32, 1, up=UP), frames)
+    assert _left_hip_x(out[10]) > 0  # nothing could tell yet
+    assert all(_left_hip_x(f) < 0 for f in out[21:])
 
 
 def test_two_sensors_disagreeing_about_a_newcomer_the_mirror_image_faces_its_sensor():

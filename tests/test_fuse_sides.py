@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kinfuse.fuse.sides import face_torso_cos, facing_sensor_cos, torso_facing
-from kinfuse.fuse.synthetic import rest_pose
+from synthetic import rest_pose
 from kinfuse.fuse.up import UpDirection, up_from_world
 from kinfuse.geometry import make_transform
 from kinfuse.skeleton import K4ABT32

@@ -7,9 +7,10 @@ import pytest
 from synthetic import rest_pose
 
 from kinfuse.fuse.filters import BodyFilter, inside_polygon
-from kinfuse.fuse.flip import FacingCheck, FlipDetector, facing_xy
+from kinfuse.fuse.flip import FacingCheck, FlipDetector
 from kinfuse.fuse.match_paper import bottleneck_assignment, match_steps
 from kinfuse.fuse.merge import Merger
+from kinfuse.fuse.sides import torso_facing
 from kinfuse.fuse.sync import Clock, SensorTimeline, interpolate
 from kinfuse.fuse.world import Group, Observations, RigPoses, member_matrix
 from kinfuse.geometry import make_transform, matrix_to_quat, quat_multiply
@@ -204,13 +205,25 @@ def test_flip_vote_without_reference():
 
 
 def test_facing_and_facing_check():
+    """The paper matcher's walking check turns a person walking against their facing only when
+    the face cannot veto it (no face seen), in any world."""
     rest = rest_pose()  # faces +y in a z-up world
-    assert np.allclose(facing_xy(rest[None], K4ABT32), [[0, 1]], atol=1e-6)
-    check = FacingCheck(K4ABT32, every=1, bad_checks=3)
+    up = np.array([0.0, 0.0, 1.0])
+    assert np.allclose(torso_facing(rest[None], up, K4ABT32), [[0, 1, 0]], atol=1e-6)
     backwards = np.array([[0.0, -1000.0, 0]])  # walking towards -y while facing +y
-    turned = [check.check(k, ["p"], rest[None], backwards) for k in range(3)]
-    assert turned == [[], [], [0]]
-    assert check.check(3, ["p"], rest[None], -backwards) == []
+    faceless = rest.copy()
+    faceless[K4ABT32.index("NOSE")] = rest[[K4ABT32.index("EAR_LEFT"),
+                                            K4ABT32.index("EAR_RIGHT")]].mean(0)
+    R = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # the same in a -y-up world
+    for Rw in (np.eye(3), R):
+        check = FacingCheck(K4ABT32, every=1, bad_checks=3)
+        turned = [check.check(k, ["p"], (faceless @ Rw.T)[None], backwards @ Rw.T)
+                  for k in range(3)]
+        assert turned == [[], [], [0]]
+        assert check.check(3, ["p"], (faceless @ Rw.T)[None], -backwards @ Rw.T) == []
+        check = FacingCheck(K4ABT32, every=1, bad_checks=3)  # the face in front vetoes
+        assert not any(check.check(k, ["p"], (rest @ Rw.T)[None], backwards @ Rw.T)
+                       for k in range(6))
 
 
 # --- merging -------------------------------------------------------------------------------------

@@ -4,14 +4,17 @@ person faced the sensor while they faced away) and relabel them before merging.
 A body is compared, on its left/right joints only, with a reference skeleton as reported and
 mirrored; it is flipped when the mirrored labelling fits clearly better. The reference is the
 person's previous fused skeleton when there is one; for a new person it is the other bodies of
-the group (majority vote; with two bodies that disagree the less confident one is relabelled,
-and the tracker's facing-versus-walking check corrects a wrong guess later).
+the group (majority vote; with two bodies that disagree the less confident one is relabelled);
+the tracked matcher lets the face and the sensors' sides (kinfuse.fuse.sides) overrule both.
+Nothing here assumes a world axis: "up" is given (kinfuse.fuse.up).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from kinfuse.fuse.sides import face_torso_cos, facing_sensor_cos, torso_facing
+from kinfuse.fuse.up import UpDirection
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import Confidence, JointSet
 
@@ -19,7 +22,15 @@ _LOW = int(Confidence.LOW)
 
 
 class FlipDetector:
-    def __init__(self, joint_set: JointSet, ratio: float = 0.6, min_gain_mm: float = 40.0):
+    """Flip repair against references (see the module doc). With `faces` (default), a member
+    whose face points against its labelled torso is relabelled whatever the reference says
+    (kinfuse.fuse.sides); `up` is the world's when known, else estimated from the bodies."""
+
+    def __init__(self, joint_set: JointSet, ratio: float = 0.6, min_gain_mm: float = 40.0,
+                 up: np.ndarray | None = None, faces: bool = True):
+        self.js = joint_set
+        self.up = UpDirection(joint_set, up)
+        self.faces = faces
         mirror = joint_set.mirror
         self.lateral = np.nonzero(mirror != np.arange(joint_set.n_joints))[0]
         self.mirror = mirror
@@ -53,6 +64,28 @@ class FlipDetector:
         if todo.any():
             for p in np.nonzero(todo)[0].tolist():
                 flipped[p, : valid[p].sum()] = self._vote(obs, members[p][valid[p]])
+        if self.faces:
+            flipped = self.face_repair(obs, members, has_ref, flipped)
+        return flipped
+
+    def face_repair(self, obs: Observations, members: np.ndarray, has_ref: np.ndarray,
+                    flipped: np.ndarray) -> np.ndarray:
+        """flipped (P, S) with every member whose face points against its labelled torso
+        relabelled. Agreement is no evidence (a tracker may mirror the face too), except in a
+        group without a reference where some member's swap shows: there the members whose face
+        agrees are the ones to keep."""
+        if not self.up.settled:
+            self.up.update(obs.positions_mm, obs.confidence)
+        if self.up.vector is None or not len(members):
+            return flipped
+        face = face_flips(obs, members, self.up.vector, self.js)
+        swapped = face == 1
+        if not swapped.any():
+            return flipped
+        flipped = flipped | swapped
+        new = ~has_ref & swapped.any(1)
+        if new.any():
+            flipped[new] &= face[new] != 0
         return flipped
 
     def _vote(self, obs: Observations, idx: np.ndarray) -> np.ndarray:
@@ -99,98 +132,20 @@ def lateral_costs(X, C, members, ref, lateral, lateral_m):
     return d[..., 0], d[..., 1]
 
 
-_FACING_JOINTS: dict[str, tuple] = {}
-
-
-def facing_joints(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Left hip and shoulder, their right counterparts, neck and pelvis indices (cached)."""
-    known = _FACING_JOINTS.get(joint_set.name)
-    if known is None:
-        i = joint_set.index
-        names = (("HIP_LEFT", "SHOULDER_LEFT", "HIP_RIGHT", "SHOULDER_RIGHT", "NECK")
-                 if "HIP_LEFT" in joint_set.joint_names else
-                 ("HipLeft", "ShoulderLeft", "HipRight", "ShoulderRight", "Neck"))
-        hl, sl, hr, sr, neck = (i(n) for n in names)
-        known = _FACING_JOINTS[joint_set.name] = (
-            np.array([hl, sl]), np.array([hr, sr]), neck, joint_set.pelvis_index)
-    return known
-
-
-def facing_xy(pos_mm: np.ndarray, joint_set: JointSet) -> np.ndarray:
-    """Horizontal facing directions (P, 2) of skeletons (P, J, 3) in a z-up world: the cross
-    product of the right-to-left hip and shoulder axis with the spine's up direction."""
-    return _facing(pos_mm, *facing_joints(joint_set))
-
-
-def _facing(X, left, right, top, pelvis) -> np.ndarray:
-    """Horizontal facing direction (N, 2) of skeletons X (N, J, 3) in a z-up world: the cross
-    product of the right-to-left axis (summed over the joint pairs left/right) with the
-    pelvis-to-top direction, normalised."""
-    f = _facing_raw(X.take(_facing_sel(left, right, top, pelvis), 1), len(left))
-    return f / np.maximum(np.sqrt(np.square(f) @ _ONES2), 1e-9)[:, None]
-
-
-def _facing_sel(left, right, top, pelvis) -> np.ndarray:
-    return np.concatenate((left, right, [top, pelvis]))
-
-
-def _facing_raw(Y, k) -> np.ndarray:
-    """Unnormalised horizontal facing (N, 2) from Y (N, 2 k + 2, 3): k left joints, their k
-    right counterparts, the top and the pelvis."""
-    lat = Y[:, 0] - Y[:, k]  # (N, 3) right to left, summed over the pairs
-    for i in range(1, k):
-        lat += Y[:, i] - Y[:, k + i]
-    up = Y[:, -2] - Y[:, -1]
-    # (lat x up) on the floor: x = ly uz - lz uy, y = lz ux - lx uz
-    f = lat.take(_CROSS_A, 1)
-    f *= up.take(_CROSS_B, 1)
-    f -= lat.take(_CROSS_C, 1) * up.take(_CROSS_D, 1)
-    return f
-
-
-_CROSS_A, _CROSS_B, _CROSS_C, _CROSS_D = [1, 2], [2, 0], [2, 0], [1, 2]
-_ONES2 = np.ones(2)
-
-
-def facing_sensor_cos(pos_mm: np.ndarray, sensor_xy: np.ndarray,
-                      joint_set: JointSet) -> np.ndarray:
-    """(N,) cosine between where bodies (N, J, 3) face as labelled and the direction to their
-    sensors (N, 2) on the floor. A tracker's mirror image of someone seen from behind faces
-    its sensor (cosine near 1); a body labelled facing away (negative) was seen from behind
-    and labelled right."""
-    return _facing_sensor_cos(pos_mm, None, np.asarray(sensor_xy, float),
-                              *facing_joints(joint_set))
-
-
-def _facing_sensor_cos(X, idx, sensor_xy, left, right, top, pelvis) -> np.ndarray:
-    """facing_sensor_cos of bodies X[idx] (all of X with idx None)."""
-    sel = _facing_sel(left, right, top, pelvis)
-    Y = (X if idx is None else X.take(idx, 0)).take(sel, 1)
-    f = _facing_raw(Y, len(left))
-    to = sensor_xy - Y[:, -1, :2]
-    # f / max(|f|, 1e-9) . to / max(|to|, 1e-9)
-    n2 = np.maximum(np.square(f) @ _ONES2, 1e-18)
-    n2 *= np.maximum(np.square(to) @ _ONES2, 1e-18)
-    f *= to
-    return (f @ _ONES2) / np.sqrt(n2)
-
-
-def mirror_model(X, members, sensor, sensor_xy, joints, mirror_cos, flipped):
+def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_cos, flipped):
     """The tracker's mirror images face their sensor: a member facing away from its sensor
-    (cosine <= mirror_cos) cannot be the mirrored one. Per group, when the repair's labelling
-    (flipped (P, S), in place) is impossible and the turned one is not, turn it. Returns how
-    many groups turned and which groups (P,) someone facing away pins the labelling of.
-    joints: facing_joints of the joint set."""
+    (cosine <= mirror_cos about `up`; sensor_mm (S, 3) where each sensor stands) cannot be the
+    mirrored one. Per group, when the repair's labelling (flipped (P, S), in place) is
+    impossible and the turned one is not, turn it. Returns how many groups turned and which
+    groups (P,) someone facing away pins the labelling of.
+
+    This is the sensors' evidence of kinfuse.fuse.sides: sensors on different sides of a person
+    cannot all see the back, so one of them sees the person facing away and pins the labelling
+    for all; sensors that all see the back pin nothing (each labelling faces them)."""
     valid = members >= 0
-    if members.min() >= 0:
-        idx = members.ravel()
-        away = (_facing_sensor_cos(X, idx, sensor_xy.take(sensor.take(idx), 0), *joints)
-                <= mirror_cos).reshape(members.shape)
-    else:
-        idx = members[valid]
-        away = np.zeros(members.shape, bool)
-        away[valid] = _facing_sensor_cos(X, idx, sensor_xy.take(sensor.take(idx), 0),
-                                         *joints) <= mirror_cos
+    idx = members[valid]
+    away = np.zeros(members.shape, bool)
+    away[valid] = facing_sensor_cos(X[idx], sensor_mm[sensor[idx]], up, joint_set) <= mirror_cos
     if not away.any():
         return 0, np.zeros(len(members), bool)
     # A few groups: plain Python on lists beats a dozen small array calls.
@@ -206,38 +161,64 @@ def mirror_model(X, members, sensor, sensor_xy, joints, mirror_cos, flipped):
     return turned, np.array(settled, bool)
 
 
-def seen_from_behind(pos_mm: np.ndarray, sensor_xy: np.ndarray, joint_set: JointSet,
-                     cos_max: float = -0.5) -> np.ndarray:
-    """(N,) bodies whose labelling faces away from their sensors: seen from behind and
-    reported so (see facing_sensor_cos)."""
-    return facing_sensor_cos(pos_mm, sensor_xy, joint_set) < cos_max
+def seen_from_behind(pos_mm: np.ndarray, sensor_mm: np.ndarray, up: np.ndarray,
+                     joint_set: JointSet, cos_max: float = -0.5) -> np.ndarray:
+    """(N,) bodies whose labelling faces away from their sensors (N, 3): seen from behind and
+    reported so (see kinfuse.fuse.sides.facing_sensor_cos)."""
+    return facing_sensor_cos(pos_mm, sensor_mm, up, joint_set) < cos_max
+
+
+def face_flips(obs: Observations, members: np.ndarray, up: np.ndarray, joint_set: JointSet,
+               cos_max: float = -0.5, cos_min: float = 0.5) -> np.ndarray:
+    """(P, S) per member: 1 where its face and its labelled torso point opposite ways (its
+    lateral labels are swapped), 0 where they agree, -1 where the face says nothing (see
+    kinfuse.fuse.sides: a tracker swapping labels leaves the face where it is)."""
+    valid = members >= 0
+    out = np.full(members.shape, -1, np.int8)
+    idx = members[valid]
+    c = face_torso_cos(obs.positions_mm[idx], obs.confidence[idx], up, joint_set)
+    out[valid] = np.where(c <= cos_max, 1, np.where(c >= cos_min, 0, -1))
+    return out
 
 
 class FacingCheck:
-    """People walk forwards: a person whose fused skeleton keeps facing against the direction
-    they walk (`bad_checks` checks in a row, one every `every` frames, while faster than
-    `min_speed_mm_s`) has the labelling of their whole track mirrored; `check` names them so
-    the matcher can turn their reference around (flip repair then relabels their bodies)."""
+    """The paper matcher's track-wide correction: a person whose fused skeleton keeps facing
+    against the direction they walk (`bad_checks` checks in a row, one every `every` frames,
+    while faster than `min_speed_mm_s`) has their labelling turned around (`check` names them).
+
+    Walking direction is weak evidence (people step back, lunge and turn in place: issue 10),
+    so it can never override the face: a person whose face agrees with their labelled torso is
+    not turned. "Up" and "horizontal" come from the people (kinfuse.fuse.up) unless given."""
 
     def __init__(self, joint_set: JointSet, min_speed_mm_s: float = 400.0, bad_checks: int = 3,
-                 every: int = 5):
+                 every: int = 5, up: np.ndarray | None = None):
         self.js = joint_set
         self.min_speed = min_speed_mm_s
         self.bad_checks = bad_checks
         self.every = every
+        self.up = UpDirection(joint_set, up)
         self.bad: dict = {}
         self.turned = 0
 
-    def check(self, frame: int, persons: list, pos_mm: np.ndarray, vel_mm_s: np.ndarray) -> list[int]:
-        """Indices of `persons` (handles) to turn around; pos (P, J, 3), vel (P, 2 or 3)."""
-        if frame % self.every or not persons:
+    def check(self, frame: int, persons: list, pos_mm: np.ndarray, vel_mm_s: np.ndarray,
+              conf: np.ndarray | None = None) -> list[int]:
+        """Indices of `persons` (handles) to turn around; pos (P, J, 3), vel (P, 3), conf
+        (P, J) of the fused skeletons (all confident when not given)."""
+        if conf is None:
+            conf = np.full(pos_mm.shape[:2], int(Confidence.MEDIUM), np.uint8)
+        self.up.update(pos_mm, conf)
+        if frame % self.every or not persons or self.up.vector is None:
             return []
-        v = vel_mm_s[:, :2]
+        up = self.up.vector
+        v = np.asarray(vel_mm_s, float)
+        v = v - (v @ up)[:, None] * up
         speed = np.sqrt((v * v).sum(1))
-        dot = (facing_xy(pos_mm, self.js) * v).sum(1) / np.maximum(speed, 1e-9)
+        dot = (torso_facing(pos_mm, up, self.js) * v).sum(1) / np.maximum(speed, 1e-9)
+        face = face_torso_cos(pos_mm, conf, up, self.js)
+        against = (dot < -0.5) & ~(face > 0.0)  # the face agreeing vetoes the turn
         prev = (np.array([self.bad.get(p, 0) for p in persons]) if self.bad
                 else np.zeros(len(persons), np.int64))
-        n = np.where(speed > self.min_speed, np.where(dot < -0.5, prev + 1, 0), prev)
+        n = np.where(speed > self.min_speed, np.where(against, prev + 1, 0), prev)
         hit = n >= self.bad_checks
         n[hit] = 0
         turn = np.nonzero(hit)[0].tolist()

@@ -1,14 +1,18 @@
-"""Limb chains for the merge: the joints of a limb share each source's weight.
+"""Limb lengths in the merge: each fused limb bone as long as the sensors say it is.
 
 A body tracker fits one skeleton per body, so within one sensor a limb keeps its length even
-where a joint is uncertain; per-joint weights mix one sensor's knee with another's ankle in
-other proportions, and the merged shin stretches and shrinks with the confidences (issue 10: the
+where a joint is uncertain; a per-joint merge mixes one sensor's knee with another's ankle, in
+proportions that change with the confidences, and averages limbs the sensors see at different
+angles (a chord is shorter than the arc): the merged shin stretches and shrinks (issue 10: the
 fused right shin varied more than either sensor's in 8 of 9 real sets, up to 2x; where the
-master's ankle was LOW the fused shin was 348 mm while the sensors saw 407 and 389). Giving
-every joint of a limb chain the same source weights (the smallest of the chain's per-joint
-weights: a limb is as trustworthy as its least confident joint) merges whole limbs, so the
-fused limb length stays between the sources' lengths, and a LOW joint from one sensor lowers
-that sensor's whole limb instead of pulling the confident limb off its length.
+master's ankle was LOW the fused shin was 348 mm while the sensors saw 407 and 389).
+`hold_limb_lengths` keeps the merged joints' directions and sets each chain bone's length to the
+weighted mean of the members' own lengths of it, a member counting with its less confident end,
+carried over frames (bones are rigid): the fused limb is steadier than the sensors' limbs, and a
+LOW joint from one sensor cannot pull a confident limb off its length. Merging whole chains with
+shared weights instead was measured too: it still averages chords (a shin seen at two angles
+comes out short), and lost on every simulated scene (shin std 0.73-0.95x of the steadier sensor
+against 0.46-0.80x here; bench_fuse).
 """
 
 from __future__ import annotations
@@ -44,14 +48,42 @@ def limb_chains(joint_set: JointSet) -> list[np.ndarray]:
     return chains
 
 
-def share_chain_weights(w: np.ndarray, chains: list[np.ndarray]) -> np.ndarray:
-    """w (P, S, J): per-joint weights of each group's S sources -> the same with every chain's
-    joints given, per source, the chain's smallest weight (in place, returned). A group where
-    that leaves nobody any weight on a chain (every source has a NONE joint in it) keeps its
-    per-joint weights there: a limb seen in pieces is better merged per joint than not at all."""
+HOLD = 0.8  # share of a bone's length carried over from the person's previous skeleton
+
+
+def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: list[np.ndarray],
+                      ref: np.ndarray | None = None, has_ref: np.ndarray | None = None,
+                      hold: float = HOLD) -> np.ndarray:
+    """Merged skeletons pos (P, J, 3) with each chain bone (parent -> child, down the chain) set
+    to the weighted mean of the members' own lengths of that bone, along the merged direction
+    (in place, returned). Xm (P, S, J, 3): the members' joints; w (P, S, J): their weights
+    (0 for padding). A member's length counts with the smaller of its two joints' weights (a
+    LOW ankle makes that sensor's shin count less); bones nobody weighs keep the merge.
+
+    Bones are rigid: where the person's previous skeleton ref (P, J, 3) exists (has_ref), the
+    length is `hold` of its length and 1 - hold of this instant's (an exponential mean over
+    frames, so one instant's confidences cannot make the limb jump)."""
     for c in chains:
-        part = w[..., c]
-        shared = np.repeat(part.min(-1, keepdims=True), len(c), axis=-1)
-        some = shared.sum(1, keepdims=True) > 0  # (P, 1, len(c))
-        w[..., c] = np.where(some, shared, part)
-    return w
+        for a, b in zip(c[:-1].tolist(), c[1:].tolist(), strict=True):
+            own = np.sqrt(np.square(Xm[:, :, b] - Xm[:, :, a]).sum(-1))  # (P, S)
+            wl = np.minimum(w[:, :, a], w[:, :, b])
+            den = wl.sum(1)
+            ok = den > 0
+            if not ok.any():
+                continue
+            length = (wl * own).sum(1) / np.where(ok, den, 1.0)
+            if ref is not None and has_ref is not None and has_ref.any():
+                before = np.sqrt(np.square(ref[:, b] - ref[:, a]).sum(-1))
+                length = np.where(has_ref & (before > 1.0),
+                                  hold * before + (1.0 - hold) * length, length)
+            d = pos[:, b] - pos[:, a]
+            n = np.sqrt(np.square(d).sum(-1))
+            ok &= n > 1e-6
+            scale = np.where(ok, length / np.where(ok, n, 1.0), 1.0)
+            moved = pos[:, a] + d * scale[:, None]
+            shift = moved - pos[:, b]
+            pos[:, b] = moved
+            # the joints below follow (the chain's next bone keeps its merged direction)
+            for below in c[c.tolist().index(b) + 1:].tolist():
+                pos[:, below] += shift
+    return pos

@@ -17,11 +17,13 @@ evidence; then they take a lost track's id or become a new, tentative track, rep
 has enough evidence (sources x frames). Two tracks that turn out to be one person (close torsos,
 no sensor in common) are merged.
 
-Left/right: the flip repair follows each track's labelling. A track whose labelling came from
-few bodies (new, back from hiding) is "unsure" until it walks (facing against the way they go
-turns it around) or two sensors agree with it; a long-known walker facing backwards is turned
-too. With sensor poses (`sensor_to_world`), a labelling that would make a body facing away from
-its sensor the mirror image is impossible (a tracker's mirror images face the sensor).
+Left/right (kinfuse.fuse.sides; nothing assumes a world axis: "up" is the extrinsics' or the
+people's, kinfuse.fuse.up): the flip repair follows each track's labelling (history); a body
+whose face points against its labelled torso is relabelled whatever the track says, and a track
+whose fused face keeps doing so is turned around (revised whenever the evidence changes); with
+sensor poses (`sensor_to_world`), a labelling that would make a body facing away from its sensor
+the mirror image is impossible (a tracker's mirror images face the sensor), which is how sensors
+on different sides of a person settle it. Walking direction is not evidence (people step back).
 
 Track state lives in arrays (positions (T, J, 3), velocities, times, descriptors) so a frame
 costs a few vectorised numpy operations whatever the number of people; Track objects only hold
@@ -33,8 +35,10 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.fuse.assign import linear_sum_assignment
-from kinfuse.fuse.flip import FacingCheck, facing_joints, facing_xy, mirror_model
+from kinfuse.fuse.flip import mirror_model
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
+from kinfuse.fuse.sides import face_torso_cos
+from kinfuse.fuse.up import UpDirection
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
 
@@ -59,7 +63,7 @@ class Track:
         self.pending = 0  # frames left to decide whether this is a newcomer or someone lost
         self.appeared = None  # pending: (time, floor point) where they came into view
         self.unsure = True  # left/right labelling taken from few bodies, not yet confirmed
-        self.votes = 0  # while unsure: checks in a row facing the way they walk (< 0: against)
+        self.votes = 0  # face checks in a row against the labelled torso (negative)
         self.known = False  # their descriptor has enough samples (refreshed only now and then)
 
 
@@ -162,8 +166,7 @@ class TrackedMatcher:
                  reid_weight: float = 0.4, reid_every: int = 3, revive_margin: float = 1.0,
                  pending_frames: int = 5, reid_batch: int = 10,
                  reid_young: int = 60, reid_known: int = 200, sensor_to_world=None,
-                 unsure_speed_mm_s: float = 300.0, unsure_checks: int = 3,
-                 mirror_cos: float = -0.2):
+                 unsure_checks: int = 3, mirror_cos: float = -0.2, up=None):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -178,7 +181,7 @@ class TrackedMatcher:
         self.revive_max_mm = revive_max_mm
         self.dup_gate_mm = dup_gate_mm
         self.dup_frames = dup_frames
-        self.facing = FacingCheck(joint_set) if facing_check else None
+        self.face_check = facing_check  # revise a track's labelling when its face disagrees
         self.revive_sigma_mm = revive_sigma_mm
         self.revive_sigma_speed = revive_sigma_speed_mm_s / 1e6
         self.revive_predict_usec = revive_predict_usec
@@ -192,15 +195,15 @@ class TrackedMatcher:
         self.reid_young = reid_young  # evidence (bodies x frames) below which a track is new
         self.reid_known = reid_known  # descriptor samples (per bone) to know someone well
         self.bones = BoneLengths(joint_set)
-        # Where each sensor stands on the floor (flip repair trusts bodies seen from behind).
-        self._sensor_xy = None if sensor_to_world is None else np.array(
-            [np.asarray(T, float)[:2, 3] for T in sensor_to_world])
+        # Where each sensor stands (flip repair trusts bodies seen from behind).
+        self._sensor_mm = None if sensor_to_world is None else np.array(
+            [np.asarray(T, float)[:3, 3] for T in sensor_to_world])
         self.turned_by_sensor = 0
-        self._facing_joints = facing_joints(joint_set)
-        self.unsure_speed_mm_s = unsure_speed_mm_s
-        self.unsure_checks = unsure_checks
+        # The world's up: the extrinsics' (floor, gravity) when given, else from the people.
+        self.up = UpDirection(joint_set, None if up is None else np.asarray(up, float))
+        self.unsure_checks = unsure_checks  # face checks in a row that turn a track
         self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
-        self.turned_unsure = 0
+        self.turned_by_face = 0
         self._persons: list[Track] = []
         self.bank = DescriptorBank(self.bones.n_groups)
         self._fresh: list[int] = []  # rows revived this frame (their reference is stale)
@@ -237,6 +240,8 @@ class TrackedMatcher:
         # Per body: torso distance to its track as reported and mirrored (flip repair reads
         # these); NaN where not measured. The steady path replaces them whole.
         self._d = self._dm = np.full(obs.n, np.nan)
+        if obs.n and not self.up.settled:
+            self.up.update(obs.positions_mm, obs.confidence)
         if obs.n:
             keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
             free: list[int] = []
@@ -372,15 +377,15 @@ class TrackedMatcher:
 
     def _identity_costs(self, t, rows, xy, L, W):
         """Cost (R, C) of candidates (C people appearing at time t (scalar or (C,)) at floor
-        points xy (C, 2), bone lengths L (C, G) measured W (C, G) times) being the lost
+        points xy (C, 3) (see _floor), bone lengths L (C, G) measured W (C, G) times) being the lost
         tracks rows (R,), and which pairs are
         feasible. The cost is -log of the Gaussian density of where the track would be now (a
         short constant-velocity step from where it was last seen; the spread grows with the
         time hidden) plus the proportions' log-likelihood ratio; a newcomer, appearing
         anywhere, costs birth_cost."""
         hidden = (np.asarray(t)[None] - self.t[rows][:, None]).astype(float)  # (R, C) or (R, 1)
-        pred = self.pos[rows][:, None, self.torso, :2].mean(2) + self.vel[rows, None, :2] * \
-            np.minimum(hidden, self.revive_predict_usec)[..., None]
+        pred = self._floor(self.pos[rows][:, None, self.torso].mean(2)) + self._floor(
+            self.vel[rows, None]) * np.minimum(hidden, self.revive_predict_usec)[..., None]
         d = np.sqrt(((pred - xy[None]) ** 2).sum(-1))
         sigma = np.minimum(self.revive_sigma_mm + self.revive_sigma_speed * hidden,
                            self.revive_sigma_max_mm)
@@ -388,6 +393,14 @@ class TrackedMatcher:
         cost += self.reid_weight * self.bank.cost(rows, L, W)[0]
         gate = self.gate_mm + np.minimum(self.revive_speed * hidden, self.revive_max_mm)
         return cost, (d <= gate) & (cost < self.birth_cost)
+
+    def _floor(self, X: np.ndarray) -> np.ndarray:
+        """Points or velocities (..., 3) on the floor: without their component along up (the
+        world's or the people's, kinfuse.fuse.up; all three axes while it is unknown)."""
+        up = self.up.vector
+        if up is None:
+            return X
+        return X - (X @ up)[..., None] * up
 
     def _choose(self, cost, feasible):
         """Optimal assignment of candidates (columns) to lost tracks or to being newcomers:
@@ -420,9 +433,9 @@ class TrackedMatcher:
             return clusters
         flat = [n for c in clusters for n in c]
         which = np.repeat(np.arange(len(clusters)), [len(c) for c in clusters])
-        xy = obs.positions_mm[flat][:, self.torso, :2].mean(1)  # (M, 2)
+        xy = self._floor(obs.positions_mm[flat][:, self.torso].mean(1))  # (M, 3)
         k = np.bincount(which).astype(float)[:, None]
-        cxy = np.stack([np.bincount(which, xy[:, 0]), np.bincount(which, xy[:, 1])], 1) / k
+        cxy = np.stack([np.bincount(which, xy[:, i]) for i in range(3)], 1) / k
         L, W = self.bones.measure(obs.positions_mm[flat], obs.confidence[flat])
         Wc = np.zeros((len(clusters), L.shape[1]))
         Lc = np.zeros_like(Wc)
@@ -579,17 +592,22 @@ class TrackedMatcher:
             vote = detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
                                    np.zeros(len(members), bool))
             flipped = np.where((~has_ref & ((members >= 0).sum(1) >= 2))[:, None], vote, flipped)
-        if self._sensor_xy is not None:
-            flipped = self._mirror_model(obs, members, flipped)
+        up = self.up.vector
+        if up is None:
+            return flipped
+        if self.face_check:  # the face overrules the track and the vote
+            flipped = detector.face_repair(obs, members, has_ref, flipped)
+        if self._sensor_mm is not None:
+            flipped = self._mirror_model(obs, members, up, flipped)
         return flipped
 
-    def _mirror_model(self, obs, members, flipped):
+    def _mirror_model(self, obs, members, up, flipped):
         """With sensor poses: the tracker's mirror images face their sensor. A labelling that
         makes a body mirrored which faces away from its sensor (as reported) is impossible;
         if the repair's is, and the other one is not, turn the group. Someone seen from
         behind and reported so settles their track's labelling."""
-        turned, settled = mirror_model(obs.positions_mm, members, obs.sensor, self._sensor_xy,
-                                       self._facing_joints, self.mirror_cos, flipped)
+        turned, settled = mirror_model(obs.positions_mm, members, obs.sensor, self._sensor_mm,
+                                       up, self.js, self.mirror_cos, flipped)
         self.turned_by_sensor += turned
         if self._n_unsure and settled.any():
             for i in np.nonzero(settled)[0].tolist():
@@ -625,44 +643,40 @@ class TrackedMatcher:
         if groups and (self._n_eager or self.frame % self.reid_every == 0 and (
                 self._n_unknown or self.frame % (10 * self.reid_every) == 0)):
             self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
-        if self._n_unsure and self.frame % 3 == 0:
-            self._check_unsure(groups, rows, pos)
-        if self.facing is not None and groups and self.frame % self.facing.every == 0:
-            for i in self.facing.check(self.frame, [g.person for g in groups], pos,
-                                       self.vel[rows] * 1e6):
-                # The whole track has been labelled mirrored: turn its reference around.
-                r = groups[i].person.row
-                self.pos[r] = self.pos[r][self.js.mirror]
-                self.conf[r] = self.conf[r][self.js.mirror]
+        if self.face_check and groups and self.frame % 3 == 0 and self.up.vector is not None:
+            self._check_faces(groups, rows, pos, conf)
         if len(groups) > 1:
             self._merge_duplicates(groups, obs, pos)
         else:
             self.dup = {}
         self._end_tracks(t)
 
-    def _check_unsure(self, groups: list[Group], rows: np.ndarray, pos: np.ndarray):
-        """People whose labelling came from few bodies (new, back from hiding): once they walk,
-        facing the way they go (or against it) in `unsure_checks` checks in a row settles it;
-        facing backwards, the track is turned around."""
-        idx = [i for i, g in enumerate(groups) if g.person.unsure]
-        if not idx:
+    def _check_faces(self, groups: list[Group], rows: np.ndarray, pos: np.ndarray,
+                     conf: np.ndarray):
+        """A track whose fused face keeps pointing against its labelled torso (`unsure_checks`
+        checks in a row) has its whole labelling mirrored: turn its reference around, so that
+        the flip repair relabels its bodies from now on. Any track, any time: the decision is
+        revised whenever the evidence changes. (Walking direction is not evidence: people step
+        back, lunge and turn in place.)"""
+        c = face_torso_cos(pos, conf, self.up.vector, self.js)
+        against = c <= -0.5
+        if not against.any() and not any(g.person.votes for g in groups):
             return
-        v = self.vel[rows[idx], :2] * 1e6
-        speed = np.sqrt((v * v).sum(1))
-        dot = (facing_xy(pos[idx], self.js) * v).sum(1) / np.maximum(speed, 1e-9)
-        vote = np.where(speed > self.unsure_speed_mm_s, np.sign(dot) * (np.abs(dot) > 0.7), 0)
-        for i, s in zip(idx, vote.astype(int).tolist(), strict=True):
-            tr = groups[i].person
-            tr.votes = tr.votes + s if s and np.sign(tr.votes) != -s else s
-            if abs(tr.votes) < self.unsure_checks:
+        for i, (g, bad) in enumerate(zip(groups, against.tolist(), strict=True)):
+            tr = g.person
+            if not bad:
+                if c[i] >= 0.5:  # NaN (no face seen) keeps the count
+                    tr.votes = 0
                 continue
-            tr.unsure = False
-            if tr.votes < 0:
-                r = rows[i]
-                self.pos[r] = self.pos[r][self.js.mirror]
-                self.conf[r] = self.conf[r][self.js.mirror]
-                self.turned_unsure += 1
+            tr.votes = min(tr.votes, 0) - 1
+            if tr.votes > -self.unsure_checks:
+                continue
+            r = rows[i]
+            self.pos[r] = self.pos[r][self.js.mirror]
+            self.conf[r] = self.conf[r][self.js.mirror]
+            self.turned_by_face += 1
             tr.votes = 0
+            tr.unsure = False
 
     def _end_tracks(self, t: int):
         unseen = self.t < t

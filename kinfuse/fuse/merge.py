@@ -6,6 +6,9 @@ consensus (the weighted mean of the sources and the person's predicted skeleton)
 down-weighted by a Cauchy factor 1 / (1 + (r / sigma)^2), so one bad joint cannot drag
 the merge. Orientations are sign-aligned weighted quaternion means (always a valid rotation).
 Joints where every weight is 0 keep confidence NONE (their position is the plain mean).
+Limb chains (knee-ankle-foot, elbow-wrist-hand) then keep the sensors' bone lengths: each bone
+along its merged direction, as long as the members' weighted mean length of it, so a LOW ankle
+from one sensor cannot pull the fused shin off its length (kinfuse.fuse.limbs).
 
 Plain numpy over every group, source and joint of the instant at once: a few dozen array calls
 per instant whatever the number of people.
@@ -16,13 +19,14 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.errors import UsageError
+from kinfuse.fuse.limbs import hold_limb_lengths
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import DEFAULT_WEIGHTS
 
 
 class Merger:
     def __init__(self, weights=None, sigma_mm: float = 80.0, ref_weight: float = 2.0,
-                 iterations: int = 1):
+                 iterations: int = 1, chains: list[np.ndarray] | None = None):
         w = DEFAULT_WEIGHTS if weights is None else np.asarray(weights, dtype=float)
         if w.shape != (4,) or (w < 0).any():
             raise UsageError("merge weights must be 4 non-negative numbers for NONE, LOW, MEDIUM, HIGH")
@@ -31,6 +35,9 @@ class Merger:
         self.ref_weight = ref_weight
         self.iterations = iterations
         self._inv_sigma2 = 1.0 / sigma_mm**2
+        # Limb chains (kinfuse.fuse.limbs) whose joints share each source's weight; None: per
+        # joint, as the paper does.
+        self.chains = chains or None
 
     def merge(self, obs: Observations, members: np.ndarray, ref_mm: np.ndarray | None = None,
               has_ref: np.ndarray | None = None):
@@ -45,10 +52,11 @@ class Merger:
             ref_mm, has_ref = np.zeros((P, J, 3)), np.zeros(P, bool)
         return merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members,
                             self.weights, ref_mm, has_ref, self.ref_weight, self._inv_sigma2,
-                            self.iterations)
+                            self.iterations, self.chains)
 
 
-def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2, iterations):
+def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2, iterations,
+                 chains=None):
     """The merged skeleton of each group members[p] (indices into X (N, J, 3), Q (N, J, 4),
     C (N, J) uint8; padded with -1 on the right): positions (P, J, 3), orientations (P, J, 4),
     confidences (P, J).
@@ -58,7 +66,8 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
     with weight ref_weight), `iterations` times; position = weighted mean (the plain mean, with
     confidence NONE, where every weight is 0); orientation = the weighted mean of the
     quaternions sign-aligned to the first member's, normalised (the first member's if that
-    vanishes); confidence = the members' highest."""
+    vanishes); confidence = the members' highest. With `chains`, each chain bone then gets the
+    members' weighted mean length along its merged direction (kinfuse.fuse.limbs)."""
     # Small arrays: every numpy call costs about a microsecond whatever its size, so the steps
     # below are written to make few calls (take, not fancy indexing; sums over the last axis
     # as products with ones, which numpy does faster than .sum(-1)).
@@ -99,6 +108,8 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
         mean = (Xm.sum(1) if valid is None else (valid[..., None, None] * Xm).sum(1)) / n
         pos = np.where(some[..., None], pos / np.where(some, wn, 1.0)[..., None], mean)
         conf[~some] = 0
+    if chains:
+        pos = hold_limb_lengths(pos, Xm, w, chains, ref, has_ref)
     Qm = Q.take(idx, 0)  # (P, S, J, 4)
     # sign-aligned to the first member's (q and -q are one rotation); -0.0 counts as aligned
     dot = (Qm * Qm[:, :1]) @ _ONES4

@@ -17,11 +17,13 @@ import numpy as np
 from kinfuse.errors import UsageError
 from kinfuse.fuse.filters import BodyFilter, as_polygon, read_area
 from kinfuse.fuse.flip import FlipDetector
+from kinfuse.fuse.limbs import limb_chains
 from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.offsets import measure_offsets
 from kinfuse.fuse.sync import Clock, SensorTimeline
+from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
 from kinfuse.io import detect_kind, open_stream, stream_sensors
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
@@ -173,12 +175,15 @@ def fuse_streams(
         options = dict(matcher_options or {})
         if matcher == "tracked":  # where the sensors stand tells which labelling can be a mirror
             options.setdefault("sensor_to_world", [extrinsics.sensor_to_world[s] for s in sensors])
+            options.setdefault("up", up_from_world(extrinsics.world))  # None: from the people
         if paper_exact:
             options.setdefault("facing_check", False)
         m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **options)
-        # paper-exact: no flip repair; the paper's weighted mean, no consensus down-weighting
-        flipper = None if paper_exact else FlipDetector(js)
-        merger = Merger(weights, iterations=0, ref_weight=0.0) if paper_exact else Merger(weights)
+        # paper-exact: no flip repair; the paper's weighted mean (no consensus down-weighting,
+        # no limb lengths held)
+        flipper = None if paper_exact else FlipDetector(js, up=up_from_world(extrinsics.world))
+        merger = (Merger(weights, iterations=0, ref_weight=0.0) if paper_exact
+                  else Merger(weights, chains=limb_chains(js)))
         # the world and poses go along so that a reader (and scoring) knows the frame
         header = {"matcher": matcher, **({"paper_exact": True} if paper_exact else {}),
                   "world": extrinsics.world,
