@@ -53,8 +53,9 @@ def _merge_shins(chains, frames=300, seed=0):
     reports it LOW and guesses the whole leg swung differently (its own skeleton stays
     consistent, the two sensors disagree on the pose). Returns the fused shin lengths and each
     sensor's."""
-    from kinfuse.fuse.merge import Merger
     from synthetic import rest_pose
+
+    from kinfuse.fuse.merge import Merger
     from kinfuse.fuse.world import Observations
 
     rng = np.random.default_rng(seed)

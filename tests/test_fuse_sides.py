@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic import rest_pose
 
 from kinfuse.fuse.sides import face_torso_cos, facing_sensor_cos, torso_facing
-from synthetic import rest_pose
 from kinfuse.fuse.up import UpDirection, up_from_world
 from kinfuse.geometry import make_transform
 from kinfuse.skeleton import K4ABT32
