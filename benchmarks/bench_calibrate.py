@@ -4,7 +4,8 @@ Errors are of each sensor's pose relative to the reference (rotation deg, transl
 worst sensor of a session, median over seeds. Scenes are the simulator's (kinfuse.record.sim):
 walk (one person walking, 2 sensors ~90 deg apart), paper (the paper's set-up with boxes in line),
 room4 (4 sensors in the corners of a room). Timings include reading the files: JSONL body streams
-for skeleton, MKV recordings written by the session writer for ICP.
+for skeleton, MKV recordings written by the session writer for planes. The paper's ICP beside
+planes: bench_icp.py.
 """
 
 from __future__ import annotations
@@ -106,80 +107,6 @@ def _skeleton_floor(sim) -> tuple[float, float]:
     return float(1.538 * per_axis), float(np.linalg.norm(t - truth[:3, 3]))  # chi(3) median
 
 
-def _icp_backends(sims) -> list[dict]:
-    """The measurement behind the ICP choice, on one pair from the same skeleton start: kinfuse's
-    floor + matched planar faces + people seen at the same instant, the same without the people
-    (what the people add along the faces), and whole 6-DOF registrations by the two libraries on
-    the clouds cropped around the person (static median depth plus the synchronised person)."""
-    from kinfuse.calibrate import api
-    from kinfuse.calibrate.associate import associate
-    from kinfuse.calibrate.icp import floor_observation, refine_icp, synchronised_person
-    from kinfuse.calibrate.planes import Surfaces, align_planes, vertical_planes
-    from kinfuse.calibrate.skeleton import estimate_skeleton
-
-    results = {b: [] for b in ("kinfuse", "kinfuse without people", "open3d", "small_gicp")}
-    notes = {}
-    along = []  # per seed: the source position's error along the shared faces (mm)
-    for sim in sims:
-        sin = {i.sensor: i for i in _inputs(sim, depth=True)}
-        dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
-        corr = associate(sin[src].bodies, sin[dst].bodies)
-        est = estimate_skeleton(corr, sin[dst].bodies.joint_set)
-        clouds = api._load_clouds(sin, {(src, dst): corr}, lambda *a, **k: None)
-        floors = {n: floor_observation(n, c.full, api._up_hint(sin[n])) for n, c in clouds.items()}
-        faces = {n: vertical_planes(c.full, floors[n].normal, api._people(sin[n].bodies))
-                 for n, c in clouds.items()}
-        ps, pd, _ = synchronised_person(clouds[src], clouds[dst])
-        sp = np.vstack([clouds[src].points, ps]).astype(float)
-        dp = np.vstack([clouds[dst].points, pd]).astype(float)
-        people = Surfaces(np.vstack([ps, clouds[src].standing]),
-                          np.vstack([pd, clouds[dst].standing]))
-        truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
-        up = floors[dst].normal
-        fit = align_planes(faces[src], faces[dst], est.T, floors[src], floors[dst])
-        n_face = faces[dst][fit.matches[0].dst].normal if fit.matches else np.cross(up, [1, 0, 0])
-        e_along = np.cross(up, n_face - (n_face @ up) * up)
-        e_along /= np.linalg.norm(e_along)
-        seed_along = {"skeleton": float((est.T[:3, 3] - truth[:3, 3]) @ e_along)}
-        for name in results:
-            backend = name.split()[0]
-            try:
-                t0 = time.perf_counter()
-                res = refine_icp(sp, dp, est.T, floors[src], floors[dst], backend=backend,
-                                 src_planes=faces[src], dst_planes=faces[dst],
-                                 surfaces=people if name == "kinfuse" else None)
-                dt = time.perf_counter() - t0
-            except Exception as e:  # small_gicp is optional: say so instead of failing
-                notes[name] = f"not measured ({e})"
-                continue
-            rot, trans = transform_error(res.T_icp, truth)
-            results[name].append((rot, trans, dt, res.accepted))
-            if name.startswith("kinfuse"):
-                seed_along[name] = float((res.T_icp[:3, 3] - truth[:3, 3]) @ e_along)
-        along.append(seed_along)
-    rows = [_row("icp paper: error along the shared faces, people added (median, absolute)",
-                 float(np.median([abs(a.get("kinfuse", np.nan)) for a in along])), "mm",
-                 digits=1,
-                 note="icp paper, source position error along the faces both sensors see (mm) "
-                      "per seed, skeleton / floor + faces / floor + faces + people: "
-                      + "; ".join(f"{a['skeleton']:.1f} / {a.get('kinfuse without people', np.nan):.1f}"
-                                  f" / {a.get('kinfuse', np.nan):.1f}" for a in along))]
-    for name, runs in results.items():
-        if not runs:
-            rows.append(_row(f"icp backend {name}", float("nan"), "deg",
-                             note=f"icp backend {name}: {notes.get(name)}"))
-            continue
-        rot, trans = _median_errors(runs)
-        dt = float(np.median([r[2] for r in runs]))
-        per = [(round(r[0], 3), round(r[1], 1), r[3]) for r in runs]
-        rows.append(_row(f"icp backend {name}, paper: rotation error (raw)", rot, "deg",
-                         note=f"backend {name} per seed (deg, mm, accepted): {per}; median "
-                              f"{dt:.2f} s"))
-        rows.append(_row(f"icp backend {name}, paper: translation error (raw)", trans, "mm",
-                         digits=1))
-    return rows
-
-
 def run(quick: bool = False) -> list[dict]:
     from kinfuse.record.sim.simulate import simulate
 
@@ -210,46 +137,45 @@ def run(quick: bool = False) -> list[dict]:
         _row("skeleton-average (paper), walk 36 s: translation error", ta, "mm", digits=1),
     ]
 
-    # 2. icp on the paper's set-up, and skeleton on the same data
+    # 2. planes on the paper's set-up, and skeleton on the same data (icp beside planes:
+    # bench_icp.py)
     icp, skel_p = [], []
-    sims = []
     for seed in seeds:
         sim = simulate("paper", seed=seed, seconds=30.0, depth=True, depth_fps=2.0)
-        sims.append(sim)
         inputs = _inputs(sim, depth=True)
-        icp.append(_errors(calibrate(inputs, method="icp", world="sensor"), sim.extrinsics))
+        icp.append(_errors(calibrate(inputs, method="planes", world="sensor"), sim.extrinsics))
         skel_p.append(_errors(calibrate(inputs, method="skeleton", world="sensor"),
                               sim.extrinsics))
     (r, t), (rs, ts) = _median_errors(icp), _median_errors(skel_p)
     rows += [
-        _row("icp, paper set-up: rotation error", r, "deg", "<= 0.3", r <= 0.3,
-             note=f"icp per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in icp]}; "
+        _row("planes, paper set-up: rotation error", r, "deg", "<= 0.3", r <= 0.3,
+             note=f"planes per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in icp]}; "
                   f"skeleton on the same: {[(round(a, 3), round(b, 1)) for a, b in skel_p]}"),
-        _row("icp, paper set-up: translation error", t, "mm", "<= 5", t <= 5, digits=1),
+        _row("planes, paper set-up: translation error", t, "mm", "<= 5", t <= 5, digits=1),
         _row("skeleton, paper set-up: rotation error", rs, "deg"),
         _row("skeleton, paper set-up: translation error", ts, "mm", digits=1),
     ]
-    rows += _icp_backends(sims)
-    del sims
 
-    # 3. poor overlap: icp on the walk scene (no calibration objects) must not be worse
+    # 3. poor overlap: planes on the walk scene (no calibration objects) must not be worse
     sim = simulate("walk", seed=1, seconds=30.0, depth=True, depth_fps=2.0)
     inputs = _inputs(sim, depth=True)
-    ri, ti = _errors(calibrate(inputs, method="icp", world="sensor"), sim.extrinsics)
+    ri, ti = _errors(calibrate(inputs, method="planes", world="sensor"), sim.extrinsics)
     rs, ts = _errors(calibrate(inputs, method="skeleton", world="sensor"), sim.extrinsics)
     rows += [
-        _row("icp vs skeleton, walk (poor overlap): rotation error icp - skeleton", ri - rs, "deg",
+        _row("planes vs skeleton, walk (poor overlap): rotation error planes - skeleton", ri - rs,
+             "deg",
              "<= 0.05", ri - rs <= 0.05,
-             note=f"walk with depth: icp {ri:.3f} deg / {ti:.1f} mm, skeleton {rs:.3f} deg / "
+             note=f"walk with depth: planes {ri:.3f} deg / {ti:.1f} mm, skeleton {rs:.3f} deg / "
                   f"{ts:.1f} mm"),
-        _row("icp vs skeleton, walk (poor overlap): translation error icp - skeleton", ti - ts,
+        _row("planes vs skeleton, walk (poor overlap): translation error planes - skeleton",
+             ti - ts,
              "mm", "<= 2", ti - ts <= 2, digits=1),
     ]
 
     # 4. four sensors around a room
     sim = simulate("room4", seed=1, seconds=20.0 if quick else 30.0, depth=True, depth_fps=2.0)
     inputs = _inputs(sim, depth=True)
-    for method in ("icp", "skeleton"):
+    for method in ("planes", "skeleton"):
         res = calibrate(inputs, method=method, world="sensor")
         r, t = _errors(res, sim.extrinsics)
         loop = max((e["rot_deg"] for e in res.loop_closure), default=0.0)
@@ -261,7 +187,7 @@ def run(quick: bool = False) -> list[dict]:
                  digits=1),
         ]
 
-    # 5. speed, from files: skeleton 2 x 40 s of JSONL; icp including MKV decode
+    # 5. speed, from files: skeleton 2 x 40 s of JSONL; planes including MKV decode
     from kinfuse.record.session import record_session
     from kinfuse.record.sim.backend import SimBackend
 
@@ -283,9 +209,9 @@ def run(quick: bool = False) -> list[dict]:
         paths = sorted(str(p) for p in sess.glob("*.bodies.jsonl")) + \
             sorted(str(p) for p in sess.glob("*.mkv"))
         t0 = time.perf_counter()
-        res = calibrate(paths, method="icp")
+        res = calibrate(paths, method="planes")
         dt = time.perf_counter() - t0
-        rows.append(_row("icp, 2 sensors x 40 s incl. MKV decode: time", dt, "s", "< 20", dt < 20,
-                         note=f"icp from MKV: {res.pairs[0]['method']} "
+        rows.append(_row("planes, 2 sensors x 40 s incl. MKV decode: time", dt, "s", "< 20",
+                         dt < 20, note=f"planes from MKV: {res.pairs[0]['method']} "
                               f"{res.pairs[0].get('icp_reason') or 'accepted'}", digits=2))
     return rows

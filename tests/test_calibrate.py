@@ -334,7 +334,7 @@ def test_failed_calibration_writes_nothing(tmp_path):
     assert not out.exists() and not list(tmp_path.glob("extrinsics*"))
     with pytest.raises(CalibrationError, match="only one sensor"):
         calibrate(write_streams(tmp_path, {"k0": session["k0"]}), output=out)
-    with pytest.raises(CalibrationError, match="depth missing for ICP.*k0"):
+    with pytest.raises(UsageError, match="sensor k0: no MKV"):
         calibrate(write_streams(tmp_path, session), method="icp", output=out)
     with pytest.raises(UsageError, match="unknown method"):
         calibrate(write_streams(tmp_path, session), method="magic")

@@ -9,22 +9,24 @@ import time
 import numpy as np
 
 from kinfuse.calibrate import graph
-from kinfuse.calibrate.estimate import PairEstimate
-from kinfuse.calibrate.icp import (
+from kinfuse.calibrate import icp as paper_icp
+from kinfuse.calibrate.clouds import (
     CROP_RADIUS_MM,
-    FLOOR_TOLERANCE_DEG,
     SensorCloud,
     crop_frame,
     crop_standing,
-    floor_observation,
-    refine_icp,
-    relative_pose,
-    skeleton_consistent,
     static_depth,
     synchronised_person,
 )
+from kinfuse.calibrate.estimate import PairEstimate
+from kinfuse.calibrate.icp import relative_pose, skeleton_consistent
 from kinfuse.calibrate.pairs import skeleton_pairs
-from kinfuse.calibrate.planes import vertical_planes
+from kinfuse.calibrate.planes import (
+    FLOOR_TOLERANCE_DEG,
+    floor_observation,
+    refine_planes,
+    vertical_planes,
+)
 from kinfuse.calibrate.result import CalibrationResult
 from kinfuse.calibrate.selfcheck import check_loops
 from kinfuse.calibrate.sources import SensorInput, apply_time_offsets, sensor_inputs
@@ -34,8 +36,11 @@ from kinfuse.geometry import invert_transform
 from kinfuse.io.extrinsics import Extrinsics
 from kinfuse.skeleton import Confidence
 
-METHODS = ("auto", "skeleton", "skeleton-average", "icp", "checkerboard", "manual")
+METHODS = ("auto", "skeleton", "skeleton-average", "icp", "planes", "checkerboard", "manual")
 WORLDS = ("floor", "sensor")
+# What `auto` runs when every sensor has depth: the refinement benchmarks/bench_icp.py found no
+# worse on every scene it measured (the figures and reasons: benchmarks/RESULTS.md).
+AUTO_DEPTH_METHOD = "icp"
 DEPTH_STRIDE = 2  # every other row and column: 4x fewer points, still ~5 mm spacing at 3 m
 MAX_DEPTH_FRAMES = 40  # per sensor; spread over the recording
 MIN_DEPTH_GAP_USEC = 200_000
@@ -45,7 +50,7 @@ MAX_FLOOR_HEIGHT_MM = 150.0  # a sensor's floor this far from the reference's is
 
 def calibrate(inputs, method: str = "auto", reference: str | None = None, world: str = "floor",
               body=None, report=None, progress=None, output=None, board=(9, 6),
-              square_mm: float | None = None, icp_backend: str = "kinfuse",
+              square_mm: float | None = None,
               time_offsets: dict[str, int] | None = None) -> CalibrationResult:
     """Calibrate every sensor of `inputs` into one world frame.
 
@@ -53,16 +58,15 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
     by `kinfuse record`; grouped by sensor, see kinfuse.calibrate.sources) or already built
     SensorInput objects; for `manual`, one poses file.
     method: auto (icp when every sensor has depth, else skeleton) | skeleton | skeleton-average |
-    icp | checkerboard | manual. reference: the sensor whose frame anchors the world (default:
+    icp (the paper's ICP on depth cropped around the person, calibrate/icp.py) | planes
+    (kinfuse's floor + matched planar faces, calibrate/planes.py) | checkerboard | manual. reference: the sensor whose frame anchors the world (default:
     the first sensor given). world: floor (z up, origin on the floor under the reference) or
     sensor (the reference's frame). body: the reference person's body id in the reference
     sensor, or {sensor: body id}. report: a PNG path for the calibration picture. output: where
     to write the extrinsics JSON (only when calibration succeeded). progress(done, total, note).
-    board / square_mm: checkerboard inner corners and square size. icp_backend: kinfuse (the
-    floor + yaw/position refinement) or open3d / small_gicp (whole 6-DOF registration, kept for
-    the comparison in benchmarks/bench_calibrate.py). time_offsets: {sensor: usec} added to
-    that sensor's timestamps instead of its stream header's offset (as `fuse --time-offset`).
-    Raises CalibrationError (nothing written)
+    board / square_mm: checkerboard inner corners and square size. time_offsets: {sensor:
+    usec} added to that sensor's timestamps instead of its stream header's offset (as
+    `fuse --time-offset`). Raises CalibrationError (nothing written)
     when the inputs cannot give trustworthy extrinsics, saying what to record instead.
     """
     t0 = time.perf_counter()
@@ -80,7 +84,7 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
 
         result = calibrate_checkerboard(inputs, reference, board, square_mm, world, progress)
     else:
-        result = _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
+        result = _calibrate_bodies(inputs, method, reference, world, body, progress,
                                    want_report=report is not None,
                                    time_offsets=time_offsets or {})
     result.seconds = time.perf_counter() - t0
@@ -102,8 +106,8 @@ def _body_filter(body, reference: str) -> dict[str, int]:
     return {reference: int(body)}
 
 
-def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_backend,
-                      want_report, time_offsets) -> CalibrationResult:
+def _calibrate_bodies(inputs, method, reference, world, body, progress, want_report,
+                      time_offsets) -> CalibrationResult:
     sensors_in = sensor_inputs(inputs, progress)
     apply_time_offsets(sensors_in, time_offsets)
     names = list(sensors_in)
@@ -114,6 +118,8 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
     if reference not in sensors_in:
         raise UsageError(f"reference sensor {reference!r} is not among the inputs "
                          f"({', '.join(names)})")
+    if method in ("icp", "planes"):
+        paper_icp.require_depth(sensors_in)
     for s in sensors_in.values():
         if s.bodies is None:
             raise CalibrationError(
@@ -121,12 +127,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
                 f"; add its .bodies.jsonl (skeleton and ICP calibration start from the skeletons)")
     has_depth = all(s.depth is not None and s.depth.has_depth() for s in sensors_in.values())
     if method == "auto":
-        method = "icp" if has_depth else "skeleton"
-    if method == "icp" and not has_depth:
-        missing = [s for s, v in sensors_in.items() if v.depth is None or not v.depth.has_depth()]
-        raise CalibrationError(
-            f"depth missing for ICP: no MKV or depth for sensor(s) {', '.join(missing)}; record "
-            "with depth (kinfuse record writes <sensor>.mkv) or use --method skeleton")
+        method = AUTO_DEPTH_METHOD if has_depth else "skeleton"
     warnings = [w for s in sensors_in.values() for w in s.warnings]
     bodies = {s: v.bodies for s, v in sensors_in.items()}
     wanted = _body_filter(body, reference)
@@ -145,7 +146,13 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
     clouds = {}
     icp_edges: list[PairEstimate] = []
     floor_obs = []
-    if method == "icp":
+    if method == "icp":  # the paper's: ICP on the clouds cropped around the person
+        clouds = _load_clouds(sensors_in, corrs, progress)
+        icp_results, final_edges, notes = paper_icp.refine_pairs(edges, sol.sensor_to_ref,
+                                                                 clouds, corrs, progress)
+        sol = graph.solve(order, reference, final_edges, reason_text)
+        warnings += notes
+    elif method == "planes":  # kinfuse's: floors, matched planar faces, people seen at once
         clouds = _load_clouds(sensors_in, corrs, progress)
         floors = {n: floor_observation(n, c.full, _up_hint(sensors_in[n]))
                   for n, c in clouds.items()}
@@ -163,15 +170,15 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
             icp_edges, icp_results, notes = [], {}, []
             for k, e in enumerate(edges):
                 progress(k, len(edges), f"ICP {e.src}->{e.dst}")
-                res = _icp_pair(e, sol.sensor_to_ref, clouds, floors, faces,
-                                corrs[(e.src, e.dst)], icp_backend, cache)
+                res = _planes_pair(e, sol.sensor_to_ref, clouds, floors, faces,
+                                   corrs[(e.src, e.dst)], cache)
                 icp_results[(e.src, e.dst)] = res
                 if res.accepted:
                     if res.note:  # one horizontal direction rests on the skeletons
                         notes.append(f"{e.src}->{e.dst}: {res.note}")
-                    icp_edges.append(_icp_edge(e, res))
+                    icp_edges.append(_planes_edge(e, res))
                 elif res.floor_aligned:
-                    notes.append(f"{e.src}->{e.dst}: ICP kept the floor alignment only (yaw "
+                    notes.append(f"{e.src}->{e.dst}: planes kept the floor alignment only (yaw "
                                  f"and position from the skeletons): {res.reason}")
                 else:
                     notes.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
@@ -194,8 +201,9 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
         icp = icp_results.get((e.src, e.dst))
         pair_method = e.method
         if icp is not None:
-            pair_method = "icp" if icp.accepted else (
-                "icp-floor" if {e.src, e.dst} <= floor_sensors else e.method)
+            pair_method = method if icp.accepted else (
+                "planes-floor" if method == "planes" and {e.src, e.dst} <= floor_sensors
+                else e.method)
         row = {"src": e.src, "dst": e.dst, "method": pair_method, "frames": e.frames_used,
                "points": e.points_used, "residual_rms_mm": e.residual_rms_mm,
                "in_tree": frozenset((e.src, e.dst)) in in_tree}
@@ -231,7 +239,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, icp_back
             if key in info:
                 d[key] = round(info[key], 2) if isinstance(info[key], float) else info[key]
         diagnostics[s] = d
-    used = {"skeleton": "skeleton", "skeleton-average": "skeleton-average", "icp": "icp"}[method]
+    used = method
     result = CalibrationResult(
         Extrinsics(poses, world_doc, diagnostics), reference, used, pair_rows,
         sol.loop_closure, floor_info, list(dict.fromkeys(warnings)), edges=sol.edge_errors,
@@ -254,9 +262,9 @@ def _people(b, dwell: float = 0.25, radius_mm: float = 250.0) -> np.ndarray:
     return pel[counts >= dwell * len(pel)]
 
 
-def _icp_pair(e: PairEstimate, poses, clouds, floors, faces, corr, backend, cache: dict):
-    """ICP of one pair from the current poses, checked against the skeletons. `cache` keeps
-    the pair's people (synchronised frames, static bodies) between rounds."""
+def _planes_pair(e: PairEstimate, poses, clouds, floors, faces, corr, cache: dict):
+    """The plane refinement of one pair from the current poses, checked against the skeletons.
+    `cache` keeps the pair's people (synchronised frames, static bodies) between rounds."""
     from kinfuse.calibrate.planes import Surfaces
 
     start = relative_pose(poses, e.src, e.dst)
@@ -267,27 +275,27 @@ def _icp_pair(e: PairEstimate, poses, clouds, floors, faces, corr, backend, cach
         cache[(e.src, e.dst)] = (np.vstack([sc.points, ps]), np.vstack([dc.points, pd]),
                                  Surfaces(sp, dp) if len(sp) and len(dp) else None)
     src_pts, dst_pts, surfaces = cache[(e.src, e.dst)]
-    res = refine_icp(src_pts, dst_pts, start, floors[e.src], floors[e.dst], backend=backend,
-                     src_planes=faces[e.src], dst_planes=faces[e.dst], surfaces=surfaces)
+    res = refine_planes(src_pts, dst_pts, start, floors[e.src], floors[e.dst],
+                        src_planes=faces[e.src], dst_planes=faces[e.dst], surfaces=surfaces)
     res.frames = min(sc.frames, dc.frames)
     if res.accepted:
         ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
         if not ok:
             res.accepted, res.floor_aligned = False, False
-            res.reason = (f"ICP result contradicts the skeletons (median joint residual "
+            res.reason = (f"the plane fit contradicts the skeletons (median joint residual "
                           f"{ri:.0f} mm vs {rs:.0f} mm at the start)")
             res.T = start
     return res
 
 
-def _icp_edge(e: PairEstimate, res) -> PairEstimate:
-    """The pose-graph edge of an accepted ICP result (beside the pair's skeleton edge)."""
+def _planes_edge(e: PairEstimate, res) -> PairEstimate:
+    """The pose-graph edge of an accepted plane fit (beside the pair's skeleton edge)."""
     n = max(res.src_points, 1)
     rmse = res.inlier_rmse_mm
     rot_sigma = float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50)))
     trans_sigma = float(rmse / np.sqrt(n / 50))
     T = res.T_faces if res.T_faces is not None else res.T
-    return PairEstimate(e.src, e.dst, T, "icp", frames_used=res.frames,
+    return PairEstimate(e.src, e.dst, T, "planes", frames_used=res.frames,
                         points_used=res.src_points, residual_rms_mm=rmse,
                         rot_sigma_deg=rot_sigma, trans_sigma_mm=trans_sigma, info=dict(e.info),
                         information=res.information)

@@ -1,27 +1,30 @@
-"""Depth refinement of a pair's skeleton transform (the paper's ICP step), and its inputs.
+"""`--method icp`: the paper's refinement of the skeleton calibration (PAPER.md step 2).
 
-The paper refines the skeleton result by ICP on the clouds near the reference person. Measured
-on the simulated set-ups (benchmarks/bench_calibrate.py), nearest-point ICP (Open3D
-point-to-plane, small_gicp GICP, and our own earlier yaw/position point-to-plane) is biased by a
-few tenths of a degree: floor points dominate, estimated normals are tilted by depth noise, and
-two sensors rarely see the same patch of a wall (depth range). So the refinement works on what
-the depth actually holds, each part with an honest uncertainty (planes.py):
-1. each sensor's floor (RANSAC on its static depth): roll, pitch and height;
-2. vertical planar faces (walls, box sides) found in each sensor's static depth and matched
-   between the two as infinite planes: yaw and the position across the faces, even when the two
-   saw different parts of a wall;
-3. the reference person as both sensors saw them at the same instant (and people who stood still
-   long enough to be in the static depth): point-to-plane on their body surfaces, translation
-   only, where both sensors see the surface squarely.
-One Gauss-Newton on SE(3) over these (and a weak pull to the start) gives the pair's pose; the
-faces and people alone give the pose-graph edge (their 6x6 information), the floors go to the
-graph as floor factors, and the skeleton edge stays beside it, so directions that no face fixes
-(faces all facing one way, as with boxes in a line) come from the skeletons, weighted by how
-well each is known. Static depth is the temporal median of each sensor's depth frames (noise /
-~sqrt(N), moving people vanish). The result is accepted only if it converged, stayed plausibly
-close to the skeleton start and does not contradict the skeletons; otherwise the floor
-alignment alone is kept (roll, pitch, height), or the skeleton result when there is no floor.
-The library backends (open3d, small_gicp) stay for the comparison in the benchmark.
+Point clouds of both sensors from depth frames they took at the same instants, each cropped to
+a ball around where that sensor saw the reference person at that instant (the floor beneath
+them, the faces of objects placed near them, the person's front), registered by Open3D's
+point-to-plane ICP from the skeleton result, in a couple of runs from coarse to fine
+(correspondence radius and voxel size shrinking). The crop is the paper's fix for what it
+observed with plain ICP: on whole clouds the floor points dominate, and ICP aligns the floor but
+not the objects on it. Open3D is the field's standard registration; we use it as is.
+
+Real time-of-flight depth is not the clean surface a simulator draws, and the clouds are
+prepared for that:
+- flying pixels: pixels whose footprint straddles a silhouette (person against the wall, a box
+  edge) read a depth between foreground and background; every pixel at a depth discontinuity
+  is dropped before unprojecting (clouds.trim_depth_edges);
+- multipath: light bouncing between two surfaces makes concave corners and floor-wall junctions
+  read too far; those points do not lie on either surface, so the point-to-plane residuals use
+  a robust kernel (Tukey) that gives them no weight once they are farther than the noise;
+- depth noise grows with distance (~1.5 mm + 1.5 mm/m^2 for the Azure Kinect): the clouds of
+  all synchronised instants are stacked and voxel-averaged.
+
+The result checks itself before it replaces the skeleton result: enough overlap (fitness), an
+inlier RMSE the depth noise can explain, a last run that no longer moves (converged), a pose
+plausibly close to the skeleton start, held-out instants (not used by ICP) that fit at least as
+well as at the start, and joints that the ICP pose does not explain clearly worse. A result
+failing any of these is not written: the pair keeps its skeleton result with a warning naming
+the failed check.
 """
 
 from __future__ import annotations
@@ -30,434 +33,243 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kinfuse.geometry import invert_transform, make_transform, transform_error
+from kinfuse.calibrate.clouds import SensorCloud, crop_frame, synchronised_frames, trim_depth_edges
+from kinfuse.errors import FormatError, UsageError
+from kinfuse.geometry import invert_transform, transform_error
 
-CROP_RADIUS_MM = 2000.0  # around the reference person's pelvis positions
-MIN_FITNESS = 0.05  # share of source points with a correspondence (library backends)
-MAX_INLIER_RMSE_MM = 20.0
+CROP_RADIUS_MM = 1500.0  # around the person's pelvis: the floor within ~1.2 m of their feet
+# (voxel mm, max correspondence distance mm) per run, coarse to fine: the skeleton start is
+# within ~1 deg / 50 mm on real recordings (issue 9: 0.61 deg, 22.7 mm rms across sets), so
+# the first run must reach that far; the last is a few depth-noise sigmas wide.
+SCALES = ((40.0, 150.0), (20.0, 60.0), (15.0, 30.0))
+ITERATIONS = 30
+REPEAT_ITERATIONS = 10  # the finest run repeated from its result: what it still moves
+HOLD_OUT_EVERY = 4  # every 4th synchronised instant is held out of the fit, to check it
+MAX_INSTANTS = 16  # synchronised instants used (spread over the recording): ICP time ~ points
+MIN_POINTS = 500
+MIN_FITNESS = 0.3  # below, the two sensors share too little surface near the person
+MAX_INLIER_RMSE_MM = 20.0  # Azure Kinect depth noise at 3-4 m is ~15 mm per frame
 MAX_MOVE_DEG = 4.0  # farther than this from the skeleton start is implausible
 MAX_MOVE_MM = 200.0
-CONVERGED_DEG = 0.01  # the last Gauss-Newton step must be smaller than this
-CONVERGED_MM = 0.3
-MIN_POINTS = 500
-MIN_PERSON_POINTS = 300  # with no shared face, the people must give at least this many pairs
-MIN_SPREAD = 0.15  # weaker horizontal direction / stronger the faces fix: below, say so
-MIN_FLOOR_TILT_DEG = 0.02  # a floor plane is never taken as better than this (measured: 0.02 rms)
-MIN_FLOOR_MM = 0.5  # ... and this (real depth has systematic errors of this order)
-FLOOR_TOLERANCE_DEG = 10.0  # a sensor's floor must be within this of the skeleton's up
-
-
-@dataclass
-class SensorCloud:
-    """One sensor's static depth, in its own depth camera frame (mm)."""
-
-    sensor: str
-    points: np.ndarray  # (M, 3) float32, cropped around the reference person
-    full: np.ndarray  # (K, 3) float32, the whole static scene (for the floor)
-    frames: int = 0
-    # the reference person per depth frame: times (K,), the depth images (every DEPTH_STRIDE-th
-    # pixel, as `static_depth`), their pelvis (K, 3); `to_points(image)` unprojects an image
-    person_t_usec: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    person_depth: list = field(default_factory=list, repr=False)
-    person_pelvis_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    static_depth: np.ndarray | None = field(default=None, repr=False)
-    to_points: object = None
-    person_cache: dict = field(default_factory=dict, repr=False)
-    # static points of people who stood still long enough to be in the static depth
-    standing: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
-
-    @property
-    def n_points(self) -> int:
-        return len(self.points)
+CONVERGED_DEG = 0.02  # the last run must have moved less than this
+CONVERGED_MM = 1.0
+HELD_OUT_SLACK_MM = 0.5  # held-out RMSE may rise by this (its own noise) and no more
 
 
 @dataclass
 class IcpResult:
-    T: np.ndarray  # dst <- src, the refined transform (or the start when rejected)
+    T: np.ndarray  # dst <- src: the ICP pose when accepted, else the skeleton start
     accepted: bool
-    T_icp: np.ndarray | None = None  # what the refinement reached, accepted or not
+    T_icp: np.ndarray | None = None  # what ICP reached, accepted or not
     fitness: float = 0.0
     inlier_rmse_mm: float = float("nan")
     src_points: int = 0
     dst_points: int = 0
-    frames: int = 0
+    frames: int = 0  # synchronised instants used by the fit
+    held_out_frames: int = 0
+    held_out_rmse_mm: tuple = (float("nan"), float("nan"))  # (at the start, at the result)
+    held_out_fitness: tuple = (float("nan"), float("nan"))
     moved_deg: float = 0.0
     moved_mm: float = 0.0
-    floor_aligned: bool = False
-    backend: str = "kinfuse"
     reason: str = ""
-    spread: float = 0.0  # weaker / stronger horizontal face direction seen by both
-    note: str = ""  # accepted, with a caveat
-    scales: list = field(default_factory=list)
-    # the vertical faces' own measurement for the pose graph: T_faces with its 6x6 information
-    # (graph.INFORMATION_CONVENTION); None for the library backends
-    information: np.ndarray | None = None
-    T_faces: np.ndarray | None = None
-    faces: int = 0  # vertical faces matched
-    person_points: int = 0  # points of people seen by both at once that were used
+    scales: list = field(default_factory=list)  # per run: voxel, distance, fitness, rmse
+    floor_aligned: bool = False  # (the planes method's field; ICP never keeps a partial result)
+    spread: float = float("nan")
+    note: str = ""
 
 
-def static_depth(depths: list, stride: int = 2) -> np.ndarray:
-    """Per-pixel temporal median of depth frames (every `stride`-th row and column), keeping
-    only pixels valid and within noise of the median in at least half the frames: the static
-    scene with the noise reduced and moving people gone. Returns float32 (H', W') mm, 0 invalid."""
-    st = np.stack([d[::stride, ::stride] for d in depths]).astype(np.float32)
-    st[st == 0] = np.nan
-    with np.errstate(all="ignore"):
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels
-            med = np.nanmedian(st, axis=0)
-    z_m = np.nan_to_num(med) / 1000.0
-    tol = np.maximum(30.0, 3.0 * (1.5 + 1.5 * z_m * z_m))  # ~3 sigma of Azure Kinect noise
-    near = (np.abs(st - med) <= tol).sum(axis=0)
-    return np.where(near >= 0.5 * len(depths), np.nan_to_num(med), 0.0).astype(np.float32)
-
-
-SYNC_TOLERANCE_USEC = 20_000  # depth frames closer than this were taken at the same instant
-PERSON_RADIUS_MM = 900.0  # foreground within this of the reference pelvis is that person
-
-
-def foreground_depth(depth: np.ndarray, static: np.ndarray, stride: int = 2) -> np.ndarray:
-    """What stood in front of the static scene in one frame (people), same layout as static."""
-    d = depth[::stride, ::stride].astype(np.float32)
-    z_m = d / 1000.0
-    tol = np.maximum(50.0, 4.0 * (1.5 + 1.5 * z_m * z_m))
-    fg = (d > 0) & ((static == 0) | (d < static - tol))
-    return np.where(fg, d, 0.0).astype(np.float32)
+def require_depth(sensors_in: dict) -> None:
+    """Raise a one-line UsageError / FormatError naming the sensor when `--method icp` cannot
+    have depth for every sensor: an MKV whose serial (or name) matches no body stream, a sensor
+    without an MKV, an MKV recorded without depth."""
+    with_bodies = sorted(n for n, s in sensors_in.items() if s.bodies is not None)
+    for s in sensors_in.values():
+        if s.bodies is None and s.depth is not None:
+            raise UsageError(
+                f"{s.depth.path}: its serial {s.serial or '?'} matches none of the body streams' "
+                f"sensors ({', '.join(with_bodies)}); name it <sensor>.mkv after its body stream "
+                "or keep the recorder's session.json beside it")
+    for name, s in sensors_in.items():
+        if s.depth is None:
+            raise UsageError(f"sensor {name}: no MKV (depth) given for --method icp; add its "
+                             "recording or use --method skeleton")
+        if not s.depth.has_depth():
+            raise FormatError(s.depth.path, "K4A_DEPTH_MODE",
+                              f"sensor {name} was recorded without depth; --method icp needs "
+                              "depth (record with a depth mode) or use --method skeleton")
 
 
-STILL_MM = 40.0  # a person whose pelvis moved less than this between frames stood still
-MIN_STILL_FRAMES = 3
+def instant_points(cloud: SensorCloud, k: int, radius_mm: float = CROP_RADIUS_MM) -> np.ndarray:
+    """Depth frame k of the reference person's frames, edges trimmed, as points (sensor frame,
+    mm) within `radius_mm` of where this sensor saw the person's pelvis then."""
+    img = trim_depth_edges(cloud.person_depth[k])
+    return crop_frame(cloud.to_points(img), cloud.person_pelvis_mm[k:k + 1], radius_mm)
 
 
-def _person_points(cloud: SensorCloud, frames: list[int]) -> np.ndarray:
-    """The person in some of a sensor's depth frames: one frame as it is, or the temporal median
-    of frames in which they stood still (depth noise / ~sqrt(n): noisy points bias the normals
-    and the nearest-point pairs of a round body)."""
-    key = tuple(frames)
-    cache = cloud.person_cache
-    if key not in cache:  # a sensor's frames serve every pair it is in
-        if len(frames) == 1:
-            img = cloud.person_depth[frames[0]]
-        else:  # where the person stood still every frame is valid: a plain median does
-            img = np.median(np.stack([cloud.person_depth[k] for k in frames]), axis=0)
-        fg = foreground_depth(img, cloud.static_depth, stride=1)
-        pts = cloud.to_points(fg)
-        cache[key] = crop_frame(pts, cloud.person_pelvis_mm[frames], PERSON_RADIUS_MM)
-    return cache[key]
+def pair_clouds(src: SensorCloud, dst: SensorCloud, radius_mm: float = CROP_RADIUS_MM):
+    """(fit src, fit dst, held-out src, held-out dst, instants fit, instants held out): the two
+    sensors' cropped clouds of their synchronised instants, every HOLD_OUT_EVERY-th held out."""
+    synced = synchronised_frames(src, dst)
+    if len(synced) > MAX_INSTANTS:
+        keep = np.linspace(0, len(synced) - 1, MAX_INSTANTS).round().astype(int)
+        synced = [synced[i] for i in keep]
+    fit, held = [], []
+    for n, ik in enumerate(synced):
+        (held if len(synced) >= HOLD_OUT_EVERY and n % HOLD_OUT_EVERY == HOLD_OUT_EVERY // 2
+         else fit).append(ik)
+
+    def stack(cloud, ks):
+        parts = [instant_points(cloud, k, radius_mm) for k in ks]
+        return np.concatenate(parts).astype(float) if parts else np.zeros((0, 3))
+
+    return (stack(src, [i for i, _ in fit]), stack(dst, [k for _, k in fit]),
+            stack(src, [i for i, _ in held]), stack(dst, [k for _, k in held]),
+            len(fit), len(held))
 
 
-def synchronised_person(src: SensorCloud, dst: SensorCloud,
-                        tolerance_usec: int = SYNC_TOLERANCE_USEC):
-    """The reference person from depth frames both sensors took at the same instant (the same
-    physical surfaces in both), stacked: stretches where they stood still in both as one
-    temporal median each, the other frames one by one. Returns (src points, dst points,
-    number of synchronised frames)."""
-    empty = np.zeros((0, 3))
-    if not len(src.person_t_usec) or not len(dst.person_t_usec) or src.to_points is None:
-        return empty, empty, 0
-    j = np.searchsorted(dst.person_t_usec, src.person_t_usec)
-    synced, used = [], set()
-    for i, t in enumerate(src.person_t_usec):
-        cand = [k for k in (j[i] - 1, j[i]) if 0 <= k < len(dst.person_t_usec)]
-        if not cand:
-            continue
-        k = min(cand, key=lambda k: abs(int(dst.person_t_usec[k]) - int(t)))
-        if abs(int(dst.person_t_usec[k]) - int(t)) <= tolerance_usec and k not in used:
-            used.add(k)
-            synced.append((i, k))
-    if not synced:
-        return empty, empty, 0
-    groups = [[synced[0]]]
-    for i, k in synced[1:]:
-        i0, k0 = groups[-1][0]
-        still = (np.linalg.norm(src.person_pelvis_mm[i] - src.person_pelvis_mm[i0]) < STILL_MM
-                 and np.linalg.norm(dst.person_pelvis_mm[k] - dst.person_pelvis_mm[k0])
-                 < STILL_MM)
-        if still:
-            groups[-1].append((i, k))
-        else:
-            groups.append([(i, k)])
-    sp, dp = [], []
-    for g in groups:
-        parts = [g] if len(g) >= MIN_STILL_FRAMES else [[f] for f in g]
-        for part in parts:
-            sp.append(_person_points(src, [i for i, _ in part]))
-            dp.append(_person_points(dst, [k for _, k in part]))
-    return np.concatenate(sp).astype(float), np.concatenate(dp).astype(float), len(synced)
-
-
-STANDING_RADIUS_MM = 400.0  # horizontally around where someone stood: their body
-
-
-def crop_standing(points_mm: np.ndarray, standing_mm: np.ndarray, up: np.ndarray,
-                  radius_mm: float = STANDING_RADIUS_MM) -> np.ndarray:
-    """Points within `radius_mm` horizontally of where people stood (their static bodies)."""
-    from scipy.spatial import cKDTree
-
-    if len(points_mm) == 0 or len(standing_mm) == 0:
-        return points_mm[:0]
-    up = np.asarray(up, float) / np.linalg.norm(up)
-    flat = lambda X: X - np.outer(X @ up, up)  # noqa: E731
-    d, _ = cKDTree(flat(np.asarray(standing_mm, float))).query(
-        flat(np.asarray(points_mm, float)), distance_upper_bound=radius_mm)
-    return points_mm[np.isfinite(d)]
-
-
-def crop_frame(points_mm: np.ndarray, centres_mm: np.ndarray,
-               radius_mm: float = CROP_RADIUS_MM) -> np.ndarray:
-    """Points within `radius_mm` of any of the centres (K, 3) (the reference person's path)."""
-    from scipy.spatial import cKDTree
-
-    if len(points_mm) == 0 or len(centres_mm) == 0:
-        return points_mm[:0]
-    d, _ = cKDTree(np.atleast_2d(centres_mm)).query(points_mm, distance_upper_bound=radius_mm)
-    return points_mm[np.isfinite(d)]
-
-
-# --- backends kept for comparison (benchmarks): whole 6-DOF registration by a library ---------
-
-
-def _open3d_cloud(points: np.ndarray, voxel: float):
+def _cloud(points: np.ndarray, voxel_mm: float):
     import open3d as o3d
 
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pc = pc.voxel_down_sample(voxel)
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel_mm)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_mm, max_nn=30))
+    pc.orient_normals_towards_camera_location(np.zeros(3))  # the sensor is the origin
     return pc
 
 
-def _register_open3d(src_pts, dst_pts, T, scales, iterations=30):
+def register(src_mm: np.ndarray, dst_mm: np.ndarray, T_start: np.ndarray,
+             scales=SCALES) -> tuple[np.ndarray, float, float, list, tuple[float, float]]:
+    """Open3D point-to-plane ICP (Tukey kernel) in runs from coarse to fine, then the finest run
+    once more from its own result: (T dst <- src, fitness, inlier RMSE mm, per-run log,
+    (deg, mm) the repeated run still moved)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
+    T = np.array(T_start, float)
     log = []
-    clouds = []
-    for voxel, dist in scales:
-        s, d = _open3d_cloud(src_pts, voxel), _open3d_cloud(dst_pts, voxel)
-        clouds.append((s, d, dist))
+    last = None
+    fine = min(v for v, _ in scales)  # the stacked instants averaged once, then per run
+    src_mm, dst_mm = (np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+                                 .voxel_down_sample(fine).points) for P in (src_mm, dst_mm))
+    made: dict = {}
+    for n, (voxel, dist) in enumerate(list(scales) + [scales[-1]]):
+        if voxel not in made:
+            made[voxel] = _cloud(src_mm, voxel), _cloud(dst_mm, voxel)
+        s, d = made[voxel]
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-        res = reg.registration_icp(s, d, dist, T, est,
-                                   reg.ICPConvergenceCriteria(1e-7, 1e-7, iterations))
-        T = np.asarray(res.transformation)
-        log.append({"voxel_mm": voxel, "fitness": float(res.fitness),
-                    "rmse_mm": float(res.inlier_rmse)})
-    s, d, dist = clouds[-1]
-    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist / 2))
-    again = reg.registration_icp(s, d, dist, T, est,
-                                 reg.ICPConvergenceCriteria(1e-7, 1e-7, iterations))
-    T2 = np.asarray(again.transformation)
-    return T2, float(again.fitness), float(again.inlier_rmse), log, transform_error(T2, T), \
-        (len(s.points), len(d.points))
+        repeat = n == len(scales)
+        criteria = reg.ICPConvergenceCriteria(1e-7, 1e-7,
+                                              REPEAT_ITERATIONS if repeat else ITERATIONS)
+        res = reg.registration_icp(s, d, dist, T, est, criteria)
+        T_new = np.asarray(res.transformation).copy()
+        if repeat:
+            last = transform_error(T_new, T)
+        T = T_new
+        log.append({"voxel_mm": voxel, "max_mm": dist, "fitness": round(float(res.fitness), 4),
+                    "rmse_mm": round(float(res.inlier_rmse), 3)})
+    return T, float(res.fitness), float(res.inlier_rmse), log, last
 
 
-def _register_small_gicp(src_pts, dst_pts, T, scales, iterations=30):
-    try:
-        import small_gicp
-    except ImportError:
-        from kinfuse.errors import DependencyError
+def evaluate(src_mm: np.ndarray, dst_mm: np.ndarray, T: np.ndarray,
+             voxel_mm: float = SCALES[-1][0], dist_mm: float = SCALES[-1][1]):
+    """(fitness, inlier RMSE mm) of src moved by T against dst (Open3D's definitions)."""
+    import open3d as o3d
 
-        raise DependencyError("the small_gicp ICP backend needs `pip install small_gicp`") from None
-    log = []
-    res = None
-    for voxel, dist in scales:
-        res = small_gicp.align(dst_pts, src_pts, init_T_target_source=T, registration_type="GICP",
-                               downsampling_resolution=voxel, max_correspondence_distance=dist,
-                               num_threads=1, max_iterations=iterations,
-                               rotation_epsilon=np.radians(0.001), translation_epsilon=0.01)
-        T = np.asarray(res.T_target_source)
-        log.append({"voxel_mm": voxel, "converged": bool(res.converged),
-                    "inliers": int(res.num_inliers)})
-    voxel, dist = scales[-1]
-    s, _ = small_gicp.preprocess_points(src_pts, downsampling_resolution=voxel)
-    d, _ = small_gicp.preprocess_points(dst_pts, downsampling_resolution=voxel)
-    again = small_gicp.align(dst_pts, src_pts, init_T_target_source=T, registration_type="GICP",
-                             downsampling_resolution=voxel, max_correspondence_distance=dist,
-                             num_threads=1, max_iterations=iterations)
-    T2 = np.asarray(again.T_target_source)
-    fitness, rmse = _overlap(np.asarray(s.points())[:, :3], np.asarray(d.points())[:, :3], T2,
-                             dist)
-    return T2, fitness, rmse, log, transform_error(T2, T), (s.size(), d.size())
+    s, d = _cloud(src_mm, voxel_mm), _cloud(dst_mm, voxel_mm)
+    r = o3d.pipelines.registration.evaluate_registration(s, d, dist_mm, T)
+    return float(r.fitness), float(r.inlier_rmse)
 
 
-def _overlap(src, dst, T, dist):
-    """Open3D's fitness and inlier RMSE, for backends that do not report them."""
-    from scipy.spatial import cKDTree
-
-    moved = src @ T[:3, :3].T + T[:3, 3]
-    d, _ = cKDTree(dst).query(moved, distance_upper_bound=dist)
-    inl = np.isfinite(d)
-    return float(inl.mean()) if len(inl) else 0.0, \
-        float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("nan")
-
-
-def floor_plane(points: np.ndarray, up_hint: np.ndarray):
-    """(unit up normal, d) of the floor in a sensor's static depth, or None."""
-    obs = floor_observation("", points, up_hint)
-    return None if obs is None else (obs.normal, obs.d_mm)
-
-
-def floor_observation(sensor: str, points: np.ndarray, up_hint: np.ndarray):
-    """The floor plane of a sensor's static depth with its uncertainty (a pose-graph floor
-    factor, graph.FloorObservation), or None."""
-    from kinfuse.calibrate.planes import Plane
-    from kinfuse.calibrate.world import ransac_plane
-
-    found = ransac_plane(points, up_hint)
-    if found is None or found[2].sum() < 1000:
-        return None
-    P = np.asarray(points, float)
-    # depth noise grows with the square of the distance: far floor points weigh less, and
-    # each point is an inlier within 3 of its own sigmas (the foot of a wall or box, within
-    # the RANSAC band, tilts an unweighted fit by a few hundredths of a degree)
-    sigma = 1.5 + 1.5 * (np.linalg.norm(P, axis=1) / 1000.0) ** 2
-    n, d = found[0], found[1]
-    inl = found[2]
-    for _ in range(3):
-        pl = Plane.from_points(P[inl], n, sensor, weights=1.0 / sigma[inl] ** 2)
-        n, d = pl.normal, pl.d_mm
-        scale = np.sqrt(np.mean(((P[inl] @ n + d) / sigma[inl]) ** 2))
-        inl = np.abs(P @ n + d) < np.maximum(3.0 * scale * sigma, 2.0)
-        if inl.sum() < 1000:
-            return None
-    return Plane.from_points(P[inl], n, sensor, min_tilt_deg=MIN_FLOOR_TILT_DEG,
-                             min_offset_mm=MIN_FLOOR_MM, weights=1.0 / sigma[inl] ** 2)
-
-
-def align_floors(T: np.ndarray, src_floor, dst_floor) -> np.ndarray:
-    """T corrected so that src's floor lands exactly on dst's (the smallest rotation that
-    brings the normals together, about the point under the source, then the height)."""
-    from scipy.spatial.transform import Rotation
-
-    n_s = T[:3, :3] @ src_floor[0]
-    n_d = dst_floor[0]
-    axis = np.cross(n_s, n_d)
-    angle = np.arctan2(np.linalg.norm(axis), n_s @ n_d)
-    Rc = Rotation.from_rotvec(axis / max(np.linalg.norm(axis), 1e-12) * angle).as_matrix()
-    pivot = T[:3, 3]  # the source sensor's centre: keep it in place while tilting
-    T1 = make_transform(Rc @ T[:3, :3], Rc @ (T[:3, 3] - pivot) + pivot)
-    # src floor in dst: n_d . p + d' = 0 with d' = d_s - n_d . t (rotation maps n_s to n_d)
-    d_prime = src_floor[1] - n_d @ T1[:3, 3]
-    T1[:3, 3] += (d_prime - dst_floor[1]) * n_d
-    return T1
-
-
-def as_plane(floor, sensor: str = ""):
-    """A floor given as planes.Plane or as an (up normal, d) pair (then with the default
-    floor uncertainty)."""
-    from kinfuse.calibrate.planes import Plane, tangents
-
-    if floor is None or isinstance(floor, Plane):
-        return floor
-    n, d = np.asarray(floor[0], float), float(floor[1])
-    tilt = np.eye(2) * np.radians(MIN_FLOOR_TILT_DEG) ** 2
-    return Plane(n, d, -d * n, tangents(n), tilt, MIN_FLOOR_MM, 0, float("nan"), sensor)
-
-
-def refine_icp(src_pts: np.ndarray, dst_pts: np.ndarray, T_start: np.ndarray,
-               src_floor=None, dst_floor=None, backend: str = "kinfuse",
-               src_planes=None, dst_planes=None, src_person=None, dst_person=None,
-               surfaces=None) -> IcpResult:
-    """Refine `T_start` (dst <- src) on the two static clouds (see the module docstring).
-
-    src_floor/dst_floor: each sensor's floor (planes.Plane or (up normal, d)) or None;
-    src_planes/dst_planes: their vertical faces (planes.vertical_planes; found in the clouds
-    when not given); src_person/dst_person: points of people both saw at the same instants
-    (or `surfaces`, a planes.Surfaces built from them earlier). Other backends ("open3d", "small_gicp") run a whole 6-DOF library
-    registration of the clouds instead, for comparison.
-    """
-    from kinfuse.calibrate.planes import Surfaces, align_planes, vertical_planes
-
-    T_start = np.array(T_start, dtype=float)
-    if len(src_pts) < MIN_POINTS or len(dst_pts) < MIN_POINTS:
-        return IcpResult(T_start, False, src_points=len(src_pts), dst_points=len(dst_pts),
-                         backend=backend,
-                         reason=f"too few depth points near the person ({len(src_pts)} and "
-                                f"{len(dst_pts)}, need {MIN_POINTS})")
-    if backend != "kinfuse":
-        T, fitness, rmse, log, (last_deg, last_mm), (ns, nd) = BACKENDS[backend](
-            src_pts, dst_pts, T_start, ((40.0, 150.0), (20.0, 60.0), (10.0, 25.0)))
-        res = IcpResult(T, True, T.copy(), fitness, rmse, ns, nd, backend=backend, scales=log)
-        converged = last_deg <= 0.02 and last_mm <= 0.5
-        return _judge(res, T_start, converged, last_deg, last_mm, fitness, rmse, None)
-    src_floor, dst_floor = as_plane(src_floor), as_plane(dst_floor)
-    floors = src_floor is not None and dst_floor is not None
-    if floors:
-        tilt = np.degrees(np.arccos(np.clip((T_start[:3, :3] @ src_floor.normal)
-                                            @ dst_floor.normal, -1, 1)))
-        floors = tilt <= FLOOR_TOLERANCE_DEG
-    if not floors:
-        return IcpResult(T_start, False, T_start.copy(), backend=backend,
-                         reason="no common floor in the two sensors' depth to align on")
-    if src_planes is None:
-        src_planes = vertical_planes(src_pts, src_floor.normal)
-    if dst_planes is None:
-        dst_planes = vertical_planes(dst_pts, dst_floor.normal)
-    T_floor = align_floors(T_start, (src_floor.normal, src_floor.d_mm),
-                           (dst_floor.normal, dst_floor.d_mm))
-    if (surfaces is None and src_person is not None and dst_person is not None
-            and len(src_person) and len(dst_person)):
-        surfaces = Surfaces(src_person, dst_person)
-    fit = align_planes(src_planes, dst_planes, T_floor, src_floor, dst_floor,
-                       surfaces=surfaces)
-    res = IcpResult(fit.T, True, fit.T.copy(), fit.fitness, fit.rmse_mm, fit.src_points,
-                    sum(p.n_points for p in dst_planes), floor_aligned=True, backend=backend,
-                    information=fit.information, spread=fit.spread)
-    res.T_faces = fit.T_faces
-    res.faces = len(fit.matches)
-    last_deg, last_mm = fit.last_step
-    converged = last_deg <= CONVERGED_DEG and last_mm <= CONVERGED_MM
-    reason = None
-    res.person_points = surfaces.n_used if surfaces is not None else 0
-    if not fit.matches and res.person_points < MIN_PERSON_POINTS:
-        reason = ("no vertical face (wall, box side) seen by both; put a few boxes where both "
-                  "sensors see them")
-    res = _judge(res, T_start, converged, last_deg, last_mm, 1.0 if reason is None else 0.0,
-                 fit.rmse_mm, reason)
-    if res.accepted and fit.spread < MIN_SPREAD:
-        res.note = ("the faces both sensors see all face one way: the position along them "
-                    "rests on the skeletons and on people both saw at once; objects with faces "
-                    "at different angles help")
-    if not res.accepted:
-        res.T = T_floor  # the floor alignment alone: roll, pitch and height from depth
-        res.information = None
-    return res
-
-
-def _judge(res, T_start, converged, last_deg, last_mm, fitness, rmse, reason):
-    res.moved_deg, res.moved_mm = transform_error(res.T, T_start)
-    if reason:
-        res.reason = reason
-    elif not np.all(np.isfinite(res.T)):
+def refine_icp(src: SensorCloud, dst: SensorCloud, T_start: np.ndarray,
+               radius_mm: float = CROP_RADIUS_MM, scales=SCALES) -> IcpResult:
+    """The paper's ICP of one pair (dst <- src) from the skeleton start, checked (module
+    docstring). A rejected result keeps T_start and says why in `reason`."""
+    T_start = np.array(T_start, float)
+    sp, dp, hs, hd, n_fit, n_held = pair_clouds(src, dst, radius_mm)
+    res = IcpResult(T_start.copy(), False, src_points=len(sp), dst_points=len(dp), frames=n_fit,
+                    held_out_frames=n_held)
+    if len(sp) < MIN_POINTS or len(dp) < MIN_POINTS:
+        res.reason = (f"too few depth points near the reference person at instants both "
+                      f"sensors captured ({len(sp)} and {len(dp)}, need {MIN_POINTS})")
+        return res
+    T, fitness, rmse, log, (last_deg, last_mm) = register(sp, dp, T_start, scales)
+    res.T_icp, res.fitness, res.inlier_rmse_mm, res.scales = T, fitness, rmse, log
+    res.moved_deg, res.moved_mm = transform_error(T, T_start)
+    if n_held and len(hs) >= MIN_POINTS and len(hd) >= MIN_POINTS:
+        f0, r0 = evaluate(hs, hd, T_start)
+        f1, r1 = evaluate(hs, hd, T)
+        res.held_out_fitness, res.held_out_rmse_mm = (f0, f1), (r0, r1)
+    if not np.all(np.isfinite(T)):
         res.reason = "ICP diverged (non-finite transform)"
-    elif not converged:
-        res.reason = (f"ICP did not converge (last step still moved {last_deg:.3f} deg, "
+    elif last_deg > CONVERGED_DEG or last_mm > CONVERGED_MM:
+        res.reason = (f"ICP did not converge (its last run still moved {last_deg:.3f} deg, "
                       f"{last_mm:.2f} mm)")
     elif fitness < MIN_FITNESS:
-        res.reason = f"too little overlap between the clouds (fitness {fitness:.2f} < {MIN_FITNESS})"
+        res.reason = (f"too little shared surface near the reference person (ICP fitness "
+                      f"{fitness:.2f} < {MIN_FITNESS}); have them stand near objects both "
+                      "sensors see")
     elif not rmse <= MAX_INLIER_RMSE_MM:
-        res.reason = f"inlier RMSE {rmse:.1f} mm > {MAX_INLIER_RMSE_MM:.0f} mm"
+        res.reason = f"ICP inlier RMSE {rmse:.1f} mm > {MAX_INLIER_RMSE_MM:.0f} mm"
     elif res.moved_deg > MAX_MOVE_DEG or res.moved_mm > MAX_MOVE_MM:
         res.reason = (f"ICP moved implausibly far from the skeleton result "
                       f"({res.moved_deg:.1f} deg, {res.moved_mm:.0f} mm)")
-    if res.reason:
-        res.accepted = False
-        res.T = np.array(T_start, dtype=float)
+    elif np.isfinite(res.held_out_rmse_mm[1]) and (
+            res.held_out_rmse_mm[1] > res.held_out_rmse_mm[0] + HELD_OUT_SLACK_MM
+            or res.held_out_fitness[1] < res.held_out_fitness[0] - 0.02):
+        res.reason = (f"the ICP pose fits the held-out instants worse than the skeleton pose "
+                      f"(RMSE {res.held_out_rmse_mm[1]:.1f} vs {res.held_out_rmse_mm[0]:.1f} mm, "
+                      f"fitness {res.held_out_fitness[1]:.2f} vs {res.held_out_fitness[0]:.2f})")
+    else:
+        res.accepted, res.T = True, T.copy()
     return res
 
 
-BACKENDS = {"open3d": _register_open3d, "small_gicp": _register_small_gicp}
+def icp_edge(e, res: IcpResult):
+    """The pose-graph edge of an accepted ICP result, in place of the pair's skeleton edge
+    (the paper refines the skeleton result; it does not average with it). Its sigmas follow
+    the inlier RMSE over the number of independent patches (~50 points each) it rests on."""
+    from kinfuse.calibrate.estimate import PairEstimate
+
+    n = max(res.src_points, 1)
+    rmse = res.inlier_rmse_mm
+    return PairEstimate(e.src, e.dst, res.T, "icp", frames_used=res.frames,
+                        points_used=res.src_points, residual_rms_mm=rmse,
+                        rot_sigma_deg=float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50))),
+                        trans_sigma_mm=float(rmse / np.sqrt(n / 50)), info=dict(e.info))
+
+
+def refine_pairs(edges, poses: dict, clouds: dict, corrs: dict, progress=None):
+    """ICP of every skeleton edge from the current poses (sensor_to_ref). Returns (results per
+    (src, dst), the edges with accepted ICP results in place of the skeleton ones, warnings)."""
+    progress = progress or (lambda *a, **k: None)
+    results, out, notes = {}, [], []
+    for k, e in enumerate(edges):
+        progress(k, len(edges), f"ICP {e.src}->{e.dst}")
+        start = relative_pose(poses, e.src, e.dst)
+        res = refine_icp(clouds[e.src], clouds[e.dst], start)
+        if res.accepted:
+            corr = corrs[(e.src, e.dst)]
+            ok, rs, ri = skeleton_consistent(res.T, start, corr, corr.joint_weights())
+            if not ok:
+                res.accepted, res.T = False, start
+                res.reason = (f"ICP result contradicts the skeletons (median joint residual "
+                              f"{ri:.0f} mm vs {rs:.0f} mm at the start)")
+        results[(e.src, e.dst)] = res
+        if res.accepted:
+            out.append(icp_edge(e, res))
+        else:
+            out.append(e)
+            notes.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
+    return results, out, notes
 
 
 def skeleton_consistent(T_icp, T_skel, corr, weights) -> tuple[bool, float, float]:
-    """Does the ICP pose explain the skeleton pairs about as well as the skeleton pose did?
+    """Does the refined pose explain the skeleton pairs about as well as the skeleton pose did?
 
-    A cloud pair that lets ICP slide (floor only, one wall) shows up as a clearly worse joint
-    residual. Returns (ok, rms under skeleton, rms under ICP), over the joints both report.
+    A cloud pair that lets the refinement slide (floor only, one wall) shows up as a clearly
+    worse joint residual. Returns (ok, rms under skeleton, rms under the refinement), over the
+    joints both report.
     """
-    from kinfuse.calibrate.skeleton import residuals_mm
+    from kinfuse.calibrate.fit import residuals_mm
 
     w = weights > 0
     if not w.any():

@@ -1,11 +1,29 @@
-"""Planar faces (walls, box sides, the floor) found in a sensor's static depth, matched across
-sensors as infinite planes, and the pair's pose from them with its 6x6 information.
+"""`--method planes`: the skeleton pose refined on planar faces (walls, box sides, the floor)
+found in each sensor's static depth and matched across sensors as infinite planes, with the
+pair's pose and its 6x6 information. This is kinfuse's own method, not the paper's (the paper
+runs ICP on clouds cropped around the reference person: icp.py).
 
 Why planes and not nearest points: a sensor sees only the near parts of a room's walls (depth
 range), so two sensors rarely see the same patch of a wall, but both patches lie on one plane;
 matched as planes they fix yaw over the whole distance between the patches. A plane fitted to a
 few thousand points also has a precise, honest covariance (least squares on independent depth
 noise), where nearest-point correspondences carry the errors of estimated normals.
+
+The refinement (refine_planes), each part with an honest uncertainty:
+1. each sensor's floor (RANSAC on its static depth): roll, pitch and height;
+2. vertical planar faces found in each sensor's static depth and matched between the two as
+   infinite planes: yaw and the position across the faces, even when the two saw different
+   parts of a wall;
+3. the reference person as both sensors saw them at the same instant (and people who stood
+   still long enough to be in the static depth): point-to-plane on their body surfaces,
+   translation only, where both sensors see the surface squarely (Surfaces).
+One Gauss-Newton on SE(3) over these (and a weak pull to the start) gives the pair's pose; the
+faces and people alone give the pose-graph edge (their 6x6 information), the floors go to the
+graph as floor factors, and the skeleton edge stays beside it, so directions that no face fixes
+(faces all facing one way, as with boxes in a line) come from the skeletons, weighted by how
+well each is known. The result is accepted only if it converged, stayed plausibly close to the
+skeleton start and does not contradict the skeletons; otherwise the floor alignment alone is
+kept (roll, pitch, height), or the skeleton result when there is no floor.
 
 Conventions: planes are n . p + d = 0 in their sensor's frame (mm), n oriented towards the
 sensor that saw them (both sensors see the same side of a face), `tilt_cov_rad2` the 2x2
@@ -18,6 +36,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from kinfuse.geometry import make_transform, se3_exp, se3_log, skew, tangents, transform_error
 
 VOXEL_MM = 20.0
 NORMAL_RADIUS_MM = 60.0
@@ -87,12 +107,6 @@ class Plane:
         B = R @ self.tangents.T
         return Plane(n, float(-(n @ c)), c, B.T, self.tilt_cov_rad2, self.offset_sigma_mm,
                      self.n_points, self.rms_mm, self.sensor)
-
-
-def tangents(n: np.ndarray) -> np.ndarray:
-    a = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
-    a /= np.linalg.norm(a)
-    return np.stack([a, np.cross(n, a)])
 
 
 def _planar_points(points_mm: np.ndarray):
@@ -184,10 +198,6 @@ def match_planes(src: list[Plane], dst: list[Plane], T: np.ndarray,
     return out
 
 
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
 def plane_pair_terms(ps: Plane, pd: Plane, T: np.ndarray):
     """Residual (3: tilt along pd's tangents, offset of ps's centroid from pd), its 6-column
     Jacobian in graph.INFORMATION_CONVENTION, and its 3x3 covariance (both planes' errors)."""
@@ -196,7 +206,7 @@ def plane_pair_terms(ps: Plane, pd: Plane, T: np.ndarray):
     B = pd.tangents
     e = np.array([B[0] @ n, B[1] @ n, pd.normal @ x + pd.d_mm])
     J = np.zeros((3, 6))
-    J[:2, :3] = -B @ _skew(n)  # d n = omega x n
+    J[:2, :3] = -B @ skew(n)  # d n = omega x n
     J[2, :3] = np.cross(x, pd.normal)  # d (n_d . x) = n_d . (omega x x + v)
     J[2, 3:] = pd.normal
     # errors of dst: its tilt moves both rows (the offset row through the lever from its
@@ -371,7 +381,7 @@ class Surfaces:
         g_c[3:] = A @ gi.sum(axis=0) * SURFACE_INFO_SCALE
         # about the origin: xi_c = (omega, v + omega x c), i.e. xi_c = M^-1 xi
         M = np.eye(6)
-        M[3:, :3] = _skew(c)
+        M[3:, :3] = skew(c)
         Mi = np.linalg.inv(M)
         return Mi.T @ info_c @ Mi, Mi.T @ g_c
 
@@ -381,9 +391,6 @@ def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_fl
                  ) -> PlaneFit:
     """Gauss-Newton on SE(3) over matched vertical faces, the two floors, free-form surfaces
     seen at the same instant and a weak prior, re-matching the faces after each step."""
-    from kinfuse.geometry import se3_exp as _exp
-    from kinfuse.geometry import se3_log as _log
-
     T = np.array(T_start, float)
     if surfaces is not None:
         surfaces.frozen = None  # re-chosen from this start
@@ -405,9 +412,9 @@ def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_fl
             e, J, C = plane_pair_terms(src_floor, dst_floor, T)
             Ci = np.linalg.inv(C)
             H, g = H + J.T @ Ci @ J, g + J.T @ Ci @ e
-        g = g + prior @ _log(T @ np.linalg.inv(T_start))
+        g = g + prior @ se3_log(T @ np.linalg.inv(T_start))
         step = -np.linalg.solve(H + prior, g)
-        T = _exp(step) @ T
+        T = se3_exp(step) @ T
         if np.degrees(np.abs(step[:3]).max()) < 1e-3 and np.abs(step[3:]).max() < 0.05:
             if surfaces is None or surfaces.frozen is not None:
                 break
@@ -417,7 +424,7 @@ def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_fl
     if surfaces is not None:
         Hs, gs = surfaces.terms(T)
         H, g = H + Hs, g + gs
-    T_faces = _exp(_truncated_solve(H, g)) @ T if H.any() else T.copy()
+    T_faces = se3_exp(_truncated_solve(H, g)) @ T if H.any() else T.copy()
     fit = PlaneFit(T, T_faces, H, matches, it,
                    (float(np.degrees(np.linalg.norm(step[:3]))), float(np.linalg.norm(step[3:]))))
     total = sum(p.n_points for p in src)
@@ -431,3 +438,186 @@ def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_fl
     if dst_floor is not None:
         fit.spread = horizontal_spread(H, dst_floor.normal)
     return fit
+
+
+# --- the pair's refinement: floors, faces and people -----------------------------------
+
+MIN_FITNESS = 0.05  # share of the source's face points on matched faces
+MAX_INLIER_RMSE_MM = 20.0
+MAX_MOVE_DEG = 4.0  # farther than this from the skeleton start is implausible
+MAX_MOVE_MM = 200.0
+CONVERGED_DEG = 0.01  # the last Gauss-Newton step must be smaller than this
+CONVERGED_MM = 0.3
+MIN_POINTS = 500
+MIN_PERSON_POINTS = 300  # with no shared face, the people must give at least this many pairs
+MIN_SPREAD = 0.15  # weaker horizontal direction / stronger the faces fix: below, say so
+MIN_FLOOR_TILT_DEG = 0.02  # a floor plane is never taken as better than this (measured: 0.02 rms)
+MIN_FLOOR_MM = 0.5  # ... and this (real depth has systematic errors of this order)
+FLOOR_TOLERANCE_DEG = 10.0  # a sensor's floor must be within this of the skeleton's up
+
+
+@dataclass
+class PlanesResult:
+    T: np.ndarray  # dst <- src, the refined transform (or the start when rejected)
+    accepted: bool
+    T_fit: np.ndarray | None = None  # what the refinement reached, accepted or not
+    fitness: float = 0.0
+    inlier_rmse_mm: float = float("nan")
+    src_points: int = 0
+    dst_points: int = 0
+    frames: int = 0
+    moved_deg: float = 0.0
+    moved_mm: float = 0.0
+    floor_aligned: bool = False
+    reason: str = ""
+    spread: float = 0.0  # weaker / stronger horizontal face direction seen by both
+    note: str = ""  # accepted, with a caveat
+    scales: list = field(default_factory=list)
+    # the vertical faces' own measurement for the pose graph: T_faces with its 6x6 information
+    # (graph.INFORMATION_CONVENTION)
+    information: np.ndarray | None = None
+    T_faces: np.ndarray | None = None
+    faces: int = 0  # vertical faces matched
+    person_points: int = 0  # points of people seen by both at once that were used
+
+
+def floor_plane(points: np.ndarray, up_hint: np.ndarray):
+    """(unit up normal, d) of the floor in a sensor's static depth, or None."""
+    obs = floor_observation("", points, up_hint)
+    return None if obs is None else (obs.normal, obs.d_mm)
+
+
+def floor_observation(sensor: str, points: np.ndarray, up_hint: np.ndarray):
+    """The floor plane of a sensor's static depth with its uncertainty (a pose-graph floor
+    factor, graph.FloorObservation), or None."""
+    from kinfuse.calibrate.world import ransac_plane
+
+    found = ransac_plane(points, up_hint)
+    if found is None or found[2].sum() < 1000:
+        return None
+    P = np.asarray(points, float)
+    # depth noise grows with the square of the distance: far floor points weigh less, and
+    # each point is an inlier within 3 of its own sigmas (the foot of a wall or box, within
+    # the RANSAC band, tilts an unweighted fit by a few hundredths of a degree)
+    sigma = 1.5 + 1.5 * (np.linalg.norm(P, axis=1) / 1000.0) ** 2
+    n, d = found[0], found[1]
+    inl = found[2]
+    for _ in range(3):
+        pl = Plane.from_points(P[inl], n, sensor, weights=1.0 / sigma[inl] ** 2)
+        n, d = pl.normal, pl.d_mm
+        scale = np.sqrt(np.mean(((P[inl] @ n + d) / sigma[inl]) ** 2))
+        inl = np.abs(P @ n + d) < np.maximum(3.0 * scale * sigma, 2.0)
+        if inl.sum() < 1000:
+            return None
+    return Plane.from_points(P[inl], n, sensor, min_tilt_deg=MIN_FLOOR_TILT_DEG,
+                             min_offset_mm=MIN_FLOOR_MM, weights=1.0 / sigma[inl] ** 2)
+
+
+def align_floors(T: np.ndarray, src_floor, dst_floor) -> np.ndarray:
+    """T corrected so that src's floor lands exactly on dst's (the smallest rotation that
+    brings the normals together, about the point under the source, then the height)."""
+    from scipy.spatial.transform import Rotation
+
+    n_s = T[:3, :3] @ src_floor[0]
+    n_d = dst_floor[0]
+    axis = np.cross(n_s, n_d)
+    angle = np.arctan2(np.linalg.norm(axis), n_s @ n_d)
+    Rc = Rotation.from_rotvec(axis / max(np.linalg.norm(axis), 1e-12) * angle).as_matrix()
+    pivot = T[:3, 3]  # the source sensor's centre: keep it in place while tilting
+    T1 = make_transform(Rc @ T[:3, :3], Rc @ (T[:3, 3] - pivot) + pivot)
+    # src floor in dst: n_d . p + d' = 0 with d' = d_s - n_d . t (rotation maps n_s to n_d)
+    d_prime = src_floor[1] - n_d @ T1[:3, 3]
+    T1[:3, 3] += (d_prime - dst_floor[1]) * n_d
+    return T1
+
+
+def as_plane(floor, sensor: str = ""):
+    """A floor given as planes.Plane or as an (up normal, d) pair (then with the default
+    floor uncertainty)."""
+    if floor is None or isinstance(floor, Plane):
+        return floor
+    n, d = np.asarray(floor[0], float), float(floor[1])
+    tilt = np.eye(2) * np.radians(MIN_FLOOR_TILT_DEG) ** 2
+    return Plane(n, d, -d * n, tangents(n), tilt, MIN_FLOOR_MM, 0, float("nan"), sensor)
+
+
+def refine_planes(src_pts: np.ndarray, dst_pts: np.ndarray, T_start: np.ndarray,
+                  src_floor=None, dst_floor=None,
+                  src_planes=None, dst_planes=None, src_person=None, dst_person=None,
+                  surfaces=None) -> PlanesResult:
+    """Refine `T_start` (dst <- src) on the two static clouds (see the module docstring).
+
+    src_floor/dst_floor: each sensor's floor (planes.Plane or (up normal, d)) or None;
+    src_planes/dst_planes: their vertical faces (planes.vertical_planes; found in the clouds
+    when not given); src_person/dst_person: points of people both saw at the same instants
+    (or `surfaces`, a Surfaces built from them earlier).
+    """
+    T_start = np.array(T_start, dtype=float)
+    if len(src_pts) < MIN_POINTS or len(dst_pts) < MIN_POINTS:
+        return PlanesResult(T_start, False, src_points=len(src_pts), dst_points=len(dst_pts),
+                            reason=f"too few depth points near the person ({len(src_pts)} and "
+                                f"{len(dst_pts)}, need {MIN_POINTS})")
+    src_floor, dst_floor = as_plane(src_floor), as_plane(dst_floor)
+    floors = src_floor is not None and dst_floor is not None
+    if floors:
+        tilt = np.degrees(np.arccos(np.clip((T_start[:3, :3] @ src_floor.normal)
+                                            @ dst_floor.normal, -1, 1)))
+        floors = tilt <= FLOOR_TOLERANCE_DEG
+    if not floors:
+        return PlanesResult(T_start, False, T_start.copy(),
+                            reason="no common floor in the two sensors' depth to align on")
+    if src_planes is None:
+        src_planes = vertical_planes(src_pts, src_floor.normal)
+    if dst_planes is None:
+        dst_planes = vertical_planes(dst_pts, dst_floor.normal)
+    T_floor = align_floors(T_start, (src_floor.normal, src_floor.d_mm),
+                           (dst_floor.normal, dst_floor.d_mm))
+    if (surfaces is None and src_person is not None and dst_person is not None
+            and len(src_person) and len(dst_person)):
+        surfaces = Surfaces(src_person, dst_person)
+    fit = align_planes(src_planes, dst_planes, T_floor, src_floor, dst_floor,
+                       surfaces=surfaces)
+    res = PlanesResult(fit.T, True, fit.T.copy(), fit.fitness, fit.rmse_mm, fit.src_points,
+                       sum(p.n_points for p in dst_planes), floor_aligned=True,
+                       information=fit.information, spread=fit.spread)
+    res.T_faces = fit.T_faces
+    res.faces = len(fit.matches)
+    last_deg, last_mm = fit.last_step
+    converged = last_deg <= CONVERGED_DEG and last_mm <= CONVERGED_MM
+    reason = None
+    res.person_points = surfaces.n_used if surfaces is not None else 0
+    if not fit.matches and res.person_points < MIN_PERSON_POINTS:
+        reason = ("no vertical face (wall, box side) seen by both; put a few boxes where both "
+                  "sensors see them")
+    res = _judge(res, T_start, converged, last_deg, last_mm, 1.0 if reason is None else 0.0,
+                 fit.rmse_mm, reason)
+    if res.accepted and fit.spread < MIN_SPREAD:
+        res.note = ("the faces both sensors see all face one way: the position along them "
+                    "rests on the skeletons and on people both saw at once; objects with faces "
+                    "at different angles help")
+    if not res.accepted:
+        res.T = T_floor  # the floor alignment alone: roll, pitch and height from depth
+        res.information = None
+    return res
+
+
+def _judge(res, T_start, converged, last_deg, last_mm, fitness, rmse, reason):
+    res.moved_deg, res.moved_mm = transform_error(res.T, T_start)
+    if reason:
+        res.reason = reason
+    elif not np.all(np.isfinite(res.T)):
+        res.reason = "the plane fit diverged (non-finite transform)"
+    elif not converged:
+        res.reason = (f"the plane fit did not converge (last step still moved {last_deg:.3f} deg, "
+                      f"{last_mm:.2f} mm)")
+    elif fitness < MIN_FITNESS:
+        res.reason = f"too little overlap between the clouds (fitness {fitness:.2f} < {MIN_FITNESS})"
+    elif not rmse <= MAX_INLIER_RMSE_MM:
+        res.reason = f"inlier RMSE {rmse:.1f} mm > {MAX_INLIER_RMSE_MM:.0f} mm"
+    elif res.moved_deg > MAX_MOVE_DEG or res.moved_mm > MAX_MOVE_MM:
+        res.reason = (f"the plane fit moved implausibly far from the skeleton result "
+                      f"({res.moved_deg:.1f} deg, {res.moved_mm:.0f} mm)")
+    if res.reason:
+        res.accepted = False
+        res.T = np.array(T_start, dtype=float)
+    return res

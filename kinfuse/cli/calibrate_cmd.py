@@ -116,7 +116,8 @@ def register(app: typer.Typer) -> None:
         method: str = typer.Option(
             "auto", "--method", "-m", metavar="NAME",
             help="auto (icp when every sensor has depth, else skeleton), skeleton, "
-            "skeleton-average, icp, checkerboard or manual."),
+            "skeleton-average, icp (the paper's: ICP on the depth around the person), planes "
+            "(floor + planar faces matched across sensors), checkerboard or manual."),
         reference: str = typer.Option(None, "--reference", "-r", metavar="SENSOR",
                                       help="Sensor that anchors the world (default: the first)."),
         world: str = typer.Option("floor", "--world", metavar="FRAME",
@@ -138,7 +139,6 @@ def register(app: typer.Typer) -> None:
         square_mm: float = typer.Option(None, "--square-mm", metavar="MM",
                                         help="Checkerboard square size.",
                                         rich_help_panel=BOARD_PANEL),
-        icp_backend: str = typer.Option("kinfuse", "--icp-backend", hidden=True),
     ):
         """Calibrate the sensors into one world frame and write extrinsics.json.
 
@@ -159,8 +159,7 @@ def register(app: typer.Typer) -> None:
                                body=_pairs("--body", body, single_ok=True), report=report,
                                progress=update, output=output,
                                time_offsets=_pairs("--time-offset", time_offset),
-                               board=_board(board), square_mm=square_mm,
-                               icp_backend=icp_backend)
+                               board=_board(board), square_mm=square_mm)
         render(result)
         console.info(f"wrote {output}" + (f" and {report}" if report else "")
                      + f" in {result.seconds:.1f} s")
