@@ -25,7 +25,7 @@ def _scenes(quick: bool) -> list[str]:
 
     # depth-realism scenes of the simulator, when present (names containing "tof")
     extra = [s for s in KNOWN if "tof" in s]
-    return ["paper"] if quick else list(SCENES) + extra[:1]
+    return list(SCENES) + (extra[:1] if quick else extra)
 
 
 def run(quick: bool = False) -> list[dict]:
