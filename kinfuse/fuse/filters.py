@@ -49,11 +49,19 @@ def filter_codes(pelvis, conf, min_d2, max_d2, min_joints) -> np.ndarray | None:
     decided in a few array operations)."""
     if not len(pelvis):
         return None
-    d2 = np.einsum("ni,ni->n", pelvis, pelvis)
-    n_conf = np.count_nonzero(conf, axis=1)
-    if d2.min() >= min_d2 and d2.max() <= max_d2 and n_conf.min() >= min_joints:
+    d2 = np.square(pelvis) @ _ONES3  # (few calls: each costs about a microsecond)
+    if min_joints <= 0:
+        weak = np.zeros(len(pelvis), bool)
+    elif min_joints == 1:
+        weak = ~conf.any(1)
+    else:
+        weak = np.count_nonzero(conf, axis=1) < min_joints
+    if d2.min() >= min_d2 and d2.max() <= max_d2 and not weak.any():
         return None
-    return np.where(d2 < min_d2, 1, np.where(d2 > max_d2, 2, np.where(n_conf < min_joints, 4, 0)))
+    return np.where(d2 < min_d2, 1, np.where(d2 > max_d2, 2, np.where(weak, 4, 0)))
+
+
+_ONES3 = np.ones(3)
 
 
 class BodyFilter:

@@ -46,6 +46,7 @@ _BIG = 1e9
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 _LOW = int(Confidence.LOW)
+_ONES3 = np.ones(3)
 
 
 class Track:
@@ -79,13 +80,19 @@ def body_costs(pred, rows, X, C, joints, mirrored, min_conf=_LOW):
     body X[n] over `joints` confident (C >= min_conf) in the body, with the body as reported
     (d, joints against joints) and mirrored (dm, joints against mirrored); NaN where fewer
     than 2 joints are confident."""
-    K = len(joints)
-    P = pred[rows[:, None], joints]  # (N, K, 3)
-    ok = C[:, joints] >= min_conf
-    k = np.count_nonzero(ok, axis=1)
+    # A few bodies: every numpy call costs about a microsecond whatever its size, so few calls
+    # (take, not fancy indexing; sums over x, y, z as a product with ones).
+    K, N = len(joints), len(X)
+    P = pred.take(rows, 0).take(joints, 1)  # (N, K, 3)
+    ok = C.take(joints, 1) >= min_conf
+    k = ok.sum(1)
     # both labellings in one pass: (N, 2, K, 3) against the prediction
-    diff = X[:, np.concatenate((joints, mirrored))].reshape(len(X), 2, K, 3) - P[:, None]
-    d = np.einsum("nmk,nk->nm", np.sqrt(np.einsum("nmki,nmki->nmk", diff, diff)), ok)
+    diff = X.take(np.concatenate((joints, mirrored)), 1).reshape(N, 2, K, 3)
+    diff -= P[:, None]
+    diff *= diff
+    dist = np.sqrt(diff @ _ONES3)  # (N, 2, K)
+    dist *= ok[:, None]
+    d = dist.sum(2)
     d *= np.where(k >= 2, 1.0 / np.maximum(k, 1), np.nan)[:, None]
     return d[:, 0], d[:, 1]
 
@@ -99,9 +106,11 @@ def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf,
         if not len(g):
             return
         rows, P, C = rows[g], P[g], C[g]
-    dt = t - seen[rows]
-    v = 0.7 * vel[rows] + (P[:, pelvis] - pos[rows, pelvis]) * (0.3 / np.maximum(dt, 1))[:, None]
-    s2 = np.einsum("ni,ni->n", v, v)
+    dt = t - seen.take(rows)
+    v = P[:, pelvis] - pos[rows, pelvis]
+    v *= (0.3 / np.maximum(dt, 1))[:, None]
+    v += 0.7 * vel.take(rows, 0)
+    s2 = np.square(v) @ _ONES3
     if s2.max() > max_speed * max_speed:
         fast = s2 > max_speed * max_speed
         v[fast] *= (max_speed / np.sqrt(s2[fast]))[:, None]
@@ -117,8 +126,9 @@ def any_close(P, joint, gate_mm) -> bool:
     """Whether two of the skeletons P (G, J, 3) have `joint` closer than gate_mm."""
     x = P[:, joint]
     diff = x[:, None] - x[None]
+    diff *= diff
     # every skeleton is at distance 0 from itself: more than G close pairs means two people
-    return np.count_nonzero(np.einsum("abi,abi->ab", diff, diff) < gate_mm * gate_mm) > len(x)
+    return np.count_nonzero(diff @ _ONES3 < gate_mm * gate_mm) > len(x)
 
 
 def track_flips(members, d, dm, has_ref, ratio, min_gain_mm):
@@ -127,6 +137,13 @@ def track_flips(members, d, dm, has_ref, ratio, min_gain_mm):
     dm < d - min_gain_mm; NaN: not measured, not flipped). Returns the flipped members
     (P, S), agree (P,) (two or more members and none flipped) and how many groups have no
     reference and two or more members."""
+    if members.min() >= 0:  # no padding (the common frame): every group has S members
+        flipped = dm.take(members) < np.minimum(ratio * d.take(members),
+                                                 d.take(members) - min_gain_mm)
+        flipped &= has_ref[:, None]
+        if members.shape[1] < 2:
+            return flipped, np.zeros(len(members), bool), 0
+        return flipped, has_ref & ~flipped.any(1), len(has_ref) - int(np.count_nonzero(has_ref))
     valid = members >= 0
     dn, dmn = d[members], dm[members]  # padding (-1) reads the last body: masked below
     flipped = dmn < np.minimum(ratio * dn, dn - min_gain_mm)
