@@ -3,10 +3,14 @@ around the reference person) and `--method planes` (floor + matched planar faces
 at once), from the same skeleton start, against the simulator's truth; and which of them
 `--method auto` should be (the reasons go to RESULTS.md as notes).
 
-Scenes (kinfuse.record.sim): paper (the paper's set-up, boxes in line near the person), walk
-(one person walking, a single box, poor overlap), and, when the simulator has them, the
-depth-realism scenes (multipath, flying pixels, non-planar objects). One seed each: ~90 s.
-Errors are of the non-reference sensor's pose relative to the reference (worst sensor).
+Scenes (kinfuse.record.sim): paper (the paper's set-up, boxes in line near the person) and
+exercise (the rig of issue 9's real recordings: one person exercising in place, furniture that
+is not all planar, and the simulator's time-of-flight depth model where it has one: multipath,
+mixed flying pixels); the full run adds walk (one person walking, one box: poor overlap) and
+standing. One seed, 20 s at 1 depth frame/s each. Errors are of the non-reference sensor's
+pose relative to the reference (worst sensor). On paper, also the ICP objective (fitness, inlier
+RMSE of its own clouds) at the true pose and at ICP's result: a result that scores better than
+the truth means the objective itself is biased, which no further iteration fixes.
 """
 
 from __future__ import annotations
@@ -17,23 +21,34 @@ from benchmarks.bench_calibrate import _errors, _inputs, _row
 from kinfuse.calibrate import calibrate
 
 METHODS = ("skeleton", "icp", "planes")
-SCENES = ("paper", "walk")
+QUICK_SCENES = ("paper", "exercise")
+FULL_SCENES = ("paper", "exercise", "walk", "standing")
 
 
-def _scenes(quick: bool) -> list[str]:
-    from kinfuse.record.sim import SCENES as KNOWN
+def _objective(sim) -> dict:
+    """ICP's own fitness / inlier RMSE on the pair's clouds at the truth and at its result."""
+    from kinfuse.calibrate import api, icp
+    from kinfuse.calibrate.associate import associate
+    from kinfuse.calibrate.skeleton import estimate_skeleton
+    from kinfuse.geometry import invert_transform
 
-    # depth-realism scenes of the simulator, when present (names containing "tof")
-    extra = [s for s in KNOWN if "tof" in s]
-    return list(SCENES) + (extra[:1] if quick else extra)
+    sin = {i.sensor: i for i in _inputs(sim, depth=True)}
+    dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
+    corr = associate(sin[src].bodies, sin[dst].bodies)
+    est = estimate_skeleton(corr, sin[dst].bodies.joint_set)
+    clouds = api._load_clouds(sin, {(src, dst): corr}, lambda *a, **k: None)
+    res = icp.refine_icp(clouds[src], clouds[dst], est.T)
+    sp, dp, *_ = icp.pair_clouds(clouds[src], clouds[dst])
+    truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+    return {"truth": icp.evaluate(sp, dp, truth), "result": icp.evaluate(sp, dp, res.T_icp)}
 
 
 def run(quick: bool = False) -> list[dict]:
     from kinfuse.record.sim.simulate import simulate
 
     rows, table = [], {}
-    for scene in _scenes(quick):
-        sim = simulate(scene, seed=1, seconds=20.0, depth=True, depth_fps=2.0)
+    for scene in QUICK_SCENES if quick else FULL_SCENES:
+        sim = simulate(scene, seed=1, seconds=20.0, depth=True, depth_fps=1.0)
         inputs = _inputs(sim, depth=True)
         for method in METHODS:
             t0 = time.perf_counter()
@@ -49,6 +64,13 @@ def run(quick: bool = False) -> list[dict]:
                 _row(f"{scene}, {method}: translation error", trans, "mm", digits=1),
                 _row(f"{scene}, {method}: time", dt, "s", digits=2),
             ]
+        if scene == "paper":
+            obj = _objective(sim)
+            (ft, rt), (fr, rr) = obj["truth"], obj["result"]
+            rows.append(_row("paper, icp objective: inlier RMSE at its result - at the truth",
+                             rr - rt, "mm", digits=2,
+                             note=f"paper icp objective (fitness, inlier RMSE mm): at the truth "
+                                  f"{ft:.3f}, {rt:.2f}; at ICP's result {fr:.3f}, {rr:.2f}"))
     rows.append(_choice(table))
     return rows
 

@@ -71,7 +71,9 @@ def test_cli_calibrates_a_recorded_session_directory(tmp_path):
     assert res.exit_code == 0, res.output
     ext = read_extrinsics(out)
     assert set(ext.sensors) == {"sensor0", "sensor1"}
-    assert ext.diagnostics["sensor1"]["method"] == "icp"  # the MKVs' depth was used
+    from kinfuse.calibrate.api import AUTO_DEPTH_METHOD
+
+    assert ext.diagnostics["sensor1"]["method"] == AUTO_DEPTH_METHOD  # the MKVs' depth was used
     assert ext.diagnostics["sensor1"]["icp_frames"] >= 4
     truth = read_extrinsics(session / "truth" / "extrinsics.json")
     rot, trans = transform_error(ext.pose("sensor1"),

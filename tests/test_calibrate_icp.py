@@ -15,7 +15,7 @@ from test_calibrate_synth import (
 )
 
 from kinfuse.calibrate import calibrate
-from kinfuse.calibrate.api import relative_to_reference
+from kinfuse.calibrate.api import AUTO_DEPTH_METHOD, relative_to_reference
 from kinfuse.calibrate.clouds import static_depth, trim_depth_edges
 from kinfuse.calibrate.planes import align_floors, refine_planes
 from kinfuse.errors import CalibrationError, FormatError, UsageError
@@ -262,7 +262,7 @@ def test_static_depth_removes_the_moving_person_and_noise():
     assert np.percentile(err, 99) < 60  # and no person left standing in it
 
 
-def test_calibrate_from_mkv_files_groups_by_stem_and_uses_icp(tmp_path, scene):
+def test_calibrate_from_mkv_files_groups_by_stem_and_uses_depth(tmp_path, scene):
     from test_calibrate_synth import DATA
 
     from kinfuse.io.mkv_writer import MkvWriter
@@ -278,7 +278,7 @@ def test_calibrate_from_mkv_files_groups_by_stem_and_uses_icp(tmp_path, scene):
     paths = sorted(tmp_path.glob("*.mkv")) + sorted(tmp_path.glob("*.bodies.jsonl"))
     out = tmp_path / "extrinsics.json"
     r = calibrate(paths, output=out)
-    assert r.method == "icp" and out.exists()
+    assert r.method == AUTO_DEPTH_METHOD and out.exists()
     assert set(r.sensors) == {"k0", "k1"}
     assert r.floor["source"] == "depth"  # no IMU in these MKVs: up from the spines, floor by RANSAC
     W = r.extrinsics.pose("k0")
@@ -366,6 +366,6 @@ def test_calibrate_from_a_capture_mcap(tmp_path, scene):
             for ts, depth in inp.depth.frames():
                 w.write_depth(inp.sensor, ts, depth)
     r = calibrate([path], world="sensor")
-    assert r.method == "icp" and set(r.sensors) == {"k0", "k1"}
+    assert r.method == AUTO_DEPTH_METHOD and set(r.sensors) == {"k0", "k1"}
     rot, trans = transform_error(relative_to_reference(r, "k1"), _truth(poses))
     assert rot < 0.1 and trans < 5

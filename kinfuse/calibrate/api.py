@@ -39,8 +39,14 @@ from kinfuse.skeleton import Confidence
 METHODS = ("auto", "skeleton", "skeleton-average", "icp", "planes", "checkerboard", "manual")
 WORLDS = ("floor", "sensor")
 # What `auto` runs when every sensor has depth: the refinement benchmarks/bench_icp.py found no
-# worse on every scene it measured (the figures and reasons: benchmarks/RESULTS.md).
-AUTO_DEPTH_METHOD = "icp"
+# worse on every scene it measured (figures: benchmarks/RESULTS.md). planes, because on the
+# simulated rigs the paper's ICP stayed at the skeleton's accuracy or was refused (walk), while
+# planes cut the translation error several times: nearest-point pairs on a body seen from two
+# sides and on ~15 mm/frame depth noise at 3 m pull ICP off the truth (its objective is lower at
+# its own result than at the true pose), and floor + faces in line leave it a direction to
+# slide along; matched infinite planes and their covariances do not depend on seeing the same
+# patch. ICP stays selectable (`--method icp`), and wins on clean, low-noise depth (tests).
+AUTO_DEPTH_METHOD = "planes"
 DEPTH_STRIDE = 2  # every other row and column: 4x fewer points, still ~5 mm spacing at 3 m
 MAX_DEPTH_FRAMES = 40  # per sensor; spread over the recording
 MIN_DEPTH_GAP_USEC = 200_000
@@ -57,7 +63,8 @@ def calibrate(inputs, method: str = "auto", reference: str | None = None, world:
     inputs: paths (body streams, MKV recordings, capture MCAPs, or session directories written
     by `kinfuse record`; grouped by sensor, see kinfuse.calibrate.sources) or already built
     SensorInput objects; for `manual`, one poses file.
-    method: auto (icp when every sensor has depth, else skeleton) | skeleton | skeleton-average |
+    method: auto (AUTO_DEPTH_METHOD when every sensor has depth, else skeleton) | skeleton |
+    skeleton-average |
     icp (the paper's ICP on depth cropped around the person, calibrate/icp.py) | planes
     (kinfuse's floor + matched planar faces, calibrate/planes.py) | checkerboard | manual. reference: the sensor whose frame anchors the world (default:
     the first sensor given). world: floor (z up, origin on the floor under the reference) or

@@ -115,7 +115,7 @@ def register(app: typer.Typer) -> None:
                                     help="Extrinsics JSON to write."),
         method: str = typer.Option(
             "auto", "--method", "-m", metavar="NAME",
-            help="auto (icp when every sensor has depth, else skeleton), skeleton, "
+            help="auto (planes when every sensor has depth, else skeleton), skeleton, "
             "skeleton-average, icp (the paper's: ICP on the depth around the person), planes "
             "(floor + planar faces matched across sensors), checkerboard or manual."),
         reference: str = typer.Option(None, "--reference", "-r", metavar="SENSOR",
@@ -142,8 +142,8 @@ def register(app: typer.Typer) -> None:
     ):
         """Calibrate the sensors into one world frame and write extrinsics.json.
 
-        On a recorded session: ICP on every sensor's depth (started from the skeletons) when
-        each MKV has depth, else the skeletons alone. Nothing is written when calibration fails;
+        On a recorded session: the skeletons refined on every sensor's depth (planes; the
+        paper's ICP with --method icp) when each MKV has depth, else the skeletons alone. Nothing is written when calibration fails;
         the error says what to record instead.
 
         \b
