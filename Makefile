@@ -28,6 +28,11 @@ $(STAMP): pyproject.toml | system-deps
 test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider
 
+# The long fuzz run: 350 seeded cases per reader and per subcommand (15 targets, 5,250 cases)
+# through the CLI in process; `make test` runs a slice of it (tests/test_fuzz_cli.py).
+fuzz: $(STAMP)
+	$(PY) -m tests.fuzz.run 350
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check kinfuse tests benchmarks
 	$(VENV)/bin/lint-imports

@@ -27,7 +27,6 @@ instant) and per person seen by at least one sensor:
 
 from __future__ import annotations
 
-import json
 import math
 import operator
 import re
@@ -41,6 +40,7 @@ from kinfuse.geometry import apply_transform, invert_transform
 from kinfuse.io import open_stream
 from kinfuse.io.extrinsics import read_extrinsics
 from kinfuse.io.fused import FusedReader
+from kinfuse.io.session_doc import read_session
 from kinfuse.io.truth import TruthReader
 from kinfuse.skeleton import Confidence
 
@@ -131,26 +131,14 @@ def session_files(session_dir) -> dict:
     d = Path(session_dir)
     if not d.is_dir():
         raise FormatError(d, None, "not a session directory")
-    doc = {}
-    if (d / "session.json").exists():
-        try:
-            doc = json.loads((d / "session.json").read_text())
-        except ValueError as e:
-            raise FormatError(d / "session.json", None, f"not valid JSON ({e})") from None
-    truth = doc.get("truth") or {}
-    people = d / truth.get("people", "truth/people.jsonl")
-    extrinsics = d / truth.get("extrinsics", "truth/extrinsics.json")
-    if not people.exists():
+    session = read_session(d)
+    truth = session.truth if session else {}
+    people = truth.get("people", d / "truth" / "people.jsonl")
+    extrinsics = truth.get("extrinsics", d / "truth" / "extrinsics.json")
+    if not people.is_file():
         raise FormatError(d, None, f"no ground truth ({people.relative_to(d)} missing): "
                                    "is this a simulated session?")
-    streams = {}
-    bodies = doc.get("bodies")
-    if isinstance(bodies, dict):
-        streams = {s: d / p for s, p in bodies.items()}
-    else:
-        for sensor in doc.get("sensors", []):
-            if isinstance(sensor, dict) and sensor.get("bodies"):
-                streams[str(sensor.get("id"))] = d / sensor["bodies"]
+    streams = {s.id: s.bodies for s in session.sensors if s.bodies} if session else {}
     if not streams:
         streams = {p.name.split(".", 1)[0]: p for p in sorted(d.glob("*.bodies.jsonl"))}
     return {"people": people, "extrinsics": extrinsics, "streams": streams}

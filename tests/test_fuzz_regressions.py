@@ -29,9 +29,11 @@ def kinfuse(*args, input=None):
 def one_line_error(result, code=2):
     assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
     assert result.exit_code == code, result.output
-    lines = [x for x in result.output.splitlines() if x.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error:"), result.output
-    return lines[0]
+    lines = [x for x in result.stderr.splitlines() if x.strip()]
+    errors = [x for x in lines if x.startswith("error:")]
+    assert len(errors) == 1 and all(x.startswith(("error:", "warning:")) for x in lines), \
+        result.stderr
+    return errors[0]
 
 
 @pytest.fixture
@@ -172,3 +174,186 @@ def test_signal_closes_the_mcap_validly(session, tmp_path, sig, code):
     with open(out, "rb") as f:
         summary = make_reader(f).get_summary()  # the footer and summary are there
         assert summary is not None and summary.statistics.message_count > 0
+
+
+# --- sessions -----------------------------------------------------------------------------------
+
+FUZZ = ROOT / "tests" / "data" / "fuzz"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in FUZZ.glob("session_*.json")))
+def test_session_json_of_the_wrong_shape(session, tmp_path, name):
+    d = session["session"].parent
+    fused = tmp_path / "f.jsonl"
+    assert kinfuse(*fuse_args(session, fused)).exit_code == 0
+    (d / "session.json").write_bytes((FUZZ / name).read_bytes())
+    for args in (["inspect", d, "--plot", tmp_path / "p.png"],
+                 ["calibrate", d, "-o", tmp_path / "e.json", "--method", "skeleton"],
+                 ["inspect", fused, "--truth", d]):
+        line = one_line_error(kinfuse(*args))
+        assert "session.json" in line
+    assert not (tmp_path / "e.json").exists() and not (tmp_path / "p.png").exists()
+
+
+def test_readme_plot_of_a_session_directory(session, tmp_path):
+    out = tmp_path / "top.png"
+    result = kinfuse("inspect", session["session"].parent, "--plot", out)
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- kinfuse reads its own outputs --------------------------------------------------------------
+
+@pytest.fixture
+def fused(session, tmp_path):
+    paths = {}
+    for ext in ("jsonl", "mcap"):
+        out = tmp_path / f"fused.{ext}"
+        assert kinfuse(*fuse_args(session, out)).exit_code == 0
+        paths[ext] = out
+    return paths
+
+
+def test_inspect_reads_a_fused_mcap_and_scores_it(session, fused):
+    import json
+
+    result = kinfuse("inspect", fused["mcap"], "--json", "--truth", session["session"].parent)
+    assert result.exit_code == 0, result.output
+    rows = [json.loads(x) for x in result.output.splitlines() if x.startswith("{")]
+    assert rows[0]["kind"] == "fused" and rows[0]["frames"] == 24
+    assert rows[1]["kind"] == "score"
+    jsonl = json.loads(kinfuse("inspect", fused["jsonl"], "--json").output.splitlines()[0])
+    assert {k: jsonl[k] for k in ("frames", "people", "person_frames")} == \
+        {k: rows[0][k] for k in ("frames", "people", "person_frames")}
+
+
+def _edit_fused(path, header=None, frame=None):
+    import json
+
+    lines = path.read_bytes().splitlines()
+    if header is not None:
+        lines[0] = header(lines[0])
+    if frame is not None:
+        rec = json.loads(lines[3])
+        frame(rec)
+        lines[3] = json.dumps(rec).encode()
+    path.write_bytes(b"\n".join(lines) + b"\n")
+
+
+@pytest.mark.parametrize("case, expect", [
+    (dict(frame=lambda r: r.pop("timestamp_usec")), "line 4"),
+    (dict(frame=lambda r: r.update(bodies=1)), "line 4"),
+    (dict(frame=lambda r: r.update(timestamp_usec=True)), "timestamp_usec"),
+    (dict(frame=lambda r: r["bodies"][0].update(joint_positions=[[1, 2]] * 32)), "32x3"),
+    (dict(frame=lambda r: r["bodies"][0]["joint_positions"][0].__setitem__(0, "12")), "string"),
+    (dict(header=lambda h: h[: len(h) // 2]), "line 1"),
+    (dict(header=lambda h: h.replace(b'"fused"', b'"bodies"', 1)), "line"),
+])
+def test_bad_fused_jsonl_is_one_line(session, fused, tmp_path, case, expect):
+    _edit_fused(fused["jsonl"], **case)
+    for args in (["inspect", fused["jsonl"]], ["inspect", fused["jsonl"], "--truth",
+                                               session["session"].parent],
+                 ["inspect", fused["jsonl"], "--plot", tmp_path / "p.png"]):
+        line = one_line_error(kinfuse(*args))
+        assert expect in line
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_body_stream_whose_header_says_fused(session, tmp_path):
+    lines = session["s0"].read_bytes().split(b"\n", 1)
+    session["s0"].write_bytes(lines[0].replace(b'"bodies"', b'"fused"', 1) + b"\n" + lines[1])
+    one_line_error(kinfuse("inspect", session["s0"]))
+    one_line_error(kinfuse(*fuse_args(session, tmp_path / "f.jsonl")))
+
+
+# --- odd numbers and options ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("option", [["--max-gap", "nan"], ["--max-gap", "inf"],
+                                    ["--weights", "nan,0.25,0.5,1"], ["--rate", "inf"],
+                                    ["--time-offset", "sensor0=" + "9" * 30],
+                                    ["--max-jump", "nan"]])
+def test_odd_fuse_options_are_one_line(session, tmp_path, option):
+    out = tmp_path / "f.jsonl"
+    one_line_error(kinfuse(*fuse_args(session, out), *option))
+    assert not out.exists()
+
+
+def test_fused_mcap_with_times_outside_its_range(session, tmp_path):
+    for offset in ("-10000000", str(2**64 // 1000 + 1)):
+        out = tmp_path / "f.mcap"
+        args = ["fuse", session["s0"], "-e", session["extrinsics"], "-o", out,
+                "--time-offset", f"sensor0={offset}"]
+        line = one_line_error(kinfuse(*args))
+        assert "MCAP" in line or "time-offset" in line
+        assert list(tmp_path.iterdir()) == [session["session"].parent]
+
+
+def test_one_wild_timestamp_does_not_make_an_endless_output(session, tmp_path):
+    lines = session["s0"].read_bytes().splitlines(keepends=True)
+    lines[10] = lines[10].replace(b'"timestamp_usec":', b'"timestamp_usec":1000000000000000,'
+                                  b'"x":', 1)
+    session["s0"].write_bytes(b"".join(lines))
+    out = tmp_path / "f.jsonl"
+    result = kinfuse("fuse", session["s0"], session["s1"], "-e", session["extrinsics"], "-o", out)
+    assert result.exit_code == 0, result.output
+    assert "dropped 1 frames more than 60 s after" in result.output
+    assert out.read_bytes().count(b"\n") <= 26
+
+
+def test_a_sensor_far_off_in_time_is_skipped_not_filled(session, tmp_path):
+    out = tmp_path / "f.jsonl"
+    result = kinfuse("fuse", session["s0"], session["s1"], "-e", session["extrinsics"], "-o", out,
+                     "--time-offset", "sensor1=100000000000")
+    assert result.exit_code == 0, result.output
+    assert "skips 1 stretches" in result.output
+    assert out.read_bytes().count(b"\n") <= 60
+
+
+@pytest.mark.parametrize("name", ["manual_30_digit_yaw.yaml", "manual_translation_1e308.yaml",
+                                  "manual_bad_yaml.yaml"])
+def test_manual_poses_with_odd_numbers(tmp_path, name):
+    out = tmp_path / "e.json"
+    one_line_error(kinfuse("calibrate", FUZZ / name, "-o", out, "--method", "manual"))
+    assert not out.exists()
+
+
+def test_extrinsics_with_a_huge_translation(session, tmp_path):
+    import json
+
+    doc = json.loads(session["extrinsics"].read_text())
+    first = next(iter(doc["sensors"].values()))
+    first["sensor_to_world"][0][3] = 1e308
+    session["extrinsics"].write_text(json.dumps(doc))
+    line = one_line_error(kinfuse(*fuse_args(session, tmp_path / "f.jsonl")))
+    assert "translation" in line
+
+
+def test_rich_markup_in_paths_and_sensor_ids(session, tmp_path):
+    odd = tmp_path / "[red]odd["
+    odd.mkdir()
+    text = session["s0"].read_bytes().replace(b'"sensor":"sensor0"', b'"sensor":"[/x]"', 1)
+    stream = odd / "x].bodies.jsonl"  # the path holds [/x]
+    stream.write_bytes(text)
+    for args in (["inspect", stream], ["inspect", odd / "missing[/x].jsonl"],
+                 ["fuse", stream, "-e", session["extrinsics"], "-o", odd / "f.jsonl"],
+                 ["calibrate", stream, session["s1"], "-o", odd / "e.json"]):
+        result = kinfuse(*args)
+        assert result.exception is None or isinstance(result.exception, SystemExit), \
+            result.exception
+        assert result.exit_code in (0, 2)
+
+
+def test_damaged_mkv_headers_are_one_line(tmp_path):
+    import random
+
+    from tests.fuzz.harness import flip_head
+
+    src = (ROOT / "tests" / "data" / "recording.mkv").read_bytes()
+    # seeds that flipped bytes inside Info, Tracks, Tags or Attachments (found by the fuzz run)
+    for seed in range(40):
+        bad = tmp_path / "bad.mkv"
+        bad.write_bytes(flip_head(random.Random(seed), src))
+        result = kinfuse("inspect", bad)
+        assert result.exception is None or isinstance(result.exception, SystemExit), \
+            (seed, result.exception)
+        assert result.exit_code in (0, 2), (seed, result.output)

@@ -42,8 +42,9 @@ def pose_from_angles(position_mm, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0) -> n
 
 
 def _number(path, where, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-        raise FormatError(path, where, f"expected a finite number, got {v!r}")
+    # abs() <= also refuses NaN, infinity and integers too large for a float
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= 1e9:
+        raise FormatError(path, where, f"expected a number from -1e9 to 1e9, got {str(v)[:40]}")
     return float(v)
 
 

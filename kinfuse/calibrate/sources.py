@@ -15,7 +15,6 @@ Two body streams or two depth sources for one sensor are an error naming both fi
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 
 from kinfuse.calibrate.bodies import SensorBodies
 from kinfuse.errors import CalibrationError, FormatError, UsageError
+from kinfuse.io.session_doc import read_session
 
 
 class DepthSource:
@@ -157,20 +157,11 @@ class SensorInput:
 
 def _session_serials(folder: Path) -> dict[str, str]:
     """serial -> sensor id from a recorder's session.json, if there is one we can read."""
-    path = folder / "session.json"
-    if not path.is_file():
-        return {}
     try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError):
+        session = read_session(folder)
+    except FormatError:
         return {}
-    sensors = doc.get("sensors") if isinstance(doc, dict) else None
-    items = []
-    if isinstance(sensors, dict):
-        items = [(k, v) for k, v in sensors.items() if isinstance(v, dict)]
-    elif isinstance(sensors, list):
-        items = [(v.get("id") or v.get("sensor"), v) for v in sensors if isinstance(v, dict)]
-    return {str(v["serial"]): str(k) for k, v in items if k and v.get("serial")}
+    return {s.serial: s.id for s in session.sensors if s.serial} if session else {}
 
 
 def _load_bodies(path: str, sensor: str | None = None) -> SensorBodies:
@@ -187,44 +178,36 @@ def session_files(folder) -> tuple[list[str], dict[str, list[str]]]:
     """The inputs of a session directory written by `kinfuse record`: every sensor's body stream
     and MKV as its session.json lists them. Returns (paths, warnings per sensor id)."""
     folder = Path(folder)
-    path = folder / "session.json"
-    if not path.is_file():
+    session = read_session(folder)  # paths checked to stay inside the folder
+    if session is None:
         raise FormatError(str(folder), None, "is a directory without session.json; give a "
                           "session directory written by kinfuse record, or the files")
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise FormatError(str(path), None, f"cannot be read as JSON ({e})") from None
-    sensors = doc.get("sensors") if isinstance(doc, dict) else None
-    if isinstance(sensors, dict):  # {id: entry}, as older writers had it
-        sensors = [dict(v, id=k) for k, v in sensors.items() if isinstance(v, dict)]
-    if not isinstance(sensors, list) or not sensors:
+    path = folder / "session.json"
+    if not session.sensors:
         raise FormatError(str(path), "sensors", "lists no sensors")
     paths: list[str] = []
     warnings: dict[str, list[str]] = {}
-    status = doc.get("status")
-    for k, entry in enumerate(sensors):
-        if not isinstance(entry, dict) or not entry.get("id"):
-            raise FormatError(str(path), f"sensors[{k}]", "has no sensor id")
-        sid = str(entry["id"])
+    status = session.status
+    for k, sensor in enumerate(session.sensors):
+        sid, entry = sensor.id, sensor.entry
         notes = warnings.setdefault(sid, [])
         if status not in (None, "complete"):
             notes.append(f"sensor {sid}: session {folder.name} is {status!r}, not complete")
-        bodies, mkv = entry.get("bodies"), entry.get("mkv")
+        bodies, mkv = sensor.bodies, sensor.mkv
         if bodies:
-            if not (folder / bodies).is_file():
+            if not bodies.is_file():
                 raise FormatError(str(path), f"sensors[{k}].bodies",
-                                  f"names {bodies}, which is not in {folder}")
-            paths.append(str(folder / bodies))
+                                  f"names {bodies.name}, which is not in {folder}")
+            paths.append(str(bodies))
         else:
             notes.append(f"sensor {sid}: recorded without body tracking (no body stream)")
-        if mkv and (folder / mkv).is_file():
+        if mkv and mkv.is_file():
             if str(entry.get("depth_mode", "")).upper() in ("OFF", "PASSIVE_IR"):
-                notes.append(f"sensor {sid}: {mkv} has no depth (depth mode "
+                notes.append(f"sensor {sid}: {mkv.name} has no depth (depth mode "
                              f"{entry['depth_mode']})")
-            paths.append(str(folder / mkv))
+            paths.append(str(mkv))
         elif mkv:
-            notes.append(f"sensor {sid}: {mkv} listed in session.json is missing; no depth")
+            notes.append(f"sensor {sid}: {mkv.name} listed in session.json is missing; no depth")
     return paths, warnings
 
 

@@ -12,6 +12,9 @@ from kinfuse.cli import console, signals
 from kinfuse.cli.helptext import HelpMixin, add_global_options
 from kinfuse.errors import KinfuseError
 
+# typer carries its own copy of click; its UsageError is the base of typer.BadParameter
+_UsageError = typer.BadParameter.__mro__[1]
+
 
 class KinfuseGroup(HelpMixin, TyperGroup):
     """Turns a KinfuseError anywhere below into one red line and its exit status (2 bad input,
@@ -29,8 +32,12 @@ class KinfuseGroup(HelpMixin, TyperGroup):
         try:
             return super().invoke(ctx)
         except KinfuseError as e:
-            console.error(str(e))
+            console.error(one_line(str(e)))
             ctx.exit(e.exit_code)
+        except _UsageError as e:  # a subcommand's arguments: one line, not a panel
+            where = e.ctx.command_path if e.ctx is not None else "kinfuse"
+            console.error(one_line(f"{e.format_message()} (see {where} --help)"))
+            ctx.exit(2)
         except BrokenPipeError:
             _quiet_stdout()
             ctx.exit(0)
@@ -38,6 +45,11 @@ class KinfuseGroup(HelpMixin, TyperGroup):
             signum = getattr(e, "signum", None)
             console.error(f"interrupted ({signals.name(signum)})")
             ctx.exit(signals.exit_code(signum))
+
+
+def one_line(message: str) -> str:
+    """A message of several lines (a YAML parser's, a usage error's) as one."""
+    return " / ".join(x.strip() for x in message.splitlines() if x.strip())
 
 
 def _quiet_stdout() -> None:

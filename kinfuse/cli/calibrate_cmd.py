@@ -56,8 +56,10 @@ def render(result) -> None:
     from rich.table import Table
 
     ext = result.extrinsics
-    table = Table(title=f"calibration ({result.method}, reference {result.reference}, "
-                        f"world {ext.world.get('frame')})", title_justify="left",
+    from rich.markup import escape
+
+    table = Table(title=escape(f"calibration ({result.method}, reference {result.reference}, "
+                               f"world {ext.world.get('frame')})"), title_justify="left",
                   box=box.SIMPLE_HEAD, pad_edge=False)
     icp = any("icp_fitness" in d for d in ext.diagnostics.values())
     chain = len(ext.sensors) > 2  # with two sensors "from" is always the reference
@@ -74,7 +76,7 @@ def render(result) -> None:
         row += [_fmt(d.get("frames_used", d.get("frames"))), _fmt(d.get("residual_rms_mm"))]
         if icp:
             row += [_fmt(d.get("icp_fitness"), 2), _fmt(d.get("icp_inlier_rmse_mm"), 1)]
-        table.add_row(*row, f"{x:.2f}", f"{y:.2f}", f"{z:.2f}")
+        table.add_row(*map(escape, map(str, row)), f"{x:.2f}", f"{y:.2f}", f"{z:.2f}")
     if not console.state["quiet"]:  # -q: errors and warnings only, like every other command
         console.out.print(table)
     sig = {s: d for s, d in ext.diagnostics.items() if "sigma_trans_mm" in d}

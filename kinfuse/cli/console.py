@@ -15,8 +15,9 @@ state = {"quiet": False, "verbose": False}
 
 
 def info(message: str) -> None:
+    """A plain message (paths and sensor ids in it are shown as they are, never as markup)."""
     if not state["quiet"]:
-        console.print(message)
+        console.print(escape(message), soft_wrap=True)
 
 
 def debug(message: str) -> None:

@@ -28,6 +28,8 @@ def _parse_offsets(items: list[str]) -> dict[str, int | str]:
             if not sep or not sensor:
                 raise ValueError
             offsets[sensor] = "auto" if value == "auto" else int(value)
+            if offsets[sensor] != "auto" and not abs(offsets[sensor]) <= 10**16:
+                raise ValueError  # beyond any clock (10^16 us is 317 years)
         except ValueError:
             raise UsageError(f"--time-offset {item!r}: expected SENSOR=USEC (like sensor1=160), "
                              "SENSOR=auto or auto") from None
@@ -53,8 +55,9 @@ def _parse_weights(text: str | None):
         weights = [float(x) for x in text.split(",")]
     except ValueError:
         weights = []
-    if len(weights) != 4:
-        raise UsageError(f"--weights {text!r}: expected 4 numbers for NONE,LOW,MEDIUM,HIGH")
+    if len(weights) != 4 or not all(0 <= w <= 1e6 for w in weights) or not any(weights):
+        raise UsageError(f"--weights {text!r}: expected 4 numbers for NONE,LOW,MEDIUM,HIGH "
+                         "(from 0 to 1e6, not all 0)")
     return weights
 
 
@@ -110,6 +113,9 @@ def register(app: typer.Typer) -> None:
         max_gap: float = typer.Option(50.0, "--max-gap", metavar="MS", help="Longest gap between "
                                       "two frames of a sensor to interpolate across.",
                                       rich_help_panel=PIPELINE_PANEL),
+        max_jump: float = typer.Option(60.0, "--max-jump", metavar="S", help="A frame more than "
+                                       "this after the one before is a clock jump: dropped and "
+                                       "counted.", rich_help_panel=PIPELINE_PANEL),
         isolated: str = typer.Option(None, "--isolated", metavar="MODE", help="People seen by one "
                                      "sensor only: include at once, confirm over a few frames "
                                      "first (default), or drop.", rich_help_panel=PIPELINE_PANEL),
@@ -152,14 +158,14 @@ def register(app: typer.Typer) -> None:
                 area=area, min_distance_mm=min_distance, max_range_mm=max_range or None,
                 isolated=isolated, time_offsets=_parse_offsets(time_offset), follow=follow,
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
-                reference=reference, max_gap_ms=max_gap, stop=stop,
+                reference=reference, max_gap_ms=max_gap, max_jump_s=max_jump, stop=stop,
                 paper_exact=paper_exact)
         for w in summary.warnings:
-            console.warn(escape(w))
+            console.warn(w)
         if not console.state["quiet"]:
             console.console.print(_summary_table(summary))
         if output != "-":
-            console.info(f"wrote {escape(output)}")
+            console.info(f"wrote {output}")
             if output.lower().endswith(".mcap"):
                 console.info("open it in Foxglove (File > Open local file) and add a 3D panel "
                              "showing /fused/scene")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from kinfuse.cli import console
@@ -29,7 +30,7 @@ def _fmt(value) -> str:
 
 
 def _table(summary: dict) -> Table:
-    table = Table(title=summary["path"], title_justify="left", show_header=False, box=None,
+    table = Table(title=escape(summary["path"]), title_justify="left", show_header=False, box=None,
                   padding=(0, 2))
     table.add_column(style="bold cyan", no_wrap=True)
     table.add_column(overflow="fold")
@@ -40,26 +41,28 @@ def _table(summary: dict) -> Table:
         if k == "tracks":
             for t in summary[k]:
                 size = f" {t['width']}x{t['height']}" if t.get("width") else ""
-                table.add_row(f"track {t['name']}", f"{t.get('fourcc') or t['codec']}{size}, "
-                              f"{t.get('mode') or '-'}, {t.get('frames', '?')} frames")
+                table.add_row(escape(f"track {t['name']}"),
+                              escape(f"{t.get('fourcc') or t['codec']}{size}, "
+                                     f"{t.get('mode') or '-'}, {t.get('frames', '?')} frames"))
         else:
-            table.add_row(k, _fmt(summary[k]))
+            table.add_row(escape(k), escape(_fmt(summary[k])))
     if isinstance(summary.get("sensors"), dict):  # extrinsics
         for s, d in summary["sensors"].items():
-            table.add_row(f"sensor {s}", _fmt(d))
+            table.add_row(escape(f"sensor {s}"), escape(_fmt(d)))
         for p in summary.get("pairs", []):
-            table.add_row(" - ".join(p["sensors"]), f"{p['distance_mm']} mm apart, {p['angle_deg']} deg")
+            table.add_row(escape(" - ".join(p["sensors"])),
+                          f"{p['distance_mm']} mm apart, {p['angle_deg']} deg")
     elif "sensors" in summary:
-        table.add_row("sensors", _fmt(summary["sensors"]))
+        table.add_row("sensors", escape(_fmt(summary["sensors"])))
     return table
 
 
 def _score_table(path: str, figures: dict) -> Table:
-    table = Table(title=f"{path} against ground truth", title_justify="left")
+    table = Table(title=escape(f"{path} against ground truth"), title_justify="left")
     table.add_column("figure", style="bold cyan")
     table.add_column("value", justify="right")
     for k, v in figures.items():
-        table.add_row(k, f"{v:.4g}" if isinstance(v, float) else _fmt(v))
+        table.add_row(escape(k), f"{v:.4g}" if isinstance(v, float) else escape(_fmt(v)))
     return table
 
 

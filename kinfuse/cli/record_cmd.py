@@ -26,7 +26,8 @@ SIM_PANEL = "Simulated rig (--device sim)"
 def _stats_table(stats: dict, roles: dict, title: str | None = None, final: bool = False) -> Table:
     """Per sensor: sync role, fps, frames written and dropped, bodies (now / distinct ids while
     recording, distinct ids at the end), body frames, seconds of device time, MB on disk."""
-    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1))
+    table = Table(title=escape(str(title)), title_justify="left", box=box.SIMPLE_HEAD,
+                  padding=(0, 1))
     for name, justify in (("sensor", "left"), ("sync", "left"), ("fps", "right"), ("frames", "right"),
                           ("drop", "right"), ("bodies", "right"), ("body fr", "right"),
                           ("s", "right"), ("MB", "right")):
@@ -217,6 +218,10 @@ def register(app: typer.Typer) -> None:
         """
         from kinfuse.record.session import record_session
 
+        for name, value in (("--seconds", seconds), ("--depth-fps", depth_fps),
+                            ("--depth-from", depth_from)):
+            if value is not None and not 0 <= value <= 1e7:  # NaN and infinity fail this
+                raise UsageError(f"{name} must be a number from 0 to 1e7, got {value}")
         recordings = list(from_) + list(recordings or [])
         if device is None:
             device = "playback" if recordings else ("sim" if scene else "k4a")
@@ -257,7 +262,7 @@ def register(app: typer.Typer) -> None:
             console.out.print(_stats_table(summary.sensors, roles, f"session {summary.session_dir}",
                                            final=True))
         for note in summary.notes:
-            console.warn(escape(note))
+            console.warn(note)
         if summary.truth:
             console.info(f"ground truth: {', '.join(str(v) for v in summary.truth.values())}")
         if summary.interrupted:

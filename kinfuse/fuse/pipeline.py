@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kinfuse.errors import UsageError
+from kinfuse.errors import FormatError, UsageError
 from kinfuse.fuse.filters import BodyFilter, as_polygon, read_area
 from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.limbs import limb_chains
@@ -69,6 +69,8 @@ def _open_streams(paths, stack: contextlib.ExitStack, follow: bool):
         path, sensor = (entry if isinstance(entry, tuple) else (entry, None))
         path = str(path)
         if sensor is None and path != "-" and detect_kind(path) == "mcap":
+            if not stream_sensors(path):
+                raise FormatError(path, None, "holds no /<sensor>/bodies topic to fuse")
             for s in stream_sensors(path):
                 streams.append(stack.enter_context(open_stream(path, sensor=s)))
         else:
@@ -93,6 +95,7 @@ def fuse_streams(
     progress: Callable | None = None,
     reference: str | None = None,
     max_gap_ms: float = 50.0,
+    max_jump_s: float = 60.0,
     min_confident_joints: int = 1,
     matcher_options: dict | None = None,
     check_time: bool = True,
@@ -125,8 +128,13 @@ def fuse_streams(
     isolated = "confirm" if isolated is None else isolated
     if isolated not in ISOLATED:
         raise UsageError(f"--isolated must be one of {', '.join(ISOLATED)}, got {isolated!r}")
-    if rate_hz is not None and not rate_hz > 0:
-        raise UsageError(f"--rate must be positive, got {rate_hz}")
+    if rate_hz is not None and not 0 < rate_hz < 1e6:
+        raise UsageError(f"--rate must be a positive number of Hz, got {rate_hz}")
+    for name, value, hi in (("--max-gap", max_gap_ms, 3.6e6), ("--max-jump", max_jump_s, 1e7),
+                            ("--min-distance", min_distance_mm, 1e9),
+                            ("--max-range", max_range_mm or 0.0, 1e9)):
+        if not 0 <= value <= hi:  # NaN fails this too
+            raise UsageError(f"{name} must be a number from 0 to {hi:g}, got {value}")
     if not streams:
         raise UsageError("no body streams given")
     ext_path = None
@@ -167,7 +175,8 @@ def fuse_streams(
             raise UsageError(f"reference sensor {reference!r} is not among {', '.join(sensors)}")
         offsets = _time_offsets(streams, opened, extrinsics, time_offsets, reference or sensors[0],
                                 follow, check_time, summary)
-        timelines = [SensorTimeline(s, offsets[s.info.sensor], max_gap_usec=int(max_gap_ms * 1000))
+        timelines = [SensorTimeline(s, offsets[s.info.sensor], max_gap_usec=int(max_gap_ms * 1000),
+                                    max_jump_usec=int(max_jump_s * 1e6))
                      for s in opened]
         poses = RigPoses([extrinsics.sensor_to_world[s] for s in sensors])
         filt = BodyFilter(js.pelvis_index, len(sensors), min_distance_mm, max_range_mm, area,
@@ -369,6 +378,9 @@ def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m, clock: Cl
     end = max((tl.last_usec for tl in timelines if tl.last_usec is not None), default=None)
     summary.held_bodies = getattr(m, "held", 0)
     summary.revived = getattr(m, "revived", 0)
+    if clock.skipped_gaps:
+        summary.warnings.append(f"the output skips {clock.skipped_gaps} stretches of more than "
+                                f"{clock.max_jump_usec / 1e6:g} s without any frame")
     if clock.reference_ended_usec is not None:
         summary.warnings.append(
             f"reference sensor {clock.reference.sensor} ended at "
@@ -383,6 +395,10 @@ def _finish(summary: FuseSummary, timelines, opened, filt, sensors, m, clock: Cl
         if tl.out_of_order:
             summary.warnings.append(f"{where}: dropped {tl.out_of_order} frames whose timestamp "
                                     "went backwards")
+        if tl.jumped:
+            summary.warnings.append(f"{where}: dropped {tl.jumped} frames more than "
+                                    f"{tl.max_jump_usec / 1e6:g} s after the frame before them "
+                                    "(a clock jump or corrupt timestamps; see --max-jump)")
         if tl.duplicates:
             summary.warnings.append(f"{where}: dropped {tl.duplicates} frames with a duplicated "
                                     "timestamp")

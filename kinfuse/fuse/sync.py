@@ -14,12 +14,16 @@ from kinfuse.geometry import quat_slerp
 from kinfuse.io.base import BodyStream
 from kinfuse.skeleton import BodyFrame
 
+# A real body stream pauses for seconds (a USB hiccup, a restarted tracker), not for minutes: a
+# frame this far past the one before is a jump of the clock or a corrupt timestamp.
+MAX_JUMP_USEC = 60_000_000
+
 
 class SensorTimeline:
     """One sensor's frames on the master clock, sampled at increasing instants by `at(t)`."""
 
     def __init__(self, stream: BodyStream, offset_usec: int = 0, max_gap_usec: int = 50_000,
-                 snap_usec: int = 1_000):
+                 snap_usec: int = 1_000, max_jump_usec: int = MAX_JUMP_USEC):
         self.stream = stream
         self.sensor = stream.info.sensor
         self.offset_usec = int(offset_usec)
@@ -36,6 +40,8 @@ class SensorTimeline:
         self.out_of_order = 0
         self.duplicates = 0
         self.interpolated = 0
+        self.max_jump_usec = int(max_jump_usec)
+        self.jumped = 0  # frames dropped for lying more than max_jump_usec past the one before
         self.prev: BodyFrame | None = None
         self.next: BodyFrame | None = self._read()
 
@@ -46,6 +52,9 @@ class SensorTimeline:
             else:
                 t = int(round(self._index * self.period_usec)) + self.offset_usec
             self._index += 1
+            if self.last_usec is not None and t - self.last_usec > self.max_jump_usec:
+                self.jumped += 1  # a clock jump or a corrupt timestamp: following it would
+                continue  # stretch the output over the gap, one empty frame per period
             if self.last_usec is not None and t <= self.last_usec:
                 if t == self.last_usec:
                     self.duplicates += 1
@@ -120,6 +129,19 @@ class Clock:
         self.reference = timelines[reference]
         self.rate_hz = rate_hz
         self.reference_ended_usec: int | None = None
+        self.skipped_gaps = 0  # stretches of more than max_jump_usec without any frame
+        self.max_jump_usec = min(tl.max_jump_usec for tl in timelines)
+
+    def _past_gap(self, t: int, k: int, t0: int, step: float) -> int | None:
+        """The step index to go on from when no stream has a frame within max_jump_usec of t
+        (the output skips the gap instead of filling it with empty frames), else None."""
+        nexts = [tl.next.timestamp_usec for tl in self.timelines if tl.next is not None]
+        recent = any(tl.prev is not None and t - tl.prev.timestamp_usec <= tl.hold_usec
+                     for tl in self.timelines)
+        if recent or not nexts or min(nexts) - t <= self.max_jump_usec:
+            return None
+        self.skipped_gaps += 1
+        return max(k + 1, int((min(nexts) - t0) // step))
 
     def _others_pending(self, t: int) -> bool:
         return any(
@@ -140,6 +162,10 @@ class Clock:
                     tl.skip_before(t - tl.hold_usec)
                 if not self._others_pending(t):
                     return
+                skip = self._past_gap(t, k, t0, step)
+                if skip is not None:
+                    k = skip
+                    continue
                 yield t
                 k += 1
         ref = self.reference
@@ -158,5 +184,9 @@ class Clock:
             if all(tl.next is None for tl in self.timelines):
                 return
             self.reference_ended_usec = t
+            skip = self._past_gap(tk, k, t, step)
+            if skip is not None:
+                k = skip
+                continue
             yield tk
             k += 1

@@ -137,17 +137,15 @@ def top_view_figure(paths):
 
 
 def _plot_fused(ax, path, a, b) -> int:
-    import orjson
+    from kinfuse.io.fused import FusedReader
 
     tracks: dict[int, tuple[list, list]] = {}
-    with open(path, "rb") as f:
-        f.readline()
-        for line in f:
-            rec = orjson.loads(line)
-            for body in rec["bodies"]:
-                t, pts = tracks.setdefault(body["id"], ([], []))
-                t.append(rec["timestamp_usec"])
-                pts.append(body["joint_positions"][0])
+    with FusedReader(path) as reader:  # checked: a damaged fused file is one line, exit 2
+        for frame in reader:
+            for pid, joints in zip(frame.ids.tolist(), frame.positions_mm, strict=True):
+                t, pts = tracks.setdefault(pid, ([], []))
+                t.append(frame.timestamp_usec)
+                pts.append(joints[0])
     for i, (pid, (t, pts)) in enumerate(sorted(tracks.items())):
         p = style.break_gaps(t, style.to_m(pts))
         ax.plot(p[:, a], p[:, b], "-", lw=1, color=style.person_colour(i), label=f"person {pid}")

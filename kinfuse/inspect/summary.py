@@ -16,6 +16,9 @@ def inspect_path(path, progress=None) -> list[dict]:
     directory gives one per file it holds."""
     p = Path(path)
     if p.is_dir():
+        from kinfuse.io.session_doc import read_session
+
+        read_session(p)  # a session.json of the wrong shape, or naming files outside, is bad input
         files = sorted(f for f in p.rglob("*") if f.is_file() and inspectable(f))
         if not files:
             raise FormatError(p, None, "directory holds no kinfuse, MKV or MCAP files")
@@ -29,6 +32,8 @@ def inspect_path(path, progress=None) -> list[dict]:
         return [summarize_truth(p)]
     if kind == "fused_jsonl":
         return [summarize_fused(p)]
+    if kind == "mcap" and _is_fused_mcap(p):
+        return [summarize_fused(p)]
     if kind == "mcap":
         return [summarize_stream(p, sensor=s, progress=progress) for s in stream_sensors(p)] or [
             {"path": str(p), "kind": "mcap", "sensors": []}
@@ -36,9 +41,21 @@ def inspect_path(path, progress=None) -> list[dict]:
     return [summarize_stream(p, progress=progress)]
 
 
+def _is_fused_mcap(p: Path) -> bool:
+    from kinfuse.io.mcap import _McapFile
+
+    mcap = _McapFile(p)
+    try:
+        return "/fused/bodies" in mcap.topics()
+    finally:
+        mcap.close()
+
+
 def inspectable(f: Path) -> bool:
+    """A file of a session directory worth reading: not session.json, not a file being written
+    (.partial), not one we may not read."""
     name = f.name
-    if name.endswith(".partial") or name == "session.json":
+    if name.endswith(".partial") or name == "session.json" or not f.is_file():
         return False
     return name.endswith((".jsonl", ".mkv", ".mcap", ".skeleton")) or (
         name.endswith(".json") and _json_kind_ok(f)
@@ -202,28 +219,25 @@ def summarize_truth(path) -> dict:
 
 
 def summarize_fused(path) -> dict:
-    import orjson
+    """A fused JSONL or fused MCAP (its /fused/bodies): timing, people, sources per person."""
+    from kinfuse.io.fused import FusedReader
 
     times, ids, isolated, relabelled, bodies, sources = [], set(), 0, 0, 0, {}
     path = str(path)
-    with open(path, "rb") as f:
-        header = orjson.loads(f.readline())
-        for lineno, line in enumerate(f, start=2):
-            try:
-                rec = orjson.loads(line)
-            except orjson.JSONDecodeError:
-                raise FormatError(path, f"line {lineno}", "not valid JSON") from None
-            times.append(rec["timestamp_usec"])
-            for b in rec["bodies"]:
-                bodies += 1
-                ids.add(b["id"])
-                isolated += bool(b.get("isolated"))
-                relabelled += bool(b.get("relabelled"))
-                n = str(len(b.get("sources", [])))
+    with FusedReader(path) as reader:
+        for frame in reader:
+            times.append(frame.timestamp_usec)
+            bodies += frame.n_people
+            ids.update(frame.ids.tolist())
+            isolated += int(frame.isolated.sum())
+            relabelled += int(frame.relabelled.sum())
+            for person in frame.sources:
+                n = str(len(person))
                 sources[n] = sources.get(n, 0) + 1
-    return {"path": path, "kind": "fused", "sensors": header.get("sensors"),
-            "joint_set": header.get("joint_set"), **timing_stats(np.asarray(times)),
+        info, warnings = reader.info, list(reader.warnings)
+    return {"path": path, "kind": "fused", "sensors": info.sensors,
+            "joint_set": info.joint_set.name, **timing_stats(np.asarray(times)),
             "people": len(ids), "person_ids": sorted(ids), "person_frames": bodies,
             "isolated_share": round(isolated / bodies, 4) if bodies else 0.0,
             "relabelled_share": round(relabelled / bodies, 4) if bodies else 0.0,
-            "sources_per_person": dict(sorted(sources.items()))}
+            "sources_per_person": dict(sorted(sources.items())), "warnings": warnings}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -10,7 +11,8 @@ from kinfuse.io.base import BodyStream, StreamInfo
 
 BODY_STREAM_KINDS = ("bodies_jsonl", "k4abt_json", "ntu", "mcap")
 _KINFUSE_KIND = re.compile(rb'"kinfuse"\s*:\s*"(\w+)"')
-_KINDS = {"bodies": "bodies_jsonl", "fused": "fused_jsonl", "extrinsics": "extrinsics", "truth": "truth"}
+_KINDS = {"bodies": "bodies_jsonl", "fused": "fused_jsonl", "extrinsics": "extrinsics", "truth": "truth",
+          "session": "session"}
 
 
 def detect_kind(path) -> str:
@@ -21,6 +23,8 @@ def detect_kind(path) -> str:
         return "bodies_jsonl"
     if not Path(p).exists():
         raise FormatError(p, None, "file not found")
+    if not os.access(p, os.R_OK):
+        raise FormatError(p, None, "cannot be read (permission denied)")
     suffix = Path(p).suffix.lower()
     if suffix == ".mkv":
         return "mkv"
@@ -37,6 +41,11 @@ def detect_kind(path) -> str:
         raise FormatError(p, None, "file not found") from None
     except IsADirectoryError:
         raise FormatError(p, None, "is a directory, expected a file") from None
+    except PermissionError:
+        raise FormatError(p, None, "cannot be read (permission denied)") from None
+    if head.startswith(b"\xef\xbb\xbf"):
+        raise FormatError(p, "byte 0", "starts with a UTF-8 byte order mark; save it as UTF-8 "
+                          "without one")
     if head.startswith(b"\x89MCAP"):
         return "mcap"
     if head.startswith(b"\x1a\x45\xdf\xa3"):

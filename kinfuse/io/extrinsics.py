@@ -11,8 +11,10 @@ from kinfuse.errors import FormatError
 from kinfuse.geometry import is_rigid
 from kinfuse.io.base import read_json
 from kinfuse.io.output import Output
+from kinfuse.io.values import as_array
 
 VERSION = 1
+MAX_TRANSLATION_MM = 1e8  # sensors of one rig are metres apart; beyond this, world mm overflow
 
 
 @dataclass
@@ -44,16 +46,16 @@ def read_extrinsics(path) -> Extrinsics:
     poses, diagnostics = {}, {}
     for sensor, entry in sensors.items():
         where = f"sensors.{sensor}.sensor_to_world"
-        try:
-            T = np.array(entry["sensor_to_world"], dtype=float)
-        except (KeyError, TypeError, ValueError):
-            raise FormatError(path, where, "expected a 4x4 matrix") from None
-        if T.shape != (4, 4):
-            raise FormatError(path, where, f"expected a 4x4 matrix, got shape {T.shape}")
+        if not isinstance(entry, dict):
+            raise FormatError(path, f"sensors.{sensor}", "expected an object with sensor_to_world")
+        T = as_array(entry.get("sensor_to_world"), (4, 4), path, where, "sensor_to_world")
         if not np.all(np.isfinite(T)):
             raise FormatError(path, where, "matrix has NaN or infinite values")
         if not is_rigid(T):
             raise FormatError(path, where, "not a rigid transform (rotation must be orthonormal, det +1)")
+        if not np.abs(T[:3, 3]).max() <= MAX_TRANSLATION_MM:
+            raise FormatError(path, where, f"translation {np.abs(T[:3, 3]).max():g} mm is beyond "
+                              f"{MAX_TRANSLATION_MM:g} mm (100 km): not a room")
         poses[sensor] = T
         diagnostics[sensor] = {k: v for k, v in entry.items() if k != "sensor_to_world"}
     return Extrinsics(poses, doc.get("world", {}), diagnostics)

@@ -31,9 +31,11 @@ import orjson
 from kinfuse.errors import FormatError, UsageError
 from kinfuse.geometry import matrix_to_quat
 from kinfuse.io.output import Output
+from kinfuse.io.values import as_array, as_dict, as_int, as_list, as_timestamp
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
 
 VERSION = 1
+_MAX_LINE = 64 << 20  # a fused frame of 100 people is ~1 MB; longer is not a fused file
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 MCAP_PROFILE = "kinfuse"
 
@@ -194,21 +196,40 @@ class FusedInfo:
 
 
 def _frame_from_record(rec, J: int, path: str, where: str) -> FusedFrame:
-    try:
-        bodies = rec["bodies"]
-        ts = int(rec["timestamp_usec"])
-        P = len(bodies)
-        ids = np.array([b["id"] for b in bodies], dtype=np.int64)
-        pos = np.array([b["joint_positions"] for b in bodies], dtype=float).reshape(P, J, 3)
-        quat = np.array([b["joint_orientations"] for b in bodies], dtype=float).reshape(P, J, 4)
-        conf = np.array([b["joint_confidences"] for b in bodies], dtype=np.uint8).reshape(P, J)
-        sources = [[(str(s["sensor"]), int(s["body_id"]), bool(s.get("relabelled", False)))
-                    for s in b["sources"]] for b in bodies]
-        isolated = np.array([bool(b.get("isolated", False)) for b in bodies], dtype=bool)
-        relabelled = np.array([bool(b.get("relabelled", False)) for b in bodies], dtype=bool)
-    except (KeyError, TypeError, ValueError) as e:
-        raise FormatError(path, where, f"not a fused frame ({e})") from None
-    return FusedFrame(ts, ids, pos, quat, conf, sources, isolated, relabelled)
+    """A fused frame object, checked strictly (numbers are numbers, shapes as the joint set)."""
+    rec = as_dict(rec, path, where, "a fused frame")
+    if "timestamp_usec" not in rec or "bodies" not in rec:
+        raise FormatError(path, where, "a fused frame needs timestamp_usec and bodies")
+    ts = as_timestamp(rec["timestamp_usec"], path, where)
+    bodies = as_list(rec["bodies"], path, where, "bodies")
+    P = len(bodies)
+    ids, pos, quat, conf, sources, isolated, relabelled = [], [], [], [], [], [], []
+    for k, b in enumerate(bodies):
+        at = f"{where} body {k}"
+        b = as_dict(b, path, at, "a fused body")
+        for key in ("id", "joint_positions", "joint_orientations", "joint_confidences", "sources"):
+            if key not in b:
+                raise FormatError(path, at, f"a fused body needs {key}")
+        ids.append(as_int(b["id"], path, at, "id"))
+        pos.append(as_array(b["joint_positions"], (J, 3), path, at, "joint_positions"))
+        quat.append(as_array(b["joint_orientations"], (J, 4), path, at, "joint_orientations"))
+        c = as_array(b["joint_confidences"], (J,), path, at, "joint_confidences", np.int64)
+        if c.size and (c.min() < 0 or c.max() > 3):
+            raise FormatError(path, at, "joint_confidences must be levels 0..3")
+        conf.append(c.astype(np.uint8))
+        person = []
+        for src in as_list(b["sources"], path, at, "sources"):
+            src = as_dict(src, path, at, "a source")
+            if not isinstance(src.get("sensor"), str):
+                raise FormatError(path, at, "a source needs a sensor id (a string)")
+            person.append((src["sensor"], as_int(src.get("body_id"), path, at, "body_id"),
+                           src.get("relabelled", False) is True))
+        sources.append(person)
+        isolated.append(b.get("isolated", False) is True)
+        relabelled.append(b.get("relabelled", False) is True)
+    return FusedFrame(ts, np.array(ids, np.int64), np.array(pos).reshape(P, J, 3),
+                      np.array(quat).reshape(P, J, 4), np.array(conf, np.uint8).reshape(P, J),
+                      sources, np.array(isolated, bool), np.array(relabelled, bool))
 
 
 def _check_header(path: str, header, where: str) -> FusedInfo:
@@ -217,7 +238,10 @@ def _check_header(path: str, header, where: str) -> FusedInfo:
     if header.get("version") != VERSION:
         raise FormatError(path, where, f"unsupported fused version {header.get('version')!r}")
     js = joint_set(header.get("joint_set", "k4abt32"), path, where)
-    return FusedInfo(path, js, list(header.get("sensors", [])), header)
+    sensors = header.get("sensors", [])
+    if not isinstance(sensors, list) or not all(isinstance(s, str) for s in sensors):
+        raise FormatError(path, where, "sensors must be a list of sensor ids")
+    return FusedInfo(path, js, list(sensors), header)
 
 
 class FusedReader:
@@ -233,33 +257,39 @@ class FusedReader:
             self.file = open(self.path, "rb")
         except FileNotFoundError:
             raise FormatError(self.path, None, "file not found") from None
-        if self.mcap:
-            self.info = self._mcap_header()
-        else:
-            line = self.file.readline()
-            try:
-                header = orjson.loads(line)
-            except orjson.JSONDecodeError:
-                raise FormatError(self.path, "line 1", "header is not JSON") from None
-            self.info = _check_header(self.path, header, "line 1")
+        except IsADirectoryError:
+            raise FormatError(self.path, None, "is a directory, expected a file") from None
+        try:
+            if self.mcap:
+                self.info = self._mcap_header()
+            else:
+                line = self.file.readline(_MAX_LINE)
+                try:
+                    header = orjson.loads(line)
+                except orjson.JSONDecodeError:
+                    raise FormatError(self.path, "line 1", "header is not JSON") from None
+                self.info = _check_header(self.path, header, "line 1")
+        except BaseException:
+            self.file.close()
+            raise
 
     def _mcap_header(self) -> FusedInfo:
-        from mcap.reader import make_reader
+        from kinfuse.io.mcap import _McapFile
 
+        mcap = _McapFile(self.path)  # a cut or damaged file is read up to the damage
         try:
-            reader = make_reader(self.file)
-            summary = reader.get_summary()
-        except Exception as e:  # noqa: BLE001 - the mcap library raises many kinds
-            raise FormatError(self.path, None, f"not a readable MCAP ({e})") from None
-        meta = {}
-        if summary is not None:
-            for ch in summary.channels.values():
-                if ch.topic == "/fused/bodies":
-                    meta = dict(ch.metadata)
+            channel = mcap.topics().get("/fused/bodies")
+        finally:
+            mcap.close()
+        meta = dict(channel.metadata) if channel is not None else {}
         if "header" not in meta:
             raise FormatError(self.path, "/fused/bodies", "no fused bodies channel with a header")
         self.file.seek(0)
-        return _check_header(self.path, orjson.loads(meta["header"]), "/fused/bodies")
+        try:
+            header = orjson.loads(meta["header"])
+        except orjson.JSONDecodeError:
+            raise FormatError(self.path, "/fused/bodies", "header metadata is not JSON") from None
+        return _check_header(self.path, header, "/fused/bodies")
 
     def __enter__(self):
         return self
@@ -270,13 +300,29 @@ class FusedReader:
     def __iter__(self):
         J = self.info.joint_set.n_joints
         if self.mcap:
-            from mcap.reader import make_reader
+            from kinfuse.io.mcap import _McapFile
 
-            for _, _, msg in make_reader(self.file).iter_messages(topics=["/fused/bodies"]):
-                yield _frame_from_record(orjson.loads(msg.data), J, self.path,
-                                         f"/fused/bodies at {msg.log_time} ns")
+            mcap = _McapFile(self.path)
+            try:
+                for n, (_, msg) in enumerate(mcap.messages("/fused/bodies")):
+                    where = f"/fused/bodies message {n}"
+                    try:
+                        rec = orjson.loads(msg.data)
+                    except orjson.JSONDecodeError:
+                        raise FormatError(self.path, where, "not valid JSON") from None
+                    yield _frame_from_record(rec, J, self.path, where)
+                self.warnings.extend(mcap.warnings)
+            finally:
+                mcap.close()
             return
-        for lineno, line in enumerate(self.file, start=2):
+        lineno = 1
+        while True:
+            line = self.file.readline(_MAX_LINE)
+            lineno += 1
+            if not line:
+                return
+            if len(line) >= _MAX_LINE and not line.endswith(b"\n"):
+                raise FormatError(self.path, f"line {lineno}", f"longer than {_MAX_LINE} bytes")
             if not line.strip():
                 continue
             try:

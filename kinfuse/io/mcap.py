@@ -242,7 +242,9 @@ class McapCaptureWriter:
 def _damage_errors() -> tuple[type[BaseException], ...]:
     from mcap.exceptions import McapError
 
-    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError, OSError]
+    # MemoryError: a damaged length field makes the library allocate that many bytes
+    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError, OSError,
+                                          MemoryError]
     try:
         import zstandard
 

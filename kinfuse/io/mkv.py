@@ -96,7 +96,12 @@ def scan_structure(path) -> Structure:
         st.segment_offset = pos + hl
         st.segment_size = None if ssize == E.UNKNOWN_SIZE else ssize
         end = size if ssize == E.UNKNOWN_SIZE else st.segment_offset + ssize
-        _scan_segment(f, st, st.segment_offset, min(end, size))
+        try:
+            _scan_segment(f, st, st.segment_offset, min(end, size))
+        except E.EbmlError as e:  # a damaged Info, Tracks, Tags or Attachments element
+            raise FormatError(path, f"byte {e.offset}",
+                              f"damaged Matroska header element ({e.args[0].split(': ', 1)[-1]})") \
+                from None
         if end > size:
             _mark_cut(st, pos, "Segment")  # cut between two elements
     return st

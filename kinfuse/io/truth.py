@@ -17,7 +17,8 @@ import numpy as np
 import orjson
 
 from kinfuse.errors import FormatError
-from kinfuse.io.base import AtomicOutput
+from kinfuse.io.output import Output
+from kinfuse.io.values import as_array, as_dict, as_int, as_list, as_timestamp
 from kinfuse.skeleton import K4ABT32, JointSet, joint_set
 
 VERSION = 1
@@ -37,15 +38,27 @@ class TruthReader:
 
     def __init__(self, path):
         self.path = str(path)
-        self.file = open(self.path, "rb")
         try:
-            self.header = orjson.loads(self.file.readline())
-        except orjson.JSONDecodeError as e:
-            raise FormatError(self.path, "line 1", f"header is not JSON ({e})") from None
-        if not isinstance(self.header, dict) or self.header.get("kinfuse") != "truth":
-            raise FormatError(self.path, "line 1", 'expected a header {"kinfuse": "truth", ...}')
-        self.joint_set = joint_set(self.header.get("joint_set", "k4abt32"), self.path, "line 1")
-        self.sensors = list(self.header.get("sensors", []))
+            self.file = open(self.path, "rb")
+        except FileNotFoundError:
+            raise FormatError(self.path, None, "file not found") from None
+        try:
+            try:
+                self.header = orjson.loads(self.file.readline())
+            except orjson.JSONDecodeError as e:
+                raise FormatError(self.path, "line 1", f"header is not JSON ({e})") from None
+            if not isinstance(self.header, dict) or self.header.get("kinfuse") != "truth":
+                raise FormatError(self.path, "line 1",
+                                  'expected a header {"kinfuse": "truth", ...}')
+            self.joint_set = joint_set(self.header.get("joint_set", "k4abt32"), self.path,
+                                       "line 1")
+            sensors = self.header.get("sensors", [])
+            if not isinstance(sensors, list) or not all(isinstance(x, str) for x in sensors):
+                raise FormatError(self.path, "line 1", "sensors must be a list of sensor ids")
+            self.sensors = list(sensors)
+        except BaseException:
+            self.file.close()
+            raise
 
     def __enter__(self):
         return self
@@ -58,23 +71,38 @@ class TruthReader:
         for lineno, line in enumerate(self.file, start=2):
             if not line.strip():
                 continue
+            where = f"line {lineno}"
             try:
                 rec = orjson.loads(line)
-                people = rec["people"]
-                ids = np.array([p["person"] for p in people], dtype=np.int64)
-                pos = np.array([p["joint_positions"] for p in people], dtype=float).reshape(len(people), J, 3)
-                sources = [{k: int(v) for k, v in p.get("sources", {}).items()} for p in people]
-                flipped = [list(p.get("flipped", [])) for p in people]
-                yield TruthFrame(int(rec["timestamp_usec"]), ids, pos, sources, flipped)
-            except (orjson.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-                raise FormatError(self.path, f"line {lineno}", f"not a truth frame ({e})") from None
+            except orjson.JSONDecodeError as e:
+                raise FormatError(self.path, where, f"not a truth frame ({e})") from None
+            rec = as_dict(rec, self.path, where, "a truth frame")
+            if "timestamp_usec" not in rec or "people" not in rec:
+                raise FormatError(self.path, where, "a truth frame needs timestamp_usec and people")
+            ts = as_timestamp(rec["timestamp_usec"], self.path, where)
+            people = as_list(rec["people"], self.path, where, "people")
+            ids, pos, sources, flipped = [], [], [], []
+            for p in people:
+                p = as_dict(p, self.path, where, "a person")
+                ids.append(as_int(p.get("person"), self.path, where, "person"))
+                pos.append(as_array(p.get("joint_positions"), (J, 3), self.path, where,
+                                    "joint_positions"))
+                src = as_dict(p.get("sources", {}), self.path, where, "sources")
+                sources.append({str(k): as_int(v, self.path, where, "a source body id")
+                                for k, v in src.items()})
+                flips = as_list(p.get("flipped", []), self.path, where, "flipped")
+                if not all(isinstance(f, str) for f in flips):
+                    raise FormatError(self.path, where, "flipped must list sensor ids")
+                flipped.append(list(flips))
+            yield TruthFrame(ts, np.array(ids, np.int64),
+                             np.array(pos, float).reshape(len(people), J, 3), sources, flipped)
 
 
 class TruthWriter:
     """Write truth/people.jsonl atomically; a context manager."""
 
     def __init__(self, path, sensors: list[str], people: list[int], joint_set_: JointSet = K4ABT32):
-        self.out = AtomicOutput(path)
+        self.out = Output(path)
         header = {"kinfuse": "truth", "version": VERSION, "joint_set": joint_set_.name,
                   "units": "mm", "frame": "world", "sensors": sensors, "people": people}
         self.out.file.write(orjson.dumps(header) + b"\n")
