@@ -279,7 +279,7 @@ def test_odd_fuse_options_are_one_line(session, tmp_path, option):
 
 
 def test_fused_mcap_with_times_outside_its_range(session, tmp_path):
-    for offset in ("-10000000", str(2**64 // 1000 + 1)):
+    for offset in (str(-10**16), str(-10**16 + 1)):  # before 1970 even with the session's clock
         out = tmp_path / "f.mcap"
         args = ["fuse", session["s0"], "-e", session["extrinsics"], "-o", out,
                 "--time-offset", f"sensor0={offset}"]
