@@ -107,35 +107,138 @@ def _skeleton_floor(sim) -> tuple[float, float]:
     return float(1.538 * per_axis), float(np.linalg.norm(t - truth[:3, 3]))  # chi(3) median
 
 
+def _plain_kabsch(inputs, sim) -> tuple[float, float]:
+    """One Kabsch over every joint both sensors report at MEDIUM or better at common instants
+    (the association's frames; no flip repair, weights or trimming): the baseline of issue 9."""
+    from kinfuse.calibrate.associate import associate
+    from kinfuse.geometry import kabsch
+
+    b = {i.sensor: i.bodies for i in inputs}
+    dst, src = sim.sensor_ids[0], sim.sensor_ids[1]
+    corr = associate(b[src], b[dst])
+    w = corr.joint_weights() > 0
+    truth = invert_transform(sim.extrinsics.pose(dst)) @ sim.extrinsics.pose(src)
+    return transform_error(kabsch(corr.src_mm[w], corr.dst_mm[w]), truth)
+
+
+def _uses_the_covisible_person(result, sim) -> bool:
+    """Whether the reference sensor's tracks the calibration used are the exerciser (the one
+    both sensors see) rather than exercise2's bystander (the scene's last person), whom only
+    sensor0 sees."""
+    from kinfuse.calibrate.bodies import SensorBodies
+    from kinfuse.record.sim.simulate import truth_in_sensor
+
+    ref = result.reference
+    used = {p[1] for row in result.pairs for p in row.get("body_pairs", [])}
+    b = SensorBodies.from_frames(ref, sim.sensors[0].joint_set, sim.bodies(ref))
+    mid = len(sim.truth) // 2
+    ids, joints = truth_in_sensor(sim, ref, mid)
+    pel = b.joint_set.pelvis_index
+    ok = []
+    for i in used:
+        rows = b.track(int(i))
+        p = np.median(b.positions_mm[rows][:, pel], axis=0)
+        nearest = ids[int(np.argmin(np.linalg.norm(joints[:, pel] - p, axis=1)))]
+        ok.append(int(nearest) != int(ids[-1]))
+    return bool(ok) and all(ok)
+
+
+def _skeleton_scenes(seeds, quick: bool) -> list[dict]:
+    """skeleton, skeleton-average and plain Kabsch on exercise, standing, exercise2 and walk
+    (issue 9's done-when), and the clock-offset scene refused with its offset named."""
+    from kinfuse.errors import CalibrationError
+    from kinfuse.record.sim.simulate import simulate
+
+    scenes = {"exercise": 20.0, "standing": 10.0, "exercise2": 15.0, "walk": 15.0}
+    rows = []
+    for scene, short in scenes.items():
+        runs = {"skeleton": [], "skeleton-average": [], "kabsch": []}
+        refused, covisible, times = [], [], []
+        for seed in seeds:
+            sim = simulate(scene, seed=seed, depth=False, seconds=short if quick else None)
+            inputs = _inputs(sim, depth=False)
+            for method in ("skeleton", "skeleton-average"):
+                t0 = time.perf_counter()
+                try:
+                    res = calibrate(inputs, method=method, world="sensor")
+                except CalibrationError as e:
+                    refused.append(f"{method} seed {seed}: {e}")
+                    continue
+                if method == "skeleton":
+                    times.append(time.perf_counter() - t0)
+                    if scene == "exercise2":
+                        covisible.append(_uses_the_covisible_person(res, sim))
+                runs[method].append(_errors(res, sim.extrinsics))
+            runs["kabsch"].append(_plain_kabsch(inputs, sim))
+            del sim, inputs
+        per = {m: [(round(a, 3), round(b, 1)) for a, b in r] for m, r in runs.items()}
+        length = f"{short:.0f} s" if quick else "full length"
+        note = (f"{scene} ({length}), per seed (deg, mm): "
+                + "; ".join(f"{m} {v}" for m, v in per.items())
+                + (f"; refused: {refused}" if refused else "")
+                + (f"; skeleton {np.median(times):.2f} s per calibration" if times else ""))
+        r_s, t_s = _median_errors(runs["skeleton"]) if runs["skeleton"] else (np.nan, np.nan)
+        r_k, t_k = _median_errors(runs["kabsch"])
+        in_place = scene in ("exercise", "standing")
+        rows.append(_row(f"skeleton, {scene}: rotation error", r_s, "deg",
+                         "<= 0.5" if in_place else None, r_s <= 0.5, note=note))
+        rows.append(_row(f"skeleton, {scene}: translation error", t_s, "mm",
+                         "<= plain Kabsch" if in_place else None, t_s <= t_k, digits=1))
+        rows.append(_row(f"plain Kabsch, {scene}: rotation error", r_k, "deg"))
+        rows.append(_row(f"plain Kabsch, {scene}: translation error", t_k, "mm", digits=1))
+        if runs["skeleton-average"]:
+            r_a, t_a = _median_errors(runs["skeleton-average"])
+            ratio = max(r_a / max(r_s, 0.05), t_a / max(t_s, 1.0))
+            rows.append(_row(f"skeleton-average, {scene}: rotation error", r_a, "deg"))
+            rows.append(_row(f"skeleton-average, {scene}: translation error", t_a, "mm",
+                             digits=1))
+            rows.append(_row(f"skeleton-average / skeleton, {scene}: worse of the two ratios",
+                             ratio, "x", "<= 2 (or refused)" if in_place else None,
+                             ratio <= 2, digits=2))
+        if covisible:
+            rows.append(_row("skeleton, exercise2: calibrated on the co-visible person",
+                             float(np.mean(covisible)), "fraction of seeds", "1", all(covisible),
+                             digits=2))
+    # the clock-offset scene: refused, the offset named
+    offset = 1_000_000
+    named = []
+    for seed in seeds:
+        sim = simulate("exercise", seed=seed, depth=False, seconds=12.0 if quick else None,
+                       clock_offsets={"sensor1": offset})
+        try:
+            calibrate(_inputs(sim, depth=False), method="skeleton", world="sensor")
+            named.append((np.nan, "not refused"))
+        except CalibrationError as e:
+            msg = str(e)
+            got = np.nan
+            if "apart" in msg:
+                got = float(msg.split("look ")[1].split(" s apart")[0])
+            named.append((got, msg))
+    got = float(np.median([g for g, _ in named]))
+    rows.append(_row("skeleton, exercise with sensor1's clock 1.00 s off: offset named", got, "s",
+                     "1.00 +- 0.02", abs(got - 1.0) <= 0.02, digits=3,
+                     note=f"clock offset 1 s: {named[0][1]}"))
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
     from kinfuse.record.sim.simulate import simulate
 
     seeds = [1] if quick else [1, 2, 3]
     rows = []
 
-    # 1. skeleton on one person walking ~36 s, skeleton-average beside it
-    skel, avg, floors = [], [], []
-    for seed in seeds:
-        sim = simulate("walk", seed=seed, depth=False)
-        floors.append(_skeleton_floor(sim))
-        inputs = _inputs(sim, depth=False)
-        skel.append(_errors(calibrate(inputs, method="skeleton", world="sensor"), sim.extrinsics))
-        avg.append(_errors(calibrate(inputs, method="skeleton-average", world="sensor"),
-                           sim.extrinsics))
-    (r, t), (ra, ta) = _median_errors(skel), _median_errors(avg)
-    rows += [
-        _row("skeleton, walk 36 s: rotation error", r, "deg", "<= 0.5", r <= 0.5,
-             note=f"skeleton per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in skel]}"),
-        _row("skeleton, walk 36 s: translation error", t, "mm", "<= 20", t <= 20, digits=1),
-        _row("skeleton, walk 36 s: translation floor of the tracker's body bias (median)",
-             float(np.median([f[0] for f in floors])), "mm", digits=1,
-             note="skeleton walk, per seed: the simulated tracker's per-body bias (20 mm per "
-                  "axis, OU 4 s) implies a median error of "
-                  f"{[round(f[0], 1) for f in floors]} mm; with the true rotation this walk's "
-                  f"bias alone gives {[round(f[1], 1) for f in floors]} mm"),
-        _row("skeleton-average (paper), walk 36 s: rotation error", ra, "deg"),
-        _row("skeleton-average (paper), walk 36 s: translation error", ta, "mm", digits=1),
-    ]
+    # 1. skeleton, skeleton-average and plain Kabsch on the exercise rig (issue 9) and a walk
+    rows += _skeleton_scenes(seeds, quick)
+    if not quick:
+        walk_sim = simulate("walk", seed=seeds[0], depth=False)
+        floor = _skeleton_floor(walk_sim)
+        del walk_sim
+        rows.append(_row(
+            "skeleton, walk: translation floor of the tracker's body bias (median)",
+            floor[0], "mm", digits=1,
+            note="skeleton walk: the simulated tracker's per-body bias (20 mm per axis, OU 4 s) "
+                 f"implies a median error of {floor[0]:.1f} mm; with the true rotation this "
+                 f"walk's bias alone gives {floor[1]:.1f} mm"))
 
     # 2. planes on the paper's set-up, and skeleton on the same data (icp beside planes:
     # bench_icp.py)

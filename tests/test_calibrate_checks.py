@@ -269,3 +269,35 @@ def test_checkerboard_refuses_a_sensor_bumped_between_views():
                          for k, T in enumerate(v)])) for n, v in views.items()]
     with pytest.raises(CalibrationError, match="first and second half.*did a sensor move"):
         calibrate(inputs, method="checkerboard", board=(8, 6), square_mm=80.0, world="sensor")
+
+
+# --- item 3: several people in view ---------------------------------------------------------------
+
+
+def test_a_second_person_in_one_view_is_never_the_reference_person():
+    from kinfuse.calibrate.bodies import SensorBodies
+    from kinfuse.calibrate.sources import SensorInput
+    from kinfuse.geometry import invert_transform
+    from kinfuse.record.sim.simulate import simulate, truth_in_sensor
+
+    sim = simulate("exercise2", seed=2, depth=False, seconds=10.0)
+    inputs = [SensorInput(s.id, SensorBodies.from_frames(s.id, s.joint_set, sim.bodies(s.id)))
+              for s in sim.sensors]
+    ref = inputs[0].bodies
+    assert len(ref.track_ids()) == 2  # the exerciser and the bystander only sensor0 sees
+    r = calibrate(inputs, method="skeleton", world="sensor")
+    used = {p[1] for row in r.pairs for p in row["body_pairs"]}
+    ids, joints = truth_in_sensor(sim, ref.sensor, len(sim.truth) // 2)
+    pel = ref.joint_set.pelvis_index
+    for i in used:
+        p = np.median(ref.positions_mm[ref.track(int(i))][:, pel], axis=0)
+        assert ids[int(np.argmin(np.linalg.norm(joints[:, pel] - p, axis=1)))] != ids[-1]
+    truth = invert_transform(sim.extrinsics.pose(ref.sensor)) @ sim.extrinsics.pose("sensor1")
+    assert transform_error(r.extrinsics.pose("sensor1"), truth)[0] < 0.5
+    # --body picks a person; the bystander is seen by sensor0 only: paired with the exerciser
+    # in sensor1 they are two people, and the message says so
+    bystander = (set(ref.track_ids().tolist()) - used).pop()
+    with pytest.raises(CalibrationInputError, match="two different people"):
+        calibrate(inputs, method="skeleton", world="sensor", body={ref.sensor: bystander})
+    r2 = calibrate(inputs, method="skeleton", world="sensor", body={ref.sensor: used.pop()})
+    np.testing.assert_allclose(r2.extrinsics.pose("sensor1"), r.extrinsics.pose("sensor1"))

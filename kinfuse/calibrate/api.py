@@ -213,7 +213,8 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
                 else e.method)
         row = {"src": e.src, "dst": e.dst, "method": pair_method, "frames": e.frames_used,
                "points": e.points_used, "residual_rms_mm": e.residual_rms_mm,
-               "in_tree": frozenset((e.src, e.dst)) in in_tree}
+               "in_tree": frozenset((e.src, e.dst)) in in_tree,
+               "body_pairs": e.info.get("body_pairs", [])}
         if icp is not None:
             row.update(icp_fitness=icp.fitness, icp_inlier_rmse_mm=icp.inlier_rmse_mm,
                        icp_accepted=icp.accepted, icp_moved_deg=icp.moved_deg,
