@@ -339,8 +339,10 @@ def _scene_rows(scene, n_sensors, seconds, seeds, scores, matchers) -> list[dict
             for name, op, target, unit in ISSUE10_BARS:
                 value = _worst([f[name] for f in found], op)
                 shown, goal = (value * 100, target * 100) if unit == "%" else (value, target)
-                rows.append({"name": f"{where}: {name}", "value": round(shown, 3), "unit": unit,
-                             "target": f"{op} {goal:g}", "ok": _ok(value, op, target)})
+                row = {"name": f"{where}: {name}", "value": round(shown, 3), "unit": unit}
+                if label != "paper-exact":  # the paper as written is the baseline, not held to them
+                    row.update(target=f"{op} {goal:g}", ok=_ok(value, op, target))
+                rows.append(row)
             if world == "floor" and scene in ("crowd", "facing") and label == "tracked":
                 for name, op, target, unit in QUALITY_BARS:  # issue 5's bars, as before
                     value = _worst([f[name] for f in found], op)
@@ -381,8 +383,9 @@ MEANING = (
     "(<= 1.1); jitter_ratio, the mean |second difference| of wrist and ankle positions over "
     "consecutive frames, fused over the smoothest sensor's (< 1); ids, distinct fused ids for "
     "the true people and id switches. Worlds: floor = the simulator's z-up world; sensor = the "
-    "same poses with sensor0's camera frame (y down) as the world. paper-exact appears once "
-    "fuse_streams has the paper's method as written.")
+    "same poses with sensor0's camera frame (y down) as the world. paper-exact (the paper's "
+    "method as written: no flip repair, plain weighted mean) is the baseline, shown without "
+    "targets.")
 
 
 def run(quick: bool = False) -> list[dict]:
