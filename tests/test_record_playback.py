@@ -167,6 +167,7 @@ def test_replaying_sample_data_reports_what_inspect_reports(tmp_path):
                                       "--from", str(sample / "sensor1.mkv")],
                                 env={"COLUMNS": "80"})
     assert result.exit_code == 0, result.output
+    assert "…" not in result.stdout  # no column cut at 80 columns
     for sensor in ("sensor0", "sensor1"):
         facts = summarize_mkv(sample / f"{sensor}.mkv")
         row = next(line.split() for line in result.stdout.splitlines()
@@ -174,3 +175,22 @@ def test_replaying_sample_data_reports_what_inspect_reports(tmp_path):
         fps, frames, drop = row[2:5] if row[1] == "master" else row[3:6]  # "sub +160us"
         assert float(fps) == facts["mean_fps"] and int(frames) == facts["frames"]
         assert int(drop) == facts["dropped_frames"] == 0
+
+
+def test_the_summary_table_fits_80_columns_with_serials():
+    """Every column whole at 80 columns, even when sensors are named by 12-digit serials."""
+    from rich.console import Console
+
+    from kinfuse.cli.record_cmd import _stats_table
+
+    s = {"frames": 18000, "dropped": 145, "bodies_seen": 12, "body_tracking": True,
+         "mkv_bytes": 4.5e9, "bodies_bytes": 2e8, "duration_s": 600.0, "body_frames": 18000}
+    stats = {"900000000000": dict(s), "900001000000": dict(s)}
+    roles = {"900000000000": "master", "900001000000": "sub +160us"}
+    console = Console(width=80, record=True)
+    console.print(_stats_table(stats, roles, "session /tmp/s", final=True))
+    text = console.export_text()
+    assert "…" not in text and all(len(line) <= 80 for line in text.splitlines())
+    for word in ("sensor", "sync", "fps", "frames", "drop", "bodies", "body fr", "MB",
+                 "900001000000", "sub +160us", "4700.0"):
+        assert word in text

@@ -26,8 +26,9 @@ SIM_PANEL = "Simulated rig (--device sim)"
 def _stats_table(stats: dict, roles: dict, title: str | None = None, final: bool = False) -> Table:
     """Per sensor: sync role, fps, frames written and dropped, bodies (now / distinct ids while
     recording, distinct ids at the end), body frames, seconds of device time, MB on disk."""
+    # one space between columns, none at the edges: 9 columns fit 80 even with 12-digit serials
     table = Table(title=escape(str(title)), title_justify="left", box=box.SIMPLE_HEAD,
-                  padding=(0, 1))
+                  padding=(0, 1), collapse_padding=True, pad_edge=False)
     for name, justify in (("sensor", "left"), ("sync", "left"), ("fps", "right"), ("frames", "right"),
                           ("drop", "right"), ("bodies", "right"), ("body fr", "right"),
                           ("s", "right"), ("MB", "right")):
