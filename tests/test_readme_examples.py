@@ -2,7 +2,7 @@
 
 Examples are the lines starting with `kinfuse ` in the README's ```sh blocks and in the
 "Examples" block of `kinfuse <command> --help` (rendered at 80 columns, as a user sees it). They
-run in order (README first, then record, calibrate, fuse, inspect help) in one scratch directory
+run in order (README first, then `kinfuse --help`, then record, calibrate, fuse, inspect help) in one scratch directory
 holding sample_data/ and examples/, through bash with pipefail, so that the outputs of one
 (extrinsics.json, fused.jsonl) feed the next as they would for a user pasting them. An example
 marked "# needs a Kinect" or "# needs a running publisher" is skipped; the test says which.
@@ -52,8 +52,8 @@ def help_examples(text: str) -> list[str]:
 
 def all_examples() -> list[tuple[str, str]]:
     found = [("README.md", e) for e in readme_examples((ROOT / "README.md").read_text())]
-    for command in COMMANDS:
-        found += [(f"kinfuse {command} --help", e) for e in help_examples(help_text(command))]
+    for command in (None, *COMMANDS):
+        found += [(f"kinfuse {command or ''} --help", e) for e in help_examples(help_text(command))]
     return found
 
 
@@ -81,7 +81,7 @@ def run_example(command: str, cwd: Path, env: dict) -> subprocess.CompletedProce
 
 
 def test_every_command_has_runnable_examples():
-    for command in COMMANDS:
+    for command in (None, *COMMANDS):
         examples = help_examples(help_text(command))
         runnable = [e for e in examples if not any(m in e for m in MARKERS)]
         assert runnable, f"`kinfuse {command} --help` has no example that runs without hardware"

@@ -73,7 +73,11 @@ app = typer.Typer(
     cls=KinfuseGroup,
     help="Room-scale body tracking with several Azure Kinect sensors: record sessions, calibrate "
     "the sensors into one world frame, fuse their skeletons into one list of people, and inspect "
-    "any of the files involved.",
+    "any of the files involved.\n\n"
+    "\b\nExamples (from the repository root; `kinfuse COMMAND --help` has more):\n"
+    "  kinfuse calibrate sample_data -o extrinsics.json --report calibration.png\n"
+    "  kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.mcap\n"
+    "  kinfuse inspect sample_data",
     no_args_is_help=True,
     add_completion=False,
     rich_markup_mode="rich",

@@ -1,15 +1,15 @@
 """How help reads: the command classes every kinfuse command uses, and the global options that
 every subcommand also accepts.
 
-Why this exists: typer 0.29 (which vendors its own click, `typer._click`) renders help in its rich
-panels with three regressions against the click-based typer it replaced:
-- every flag gets its type as a metavar (`--quiet -q <bool>`): the rich panel asks each option's
-  `display_type_rich()`, which only skips options with an explicit metavar, never flags (its
-  plain-text `get_help_record` does skip them);
-- usage lines wrap required arguments in braces and repeat a list's ellipsis (`{streams}...`,
-  `[[FILE.mkv]...]...`);
-- paragraphs after the first keep the docstring's own line breaks, so at any width other than
-  the source's they come out ragged; and they are dedented as one block, so an example block
+Why this exists: typer's rich help panels (0.28 and 0.29, the versions measured) render
+- with 0.29 (which vendors its own click, `typer._click`), every flag with its type as a metavar
+  (`--quiet -q <bool>`): the rich panel asks each option's `display_type_rich()`, which only
+  skips options with an explicit metavar, never flags (its plain-text `get_help_record` does
+  skip them); 0.28 does not, and pyproject.toml now pins typer < 0.29 for start-up time;
+- with both, usage lines that wrap required arguments in braces and repeat a list's ellipsis
+  (`{streams}...`, `[[FILE.mkv]...]...`);
+- with both, paragraphs after the first with the docstring's own line breaks, so at any width
+  other than the source's they come out ragged; and dedented as one block, so an example block
   right after the first paragraph loses its indentation.
 The fix is here, in the classes (no per-option workarounds): a flag gets an empty metavar (the
 panel prints nothing for it), the usage line is click's (`STREAM...`, `[FILE.mkv]...`), and
