@@ -81,3 +81,16 @@ def test_an_mkv_start_time_gives_the_clock(tmp_path, data_dir):
     assert meta["kinfuse.clock"]["source"].endswith("sensor0.mkv")
     log_ns, m = next((t, m) for topic, t, m in msgs if topic == "/fused/bodies")
     assert log_ns == int(start.timestamp() * 1e9) + (m["timestamp_usec"] - offset_usec) * 1000
+
+
+def test_a_capture_mcap_names_its_profile_too(tmp_path):
+    """The capture MCAP (record's other output format) carries the same custom profile."""
+    from kinfuse.io.bodies_jsonl import BodiesJsonlReader
+    from kinfuse.io.mcap import McapCaptureWriter
+
+    path = tmp_path / "c.mcap"
+    with BodiesJsonlReader(SAMPLE / "sensor0.bodies.jsonl") as r, McapCaptureWriter(path) as w:
+        w.add_sensor("sensor0", None)
+        w.write_bodies("sensor0", next(iter(r)))
+    with open(path, "rb") as f:
+        assert make_reader(f).get_header().profile == "kinfuse"

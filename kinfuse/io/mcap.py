@@ -111,7 +111,8 @@ class McapCaptureWriter:
             raise ValueError("an MCAP capture needs a seekable file, not stdout")
         self.out = Output(self.path, keep_partial=True)  # a crash keeps the chunks written
         self.writer = Writer(self.out.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library=f"kinfuse {__version__}")
+        # a custom profile (json + jsonschema, log time = device time), as the fused MCAP says
+        self.writer.start(profile="kinfuse", library=f"kinfuse {__version__}")
         self.flush_interval_usec = flush_interval_usec
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
