@@ -22,6 +22,7 @@ from __future__ import annotations
 import importlib
 import os
 import platform
+import resource
 import sys
 import time
 from datetime import datetime, timezone
@@ -59,10 +60,28 @@ def _met(row: dict) -> str:
     return "" if ok is None else ("yes" if ok else "no")
 
 
-def section_markdown(name: str, rows: list[dict], seconds: float, stamp: str, run: str) -> str:
+def cpu_seconds() -> float:
+    """CPU time of this process (all threads) and of the subprocesses it waited for: on a shared
+    machine the wall clock says how busy the others were; this says what the section costs."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def load_average() -> str:
+    try:
+        return f"{os.getloadavg()[0]:.1f}"
+    except OSError:
+        return "?"
+
+
+def section_markdown(name: str, rows: list[dict], seconds: float, stamp: str, run: str,
+                     cpu: float | None = None, load: str | None = None) -> str:
     how, _ = RUNS[run]
+    took = f"the section took {seconds:.0f} s"
+    if cpu is not None:
+        took += f" wall clock, {cpu:.0f} s CPU (load average {load} at its end)"
     out = [f"### {name.removeprefix('bench_')}", "",
-           f"From {how} ({run} run), measured {stamp}; the section took {seconds:.0f} s.", "",
+           f"From {how} ({run} run), measured {stamp}; {took}.", "",
            "| measure | value | unit | target | met |", "|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['name']} | {r['value']} | {r['unit']} | {r.get('target', '')} | {_met(r)} |")
@@ -100,18 +119,20 @@ def main(argv: list[str]) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"{RUNS[run][0]}: {len(modules)} sections ({RUNS[run][1]})", flush=True)
     stamp = f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC on {machine()}"
-    t_all = time.perf_counter()
+    t_all, cpu_all = time.perf_counter(), cpu_seconds()
     for name in modules:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         print(f"running {name} ...", flush=True)
         rows = importlib.import_module(f"benchmarks.{name}").run(quick=not full)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, cpu_seconds() - c0
         for r in rows:
             print(f"  {r['name']}: {r['value']} {r['unit']}", flush=True)
-        print(f"  ({seconds:.0f} s)", flush=True)
-        (out_dir / f"{name}.md").write_text(section_markdown(name, rows, seconds, stamp, run))
+        print(f"  ({seconds:.0f} s wall clock, {cpu:.0f} s CPU)", flush=True)
+        (out_dir / f"{name}.md").write_text(
+            section_markdown(name, rows, seconds, stamp, run, cpu, load_average()))
     path = write_results()
-    print(f"wrote {path} ({time.perf_counter() - t_all:.0f} s in all; targets are in it)")
+    print(f"wrote {path} ({time.perf_counter() - t_all:.0f} s wall clock, "
+          f"{cpu_seconds() - cpu_all:.0f} s CPU in all; targets are in it)")
     return 0
 
 
