@@ -155,6 +155,33 @@ def startup_rows(small: list[Path], extrinsics: Path, tmp: Path, repeats: int) -
     return rows
 
 
+IMPORTS = {  # what each start-up decision weighed (benchmarks/DECISIONS.md)
+    "numpy": "import numpy",
+    "numpy + scipy.optimize (linear_sum_assignment)": "import numpy, scipy.optimize",
+    "numpy + kinfuse.fuse.assign (scipy's _lsap alone)":
+        "import numpy, kinfuse.fuse.assign",
+    "numpy + scipy.spatial.transform (Rotation)": "import numpy, scipy.spatial.transform",
+    "numpy + numba": "import numpy, numba",
+    "numpy + simdjson": "import numpy, simdjson",
+}
+
+
+def import_rows(repeats: int) -> list[dict]:
+    """Wall seconds of a fresh interpreter importing each candidate (absent ones skipped)."""
+    import importlib.util
+
+    cmds = {}
+    for name, code in IMPORTS.items():
+        modules = [m.strip() for m in code.removeprefix("import ").split(",")]
+        if all(importlib.util.find_spec(m.split(".")[0]) for m in modules):
+            cmds[name] = [sys.executable, "-c", code]
+    med = medians(cmds, repeats)
+    base = med["numpy"]
+    return [{"name": f"import {name} (wall)", "value": round(v, 2), "unit": "s",
+             **({"note": f"import {name}: {v - base:+.2f} s over numpy alone"}
+                if name != "numpy" else {})} for name, v in med.items()]
+
+
 def fresh_venv(tmp: Path, pip_bytecode: bool) -> tuple[list[str], dict]:
     """A new venv with a fresh copy of kinfuse and empty caches: (python -m kinfuse, env).
 
@@ -268,6 +295,7 @@ def run(quick: bool = True) -> list[dict]:
         small = cut(short, tmp / "small", 300, 3)
         extrinsics = short / "truth" / "extrinsics.json"
         rows += startup_rows(small, extrinsics, tmp, 5 if quick else 9)
+        rows += import_rows(3 if quick else 7)
         rows += fresh_install_rows(small, extrinsics, tmp)
         rows += layout_rows(short, tmp / "l12", 3, "crowd 12 s")
         if not quick:

@@ -97,6 +97,9 @@ def write_results() -> Path:
              "repeated runs within one run of that section; the machines are shared and noisy, so "
              "compare ratios measured together. The target column is the issue's target; "
              "\"met\" says whether this run's figure meets it.", ""]
+    decisions = HERE / "DECISIONS.md"  # decisions taken on these figures, kept across runs
+    if decisions.exists():
+        parts += [decisions.read_text().rstrip(), ""]
     for run, (how, what) in RUNS.items():
         files = sorted((RESULTS_DIR / run).glob("bench_*.md"))
         parts += [f"## {how}: {what}", ""]

@@ -415,3 +415,18 @@ def test_each_odd_number_alone_is_taken_exactly_when_it_should_be(tmp_path, kind
             assert (fast is not None) == _in_fast_domain(text, kind), (text, key)
             if fast is not None:
                 _same_frame(fast, general(odd))
+
+
+@pytest.mark.parametrize("value", ['"' + "x" * 32 + '"', "{" + ",".join(f'"{i}":[1,2,3]' for i in range(32)) + "}",
+                                   "5", "null", "true", "[]"])
+def test_joint_fields_of_another_type_go_to_the_general_path(tmp_path, monkeypatch, value):
+    rng = np.random.default_rng(14)
+    line = _canonical_line(rng)
+    at = line.index(b'"joint_positions":') + len(b'"joint_positions":')
+    end = line.index(b',"joint_orientations"', at)
+    bad = line[:at] + value.encode() + line[end:]
+    assert BodyLineParser(32).parse(bad) is None
+    path = tmp_path / "s.bodies.jsonl"
+    header = orjson.dumps({"kinfuse": "bodies", "version": 1, "sensor": "s"}) + b"\n"
+    path.write_bytes(header + line + bad)
+    _same(_read(path, True, monkeypatch), _read(path, False, monkeypatch))

@@ -33,7 +33,8 @@ _MIN_INT64, _MAX_INT64 = -2**63, 2**63 - 1
 _LBRACKET = ord("[")
 # What simdjson raises for a line or a value it does not take (RuntimeError: a parser still
 # referenced by a live proxy, which the finally below prevents; kept as a safety net).
-_NOT_TAKEN = (ValueError, TypeError, KeyError, IndexError, RuntimeError, OverflowError)
+_NOT_TAKEN = (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError,
+              OverflowError)
 
 
 class BodyLineParser:
