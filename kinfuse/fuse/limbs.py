@@ -51,6 +51,34 @@ def limb_chains(joint_set: JointSet) -> list[np.ndarray]:
 HOLD = 0.8  # share of a bone's length carried over from the person's previous skeleton
 
 
+def _plan(chains: list[np.ndarray]):
+    """Index arrays for hold_limb_lengths: every chain bone's parent and child joints, and per
+    step down the chains (chains of one length side by side) the bones, their parents, children
+    and the joints below. None when chains share joints (then they are done one after another)."""
+    key = tuple(tuple(c.tolist()) for c in chains)
+    plan = _PLANS.get(key)
+    if plan is not None or key in _PLANS:
+        return plan
+    joints = [j for c in key for j in c]
+    if len(set(joints)) != len(joints):
+        _PLANS[key] = None
+        return None
+    parents, children, steps = [], [], []
+    for n in sorted({len(c) for c in key}):
+        group = np.array([c for c in key if len(c) == n], np.int64)  # (chains, n)
+        for k in range(n - 1):
+            bones = np.arange(len(parents), len(parents) + len(group))
+            parents += group[:, k].tolist()
+            children += group[:, k + 1].tolist()
+            steps.append((bones, group[:, k], group[:, k + 1], group[:, k + 2:]))
+    plan = (np.array(parents, np.int64), np.array(children, np.int64), steps)
+    _PLANS[key] = plan
+    return plan
+
+
+_PLANS: dict[tuple, tuple | None] = {}
+
+
 def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: list[np.ndarray],
                       ref: np.ndarray | None = None, has_ref: np.ndarray | None = None,
                       hold: float = HOLD) -> np.ndarray:
@@ -63,6 +91,45 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
     Bones are rigid: where the person's previous skeleton ref (P, J, 3) exists (has_ref), the
     length is `hold` of its length and 1 - hold of this instant's (an exponential mean over
     frames, so one instant's confidences cannot make the limb jump)."""
+    plan = _plan(chains)
+    if plan is None:
+        return _hold_chain_by_chain(pos, Xm, w, chains, ref, has_ref, hold)
+    # Every bone of every chain at once (the lengths need only the members), then one step down
+    # the chains at a time (a child moves with its parent). Members on the last axis, as in
+    # _hold_chain_by_chain, so that the sums add in the same order (the same bits out).
+    A, B, steps = plan
+    Xt = Xm.transpose(0, 2, 1, 3)  # (P, J, S, 3)
+    wt = w.transpose(0, 2, 1)
+    own = np.sqrt(np.square(Xt.take(B, 1) - Xt.take(A, 1)).sum(-1))  # (P, bones, S)
+    wl = np.minimum(wt.take(A, 1), wt.take(B, 1))
+    den = wl.sum(-1)  # (P, bones)
+    ok = den > 0
+    some = ok.any(0)  # bones nobody weighs keep the merge
+    length = (wl * own).sum(-1) / np.where(ok, den, 1.0)
+    if ref is not None and has_ref is not None and has_ref.any():
+        before = np.sqrt(np.square(ref.take(B, 1) - ref.take(A, 1)).sum(-1))
+        length = np.where(has_ref[:, None] & (before > 1.0),
+                          hold * before + (1.0 - hold) * length, length)
+    for bones, a, b, below in steps:
+        if not some[bones].all():
+            keep = some[bones]
+            if not keep.any():
+                continue
+            bones, a, b, below = bones[keep], a[keep], b[keep], below[keep]
+        pa, pb = pos[:, a], pos[:, b]  # (P, chains, 3)
+        d = pb - pa
+        n = np.sqrt(np.square(d).sum(-1))
+        okb = ok[:, bones] & (n > 1e-6)
+        scale = np.where(okb, length[:, bones] / np.where(okb, n, 1.0), 1.0)
+        moved = pa + d * scale[..., None]
+        pos[:, b] = moved
+        if below.shape[1]:  # the joints below follow (the next bone keeps its merged direction)
+            pos[:, below] += (moved - pb)[:, :, None]
+    return pos
+
+
+def _hold_chain_by_chain(pos, Xm, w, chains, ref, has_ref, hold):
+    """hold_limb_lengths one bone at a time (chains that share joints)."""
     for c in chains:
         for a, b in zip(c[:-1].tolist(), c[1:].tolist(), strict=True):
             own = np.sqrt(np.square(Xm[:, :, b] - Xm[:, :, a]).sum(-1))  # (P, S)
