@@ -6,7 +6,7 @@ import pytest
 
 from kinfuse.geometry import apply_transform, quat_to_matrix
 from kinfuse.record.sim import PersonSpec, Waypoint, simulate
-from kinfuse.record.sim.body import BodyShapes, meshes, pose
+from kinfuse.record.sim.body import BodyShapes, meshes, mirrored, pose
 from kinfuse.record.sim.rig import look_at
 from kinfuse.record.sim.scene import Box, Room, raycaster
 from kinfuse.record.sim.tracking import TrackingModel, joint_visibility
@@ -15,6 +15,13 @@ from kinfuse.skeleton import K4ABT32, Confidence
 
 J = K4ABT32.n_joints
 LOW, MEDIUM, NONE = Confidence.LOW, Confidence.MEDIUM, Confidence.NONE
+
+
+def as_mirrored(joints):
+    """The truth as a front/back confused tracker labels it: heading from the hips (z up)."""
+    left = joints[K4ABT32.index("HIP_LEFT")] - joints[K4ABT32.index("HIP_RIGHT")]
+    heading = np.arctan2(-left[0], left[1])
+    return mirrored(joints[None], np.array([heading]))[0][0]
 
 
 def reported_vs_truth(sim, model=TrackingModel()):
@@ -29,7 +36,7 @@ def reported_vs_truth(sim, model=TrackingModel()):
                 assert len(who) == 1, f"{sid} frame {k}: body {bf.ids[n]} maps to {who}"
                 i = who[0]
                 flipped = sid in truth.flipped[i]
-                true = truth.positions_mm[i][K4ABT32.mirror] if flipped else truth.positions_mm[i]
+                true = as_mirrored(truth.positions_mm[i]) if flipped else truth.positions_mm[i]
                 bound = model.bound_mm(bf.positions_mm[n][:, 2], bf.confidence[n] != MEDIUM)
                 yield sid, k, n, i, apply_transform(T, bf.positions_mm[n]), true, bound, flipped
 

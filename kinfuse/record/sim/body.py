@@ -281,10 +281,20 @@ def joint_frames(positions_mm: np.ndarray, heading_rad: np.ndarray) -> np.ndarra
     return np.stack([x * sign, y, z * sign], axis=3)
 
 
+_FACE = np.array([_I[n] for n in ("NOSE", "EYE_LEFT", "EYE_RIGHT", "EAR_LEFT", "EAR_RIGHT")])
+
+
 def mirrored(positions_mm: np.ndarray, heading_rad: np.ndarray):
     """What a front/back confused tracker sees: left/right labels swapped and the body taken to
-    face the other way. Returns positions (P, J, 3) and joint frames (P, J, 3, 3)."""
-    pos = positions_mm[:, K4ABT32.mirror]
+    face the other way, face included. Real k4abt fits a body facing the camera to a person seen
+    from behind, so it puts the nose and eyes on the camera's side of the head too: a flip is
+    never given away by a face pointing against the torso. The face joints are reflected through
+    the head's frontal plane. Returns positions (P, J, 3) and joint frames (P, J, 3, 3)."""
+    pos = positions_mm[:, K4ABT32.mirror].copy()
+    f, _ = body_axes(heading_rad)
+    head = pos[:, _I["HEAD"]][:, None]
+    ahead = np.sum((pos[:, _FACE] - head) * f[:, None], axis=2, keepdims=True)
+    pos[:, _FACE] -= 2 * ahead * f[:, None]
     return pos, joint_frames(pos, heading_rad + np.pi)
 
 
