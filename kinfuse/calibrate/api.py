@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import re
 import time
 
 import numpy as np
@@ -18,6 +17,7 @@ from kinfuse.calibrate.clouds import (
     static_depth,
     synchronised_person,
 )
+from kinfuse.calibrate.diagnostics import pair_rows, sensor_diagnostics
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.icp import relative_pose, skeleton_consistent
 from kinfuse.calibrate.pairs import skeleton_pairs
@@ -145,13 +145,13 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
     progress(1, 1, "pose graph")
     if not edges and len(names) == 2:
         raise errors[0]
+    warnings += [f"pair left out of the pose graph: {e}" for e in errors]
     reason_text = {n: "; ".join(dict.fromkeys(r)) for n, r in reasons.items() if r}
     sol = graph.solve(order, reference, edges, reason_text)
     warnings += [w for e in edges for w in e.warnings] + check_loops(sol.loop_closure)
     start_poses = dict(sol.sensor_to_ref)
     icp_results = {}
     clouds = {}
-    icp_edges: list[PairEstimate] = []
     floor_obs = []
     if method == "icp":  # the paper's: ICP on the clouds cropped around the person
         clouds = _load_clouds(sensors_in, corrs, progress)
@@ -161,35 +161,9 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
         warnings += notes
     elif method == "planes":  # kinfuse's: floors, matched planar faces, people seen at once
         clouds = _load_clouds(sensors_in, corrs, progress)
-        floors = {n: floor_observation(n, c.full, _up_hint(sensors_in[n]))
-                  for n, c in clouds.items()}
-        floor_obs = _consistent_floors(floors, sol.sensor_to_ref, reference, warnings)
-        for n, c in clouds.items():  # the standing bodies without the floor under them
-            f = floors[n]
-            if f is not None and len(c.standing):
-                c.standing = c.standing[c.standing @ f.normal + f.d_mm > 60.0]
-        faces = {n: vertical_planes(c.full, floors[n].normal if floors[n] is not None
-                                    else _up_hint(sensors_in[n]), _people(bodies[n]), sensor=n)
-                 for n, c in clouds.items()}
-        # two rounds: the second matches faces from the jointly solved poses
-        cache: dict = {}
-        for _round in range(ICP_ROUNDS):
-            icp_edges, icp_results, notes = [], {}, []
-            for k, e in enumerate(edges):
-                progress(k, len(edges), f"ICP {e.src}->{e.dst}")
-                res = _planes_pair(e, sol.sensor_to_ref, clouds, floors, faces,
-                                   corrs[(e.src, e.dst)], cache)
-                icp_results[(e.src, e.dst)] = res
-                if res.accepted:
-                    if res.note:  # one horizontal direction rests on the skeletons
-                        notes.append(f"{e.src}->{e.dst}: {res.note}")
-                    icp_edges.append(_planes_edge(e, res))
-                elif res.floor_aligned:
-                    notes.append(f"{e.src}->{e.dst}: planes kept the floor alignment only (yaw "
-                                 f"and position from the skeletons): {res.reason}")
-                else:
-                    notes.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
-            sol = graph.solve(order, reference, edges + icp_edges, reason_text, floor_obs)
+        sol, icp_results, floor_obs, notes = _refine_planes(
+            sensors_in, clouds, edges, corrs, sol, order, reference, reason_text, warnings,
+            progress)
         warnings += notes
 
     # 2. world frame
@@ -199,63 +173,55 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
     poses = {s: world_from_ref @ sol.sensor_to_ref[s] for s in order}
 
     # 3. diagnostics per sensor, from the pair that places it in the tree (its parent)
-    parent = {child: par for par, child in sol.tree_edges}
-    in_tree = {frozenset(t) for t in sol.tree_edges}
-    floor_sensors = {f.sensor for f in floor_obs}
-    diagnostics = {}
-    pair_rows = []
-    for e in edges:
-        icp = icp_results.get((e.src, e.dst))
-        pair_method = e.method
-        if icp is not None:
-            pair_method = method if icp.accepted else (
-                "planes-floor" if method == "planes" and {e.src, e.dst} <= floor_sensors
-                else e.method)
-        row = {"src": e.src, "dst": e.dst, "method": pair_method, "frames": e.frames_used,
-               "points": e.points_used, "residual_rms_mm": e.residual_rms_mm,
-               "in_tree": frozenset((e.src, e.dst)) in in_tree,
-               "body_pairs": e.info.get("body_pairs", [])}
-        if icp is not None:
-            row.update(icp_fitness=icp.fitness, icp_inlier_rmse_mm=icp.inlier_rmse_mm,
-                       icp_accepted=icp.accepted, icp_moved_deg=icp.moved_deg,
-                       icp_moved_mm=icp.moved_mm, icp_points=icp.src_points,
-                       icp_frames=icp.frames, icp_reason=icp.reason,
-                       icp_floor_aligned=icp.floor_aligned, icp_face_spread=icp.spread)
-        pair_rows.append(row)
-    for s in order:
-        if s == reference:
-            diagnostics[s] = {"method": "reference", "frames": bodies[s].frames}
-            continue
-        row = next(r for r in pair_rows if {r["src"], r["dst"]} == {s, parent[s]})
-        d = {"method": row["method"], "relative_to": parent[s], "frames_used": row["frames"],
-             "points_used": row["points"], "residual_rms_mm": round(row["residual_rms_mm"], 2)}
-        if "icp_fitness" in row:
-            d.update(icp_fitness=round(row["icp_fitness"], 4),
-                     icp_inlier_rmse_mm=round(row["icp_inlier_rmse_mm"], 3)
-                     if np.isfinite(row["icp_inlier_rmse_mm"]) else None,
-                     icp_points=row["icp_points"], icp_frames=row["icp_frames"])
-        if s in sol.sigmas:  # what the edges' information says about this pose (1 sigma)
-            d["sigma_rot_deg"] = round(sol.sigmas[s]["rot_deg"], 4)
-            d["sigma_trans_mm"] = round(sol.sigmas[s]["trans_mm"], 2)
-            # per axis of the reference sensor's frame (x right, y down, z forward)
-            d["sigma_rot_deg_xyz"] = [round(float(v), 4) for v in sol.sigmas[s]["rot_deg_xyz"]]
-            d["sigma_trans_mm_xyz"] = [round(float(v), 2) for v in sol.sigmas[s]["trans_mm_xyz"]]
-        d["warnings"] = [w for w in warnings if re.search(rf"(^|[^\w-]){re.escape(s)}([^\w-]|$)", w)]
-        info = next(x for x in edges if {x.src, x.dst} == {s, parent[s]}).info
-        for key in ("flipped_frames", "median_residual_mm", "joint_spread_mm",
-                    "halves_rot_deg", "halves_trans_mm"):
-            if key in info:
-                d[key] = round(info[key], 2) if isinstance(info[key], float) else info[key]
-        diagnostics[s] = d
+    rows = pair_rows(edges, icp_results, method, {f.sensor for f in floor_obs}, sol)
+    diagnostics = sensor_diagnostics(order, reference, bodies, edges, rows, sol, warnings)
     used = method
     result = CalibrationResult(
-        Extrinsics(poses, world_doc, diagnostics), reference, used, pair_rows,
+        Extrinsics(poses, world_doc, diagnostics), reference, used, rows,
         sol.loop_closure, floor_info, list(dict.fromkeys(warnings)), edges=sol.edge_errors,
         clouds={s: c for s, c in clouds.items()},
         start_poses={s: world_from_ref @ start_poses[s] for s in order},
         skeletons=_skeleton_samples(bodies, corrs, reference) if want_report else {},
     )
     return result
+
+
+def _refine_planes(sensors_in, clouds, edges, corrs, sol, order, reference, reason_text,
+                   warnings, progress):
+    """--method planes: floors, matched vertical faces and people seen at once refine the
+    skeleton poses, in two rounds (the second matches faces from the jointly solved poses).
+    Returns (graph solution, results per pair, floor factors used, notes)."""
+    bodies = {s: v.bodies for s, v in sensors_in.items()}
+    floors = {n: floor_observation(n, c.full, _up_hint(sensors_in[n]))
+              for n, c in clouds.items()}
+    floor_obs = _consistent_floors(floors, sol.sensor_to_ref, reference, warnings)
+    for n, c in clouds.items():  # the standing bodies without the floor under them
+        f = floors[n]
+        if f is not None and len(c.standing):
+            c.standing = c.standing[c.standing @ f.normal + f.d_mm > 60.0]
+    faces = {n: vertical_planes(c.full, floors[n].normal if floors[n] is not None
+                                else _up_hint(sensors_in[n]), _people(bodies[n]), sensor=n)
+             for n, c in clouds.items()}
+    # two rounds: the second matches faces from the jointly solved poses
+    cache: dict = {}
+    for _round in range(ICP_ROUNDS):
+        icp_edges, icp_results, notes = [], {}, []
+        for k, e in enumerate(edges):
+            progress(k, len(edges), f"ICP {e.src}->{e.dst}")
+            res = _planes_pair(e, sol.sensor_to_ref, clouds, floors, faces,
+                               corrs[(e.src, e.dst)], cache)
+            icp_results[(e.src, e.dst)] = res
+            if res.accepted:
+                if res.note:  # one horizontal direction rests on the skeletons
+                    notes.append(f"{e.src}->{e.dst}: {res.note}")
+                icp_edges.append(_planes_edge(e, res))
+            elif res.floor_aligned:
+                notes.append(f"{e.src}->{e.dst}: planes kept the floor alignment only (yaw "
+                             f"and position from the skeletons): {res.reason}")
+            else:
+                notes.append(f"{e.src}->{e.dst}: kept the skeleton result: {res.reason}")
+        sol = graph.solve(order, reference, edges + icp_edges, reason_text, floor_obs)
+    return sol, icp_results, floor_obs, notes
 
 
 def _people(b, dwell: float = 0.25, radius_mm: float = 250.0) -> np.ndarray:

@@ -13,6 +13,12 @@ landmark solved with the poses), which fixes roll, pitch and height between them
 2. Gauss-Newton (Levenberg-Marquardt damped) on SE(3), every pose perturbed on the left in the
    reference frame, minimises sum_e r_e' Omega_e r_e over all edges and floor factors jointly,
    so that different edges fix different directions.
+   The Levenberg-Marquardt loop is our own, measured against scipy.optimize.least_squares on
+   the same whitened residuals (issue 12; room4, 4 sensors, 5 skeleton edges, 20 s, seed 1, on
+   the shared 2-core machine at load ~14, median of 5): identical solution (chi2 1.2716, worst
+   pose 0.192 deg / 48.5 mm both), own LM 422 ms, least_squares "lm" 303 ms, "trf" 392 ms.
+   least_squares saves ~0.1 s there but importing scipy.optimize costs ~0.5 s that calibrate
+   otherwise never pays, and the floor factors would need porting: the own loop stays.
 3. Reported: the loop-closure disagreement (how far the tree's chain of pair estimates is from
    each redundant pair's own estimate: an honest, ground-truth-free measure), every edge's
    residual after the joint solve with its chi2 = r' Omega r, and each pose's 1-sigma
