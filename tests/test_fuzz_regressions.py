@@ -6,6 +6,7 @@ behaviour allows it (CliRunner) and as a subprocess where it needs a real signal
 from __future__ import annotations
 
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -357,3 +358,66 @@ def test_damaged_mkv_headers_are_one_line(tmp_path):
         assert result.exception is None or isinstance(result.exception, SystemExit), \
             (seed, result.exception)
         assert result.exit_code in (0, 2), (seed, result.output)
+
+
+def test_record_on_a_full_disk_says_failed(tmp_path):
+    import json
+
+    disk = tmp_path / "disk"
+    if not _tmpfs(disk, "400k"):
+        pytest.skip("needs root to mount a small tmpfs")
+    try:
+        out = disk / "s"
+        result = kinfuse("record", "--device", "sim", "--scene", "paper", "--seconds", "20",
+                         "--no-depth", "--out", out)
+        line = one_line_error(result, code=1)
+        assert "disk full" in line or "No space left" in line
+        doc = json.loads((out / "session.json").read_text())
+        assert doc["status"] == "failed" and "disk full" in doc["error"]
+        assert any(n.startswith("kept: ") for n in doc["notes"])
+        names = {p.name for p in out.iterdir()}
+        # the stream that hit the full disk stays .partial; nothing incomplete looks finished
+        assert any(n.endswith(".bodies.jsonl.partial") for n in names), names
+        for n in names:
+            if n.endswith(".bodies.jsonl"):
+                assert n + ".partial" not in names
+        assert ".session.reserve" not in names
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)
+
+
+# --- strict body readers (after "io: readers decided") ------------------------------------------
+
+def _stream_with(session, edit):
+    lines = session["s0"].read_bytes().splitlines(keepends=True)
+    lines[5] = edit(lines[5])
+    session["s0"].write_bytes(b"".join(lines))
+
+
+@pytest.mark.parametrize("edit, expect", [
+    (lambda x: x.replace(b'"timestamp_usec":', b'"timestamp_usec":true,"t":', 1), "integers"),
+    (lambda x: x.replace(b'"timestamp_usec":', b'"timestamp_usec":100000000000000000,"t":', 1),
+     "out of range"),
+    (lambda x: re.sub(rb'"joint_positions":\[\[[^,]+', b'"joint_positions":[["12"', x, count=1),
+     "string"),
+    (lambda x: re.sub(rb'"joint_positions":\[\[[^,]+', b'"joint_positions":[[true', x, count=1),
+     "boolean"),
+    (lambda x: x.replace(b'"body_id":', b'"body_id":[[1,2]],"b":', 1), "body_id"),
+    # ragged: one joint with 4 values next to one with 2 (the same count of numbers); the
+    # simdjson fast path (kinfuse.io.body_lines) still takes it: not fixed yet
+    pytest.param(None, "32x3", marks=pytest.mark.xfail(
+        strict=True, reason="body_lines fast path counts numbers per field, not per joint")),
+])
+def test_strict_body_readers(session, tmp_path, edit, expect):
+    if expect == "32x3":
+        def edit(x):  # noqa: F811 - [a,b,c],[d,e,f] -> [a,b,c,99999],[d,e]
+            head, rest = x.split(b'"joint_positions":[[', 1)
+            first, rest = rest.split(b"],[", 1)
+            second, rest = rest.split(b"]", 1)
+            second = b",".join(second.split(b",")[:2])
+            return head + b'"joint_positions":[[' + first + b",99999],[" + second + b"]" + rest
+    _stream_with(session, edit)
+    for args in (["inspect", session["s0"]], fuse_args(session, tmp_path / "f.jsonl")):
+        line = one_line_error(kinfuse(*args))
+        assert "line 6" in line and expect in line, line
+    assert not (tmp_path / "f.jsonl").exists()

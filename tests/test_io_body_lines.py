@@ -265,6 +265,8 @@ def _in_fast_domain(text: str, kind: str) -> bool:
     if kind == "conf":
         return text in ("0", "-0", "1", "2", "3")
     integral = not match.group(2) and not match.group(3)
+    if kind == "ts":  # timestamps: integers in the plausible range (kinfuse.io.values)
+        return integral and -10**16 <= int(text) <= 10**16
     if kind == "int":
         return integral and -2**63 <= int(text) < 2**63
     if integral:
@@ -277,7 +279,7 @@ def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
     whether the fast path must take it."""
     n = int(rng.integers(0, 4))
     short = rng.random() < 0.7
-    slots = [("int", str(int(rng.integers(-10**15, 10**15)))), ("int", str(int(rng.integers(0, 99))))]
+    slots = [("ts", str(int(rng.integers(-10**15, 10**15)))), ("int", str(int(rng.integers(0, 99))))]
     for _ in range(n):
         slots.append(("int", str(int(rng.integers(-2**40, 2**40)))))
         slots += [("float", _float_text(rng, short)) for _ in range(7 * J)]
@@ -285,7 +287,8 @@ def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
     for _ in range(specials):
         k = int(rng.integers(0, len(slots)))
         kind = slots[k][0]
-        pool = {"int": _INT_SPECIALS, "float": _FLOAT_SPECIALS, "conf": _CONF_SPECIALS}[kind]
+        pool = {"int": _INT_SPECIALS, "ts": _INT_SPECIALS, "float": _FLOAT_SPECIALS,
+                "conf": _CONF_SPECIALS}[kind]
         slots[k] = (kind, pool[int(rng.integers(0, len(pool)))])
     take = all(_in_fast_domain(t, kind) for kind, t in slots)
     texts = iter(t for _, t in slots)
@@ -412,7 +415,8 @@ def test_each_odd_number_alone_is_taken_exactly_when_it_should_be(tmp_path, kind
                 end += 1
             odd = line[:at] + text.encode() + line[end:]
             fast = parser.parse(odd)
-            assert (fast is not None) == _in_fast_domain(text, kind), (text, key)
+            slot = "ts" if key == b'"timestamp_usec":' else kind
+            assert (fast is not None) == _in_fast_domain(text, slot), (text, key)
             if fast is not None:
                 _same_frame(fast, general(odd))
 

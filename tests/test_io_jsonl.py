@@ -12,7 +12,7 @@ import orjson
 import pytest
 
 from kinfuse.errors import FormatError
-from kinfuse.io.base import _checked_frame, frame_from_bodies
+from kinfuse.io.base import frame_from_bodies
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter, read_header
 from kinfuse.skeleton import K4ABT32, KINECT_V2_25, BodyFrame, Confidence
 
@@ -151,8 +151,8 @@ def test_bad_json_mid_file_names_the_line(tmp_path):
 @pytest.mark.parametrize(
     "bad_body, message",
     [
-        (body(J=31), "32 x"),
-        (body(joint_positions=[[1.0, 2.0]] * 32), "32 x"),
+        (body(J=31), "32x"),
+        (body(joint_positions=[[1.0, 2.0]] * 32), "32x"),
         (body(joint_orientations=[[1.0, 0.0, 0.0]] * 32), "joint_orientations"),
         (body(joint_confidences=[2] * 31), "joint_confidences"),
         (body(joint_confidences=[4] * 32), "levels 0..3"),
@@ -259,8 +259,8 @@ def test_follow_waits_for_a_growing_file(tmp_path):
     assert reader.warnings == []
 
 
-def test_fast_path_matches_the_checked_path():
-    """The tuned frame parser must give exactly what the reference implementation gives."""
+def test_general_path_reads_every_value():
+    """The general frame parser gives the numbers of the bodies, scaled, a null joint dropped."""
 
     class Stream:
         info = type("Info", (), {"joint_set": K4ABT32, "path": "x"})()
@@ -276,12 +276,15 @@ def test_fast_path_matches_the_checked_path():
             option=orjson.OPT_SERIALIZE_NUMPY))
         bodies[0]["joint_positions"][3][1] = None
         fast = frame_from_bodies(Stream(), bodies, 5, 6, "line 2", positions_scale=0.5)
-        slow = _checked_frame(Stream(), bodies, 5, 6, "line 2", positions_scale=0.5)
         keep = np.ones((n, 32), bool)
-        keep[0, 3] = False  # the null joint: dropped by frame_from_bodies, kept by the other
-        np.testing.assert_array_equal(fast.ids, slow.ids)
-        np.testing.assert_array_equal(fast.quat_wxyz[keep], slow.quat_wxyz[keep])
-        np.testing.assert_array_equal(fast.confidence[keep], slow.confidence[keep])
-        np.testing.assert_array_equal(fast.positions_mm[keep], slow.positions_mm[keep])
+        keep[0, 3] = False  # the null joint: dropped
+        want_pos = np.array([[[np.nan if v is None else v for v in j] for j in b["joint_positions"]]
+                             for b in bodies]) * 0.5
+        np.testing.assert_array_equal(fast.ids, [b["body_id"] for b in bodies])
+        np.testing.assert_array_equal(fast.quat_wxyz[keep],
+                                      np.array([b["joint_orientations"] for b in bodies])[keep])
+        np.testing.assert_array_equal(fast.confidence[keep],
+                                      np.array([b["joint_confidences"] for b in bodies])[keep])
+        np.testing.assert_array_equal(fast.positions_mm[keep], want_pos[keep])
         assert fast.confidence[0, 3] == Confidence.NONE
-        assert fast.positions_mm.dtype == slow.positions_mm.dtype == np.float64
+        assert fast.positions_mm.dtype == np.float64

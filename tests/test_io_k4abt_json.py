@@ -119,7 +119,7 @@ def test_bad_json_in_a_frame_names_the_byte(data_dir, tmp_path):
 
 def test_wrong_joint_count_is_rejected(tmp_path, doc):
     doc["frames"][1]["bodies"][0]["joint_positions"].pop()
-    with pytest.raises(FormatError, match="32 x"):
+    with pytest.raises(FormatError, match="32x"):
         read_all(write(tmp_path, doc))
 
 

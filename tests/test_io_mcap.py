@@ -249,7 +249,7 @@ def raw_mcap(path, topic, payload: bytes, metadata=None, encoding="json"):
         (b"{not json", None, "json", "/cam/bodies message 0 (log time 1000 ns): not valid JSON"),
         (b'{"bodies": []}', None, "json", "timestamp_usec"),
         (orjson.dumps({"timestamp_usec": 1, "bodies": [
-            {"body_id": 1, "joint_positions": [[0, 0, 0]] * 31}]}), None, "json", "32 x"),
+            {"body_id": 1, "joint_positions": [[0, 0, 0]] * 31}]}), None, "json", "32x"),
         (b"{}", {"joint_set": "coco17"}, "json", "unknown joint set 'coco17'"),
         (b"{}", None, "protobuf", "expected json messages"),
     ],

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from itertools import chain
 from math import isfinite
 
 import numpy as np
 
 from kinfuse.errors import FormatError
 from kinfuse.io.output import Output
+from kinfuse.io.values import as_array, as_int, as_timestamp
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
@@ -75,15 +75,17 @@ def frame_from_bodies(
     the origin and counted in `stream.dropped_joints`.
     """
     J = stream.info.joint_set.n_joints
+    path = stream.info.path
+    timestamp_usec = as_timestamp(timestamp_usec, path, where)
+    frame_id = as_int(frame_id, path, where, "frame_id")
+    if not isinstance(bodies, list):
+        raise FormatError(path, where, "bodies must be a list")
     if not bodies:
         return BodyFrame.empty(J, timestamp_usec, frame_id)
-    try:
-        frame = _fast_frame(bodies, J, int(timestamp_usec), int(frame_id), positions_scale)
-    except Exception:  # noqa: BLE001 - anything odd goes through the checked path below
-        frame = None
-    if frame is None:
-        frame = _checked_frame(stream, bodies, timestamp_usec, frame_id, where, positions_scale)
+    frame = _strict_frame(path, bodies, J, timestamp_usec, frame_id, where)
     pos, quat, conf = frame.positions_mm, frame.quat_wxyz, frame.confidence
+    if positions_scale != 1.0:
+        pos *= positions_scale
     # One sum is much cheaper than isfinite per joint, and is finite iff every value is
     # (barring overflow, which only costs the exact check).
     if not isfinite(pos.sum() + quat.sum()):
@@ -96,87 +98,35 @@ def frame_from_bodies(
     return frame
 
 
-_flat = chain.from_iterable
-
-
-def _flat_joints(rows: list, J: int, width: int, dtype) -> np.ndarray | None:
-    """All bodies' (J, width) nested lists as one (N, J, width) array; None if shapes differ.
-
-    One fromiter over the flattened values is about twice as fast as np.array on nested lists.
-    Counting values per field and joints per body catches every wrong joint count; only a
-    joint with too many values next to one with too few in the same body would slip through.
-    """
-    flat = np.fromiter(_flat(_flat(rows)) if width > 1 else _flat(rows), dtype)
-    if flat.size != len(rows) * J * width or any(len(r) != J for r in rows):
-        return None
-    return flat.reshape((len(rows), J, width) if width > 1 else (len(rows), J))
-
-
-def _fast_frame(bodies, J, timestamp_usec, frame_id, positions_scale) -> BodyFrame | None:
-    """The common case, with no per-joint Python work; None means "take the checked path"."""
+def _strict_frame(path, bodies, J, timestamp_usec, frame_id, where) -> BodyFrame:
+    """Every body checked: ids integers, J x 3 / J x 4 / J numbers (no strings or booleans,
+    null is NaN), confidences 0..3, optional fields present in all bodies or none."""
     n = len(bodies)
-    ids = np.array([b["body_id"] for b in bodies], dtype=np.int64)
-    pos = _flat_joints([b["joint_positions"] for b in bodies], J, 3, np.float64)
-    if pos is None:
-        return None
-    if positions_scale != 1.0:
-        pos *= positions_scale
-    first = bodies[0]
-    if "joint_orientations" in first:
-        quat = _flat_joints([b["joint_orientations"] for b in bodies], J, 4, np.float64)
-        if quat is None:
-            return None
-    else:
-        quat = np.broadcast_to(IDENTITY_QUAT, (n, J, 4)).copy()
-    if "joint_confidences" in first:
-        conf = _flat_joints([b["joint_confidences"] for b in bodies], J, 1, np.uint8)
-        if conf is None or conf.max() > _HIGH:
-            return None
-    else:
-        conf = np.full((n, J), _MEDIUM, np.uint8)
-    return BodyFrame(timestamp_usec, frame_id, ids, pos, quat, conf)
-
-
-def _checked_frame(stream, bodies, timestamp_usec, frame_id, where, positions_scale) -> BodyFrame:
-    """The reference implementation: slower, exact error messages for every malformed body."""
-    J = stream.info.joint_set.n_joints
-    path = stream.info.path
-    try:
-        ids = np.array([b["body_id"] for b in bodies], dtype=np.int64)
-        pos = [b["joint_positions"] for b in bodies]
-    except (KeyError, TypeError, ValueError, OverflowError) as e:
-        raise FormatError(path, where, f"bodies need body_id and joint_positions ({e})") from None
-    try:
-        pos = np.array(pos, dtype=np.float64)
-    except (TypeError, ValueError):  # ragged: say what the shape must be
-        raise FormatError(path, where,
-                          f"joint_positions must be {J} x [x, y, z] per body") from None
-    if pos.shape != (len(bodies), J, 3):
-        raise FormatError(path, where,
-                          f"joint_positions must be {J} x [x, y, z], got {pos.shape[1:]}")
-    if positions_scale != 1.0:
-        pos *= positions_scale
-    first = bodies[0]
-    if "joint_orientations" in first:
-        try:
-            quat = np.array([b["joint_orientations"] for b in bodies], dtype=np.float64)
-        except (KeyError, ValueError, TypeError):
-            raise FormatError(path, where, "joint_orientations missing or ragged") from None
-        if quat.shape != (len(bodies), J, 4):
-            raise FormatError(path, where, f"joint_orientations must be {J} x [w, x, y, z]")
-    else:
-        quat = np.broadcast_to(IDENTITY_QUAT, (len(bodies), J, 4)).copy()
-    if "joint_confidences" in first:
-        try:
-            conf = np.array([b["joint_confidences"] for b in bodies], dtype=np.int64)
-        except (KeyError, ValueError, TypeError, OverflowError):
-            raise FormatError(path, where, "joint_confidences missing or ragged") from None
-        if conf.shape != (len(bodies), J) or conf.min() < 0 or conf.max() > 3:
-            raise FormatError(path, where, f"joint_confidences must be {J} levels 0..3")
-        conf = conf.astype(np.uint8)
-    else:
-        conf = np.full((len(bodies), J), Confidence.MEDIUM, np.uint8)
-    return BodyFrame(int(timestamp_usec), int(frame_id), ids, pos, quat, conf)
+    ids, pos, quat, conf = [], [], [], []
+    first = bodies[0] if isinstance(bodies[0], dict) else {}
+    has_quat, has_conf = "joint_orientations" in first, "joint_confidences" in first
+    for k, b in enumerate(bodies):
+        at = f"{where} body {k}"
+        if not isinstance(b, dict) or "body_id" not in b or "joint_positions" not in b:
+            raise FormatError(path, at, "bodies need body_id and joint_positions")
+        ids.append(as_int(b["body_id"], path, at, "body_id"))
+        pos.append(as_array(b["joint_positions"], (J, 3), path, at, "joint_positions"))
+        if has_quat:
+            quat.append(as_array(b.get("joint_orientations"), (J, 4), path, at,
+                                 "joint_orientations"))
+        if has_conf:
+            c = as_array(b.get("joint_confidences"), (J,), path, at, "joint_confidences",
+                         np.int64)
+            if c.min() < 0 or c.max() > 3:
+                raise FormatError(path, at, f"joint_confidences must be {J} levels 0..3")
+            conf.append(c)
+    positions = np.array(pos, np.float64).reshape(n, J, 3)
+    orientations = (np.array(quat, np.float64).reshape(n, J, 4) if has_quat
+                    else np.broadcast_to(IDENTITY_QUAT, (n, J, 4)).copy())
+    confidence = (np.array(conf).astype(np.uint8).reshape(n, J) if has_conf
+                  else np.full((n, J), Confidence.MEDIUM, np.uint8))
+    return BodyFrame(timestamp_usec, frame_id, np.array(ids, np.int64), positions, orientations,
+                     confidence)
 
 
 def frame_to_record(frame: BodyFrame, extra: dict | None = None) -> dict:

@@ -174,7 +174,7 @@ def frame_from_record(stream: BodyStream, rec, where: str, default_frame_id: int
     except (KeyError, TypeError, AttributeError):
         raise FormatError(stream.info.path, where,
                           "expected a frame with timestamp_usec and bodies") from None
-    if not isinstance(ts, int) or not isinstance(fid, int):
+    if type(ts) is not int or type(fid) is not int:  # not booleans, not floats
         raise FormatError(stream.info.path, where, "timestamp_usec and frame_id must be "
                           f"integers, got {ts!r}, {fid!r}")
     if not isinstance(bodies, list):

@@ -31,6 +31,7 @@ _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 _MEDIUM, _HIGH = int(Confidence.MEDIUM), int(Confidence.HIGH)
 _MIN_INT64, _MAX_INT64 = -2**63, 2**63 - 1
 _LBRACKET = ord("[")
+_MAX_USEC = 10**16  # kinfuse.io.values.TIMESTAMP_LIMIT_USEC: beyond it, the general path says so
 # What simdjson raises for a line or a value it does not take (RuntimeError: a parser still
 # referenced by a live proxy, which the finally below prevents; kept as a safety net).
 _NOT_TAKEN = (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError,
@@ -67,7 +68,7 @@ class BodyLineParser:
         fid = doc.get("frame_id", default_frame_id)
         bodies = doc["bodies"]
         if type(ts) is not int or type(fid) is not int or not (
-                _MIN_INT64 <= ts <= _MAX_INT64 and _MIN_INT64 <= fid <= _MAX_INT64):
+                -_MAX_USEC <= ts <= _MAX_USEC and _MIN_INT64 <= fid <= _MAX_INT64):
             return None
         J = self.n_joints
         n = len(bodies)

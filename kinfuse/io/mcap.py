@@ -27,6 +27,7 @@ import orjson
 from kinfuse.errors import FormatError
 from kinfuse.io.base import BodyStream, StreamInfo
 from kinfuse.io.bodies_jsonl import frame_from_record, frame_line
+from kinfuse.io.body_lines import BodyLineParser
 from kinfuse.io.output import Output
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
@@ -410,17 +411,21 @@ class McapBodyReader(BodyStream):
     def __iter__(self) -> Iterator[BodyFrame]:
         J = self.info.joint_set.n_joints
         loads = orjson.loads
+        fast = BodyLineParser(J).parse  # the JSONL fast path; None: the checked general path
         for n, (channel, message) in enumerate(self._file.messages(self.topic)):
             where = f"{self.topic} message {n} (log time {message.log_time} ns)"
             if channel.message_encoding != "json":
                 raise FormatError(self.path, where, f"expected json messages, channel encoding "
                                   f"is {channel.message_encoding!r}")
-            try:
-                rec = loads(message.data)
-            except orjson.JSONDecodeError as e:
-                raise FormatError(self.path, where, f"not valid JSON ({e})") from None
+            frame = fast(bytes(message.data), n)
+            if frame is None:
+                try:
+                    rec = loads(message.data)
+                except orjson.JSONDecodeError as e:
+                    raise FormatError(self.path, where, f"not valid JSON ({e})") from None
+                frame = frame_from_record(self, rec, where, n, J)
             self.frames_read += 1
-            yield frame_from_record(self, rec, where, n, J)
+            yield frame
         self.warnings.extend(self._file.warnings)
         self._file.warnings.clear()
         self.finish_warnings()

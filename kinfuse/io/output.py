@@ -116,6 +116,7 @@ class Output:
         self.tmp_path: str | None = None
         self.stdout = self.path == "-"
         self.done = False
+        self.failed: str | None = None  # why a write failed; commit() then refuses
         if self.stdout:
             self.direct = True
             raw = sys.stdout.buffer
@@ -150,6 +151,7 @@ class Output:
     def _failed(self, e: OSError):
         """A write failed: drop the temporary file, say what happened in one line."""
         self._drop()
+        self.failed = _reason(e)
         if self.stdout and e.errno == errno.EPIPE:
             raise e  # the reader went away: the CLI ends normally
         kept = f"; kept what was written in {self.tmp_path}" if self.keep_partial and \
@@ -173,6 +175,9 @@ class Output:
                 pass
 
     def commit(self) -> None:
+        if self.failed:
+            where = f"; what was written is in {self.tmp_path}" if self.keep_partial else ""
+            raise OutputError(f"{self.path}: not finished, a write failed ({self.failed}){where}")
         if self.done:
             return
         if self.stdout:

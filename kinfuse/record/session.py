@@ -32,13 +32,15 @@ from pathlib import Path
 import orjson
 
 from kinfuse import __version__
-from kinfuse.errors import KinfuseError, RecordError, UsageError
+from kinfuse.errors import KinfuseError, OutputError, RecordError, UsageError
 from kinfuse.io.base import AtomicOutput
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.record.backend import Backend, Capture, SensorSpec, SessionSummary
 
 SESSION_FILE = "session.json"
 SESSION_VERSION = 1
+RESERVE_FILE = ".session.reserve"  # removed just before the final session.json is written
+RESERVE_BYTES = 256 * 1024  # session.json of many sensors is a few kB; a file system block more
 _SAFE_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
@@ -122,7 +124,7 @@ class _SensorOutput:
     def _guard(self, path: Path, fn):
         try:
             return fn()
-        except OSError as e:
+        except (OSError, OutputError) as e:
             raise _WriteFailed(path, e) from e
         except ValueError as e:  # the writer refused the data: a backend bug, say which sensor
             raise RecordError(f"{path}: {e}") from None
@@ -199,7 +201,7 @@ class _SensorOutput:
             try:
                 bodies.close()
                 self.stats.bodies_bytes = _size(self.bodies_path)
-            except OSError as e:
+            except (OSError, OutputError) as e:
                 problems.append(f"{self.bodies_path.name}: {_reason(e)}")
         return problems
 
@@ -224,6 +226,8 @@ def _size(*paths: Path) -> int:
 def _reason(e: BaseException) -> str:
     if isinstance(e, _WriteFailed):
         e = e.error
+    if isinstance(e, OutputError):
+        return "disk full" if "No space left" in str(e) else str(e)
     if isinstance(e, OSError):
         if e.errno == errno.ENOSPC:
             return "disk full"
@@ -244,7 +248,8 @@ def prepare_session_dir(out_dir: Path, force: bool) -> None:
             name = p.name
             if p.is_dir() and name == "truth":
                 shutil.rmtree(p)
-            elif p.is_file() and (name == SESSION_FILE or name.endswith((".mkv", ".partial"))
+            elif p.is_file() and (name in (SESSION_FILE, RESERVE_FILE)
+                                  or name.endswith((".mkv", ".partial"))
                                   or name.endswith(".bodies.jsonl")):
                 p.unlink()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -361,6 +366,7 @@ class _Run:
         backend = self.backend
         external = bool(getattr(backend, "records_mkv", False))
         try:
+            self._reserve()
             for s in sensors:
                 self.outputs[s.id] = _SensorOutput(self.out, s, external)
             self.write_session("recording", {}, [])
@@ -408,12 +414,17 @@ class _Run:
         notes = list(getattr(self.backend, "notes", []))
         if self.problems:
             notes.append("not finalised (left as .partial): " + "; ".join(self.problems))
+        if self.error or self.problems:
+            kept = sorted(p.name for p in self.out.iterdir() if p.is_file()
+                          and p.name not in (SESSION_FILE, RESERVE_FILE))
+            notes.append("kept: " + (", ".join(kept) if kept else "nothing"))
         status = "failed" if self.error or self.problems else (
             "interrupted" if self.user_stopped or self.hard_stop else "complete")
         self.report(time.monotonic())
+        self._release()  # the space kept for this last session.json, should the disk be full
         try:
             self.write_session(status, truth, notes)
-        except OSError as e:
+        except (OSError, OutputError) as e:
             self.problems.append(f"{SESSION_FILE}: {_reason(e)}")
         if self.hard_stop:
             raise KeyboardInterrupt
@@ -430,6 +441,22 @@ class _Run:
                            "subordinate_delay_usec": o.spec.subordinate_delay_usec}
                      for sid, o in self.outputs.items()},
             truth=truth, interrupted=self.user_stopped, notes=notes)
+
+    def _reserve(self) -> None:
+        """Keep room for the final session.json: a full disk must still let it say "failed"."""
+        try:
+            with open(self.out / RESERVE_FILE, "wb") as f:
+                f.write(bytes(RESERVE_BYTES))
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as e:
+            raise RecordError(f"{self.out}: no room to record ({_reason(e)})") from None
+
+    def _release(self) -> None:
+        try:
+            os.unlink(self.out / RESERVE_FILE)
+        except FileNotFoundError:
+            pass
 
     def write_session(self, status: str, truth: dict, notes: list[str]) -> None:
         doc = _session_doc(self.backend, self.outputs, self.started, status, truth, notes,
