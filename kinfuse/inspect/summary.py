@@ -165,8 +165,9 @@ def summarize_mkv(path) -> dict:
             "subordinate_delay_usec": mkv.subordinate_delay_ns // 1000,
             "depth_delay_usec": mkv.depth_delay_ns // 1000,
             "tracks": mkv.tracks,
-            "depth_intrinsics": {"width": d.width, "height": d.height, "fx": round(d.fx, 4),
-                                 "fy": round(d.fy, 4), "cx": round(d.cx, 4), "cy": round(d.cy, 4)},
+            "depth_intrinsics": None if d is None else {  # none at depth mode OFF
+                "width": d.width, "height": d.height, "fx": round(d.fx, 4), "fy": round(d.fy, 4),
+                "cx": round(d.cx, 4), "cy": round(d.cy, 4)},
             "depth_frames": int(len(times)),
             **timing_stats(times),
             "imu_samples": int(len(imu)),

@@ -337,7 +337,7 @@ class _McapFile:
                                                                      log_time_order=False):
                     yield channel, message
                 return
-            except _damage_errors() as e:
+            except (*_damage_errors(), KeyError) as e:  # KeyError: a message of no channel
                 raise FormatError(self.path, None, f"damaged MCAP ({type(e).__name__}: {e})") \
                     from None
         from mcap.records import Channel, Message

@@ -326,7 +326,17 @@ class MkvReader:
         self.warnings: list[str] = []
         self.structure = scan_structure(self.path)
         self._container = _open_av(self.path, self.structure)
-        c = self._container
+        try:
+            self._read_metadata(self._container)
+        except UnicodeDecodeError:  # PyAV decodes every tag, track and attachment name
+            self._container.close()
+            raise FormatError(self.path, "Tags", "a tag, track or attachment name is not UTF-8") \
+                from None
+        self.serial = self.tags.get("K4A_DEVICE_SERIAL_NUMBER")
+        self.depth_mode = self.tags.get("K4A_DEPTH_MODE", "OFF")
+        self.color_mode = self.tags.get("K4A_COLOR_MODE", "OFF")
+
+    def _read_metadata(self, c) -> None:
         self.tags: dict[str, str] = dict(c.metadata)
         self._stream_by_name: dict[str, int] = {}
         self.calibration_json: bytes | None = None
@@ -340,9 +350,6 @@ class MkvReader:
             for k, v in md.items():
                 if k.startswith("K4A_"):
                     self.tags.setdefault(k, v)
-        self.serial = self.tags.get("K4A_DEVICE_SERIAL_NUMBER")
-        self.depth_mode = self.tags.get("K4A_DEPTH_MODE", "OFF")
-        self.color_mode = self.tags.get("K4A_COLOR_MODE", "OFF")
         self.ir_mode = self.tags.get("K4A_IR_MODE", "OFF")
         self.imu_mode = self.tags.get("K4A_IMU_MODE", "OFF")
         self.wired_sync_mode = self.tags.get("K4A_WIRED_SYNC_MODE", "STANDALONE")
@@ -390,11 +397,14 @@ class MkvReader:
         if self._calibration is None:
             if self.calibration_json is None:
                 raise FormatError(self.path, "attachments", "no calibration.json attachment")
+            try:
+                color = normalize_color_resolution(self.color_mode)
+            except ValueError as e:
+                raise FormatError(self.path, "K4A_COLOR_MODE", str(e)) from None
             self._calibration = CameraCalibration.from_json(
                 self.calibration_json,
                 depth_mode=None if self.depth_mode == "OFF" else self.depth_mode,
-                color_resolution=normalize_color_resolution(self.color_mode),
-                path=f"{self.path}:calibration.json")
+                color_resolution=color, path=f"{self.path}:calibration.json")
         return self._calibration
 
     @property
