@@ -15,9 +15,6 @@ from tests.fuzz.run import run_case
 from tests.fuzz.targets import TARGETS, make_base
 
 CASES = int(os.environ.get("KINFUSE_FUZZ_CASES", "12"))
-# Inputs whose fix waits for the strict body-stream readers (issue 11, item 6): the k4abt JSON
-# reader takes a nested body_id; listed so that the slice stays green until they land.
-PENDING = {"k4abt_json:71"}
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +28,6 @@ def test_fuzz_slice(base, tmp_path, target):
     work = Path(tmp_path)
     failures = []
     for seed in range(CASES):
-        if f"{target}:{seed}" in PENDING:
-            continue
         result, bad = run_case(target, seed, base, work)
         if bad:
             failures.append(f"{target}:{seed} {result.argv[:3]}... " + "; ".join(bad))
