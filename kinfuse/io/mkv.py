@@ -304,6 +304,8 @@ def _open_av(path, structure: Structure | None = None):
 
     try:
         return av.open(str(path))
+    except UnicodeDecodeError:  # PyAV decodes the tags while it opens the file
+        raise FormatError(path, "Tags", "a tag, track or attachment name is not UTF-8") from None
     except av.error.FFmpegError as e:
         if structure is not None and structure.cut_at is not None:
             raise FormatError(path, f"byte {structure.file_size}",
