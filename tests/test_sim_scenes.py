@@ -7,7 +7,6 @@ import pytest
 from kinfuse.record.sim import simulate
 from kinfuse.record.sim.scenes import build_scene
 from kinfuse.skeleton import K4ABT32, Confidence
-from tests.test_sim_truth import reported_vs_truth
 
 PELVIS, HEAD = K4ABT32.index("PELVIS"), K4ABT32.index("HEAD")
 HIP_L, HIP_R = K4ABT32.index("HIP_LEFT"), K4ABT32.index("HIP_RIGHT")
@@ -88,10 +87,28 @@ def test_exercise_person_is_tracked_by_both_sensors_with_orientations(exercise):
 
 
 def test_new_scenes_report_every_body_as_its_true_person_within_bounds(exercise):
-    rows = list(reported_vs_truth(exercise))
-    errs = np.array([np.linalg.norm(w - t, axis=1) for *_, w, t, _, _ in rows])
-    bounds = np.array([b for *_, b, _ in rows])
-    assert len(rows) > 1000 and np.all(errs <= bounds)
+    # The realistic tracker adds ghosts (bodies nobody is) and occluded joints that say MEDIUM:
+    # ghosts are left out, and every joint may carry a hidden joint's drift.
+    model = exercise.backend.tracking
+    rows, ghosts = 0, 0
+    for sid in exercise.sensor_ids:
+        T = exercise.extrinsics.pose(sid)
+        for k, bf in enumerate(exercise.bodies(sid)):
+            truth = exercise.truth[k]
+            for n in range(bf.n_bodies):
+                who = [i for i, src in enumerate(truth.sources) if src.get(sid) == bf.ids[n]]
+                if not who:
+                    ghosts += 1
+                    continue
+                (i,) = who
+                true = truth.positions_mm[i]
+                if sid in truth.flipped[i]:
+                    true = true[K4ABT32.mirror]
+                world = bf.positions_mm[n] @ T[:3, :3].T + T[:3, 3]
+                bound = model.bound_mm(bf.positions_mm[n][:, 2], np.ones(K4ABT32.n_joints, bool))
+                assert np.all(np.linalg.norm(world - true, axis=1) <= bound)
+                rows += 1
+    assert rows > 1000 and ghosts < 0.02 * rows
 
 
 def test_standing_is_almost_still():

@@ -32,6 +32,7 @@ from kinfuse.skeleton import K4ABT32
 WORLD = {"frame": "floor", "up": "z", "units": "mm"}
 _STREAMS_PER_SENSOR = 3  # tracking, depth, imu
 _STREAMS_SHARED = 3  # scene, crowd, bodies
+_EXTRA_TRACKING_STREAM = 10_000  # + sensor index: the realistic tracking effects' draws
 
 
 class SimBackend(Backend):
@@ -39,8 +40,9 @@ class SimBackend(Backend):
 
     depth: render depth (and IR when `ir`) every `30 / depth_fps`-th frame, starting with frame
     0, skipping those before `depth_from_s` (e.g. only once the paper scene's person stands by
-    the boxes, to keep a session small); body frames and an IMU sample come with every capture. `tracking` and `depth_model`
-    replace the error models' parameters, `room` the scene's room.
+    the boxes, to keep a session small); body frames and an IMU sample come with every capture.
+    `tracking` (a TrackingModel, or "basic" / "realistic"; default: the scene's) and
+    `depth_model` replace the error models' parameters, `room` the scene's room.
 
     clock_offsets: sensor id -> microseconds added to that sensor's device timestamps (bodies,
     depth, IMU, the MKV start offset) with nothing in the files saying so, as a rig with
@@ -56,18 +58,23 @@ class SimBackend(Backend):
                  people: int | Sequence[PersonSpec] | None = None, seconds: float | None = None,
                  depth: bool = True, depth_fps: float = 2.0, ir: bool = True,
                  depth_from_s: float = 0.0,
-                 tracking: TrackingModel | None = None, depth_model: DepthModel | None = None,
+                 tracking: TrackingModel | str | None = None, depth_model: DepthModel | None = None,
                  room: Room | None = None, clock_offsets: dict[str, int] | None = None):
         if depth and not 0 < depth_fps <= FPS:
             raise UsageError(f"depth_fps must be in (0, {FPS}], got {depth_fps}")
         self.scene_name, self.seed = scene, int(seed)
         self.depth, self.depth_fps, self.ir = bool(depth), float(depth_fps), bool(ir)
         self.depth_from_frame = int(np.ceil(float(depth_from_s) * FPS - 1e-9))
-        self.tracking = tracking or TrackingModel()
         self.depth_model = depth_model or DepthModel()
         self._seeds = np.random.SeedSequence(self.seed)
         rng_scene = self._rng(0)
         self.setup = build_scene(scene, rng_scene, sensors, people, seconds, room)
+        if tracking is None or isinstance(tracking, str):
+            try:
+                tracking = TrackingModel.preset(tracking or self.setup.tracking)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+        self.tracking = tracking
         raw, cal = factory_calibration()
         offsets = {str(k): int(v) for k, v in (clock_offsets or {}).items()}
         ids = [f"sensor{i}" for i in range(len(self.setup.sensor_poses))]
@@ -114,7 +121,8 @@ class SimBackend(Backend):
         shapes = BodyShapes.draw([p.height_mm for p in setup.people], self._rng(2))
         crowd = Crowd(setup.room, setup.people, self._rng(1), dt_s=1 / FPS,
                       stride_mm=shapes.stride_mm, seconds=setup.seconds)
-        trackers = [SensorTracker(P, self._sensor_rng(i, 0), self.tracking, 1 / FPS)
+        trackers = [SensorTracker(P, self._sensor_rng(i, 0), self.tracking, 1 / FPS,
+                                  self._rng(_EXTRA_TRACKING_STREAM + i))
                     for i in range(len(rig))]
         depth_rngs = [self._sensor_rng(i, 1) for i in range(len(rig))]
         imu_rngs = [self._sensor_rng(i, 2) for i in range(len(rig))]

@@ -16,7 +16,8 @@
           sensor0 only.
 - stepback:  the same rig, 2 people side by side who walk backwards and forwards and turn in
           place (seen from behind), 40 s.
-`sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
+The exercise-rig scenes track bodies with TrackingModel.realistic() (tracking.py), the others
+with the basic model. `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
 or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs; `room` replaces the room.
 """
 
@@ -40,6 +41,7 @@ class SceneSetup:
     sensor_poses: list[np.ndarray]  # sensor_to_world, mm
     people: list[PersonSpec]
     seconds: float
+    tracking: str = "basic"  # the scene's body tracking model (tracking.TrackingModel.preset)
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class _Scene:
     aim_z_mm: float = 900.0
     # Free-standing sensors (room, n, rng) -> poses, instead of wall mounts at `angles`.
     mount: Callable[[Room, int, np.random.Generator], list[np.ndarray]] | None = None
+    tracking: str = "basic"
 
 
 def _wanderers(room, n, seconds, rng, region=None, avoid=()) -> list[PersonSpec]:
@@ -255,14 +258,15 @@ SCENES: dict[str, _Scene] = {
         lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
         2, 1, 36.0, _central_people),
     "exercise": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 45.0, _exercise_people,
-                       mount=_tripods),
+                       mount=_tripods, tracking="realistic"),
     "standing": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 30.0, _standing_people,
-                       mount=_tripods),
+                       mount=_tripods, tracking="realistic"),
     "exercise2": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 2, 45.0, _exercise2_people,
-                        mount=_tripods_one_view),
+                        mount=_tripods_one_view, tracking="realistic"),
     "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
                        mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
-                                                           distance=(2200.0, 2500.0))),
+                                                           distance=(2200.0, 2500.0)),
+                       tracking="realistic"),
 }
 
 
@@ -300,4 +304,4 @@ def build_scene(name: str, rng: np.random.Generator,
         specs = sc.people(sc.room, n, seconds, rng, poses) if n else []
     else:
         specs = list(people)
-    return SceneSetup(name, sc.room, poses, specs, seconds)
+    return SceneSetup(name, sc.room, poses, specs, seconds, sc.tracking)

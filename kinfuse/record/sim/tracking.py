@@ -15,7 +15,24 @@ Per sensor a `SensorTracker` keeps one track slot per simulated person. Each fra
   (the SDK never reports HIGH);
 - front/back confusion: while a person faces away from the sensor, stretches of frames come out
   mirrored (left/right labels swapped, the body taken to face the sensor).
-All random draws have the same shapes every frame, so a stream depends only on the seed.
+`TrackingModel.realistic()` (the default of the exercise-rig scenes, any scene's with
+`tracking="realistic"`) adds what real k4abt streams show and the basic model lacks; each
+effect is a parameter, 0 switches it off:
+- mirrored for the whole track: a body first seen from behind is often reported facing the
+  camera, left/right swapped, for the whole life of its track (issue 10's independent scene);
+  `flip_persist` of the flips last while the track lives, even when the person turns round,
+  until they have faced the sensor squarely for `flip_release_s` (inf: never);
+- occluded joints still MEDIUM (DESIGN.md: the SDK often says MEDIUM for joints it cannot see),
+  held for stretches, with the drift of a hidden joint;
+- id swaps: two people crossing in a sensor's view can come out of it with their ids exchanged;
+- ghosts: short false bodies (a few frames) beside a real person, mostly LOW, with new ids;
+- tracker restarts: every id of a sensor changes at once (and the left/right guess is redone);
+- joint orientations: a per-track, per-joint bias on top of the jitter, and joint frames turned
+  180 degrees about their bone for stretches (real streams: per-joint rotations scatter ~12
+  degrees median between two sensors and 11.5 % are over 30 degrees off).
+All random draws have the same shapes every frame, so a stream depends only on the seed; the
+realistic effects draw from their own generator (`rng_extra`), so switching them on leaves the
+basic model's draws as they were.
 """
 
 from __future__ import annotations
@@ -66,6 +83,41 @@ class TrackingModel:
     flip_mean_s: float = 1.5
     flip_min_s: float = 0.5
     flip_at_acquire: float = 0.3  # chance a body first seen from behind starts mirrored
+    # -- realistic effects (see the module docstring); 0 switches each off -----------------------
+    flip_persist: float = 0.0  # chance a mirrored stretch lasts as long as the track ...
+    flip_release_s: float = float("inf")  # ... or until the person faced the sensor this long
+    occluded_medium: float = 0.0  # fraction of occluded joints still reported MEDIUM
+    occluded_medium_s: float = 0.7  # how long such a MEDIUM/LOW decision holds (mean)
+    swap_chance: float = 0.0  # chance two people crossing (pelvises closer than swap_mm) swap ids
+    swap_mm: float = 450.0
+    ghosts_per_min: float = 0.0  # short false bodies per sensor per minute
+    ghost_frames: tuple[int, int] = (2, 8)
+    restarts_per_min: float = 0.0  # the sensor's tracker restarts: every id changes at once
+    orientation_bias_deg: float = 0.0  # per track and joint, x sqrt(EXTREMITY), OU
+    orientation_bias_tau_s: float = 3.0
+    twist_fraction: float = 0.0  # share of time a joint frame is turned 180 deg about its bone
+    twist_mean_s: float = 0.8
+
+    @classmethod
+    def realistic(cls, **overrides) -> TrackingModel:
+        """The basic model plus what real k4abt streams show (module docstring); the values
+        are set so the effects are as frequent as the issues report, e.g. per-sensor joint
+        orientation errors with a ~8.5 degree median (12 between two sensors) and ~6 % of joint
+        frames over 30 degrees off (11.5 % between two sensors)."""
+        base = dict(flip_onset_s=8.0, flip_at_acquire=0.6, flip_persist=0.6,
+                    flip_release_s=2.0, occluded_medium=0.6, swap_chance=0.3,
+                    ghosts_per_min=3.0, restarts_per_min=0.5, orientation_deg=1.0,
+                    orientation_bias_deg=3.5, twist_fraction=0.05)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def preset(cls, name: str) -> TrackingModel:
+        if name == "basic":
+            return cls()
+        if name == "realistic":
+            return cls.realistic()
+        raise ValueError(f"unknown tracking model {name!r} (known: basic, realistic)")
 
     def jitter_sigma_mm(self, depth_mm) -> np.ndarray:
         """(..., J) per-axis white jitter of joints at depths (..., J) mm (the depth axis gets
@@ -111,6 +163,8 @@ class Report:
     frame: BodyFrame
     person_index: np.ndarray  # (N,) index into the simulated people
     flipped: np.ndarray  # (N,) bool, reported mirrored
+    # The frame's bodies are the N of person_index first, then `ghosts` false ones.
+    ghosts: int = 0
 
 
 @dataclass
@@ -121,6 +175,7 @@ class SensorTracker:
     rng: np.random.Generator
     model: TrackingModel = field(default_factory=TrackingModel)
     dt_s: float = 1 / 30
+    rng_extra: np.random.Generator | None = None  # the realistic effects' draws
 
     def __post_init__(self):
         P = self.n_people
@@ -134,6 +189,19 @@ class SensorTracker:
         self.bias_joint = np.zeros((P, J, 3))
         self.bias_hidden = np.zeros((P, J, 3))
         self.next_id = 1
+        self.flip_sticky = np.zeros(P, bool)
+        self.facing_s = np.zeros(P)  # how long each person has faced the sensor squarely
+        self.says_medium = np.zeros((P, J), bool)
+        self.close = np.zeros((P, P), bool)
+        self.bias_rot = np.zeros((P, J, 3))
+        self.twisted = np.zeros((P, J), bool)
+        self.ghost_left = 0
+        self.ghost_id = 0
+        self.ghost_of = 0
+        self.ghost_offset = np.zeros(3)
+        self.ghost_medium = np.zeros(J, bool)
+        if self.rng_extra is None:
+            self.rng_extra = np.random.default_rng(0)
 
     def _ou(self, x: np.ndarray, sigma, tau_s: float, noise: np.ndarray) -> np.ndarray:
         a = np.exp(-self.dt_s / tau_s)
@@ -153,6 +221,7 @@ class SensorTracker:
         n_hidden_white = rng.standard_normal((P, J, 3))
         u_flip, u_dur = rng.random(P), rng.random(P)
         n_init = rng.standard_normal((P, 3)), rng.standard_normal((P, J, 3))
+        x = self._extra_draws()
 
         depth = joints[..., 2]
         in_range = (depth >= m.min_depth_mm) & (depth <= m.max_depth_mm)
@@ -173,13 +242,16 @@ class SensorTracker:
         self.bias_body[new] = m.body_bias_mm * n_init[0][new]
         self.bias_joint[new] = (m.joint_bias_mm * EXTREMITY[:, None]) * n_init[1][new]
         self.bias_hidden[new] = 0.0
+        new = self._restart(new, x)
+        self._swap(joints, x)
 
         self.bias_body = self._ou(self.bias_body, m.body_bias_mm, m.body_bias_tau_s, n_body)
         self.bias_joint = self._ou(self.bias_joint, m.joint_bias_mm * EXTREMITY[:, None],
                                    m.joint_bias_tau_s, n_joint)
         self.bias_hidden = self._ou(self.bias_hidden, m.hidden_mm, m.hidden_tau_s, n_hidden)
 
-        self._flip(new, facing_cos, u_flip, u_dur)
+        self._flip(new, facing_cos, u_flip, u_dur, x["persist"], lost)
+        self._orientation_state(new, x)
 
         idx = np.flatnonzero(self.tracked)
         flip = self.flipped[idx]
@@ -196,26 +268,135 @@ class SensorTracker:
         err = self.bias_body[idx][:, None] + self.bias_joint[idx] + sigma * n_jitter[idx]
         err += np.where(vis_lab[..., None], 0.0,
                         self.bias_hidden[idx] + 0.5 * m.hidden_mm * n_hidden_white[idx])
-        conf = np.where(vis_lab, Confidence.MEDIUM, Confidence.LOW)
+        says = vis_lab
+        if m.occluded_medium > 0:  # real k4abt: unseen joints often still say MEDIUM
+            says = vis_lab | self.says_medium[idx]
+        conf = np.where(says, Confidence.MEDIUM, Confidence.LOW)
         conf = np.where(rng_lab, conf, Confidence.NONE).astype(np.uint8)
-        quat = matrix_to_quat(_small_rotations(n_rot[idx] * np.radians(m.orientation_deg)
-                                               * EXTREMITY[:, None]) @ rot)
-        frame = BodyFrame(int(timestamp_usec), int(frame_id), self.body_id[idx].copy(),
-                          pos + err, quat, conf)
-        return Report(frame, idx, flip.copy())
+        if m.twist_fraction > 0:  # a joint frame turned 180 degrees about its bone (X)
+            rot = np.where(self.twisted[idx][..., None, None], rot * _TWIST, rot)
+        noise_rot = _small_rotations(n_rot[idx] * np.radians(m.orientation_deg)
+                                     * EXTREMITY[:, None])
+        if m.orientation_bias_deg > 0:
+            noise_rot = noise_rot @ _small_rotations(self.bias_rot[idx])
+        quat = matrix_to_quat(noise_rot @ rot)
+        ids, pos, quat, conf, n_ghost = self._with_ghost(self.body_id[idx].copy(), pos + err,
+                                                         quat, conf, joints, frames, x)
+        frame = BodyFrame(int(timestamp_usec), int(frame_id), ids, pos, quat, conf)
+        return Report(frame, idx, flip.copy(), n_ghost)
 
-    def _flip(self, new, facing_cos, u_flip, u_dur):
+    # -- realistic effects -----------------------------------------------------------------------
+
+    def _extra_draws(self) -> dict:
+        """Every draw of the realistic effects, the same shapes every frame."""
+        P, g = self.n_people, self.rng_extra
+        return {"persist": g.random(P), "medium": g.random((P, J)), "swap": g.random((P, P)),
+                "restart": g.random(), "ghost": g.random(3), "ghost_xyz": g.standard_normal(3),
+                "ghost_jitter": g.standard_normal((J, 3)), "ghost_conf": g.random(J),
+                "ghost_rot": g.standard_normal((J, 3)), "n_bias_rot": g.standard_normal((P, J, 3)),
+                "twist": g.random((P, J))}
+
+    def _restart(self, new, x):
+        """A tracker restart: every tracked body gets a new id at once, as if just acquired."""
+        m = self.model
+        if m.restarts_per_min <= 0 or x["restart"] >= m.restarts_per_min * self.dt_s / 60.0:
+            return new
+        again = self.tracked & ~new
+        for i in np.flatnonzero(again):
+            self.body_id[i] = self.next_id
+            self.next_id += 1
+        self.flipped[again] = False
+        self.flip_sticky[again] = False
+        return new | again
+
+    def _swap(self, joints, x):
+        """People who come close in this sensor's view may leave with each other's ids (the
+        tracker follows the wrong one); decided once per encounter."""
+        m, P = self.model, self.n_people
+        if m.swap_chance <= 0 or P < 2:
+            return
+        pel = joints[:, 0]
+        d = np.linalg.norm(pel[:, None, [0, 2]] - pel[None, :, [0, 2]], axis=2)
+        both = self.tracked[:, None] & self.tracked[None, :]
+        close = both & (d < m.swap_mm) & ~np.eye(P, dtype=bool)
+        entering = close & ~self.close
+        self.close = close
+        taken = np.zeros(P, bool)
+        for i, j in zip(*np.nonzero(np.triu(entering)), strict=True):
+            if taken[i] or taken[j] or x["swap"][i, j] >= m.swap_chance:
+                continue
+            taken[[i, j]] = True
+            for arr in (self.body_id, self.bias_body, self.bias_joint, self.flipped,
+                        self.flip_sticky, self.flip_left_s):
+                arr[[i, j]] = arr[[j, i]]
+
+    def _orientation_state(self, new, x):
+        m = self.model
+        if m.occluded_medium > 0:
+            redraw = x["medium"] < self.dt_s / m.occluded_medium_s
+            u = x["medium"]
+            draw = (u * m.occluded_medium_s / self.dt_s) < m.occluded_medium  # u given redraw
+            self.says_medium = np.where(redraw, draw, np.where(new[:, None],
+                                                               u < m.occluded_medium,
+                                                               self.says_medium))
+        if m.orientation_bias_deg > 0:
+            sigma = np.radians(m.orientation_bias_deg) * np.sqrt(EXTREMITY)[:, None]
+            self.bias_rot[new] = sigma * x["n_bias_rot"][new]
+            self.bias_rot = self._ou(self.bias_rot, sigma, m.orientation_bias_tau_s,
+                                     x["n_bias_rot"])
+        if m.twist_fraction > 0:  # a two-state process with the given share of time twisted
+            off_rate = self.dt_s / m.twist_mean_s
+            on_rate = off_rate * m.twist_fraction / (1.0 - m.twist_fraction)
+            u = x["twist"]
+            self.twisted = np.where(self.twisted, u >= off_rate, u < on_rate) & self.tracked[:, None]
+
+    def _with_ghost(self, ids, pos, quat, conf, joints, frames, x):
+        """Append the current ghost, if any: a false body a few frames long beside a real
+        person (a copy of their pose shifted sideways, noisy, mostly LOW), with a new id."""
+        m = self.model
+        u = x["ghost"]
+        seen = np.flatnonzero(self.tracked)
+        if self.ghost_left <= 0 and m.ghosts_per_min > 0 and len(seen) \
+                and u[0] < m.ghosts_per_min * self.dt_s / 60.0:
+            lo, hi = m.ghost_frames
+            self.ghost_left = lo + int(u[1] * (hi - lo + 1))
+            self.ghost_of = int(seen[int(u[2] * len(seen))])
+            self.ghost_id = self.next_id
+            self.next_id += 1
+            side = -np.sign(joints[self.ghost_of, 0, 0]) or 1.0  # towards the image centre
+            self.ghost_offset = np.array([side * (600.0 + 300.0 * abs(x["ghost_xyz"][0])),
+                                          30.0 * x["ghost_xyz"][1],
+                                          200.0 * x["ghost_xyz"][2]])
+            self.ghost_medium = x["ghost_conf"] < 0.3
+        if self.ghost_left <= 0:
+            return ids, pos, quat, conf, 0
+        self.ghost_left -= 1
+        g = self.ghost_of
+        gpos = joints[g] + self.ghost_offset + 40.0 * x["ghost_jitter"]
+        gquat = matrix_to_quat(_small_rotations(np.radians(15.0) * x["ghost_rot"]) @ frames[g])
+        gconf = np.where(self.ghost_medium, Confidence.MEDIUM, Confidence.LOW).astype(np.uint8)
+        return (np.append(ids, self.ghost_id), np.concatenate([pos, gpos[None]]),
+                np.concatenate([quat, gquat[None]]), np.concatenate([conf, gconf[None]]), 1)
+
+    def _flip(self, new, facing_cos, u_flip, u_dur, u_persist, lost):
         m = self.model
         away = facing_cos < np.cos(np.radians(m.facing_away_deg))
         duration = m.flip_min_s - m.flip_mean_s * np.log1p(-u_dur)  # min + exponential
         self.flip_left_s -= self.dt_s
-        end = self.flipped & ((self.flip_left_s <= 0) | (facing_cos > 0))
+        self.facing_s = np.where(facing_cos > 0.7, self.facing_s + self.dt_s, 0.0)
+        self.flip_sticky &= ~lost & (self.facing_s < m.flip_release_s)
+        end = self.flipped & ((self.flip_left_s <= 0) | (facing_cos > 0)) & ~self.flip_sticky
         self.flipped &= ~end
         start_new = new & away & (u_flip < m.flip_at_acquire)
         p_start = self.dt_s / m.flip_onset_s
         start = (self.tracked & ~new & ~self.flipped & away & (u_flip < p_start)) | start_new
         self.flipped |= start
         self.flip_left_s = np.where(start, duration, self.flip_left_s)
+        if m.flip_persist > 0:  # real k4abt: often mirrored for the whole life of the track
+            self.flip_sticky |= start & (u_persist < m.flip_persist)
+
+
+_TWIST = np.array([1.0, -1.0, -1.0])  # columns X, Y, Z: 180 degrees about the bone (X)
 
 
 def _small_rotations(rotvec: np.ndarray) -> np.ndarray:
