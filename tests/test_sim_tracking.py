@@ -3,7 +3,6 @@ still MEDIUM, id swaps, ghosts, tracker restarts, joint orientation scatter. Eac
 against the same seed with the effect off, so a test fails when the effect is missing."""
 
 import numpy as np
-import pytest
 
 from kinfuse.geometry import quat_to_matrix
 from kinfuse.record.sim import PersonSpec, Waypoint, simulate
@@ -147,7 +146,7 @@ def test_a_tracker_restart_changes_every_id_of_a_sensor_at_once():
     restarts = 0
     for sid in sim.sensor_ids:
         frames = sim.bodies(sid)
-        for prev, cur in zip(frames, frames[1:]):
+        for prev, cur in zip(frames[:-1], frames[1:], strict=True):
             if prev.n_bodies == cur.n_bodies == 2 and not set(prev.ids) & set(cur.ids):
                 restarts += 1
     assert restarts >= 2
