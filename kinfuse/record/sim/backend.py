@@ -33,6 +33,7 @@ WORLD = {"frame": "floor", "up": "z", "units": "mm"}
 _STREAMS_PER_SENSOR = 3  # tracking, depth, imu
 _STREAMS_SHARED = 3  # scene, crowd, bodies
 _EXTRA_TRACKING_STREAM = 10_000  # + sensor index: the realistic tracking effects' draws
+_EXTRA_DEPTH_STREAM = 20_000  # + sensor index: the realistic depth effects' draws
 
 
 class SimBackend(Backend):
@@ -42,7 +43,7 @@ class SimBackend(Backend):
     0, skipping those before `depth_from_s` (e.g. only once the paper scene's person stands by
     the boxes, to keep a session small); body frames and an IMU sample come with every capture.
     `tracking` (a TrackingModel, or "basic" / "realistic"; default: the scene's) and
-    `depth_model` replace the error models' parameters, `room` the scene's room.
+    `depth_model` (likewise) replace the error models' parameters, `room` the scene's room.
 
     clock_offsets: sensor id -> microseconds added to that sensor's device timestamps (bodies,
     depth, IMU, the MKV start offset) with nothing in the files saying so, as a rig with
@@ -58,14 +59,13 @@ class SimBackend(Backend):
                  people: int | Sequence[PersonSpec] | None = None, seconds: float | None = None,
                  depth: bool = True, depth_fps: float = 2.0, ir: bool = True,
                  depth_from_s: float = 0.0,
-                 tracking: TrackingModel | str | None = None, depth_model: DepthModel | None = None,
+                 tracking: TrackingModel | str | None = None, depth_model: DepthModel | str | None = None,
                  room: Room | None = None, clock_offsets: dict[str, int] | None = None):
         if depth and not 0 < depth_fps <= FPS:
             raise UsageError(f"depth_fps must be in (0, {FPS}], got {depth_fps}")
         self.scene_name, self.seed = scene, int(seed)
         self.depth, self.depth_fps, self.ir = bool(depth), float(depth_fps), bool(ir)
         self.depth_from_frame = int(np.ceil(float(depth_from_s) * FPS - 1e-9))
-        self.depth_model = depth_model or DepthModel()
         self._seeds = np.random.SeedSequence(self.seed)
         rng_scene = self._rng(0)
         self.setup = build_scene(scene, rng_scene, sensors, people, seconds, room)
@@ -75,6 +75,12 @@ class SimBackend(Backend):
             except ValueError as e:
                 raise UsageError(str(e)) from None
         self.tracking = tracking
+        if depth_model is None or isinstance(depth_model, str):
+            try:
+                depth_model = DepthModel.preset(depth_model or self.setup.depth)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+        self.depth_model = depth_model
         raw, cal = factory_calibration()
         offsets = {str(k): int(v) for k, v in (clock_offsets or {}).items()}
         ids = [f"sensor{i}" for i in range(len(self.setup.sensor_poses))]
@@ -125,6 +131,7 @@ class SimBackend(Backend):
                                   self._rng(_EXTRA_TRACKING_STREAM + i))
                     for i in range(len(rig))]
         depth_rngs = [self._sensor_rng(i, 1) for i in range(len(rig))]
+        depth_extra = [self._rng(_EXTRA_DEPTH_STREAM + i) for i in range(len(rig))]
         imu_rngs = [self._sensor_rng(i, 2) for i in range(len(rig))]
         static = setup.room.mesh()
         own_depth = shapes.joint_radius_mm
@@ -170,7 +177,8 @@ class SimBackend(Backend):
                         flipped[p].append(s.id)
                 depth = ir = None
                 if render_depth:
-                    depth, ir = render(scene, s, depth_rngs[i], self.depth_model, self.ir)
+                    depth, ir = render(scene, s, depth_rngs[i], self.depth_model, self.ir,
+                                       setup.room, depth_extra[i])
                 captures.append(Capture(s.id, ts, depth, ir, report.frame,
                                         s.imu_sample(ts, imu_rngs[i])))
             yield captures, TruthFrame(t_master, ids, joints, sources, flipped)

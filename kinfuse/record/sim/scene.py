@@ -1,4 +1,10 @@
-"""The static room: floor, walls, ceiling and boxes as triangle meshes, plus 2D obstacle queries.
+"""The static room: floor, walls, ceiling, boxes and rounder things as triangle meshes, plus 2D
+obstacle queries.
+
+Besides upright boxes a room can hold `objects`: cylinders (a bin, a pillar), rounded boxes
+(upholstered furniture) and chairs (legs, seat, backrest); real rooms are not all planes, and
+plane-based registration must not be judged on planes alone (issue 9). Every object stands on the
+floor and answers `mesh()` and `footprint(xy) -> (distance, outward direction)`.
 
 World frame: the floor is z = 0, z up, millimetres; the room spans [0, width] x [0, depth]. Every
 mesh here is in millimetres (Open3D ray casting is unit-free), triangles wound so that normals
@@ -40,6 +46,130 @@ class Box:
         return v, tris
 
 
+def _prism(outline_xy: np.ndarray, z0: float, z1: float) -> tuple[np.ndarray, np.ndarray]:
+    """A vertical prism over a counter-clockwise outline (N, 2) from z0 to z1, outward normals,
+    capped (fan triangulation: the outline must be convex)."""
+    n = len(outline_xy)
+    v = np.concatenate([np.c_[outline_xy, np.full(n, z0)], np.c_[outline_xy, np.full(n, z1)]])
+    i = np.arange(n)
+    j = (i + 1) % n
+    sides = np.concatenate([np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1)])
+    fan = np.arange(1, n - 1)
+    bottom = np.stack([np.zeros(n - 2, int), fan + 1, fan], 1)
+    top = np.stack([np.full(n - 2, n), n + fan, n + fan + 1], 1)
+    return v, np.concatenate([sides, bottom, top])
+
+
+def _rounded_rect_distance(center_xy, half, radius, yaw_deg, xy):
+    """Signed distance (P,) from points to a rectangle (half sizes `half`, corners rounded by
+    `radius`, turned `yaw_deg`) and the outward unit direction (P, 2)."""
+    R = _rot2(yaw_deg)
+    local = (np.asarray(xy, float) - np.asarray(center_xy)) @ R
+    q = np.abs(local) - (np.asarray(half) - radius)
+    outside = np.maximum(q, 0.0)
+    out_len = np.linalg.norm(outside, axis=1)
+    dist = out_len + np.minimum(np.max(q, axis=1), 0.0) - radius
+    face = np.argmax(q, axis=1)
+    rows = np.arange(len(local))
+    n_in = np.zeros_like(local)
+    n_in[rows, face] = np.sign(local[rows, face])
+    n = np.where((out_len > 0)[:, None],
+                 np.sign(local) * outside / np.maximum(out_len, 1e-9)[:, None], n_in)
+    return dist, n @ R.T
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """An upright cylinder on the floor (a bin, a pillar): centre, radius, height (mm)."""
+
+    center_xy: tuple[float, float]
+    radius_mm: float
+    height_mm: float
+    name: str = "cylinder"
+    sides: int = 32
+
+    def outline(self) -> np.ndarray:
+        a = 2 * np.pi * np.arange(self.sides) / self.sides
+        return np.asarray(self.center_xy) + self.radius_mm * np.c_[np.cos(a), np.sin(a)]
+
+    def mesh(self):
+        return _prism(self.outline(), 0.0, self.height_mm)
+
+    def footprint(self, xy):
+        d = np.asarray(xy, float) - np.asarray(self.center_xy)
+        r = np.linalg.norm(d, axis=1)
+        n = np.where((r > 1e-9)[:, None], d / np.maximum(r, 1e-9)[:, None], [1.0, 0.0])
+        return r - self.radius_mm, n
+
+
+@dataclass(frozen=True)
+class RoundedBox:
+    """An upright box with rounded vertical edges (a sofa arm, a padded stool)."""
+
+    center_xy: tuple[float, float]
+    size_mm: tuple[float, float, float]
+    corner_mm: float = 80.0
+    yaw_deg: float = 0.0
+    name: str = "rounded box"
+    arc_steps: int = 6
+
+    def outline(self) -> np.ndarray:
+        hx, hy, r = self.size_mm[0] / 2, self.size_mm[1] / 2, self.corner_mm
+        pts = []
+        for cx, cy, a0 in ((hx - r, hy - r, 0.0), (-hx + r, hy - r, 90.0),
+                           (-hx + r, -hy + r, 180.0), (hx - r, -hy + r, 270.0)):
+            a = np.radians(a0 + np.linspace(0.0, 90.0, self.arc_steps + 1))
+            pts.append(np.c_[cx + r * np.cos(a), cy + r * np.sin(a)])
+        local = np.concatenate(pts)
+        return local @ _rot2(self.yaw_deg).T + np.asarray(self.center_xy)
+
+    def mesh(self):
+        return _prism(self.outline(), 0.0, self.size_mm[2])
+
+    def footprint(self, xy):
+        half = np.array(self.size_mm[:2]) / 2
+        return _rounded_rect_distance(self.center_xy, half, self.corner_mm, self.yaw_deg, xy)
+
+
+@dataclass(frozen=True)
+class Chair:
+    """A chair: four round legs, a seat slab at 450 mm, a backrest on the back edge."""
+
+    center_xy: tuple[float, float]
+    yaw_deg: float = 0.0
+    name: str = "chair"
+    junction = False  # legs and an open seat: no floor corner for light to bounce in
+    width_mm: float = 450.0
+    seat_mm: float = 450.0
+    back_mm: float = 900.0
+
+    def _parts(self):
+        w, h = self.width_mm / 2, self.seat_mm
+        R = _rot2(self.yaw_deg)
+        c = np.asarray(self.center_xy)
+        legs = [Cylinder(tuple(c + R @ np.array([sx * (w - 30), sy * (w - 30)])), 18.0, h - 30.0,
+                         sides=8) for sx in (-1, 1) for sy in (-1, 1)]
+        seat = np.array([[-w, -w], [w, -w], [w, w], [-w, w]]) @ R.T + c
+        back = np.array([[-w, w - 30], [w, w - 30], [w, w], [-w, w]]) @ R.T + c
+        return legs, seat, back
+
+    def mesh(self):
+        legs, seat, back = self._parts()
+        parts = [leg.mesh() for leg in legs]
+        parts += [_prism(seat, self.seat_mm - 30.0, self.seat_mm),
+                  _prism(back, self.seat_mm, self.back_mm)]
+        verts, tris, off = [], [], 0
+        for v, t in parts:
+            verts.append(v)
+            tris.append(t + off)
+            off += len(v)
+        return np.concatenate(verts), np.concatenate(tris)
+
+    def footprint(self, xy):
+        half = np.full(2, self.width_mm / 2)
+        return _rounded_rect_distance(self.center_xy, half, 0.0, self.yaw_deg, xy)
+
+
 @dataclass(frozen=True)
 class Room:
     """A rectangular room with boxes standing in it."""
@@ -48,6 +178,7 @@ class Room:
     depth_mm: float = 6000.0  # along y
     height_mm: float = 2700.0
     boxes: tuple[Box, ...] = field(default_factory=tuple)
+    objects: tuple = field(default_factory=tuple)  # Cylinder, RoundedBox, Chair
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray]:
         """All static geometry as one triangle mesh (vertices (V, 3) float64, triangles (T, 3))."""
@@ -65,7 +196,7 @@ class Room:
         ])  # fmt: skip
         verts, tris = [v], [t]
         offset = len(v)
-        for box in self.boxes:
+        for box in self.boxes + tuple(self.objects):
             bv, bt = box.mesh()
             verts.append(bv)
             tris.append(bt + offset)
@@ -85,6 +216,10 @@ class Room:
             d, n = _box_distance(box, xy)
             dists.append(d[:, None])
             dirs.append(n[:, None])
+        for obj in self.objects:
+            d, n = obj.footprint(xy)
+            dists.append(d[:, None])
+            dirs.append(n[:, None])
         return np.concatenate(dists, axis=1) - radius_mm, np.concatenate(dirs, axis=1)
 
     def is_free(self, xy: np.ndarray, clearance_mm: float) -> np.ndarray:
@@ -101,6 +236,33 @@ class Room:
             if self.is_free(p, clearance_mm)[0]:
                 return p
         raise ValueError("no free floor space in the room for a waypoint")
+
+
+    def junction_distance_mm(self, points: np.ndarray, reach_mm: float = 1500.0) -> np.ndarray:
+        """(M, K) distance of points (M, 3) on the static surfaces to each concave junction,
+        where two surfaces meet at an inside angle and light bounces between them: floor and
+        each wall, neighbouring walls, and the floor around every box and object (inf for
+        points more than `reach_mm` beyond an object's size)."""
+        p = np.asarray(points, float)
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        walls = [x, self.width_mm - x, y, self.depth_mm - y]
+        cols = [np.hypot(z, np.maximum(w, 0.0)) for w in walls]
+        for a, b in ((0, 2), (0, 3), (1, 2), (1, 3)):
+            cols.append(np.hypot(np.maximum(walls[a], 0.0), np.maximum(walls[b], 0.0)))
+        for obj in self.boxes + tuple(o for o in self.objects if getattr(o, "junction", True)):
+            # Only points within reach (far ones stay at inf: no multipath from there).
+            reach = float(np.hypot(*np.ptp(np.asarray(obj.mesh()[0])[:, :2], axis=0))) + reach_mm
+            near = np.flatnonzero(np.linalg.norm(p[:, :2] - np.asarray(obj.center_xy), axis=1)
+                                  < reach)
+            col = np.full(len(p), np.inf)
+            if len(near):
+                if isinstance(obj, Box):
+                    d, _ = _box_distance(obj, p[near, :2])
+                else:
+                    d, _ = obj.footprint(p[near, :2])
+                col[near] = np.hypot(z[near], np.maximum(d, 0.0))
+            cols.append(col)
+        return np.stack(cols, axis=1)
 
 
 def _rot2(deg: float) -> np.ndarray:
@@ -127,8 +289,43 @@ def _box_distance(box: Box, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dist, n @ R.T
 
 
+class CastScene:
+    """An Open3D RaycastingScene with the triangles it holds, so that hits can be measured again
+    in float64 (`exact_hits`): Embree's float32 hit distances differ by an ulp or so between
+    CPUs (its SIMD code paths), which is enough to turn a rounded depth by 1 mm."""
+
+    def __init__(self, o3d_scene, triangles: list[np.ndarray]):
+        self.o3d = o3d_scene
+        self._triangles = np.concatenate(triangles) if triangles else np.zeros((0, 3, 3))
+        counts = [len(t) for t in triangles]
+        self._first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+
+    def cast_rays(self, rays, **kwargs):
+        return self.o3d.cast_rays(rays, **kwargs)
+
+    def exact_hits(self, hit, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(t (M,) float64, unit normals (M, 3) float64) of `hit` = cast_rays(rays), from the
+        hit triangle's plane: the same on every machine as long as the same triangle is hit
+        (inf and 0 where nothing is)."""
+        t = hit["t_hit"].numpy()
+        found = np.isfinite(t)
+        out_t = np.full(t.shape, np.inf)
+        normals = np.zeros(t.shape + (3,))
+        if found.any():
+            gid = hit["geometry_ids"].numpy()[found].astype(np.int64)
+            pid = hit["primitive_ids"].numpy()[found].astype(np.int64)
+            tri = self._triangles[self._first[gid] + pid]  # (F, 3, 3)
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            r = np.asarray(rays, np.float64)[found]
+            out_t[found] = np.einsum("ij,ij->i", n, tri[:, 0] - r[:, :3]) \
+                / np.einsum("ij,ij->i", n, r[:, 3:])
+            normals[found] = n
+        return out_t, normals
+
+
 def raycaster(static_mesh, people_vertices: np.ndarray, people_triangles: np.ndarray):
-    """An Open3D RaycastingScene of the room (geometry id 0) and person p (id p + 1).
+    """A CastScene of the room (geometry id 0) and person p (id p + 1).
 
     static_mesh: (vertices, triangles) of the room; people_vertices (P, V, 3), shared triangles.
     """
@@ -136,9 +333,14 @@ def raycaster(static_mesh, people_vertices: np.ndarray, people_triangles: np.nda
 
     scene = o3d.t.geometry.RaycastingScene()
     v, t = static_mesh
-    scene.add_triangles(o3d.core.Tensor(np.asarray(v, np.float32)),
-                        o3d.core.Tensor(np.asarray(t, np.uint32)))
-    tris = o3d.core.Tensor(np.ascontiguousarray(people_triangles, dtype=np.uint32))
+    v32 = np.asarray(v, np.float32)
+    t32 = np.asarray(t, np.uint32)
+    scene.add_triangles(o3d.core.Tensor(v32), o3d.core.Tensor(t32))
+    triangles = [v32.astype(np.float64)[t32.astype(np.int64)]]  # what Embree holds, in float64
+    tris = np.ascontiguousarray(people_triangles, dtype=np.uint32)
+    tris_t = o3d.core.Tensor(tris)
     for verts in people_vertices:
-        scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, dtype=np.float32)), tris)
-    return scene
+        verts32 = np.ascontiguousarray(verts, dtype=np.float32)
+        scene.add_triangles(o3d.core.Tensor(verts32), tris_t)
+        triangles.append(verts32.astype(np.float64)[tris.astype(np.int64)])
+    return CastScene(scene, triangles)

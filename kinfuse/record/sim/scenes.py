@@ -16,8 +16,9 @@
           sensor0 only.
 - stepback:  the same rig, 2 people side by side who walk backwards and forwards and turn in
           place (seen from behind), 40 s.
-The exercise-rig scenes track bodies with TrackingModel.realistic() (tracking.py), the others
-with the basic model. `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
+The exercise-rig scenes track bodies with TrackingModel.realistic() (tracking.py) and render
+depth with DepthModel.realistic() (depth.py: multipath, mixed flying pixels), and their room has
+non-planar objects (a chair, a bin, an ottoman); the others use the basic models. `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
 or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs; `room` replaces the room.
 """
 
@@ -30,7 +31,7 @@ import numpy as np
 
 from kinfuse.errors import UsageError
 from kinfuse.record.sim.rig import look_at, wall_mounts
-from kinfuse.record.sim.scene import Box, Room
+from kinfuse.record.sim.scene import Box, Chair, Cylinder, Room, RoundedBox
 from kinfuse.record.sim.walkers import PersonSpec, Waypoint
 
 
@@ -42,6 +43,7 @@ class SceneSetup:
     people: list[PersonSpec]
     seconds: float
     tracking: str = "basic"  # the scene's body tracking model (tracking.TrackingModel.preset)
+    depth: str = "basic"  # and depth model (depth.DepthModel.preset)
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,7 @@ class _Scene:
     # Free-standing sensors (room, n, rng) -> poses, instead of wall mounts at `angles`.
     mount: Callable[[Room, int, np.random.Generator], list[np.ndarray]] | None = None
     tracking: str = "basic"
+    depth: str = "basic"
 
 
 def _wanderers(room, n, seconds, rng, region=None, avoid=()) -> list[PersonSpec]:
@@ -127,6 +130,10 @@ _EX_ROOM = Room(6000.0, 6000.0, 2700.0, (
     Box((4700.0, 3200.0), (1200.0, 400.0, 450.0), 80.0, "bench"),
     Box((4300.0, 4500.0), (600.0, 450.0, 1100.0), -10.0, "cabinet"),
     Box((3300.0, 5500.0), (900.0, 500.0, 800.0), 0.0, "sideboard"),
+), objects=(  # not everything in a real room is a plane
+    Chair((1700.0, 3500.0), 100.0),
+    Cylinder((4650.0, 4050.0), 160.0, 650.0, "bin"),
+    RoundedBox((1500.0, 4200.0), (500.0, 500.0, 420.0), 120.0, 20.0, "ottoman"),
 ))
 
 
@@ -258,15 +265,15 @@ SCENES: dict[str, _Scene] = {
         lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
         2, 1, 36.0, _central_people),
     "exercise": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 45.0, _exercise_people,
-                       mount=_tripods, tracking="realistic"),
+                       mount=_tripods, tracking="realistic", depth="realistic"),
     "standing": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 30.0, _standing_people,
-                       mount=_tripods, tracking="realistic"),
+                       mount=_tripods, tracking="realistic", depth="realistic"),
     "exercise2": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 2, 45.0, _exercise2_people,
-                        mount=_tripods_one_view, tracking="realistic"),
+                        mount=_tripods_one_view, tracking="realistic", depth="realistic"),
     "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
                        mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
                                                            distance=(2200.0, 2500.0)),
-                       tracking="realistic"),
+                       tracking="realistic", depth="realistic"),
 }
 
 
@@ -304,4 +311,4 @@ def build_scene(name: str, rng: np.random.Generator,
         specs = sc.people(sc.room, n, seconds, rng, poses) if n else []
     else:
         specs = list(people)
-    return SceneSetup(name, sc.room, poses, specs, seconds, sc.tracking)
+    return SceneSetup(name, sc.room, poses, specs, seconds, sc.tracking, sc.depth)
