@@ -4,6 +4,8 @@
   record_session into a temporary directory (MKV + body JSONL + truth), and the same without
   writing (the simulator alone).
 - One depth + IR render of one sensor (640x576 rays into room + people), median ms.
+- The same on the `exercise` scene with the realistic depth model (multipath, mixed flying
+  pixels), against the basic model on the same frame in the same run (ratio).
 - One 30 Hz master frame of the `crowd` scene without depth (8 people, 3 sensors: motion, gait,
   meshes, occlusion rays, tracker model), median ms; real time is 33 ms.
 - The default `paper` session (depth at 2 fps) written to disk: simulated seconds per second.
@@ -67,6 +69,34 @@ def _render_ms(repeats: int) -> float:
     return 1000 * float(np.median(times))
 
 
+def _render_realistic_ms(repeats: int) -> tuple[float, float]:
+    """(realistic, basic) median ms of one depth + IR render of the exercise scene."""
+    from kinfuse.record.sim.backend import SimBackend
+    from kinfuse.record.sim.body import BodyShapes, meshes, pose
+    from kinfuse.record.sim.depth import DepthModel, render
+    from kinfuse.record.sim.scene import raycaster
+    from kinfuse.record.sim.walkers import Crowd
+
+    b = SimBackend("exercise", seed=0, seconds=1, depth=False)
+    setup = b.setup
+    shapes = BodyShapes.draw([p.height_mm for p in setup.people], np.random.default_rng(0))
+    crowd = Crowd(setup.room, setup.people, np.random.default_rng(0), stride_mm=shapes.stride_mm)
+    state = crowd.step()
+    scene = raycaster(setup.room.mesh(), *meshes(pose(state, shapes), state.heading_rad, shapes))
+    sensor = b.rig[0]
+    out = []
+    for model in (DepthModel.realistic(), DepthModel()):
+        rng, extra = np.random.default_rng(0), np.random.default_rng(1)
+        render(scene, sensor, rng, model, True, setup.room, extra)  # warm
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            render(scene, sensor, rng, model, True, setup.room, extra)
+            times.append(time.perf_counter() - t0)
+        out.append(1000 * float(np.median(times)))
+    return out[0], out[1]
+
+
 def _body_frame_ms(seconds: float) -> float:
     from kinfuse.record.sim import SimBackend
 
@@ -94,6 +124,7 @@ def run(quick: bool = False) -> list[dict]:
     generated = _median_rate(lambda: _generated(seconds), repeats)
     render_ms = _render_ms(5 if quick else 15)
     body_ms = _body_frame_ms(1.0 if quick else 3.0)
+    real_ms, basic_ms = _render_realistic_ms(5 if quick else 15)
     realtime = default_s / dt
     return [
         {"name": "sim capture rate written, 2 sensors, depth+IR every frame", "value":
@@ -104,6 +135,11 @@ def run(quick: bool = False) -> list[dict]:
          "unit": "sensor-frames/s", "target": ">= 8", "ok": generated >= 8},
         {"name": "depth + IR render, one sensor (crowd scene)", "value": round(render_ms, 1),
          "unit": "ms", "target": "<= 100", "ok": render_ms <= 100},
+        {"name": "depth + IR render, one sensor, realistic model (exercise scene)",
+         "value": round(real_ms, 1), "unit": "ms", "target": "<= 3x the basic model",
+         "ok": real_ms <= 3 * basic_ms,
+         "note": f"basic model on the same frame in the same run: {basic_ms:.1f} ms "
+                 f"(x{real_ms / basic_ms:.2f}); multipath and mixed flying pixels"},
         {"name": "body frame, crowd (3 sensors, 8 people, no depth)", "value": round(body_ms, 1),
          "unit": "ms", "target": "<= 33 (real time)", "ok": body_ms <= 33},
         {"name": f"default paper session written ({default_s:.0f} s, depth 2 fps)",

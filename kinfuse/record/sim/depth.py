@@ -125,8 +125,12 @@ def _multipath_mm(geometry_ids, t, found, sensor: VirtualSensor, room, model: De
         return extra
     rays = sensor.pixel_rays_world[static].astype(np.float64)
     points = rays[:, :3] + t[static, None].astype(np.float64) * rays[:, 3:]
-    d = room.junction_distance_mm(points)
-    rng_mm = model.multipath_mm * np.exp(-d / model.multipath_scale_mm).sum(axis=1)
+    reach = 5.0 * model.multipath_scale_mm  # beyond, exp(-5) < 1 %: skip the exp
+    fade = np.zeros(len(points))
+    for d in room.junction_distances(points, reach_mm=reach):
+        near = np.flatnonzero(d < reach)
+        fade[near] += np.exp(-d[near] / model.multipath_scale_mm)
+    rng_mm = model.multipath_mm * fade
     rng_mm = np.minimum(rng_mm, model.multipath_max_mm)  # along the ray ...
     extra[static] = (rng_mm * sensor.pixel_ray_inv_norm[static]).astype(np.float32)  # ... as z
     return extra

@@ -238,31 +238,56 @@ class Room:
         raise ValueError("no free floor space in the room for a waypoint")
 
 
-    def junction_distance_mm(self, points: np.ndarray, reach_mm: float = 1500.0) -> np.ndarray:
+    def junction_distance_mm(self, points: np.ndarray, reach_mm: float = 1000.0) -> np.ndarray:
         """(M, K) distance of points (M, 3) on the static surfaces to each concave junction,
         where two surfaces meet at an inside angle and light bounces between them: floor and
         each wall, neighbouring walls, and the floor around every box and object (inf for
         points more than `reach_mm` beyond an object's size)."""
+        return np.stack(list(self.junction_distances(points, reach_mm)), axis=1)
+
+    def junction_distances(self, points: np.ndarray, reach_mm: float = 1000.0):
+        """The columns of `junction_distance_mm`, one (M,) array at a time."""
         p = np.asarray(points, float)
         x, y, z = p[:, 0], p[:, 1], p[:, 2]
-        walls = [x, self.width_mm - x, y, self.depth_mm - y]
-        cols = [np.hypot(z, np.maximum(w, 0.0)) for w in walls]
+        z2 = z * z  # sqrt of squares: np.hypot is ~30x slower on these many pixels
+        walls = [np.maximum(w, 0.0) for w in (x, self.width_mm - x, y, self.depth_mm - y)]
+        for w in walls:
+            yield np.sqrt(z2 + w * w)
         for a, b in ((0, 2), (0, 3), (1, 2), (1, 3)):
-            cols.append(np.hypot(np.maximum(walls[a], 0.0), np.maximum(walls[b], 0.0)))
+            yield np.sqrt(walls[a] * walls[a] + walls[b] * walls[b])
         for obj in self.boxes + tuple(o for o in self.objects if getattr(o, "junction", True)):
+            center, half, radius, yaw = _footprint_shape(obj)
             # Only points within reach (far ones stay at inf: no multipath from there).
-            reach = float(np.hypot(*np.ptp(np.asarray(obj.mesh()[0])[:, :2], axis=0))) + reach_mm
-            near = np.flatnonzero(np.linalg.norm(p[:, :2] - np.asarray(obj.center_xy), axis=1)
-                                  < reach)
+            near = np.flatnonzero((x - center[0]) ** 2 + (y - center[1]) ** 2
+                                  < (float(np.hypot(*half)) + reach_mm) ** 2)
             col = np.full(len(p), np.inf)
             if len(near):
-                if isinstance(obj, Box):
-                    d, _ = _box_distance(obj, p[near, :2])
-                else:
-                    d, _ = obj.footprint(p[near, :2])
-                col[near] = np.hypot(z[near], np.maximum(d, 0.0))
-            cols.append(col)
-        return np.stack(cols, axis=1)
+                d = np.maximum(_rounded_rect_sdf(center, half, radius, yaw, p[near, :2]), 0.0)
+                col[near] = np.sqrt(z2[near] + d * d)
+            yield col
+
+
+def _footprint_shape(obj) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(centre, half sizes, corner radius, yaw) of a box's, object's or chair's footprint."""
+    c = np.asarray(obj.center_xy, float)
+    if isinstance(obj, Cylinder):
+        return c, np.full(2, obj.radius_mm), obj.radius_mm, 0.0
+    if isinstance(obj, Chair):
+        return c, np.full(2, obj.width_mm / 2), 0.0, obj.yaw_deg
+    radius = obj.corner_mm if isinstance(obj, RoundedBox) else 0.0
+    return c, np.asarray(obj.size_mm[:2], float) / 2, radius, obj.yaw_deg
+
+
+def _rounded_rect_sdf(center, half, radius, yaw_deg, xy) -> np.ndarray:
+    """Signed distance (P,) from points to a rounded rectangle (distance only: the lean twin of
+    _rounded_rect_distance for the multipath model's many pixels)."""
+    a = np.radians(yaw_deg)
+    c, s = np.cos(a), np.sin(a)
+    dx, dy = xy[:, 0] - center[0], xy[:, 1] - center[1]
+    qx = np.abs(c * dx + s * dy) - (half[0] - radius)
+    qy = np.abs(-s * dx + c * dy) - (half[1] - radius)
+    ox, oy = np.maximum(qx, 0.0), np.maximum(qy, 0.0)
+    return np.sqrt(ox * ox + oy * oy) + np.minimum(np.maximum(qx, qy), 0.0) - radius
 
 
 def _rot2(deg: float) -> np.ndarray:
@@ -296,7 +321,10 @@ class CastScene:
 
     def __init__(self, o3d_scene, triangles: list[np.ndarray]):
         self.o3d = o3d_scene
-        self._triangles = np.concatenate(triangles) if triangles else np.zeros((0, 3, 3))
+        tri = np.concatenate(triangles) if triangles else np.zeros((0, 3, 3))
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        self._normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        self._offsets = np.einsum("ij,ij->i", self._normals, tri[:, 0])  # plane n.x = offset
         counts = [len(t) for t in triangles]
         self._first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
 
@@ -314,11 +342,10 @@ class CastScene:
         if found.any():
             gid = hit["geometry_ids"].numpy()[found].astype(np.int64)
             pid = hit["primitive_ids"].numpy()[found].astype(np.int64)
-            tri = self._triangles[self._first[gid] + pid]  # (F, 3, 3)
-            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            k = self._first[gid] + pid
+            n = self._normals[k]
             r = np.asarray(rays, np.float64)[found]
-            out_t[found] = np.einsum("ij,ij->i", n, tri[:, 0] - r[:, :3]) \
+            out_t[found] = (self._offsets[k] - np.einsum("ij,ij->i", n, r[:, :3])) \
                 / np.einsum("ij,ij->i", n, r[:, 3:])
             normals[found] = n
         return out_t, normals
