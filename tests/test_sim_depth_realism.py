@@ -83,7 +83,8 @@ def test_the_bin_is_round_not_a_plane(renders):
 def test_objects_block_walkers_and_the_realistic_scenes_are_deterministic():
     free = ROOM.is_free(np.array([[3000.0, 2300.0], [3000.0, 2550.0], [3000.0, 2800.0]]), 100.0)
     assert free.tolist() == [False, False, True]
-    kw = dict(seed=2, seconds=0.07, depth_fps=30.0, ir=False, people=1)
+    kw = dict(seed=2, seconds=0.07, depth_fps=30.0, ir=False, people=1,
+              depth_model="realistic")
     a, b = simulate("exercise", **kw), simulate("exercise", **kw)
     for ca, cb in zip(a.captures, b.captures, strict=True):
         assert np.array_equal(ca.depth, cb.depth)

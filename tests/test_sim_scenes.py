@@ -37,7 +37,7 @@ def along_facing_speed(joints):
 
 @pytest.fixture(scope="module")
 def exercise():
-    return simulate("exercise", seed=0, seconds=24, depth=False)
+    return simulate("exercise", seed=0, seconds=24, depth=False, tracking="realistic")
 
 
 def test_exercise_rig_is_two_sensors_45_degrees_apart_2_to_3_m_from_the_person():

@@ -32,9 +32,8 @@ def facing_cos(sim, sid, k, i):
     return f @ to / np.linalg.norm(to)
 
 
-def test_the_exercise_scenes_use_the_realistic_model_and_the_old_ones_the_basic():
-    assert simulate("exercise", seconds=0.1, depth=False).backend.tracking == \
-        TrackingModel.realistic()
+def test_scenes_use_the_basic_model_unless_asked_for_the_realistic_one():
+    assert simulate("exercise", seconds=0.1, depth=False).backend.tracking == TrackingModel()
     assert simulate("facing", seconds=0.1, depth=False).backend.tracking == TrackingModel()
     assert simulate("facing", seconds=0.1, depth=False, tracking="realistic").backend.tracking \
         == TrackingModel.realistic()

@@ -16,9 +16,9 @@
           sensor0 only.
 - stepback:  the same rig, 2 people side by side who walk backwards and forwards and turn in
           place (seen from behind), 40 s.
-The exercise-rig scenes track bodies with TrackingModel.realistic() (tracking.py) and render
-depth with DepthModel.realistic() (depth.py: multipath, mixed flying pixels), and their room has
-non-planar objects (a chair, a bin, an ottoman); the others use the basic models. `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
+Every scene uses the basic tracking and depth models unless `tracking="realistic"` /
+`depth_model="realistic"` (tracking.py, depth.py: what real k4abt and ToF depth add); the
+exercise rig's room has non-planar objects (a chair, a bin, an ottoman). `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
 or explicit sensor poses (4x4 sensor_to_world) / PersonSpecs; `room` replaces the room.
 """
 
@@ -265,15 +265,14 @@ SCENES: dict[str, _Scene] = {
         lambda n: np.linspace(180.0, 270.0, n) if n > 1 else np.array([225.0]),
         2, 1, 36.0, _central_people),
     "exercise": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 45.0, _exercise_people,
-                       mount=_tripods, tracking="realistic", depth="realistic"),
+                       mount=_tripods),
     "standing": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 30.0, _standing_people,
-                       mount=_tripods, tracking="realistic", depth="realistic"),
+                       mount=_tripods),
     "exercise2": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 2, 45.0, _exercise2_people,
-                        mount=_tripods_one_view, tracking="realistic", depth="realistic"),
+                        mount=_tripods_one_view),
     "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
                        mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
-                                                           distance=(2200.0, 2500.0)),
-                       tracking="realistic", depth="realistic"),
+                                                           distance=(2200.0, 2500.0))),
 }
 
 
