@@ -56,7 +56,7 @@ def side_joints(joint_set: JointSet) -> dict:
 def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
     """v (..., 3) with its component along up removed, normalised (zero where it vanishes)."""
     h = v - (v @ up)[..., None] * up
-    n = np.linalg.norm(h, axis=-1, keepdims=True)
+    n = np.sqrt(np.square(h).sum(-1, keepdims=True))  # np.linalg.norm's sum, fewer calls
     return np.where(n > 1e-9, h / np.maximum(n, 1e-9), 0.0)
 
 
@@ -65,7 +65,16 @@ def torso_facing(pos_mm: np.ndarray, up: np.ndarray, joint_set: JointSet) -> np.
     axis (hips and shoulders) crossed with up."""
     j = side_joints(joint_set)
     lr = (pos_mm[:, j["left"]] - pos_mm[:, j["right"]]).sum(1)
-    return _horizontal(np.cross(lr, up), up)
+    return _horizontal(_cross(lr, up), up)
+
+
+def _cross(v: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """np.cross(v (N, 3), up (3,)), the same products and differences in 5 calls instead of
+    about 30 (called for every body of every instant)."""
+    return v.take(_YZX, 1) * up.take(_ZXY) - v.take(_ZXY, 1) * up.take(_YZX)
+
+
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def face_forward(pos_mm: np.ndarray, conf: np.ndarray, up: np.ndarray,
