@@ -116,3 +116,20 @@ def test_sigterm_stops_cleanly(tmp_path):
         lines = (out / s["bodies"]).read_bytes().splitlines()
         assert len(lines) == s["body_frames"] + 1 > 10  # header + every frame, none cut
         assert all(line.endswith(b"}") for line in lines)
+
+
+def test_realism_switches_the_simulated_error_models(tmp_path):
+    def record(name, *extra):
+        out = tmp_path / name
+        result = runner.invoke(app, ["record", "--device", "sim", "--scene", "facing", "--seed", "2",
+                                     "-s", "4", "--no-depth", "--out", str(out), *extra])
+        assert result.exit_code == 0, result.output
+        return (out / "sensor0.bodies.jsonl").read_bytes()
+
+    basic = record("basic")
+    assert record("default") == basic  # the facing scene's own models are the basic ones
+    assert record("realistic", "--realism", "realistic") != basic
+    bad = runner.invoke(app, ["record", "--device", "sim", "--realism", "wild", "--out",
+                              str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "--realism" in bad.output
+    assert not (tmp_path / "x").exists()

@@ -92,7 +92,7 @@ def _parse_devices(text: str | None) -> list[int] | None:
 
 def _backend(device, devices, recordings, scene, seed, sensors, people, seconds, depth_mode,
              color, color_format, fps, no_sync, master, sync_delay, body_tracking, processing_mode,
-             no_depth, depth_fps, no_ir, depth_from, clock_offsets=None):
+             no_depth, depth_fps, no_ir, depth_from, clock_offsets=None, realism=None):
     if device == "k4a":
         from kinfuse.record.k4a import K4aBackend
 
@@ -111,7 +111,8 @@ def _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
 
     return SimBackend(scene=scene or "paper", seed=seed, sensors=sensors, people=people,
                       seconds=seconds, depth=not no_depth, depth_fps=depth_fps, ir=not no_ir,
-                      depth_from_s=depth_from, clock_offsets=clock_offsets)
+                      depth_from_s=depth_from, clock_offsets=clock_offsets,
+                      tracking=realism, depth_model=realism)
 
 
 def _parse_clock_offsets(items: list[str]) -> dict[str, int]:
@@ -205,6 +206,12 @@ def register(app: typer.Typer) -> None:
                                                "USEC without the files saying so (unsynchronised "
                                                "clocks); truth/ keeps the true alignment. "
                                                "Repeatable.", rich_help_panel=SIM_PANEL),
+        realism: str | None = typer.Option(None, "--realism", metavar="MODEL",
+                                           help="Error models of body tracking and depth: basic "
+                                           "or realistic (whole-track flips, ghosts, id swaps "
+                                           "and restarts, orientation bias; multipath and "
+                                           "flying pixels). Default: the scene's.",
+                                           rich_help_panel=SIM_PANEL),
     ):
         """Record a session: per sensor an MKV and a body stream, plus session.json.
 
@@ -233,10 +240,12 @@ def register(app: typer.Typer) -> None:
             raise UsageError("recordings to replay need --device playback")
         if clock_offset and device != "sim":
             raise UsageError("--clock-offset is for the simulated rig (--device sim)")
+        if realism is not None and (device != "sim" or realism not in ("basic", "realistic")):
+            raise UsageError("--realism is basic or realistic, for the simulated rig (--device sim)")
         backend = _backend(device, devices, recordings, scene, seed, sensors, people, seconds,
                            depth_mode, color, color_format, fps, no_sync, master, sync_delay,
                            not no_body_tracking, processing_mode, no_depth, depth_fps, no_ir,
-                           depth_from, _parse_clock_offsets(clock_offset))
+                           depth_from, _parse_clock_offsets(clock_offset), realism)
         show = console.console.is_terminal and not console.state["quiet"]
         roles: dict[str, str] = {}
         live = Live(console=console.console, refresh_per_second=4, transient=True) if show else None
