@@ -34,19 +34,22 @@ def _body(xy, rng, mirrored=False, face_too=True) -> np.ndarray:
     return m
 
 
-def _run(m: TrackedMatcher, frames):
+def _run(m: TrackedMatcher, frames, face_conf=None):
     """frames: per frame [(sensor, body_id, (J, 3))]; returns per frame the fused skeletons
-    {id: (J, 3)} of the output people, after flip repair and merging."""
+    {id: (J, 3)} of the output people, after flip repair and merging. face_conf: {sensor:
+    confidence of its face joints} (others MEDIUM)."""
     flipper, merger = FlipDetector(K4ABT32), Merger()
     out = []
     for k, bodies in enumerate(frames):
         t = k * FRAME
         n = len(bodies)
+        conf = np.full((n, J), 2, np.uint8)
+        for i, b in enumerate(bodies):
+            conf[i, FACE] = (face_conf or {}).get(b[0], 2)
         obs = Observations(np.array([b[0] for b in bodies], np.int64),
                            np.array([b[1] for b in bodies], np.int64),
                            np.stack([b[2] for b in bodies]) if n else np.zeros((0, J, 3)),
-                           np.tile([1.0, 0, 0, 0], (n, J, 1)), np.full((n, J), 2, np.uint8),
-                           np.zeros(n, bool))
+                           np.tile([1.0, 0, 0, 0], (n, J, 1)), conf, np.zeros(n, bool))
         groups, pos, _, _ = fuse_instant(t, obs, m, flipper, merger)
         out.append({g.id: pos[i] for i, g in enumerate(groups) if g.output})
     return out
@@ -100,9 +103,10 @@ def test_a_track_started_mirrored_follows_a_body_seen_from_behind():
     # Truth: the left hip is at -x. Mirrored output has it at +x.
     assert _left_hip_x(blind[10]) > 0 and _left_hip_x(aware[10]) > 0  # nobody can know yet
     assert all(_left_hip_x(f) < 0 for f in aware[21:])
-    # Without the pose the repair first relabels the correct body to fit the track, whose
-    # fused face then points against its torso: a few checks later the track is turned too.
-    assert all(_left_hip_x(f) < 0 for f in blind[35:])
+    # Without the pose nothing can tell: the correct body relabelled to fit the track has its
+    # face against its torso, exactly as a rightly repaired mirror image (whose tracker put the
+    # face on its camera's side) has, so that face is no evidence and the history stands.
+    assert all(_left_hip_x(f) > 0 for f in blind[21:])
 
 
 def test_people_stepping_back_are_not_turned_around():
@@ -179,3 +183,43 @@ def test_fuse_gives_the_tracked_matcher_the_sensor_poses(tmp_path):
     left = [f.positions_mm[0, HIP_LEFT, 0] - f.positions_mm[0, K4ABT32.pelvis_index, 0]
             for f in frames]
     assert len(left) > 30 and all(x < 0 for x in left[-30:])
+
+
+def _front_and_back():
+    """Sensor 0 in front of a person at (0, 2000) who faces +y, sensor 1 behind them."""
+    front, back = np.eye(4), np.eye(4)
+    front[:3, 3] = [0.0, 4500.0, 1500.0]
+    back[:3, 3] = [0.0, -500.0, 1500.0]
+    return [front, back]
+
+
+def test_a_person_seen_from_behind_and_from_the_front_keeps_the_front_sensors_labels():
+    """The front sensor sees them first (its face joints LOW: far away), then the sensor behind
+    joins with a realistic mirror image (labels swapped, face on its side of the head, MEDIUM).
+    The history relabels the mirror image; its face, now pointing backwards, must not turn the
+    track around (it drags the fused face to the back of the head)."""
+    rng = np.random.default_rng(7)
+    frames = [[(0, 1, _body((0, 2000), rng))] for _ in range(15)]
+    frames += [[(0, 1, _body((0, 2000), rng)), (1, 1, _body((0, 2000), rng, mirrored=True))]
+               for _ in range(60)]
+    for poses in (None, _front_and_back()):
+        m = TrackedMatcher(K4ABT32, 2, up=UP, sensor_to_world=poses)
+        out = _run(m, frames, face_conf={0: 1})
+        assert sum(bool(f) for f in out) > 60
+        assert all(_left_hip_x(f) < 0 for f in out if f), poses is None
+        assert m.turned_by_face == 0
+
+
+def test_a_track_mirrored_at_the_start_is_revised_when_a_front_side_sensor_sees_it():
+    """Only the sensor behind sees them at first, mirrored (face and all): nothing can tell,
+    the track starts mirrored. Then they turn a little and the sensor behind reports them right
+    (facing away from it) while the front sensor reports them right too: two sensors on
+    different sides agreeing, one of them seeing the back as a back, revise the track."""
+    rng = np.random.default_rng(8)
+    frames = [[(1, 1, _body((0, 2000), rng, mirrored=True))] for _ in range(20)]
+    frames += [[(0, 1, _body((0, 2000), rng)), (1, 1, _body((0, 2000), rng))]
+               for _ in range(40)]
+    m = TrackedMatcher(K4ABT32, 2, up=UP, sensor_to_world=_front_and_back())
+    out = _run(m, frames, face_conf={0: 1})
+    assert _left_hip_x(out[10]) > 0  # nobody can know yet
+    assert all(_left_hip_x(f) < 0 for f in out[25:] if f)

@@ -661,7 +661,7 @@ class TrackedMatcher:
                 self._n_unknown or self.frame % (10 * self.reid_every) == 0)):
             self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
         if self.face_check and groups and self.frame % 3 == 0 and self.up.vector is not None:
-            self._check_faces(groups, rows, pos, conf)
+            self._check_faces(groups, rows, pos, conf, obs.relabelled)
         if len(groups) > 1:
             self._merge_duplicates(groups, obs, pos)
         else:
@@ -669,14 +669,25 @@ class TrackedMatcher:
         self._end_tracks(t)
 
     def _check_faces(self, groups: list[Group], rows: np.ndarray, pos: np.ndarray,
-                     conf: np.ndarray):
+                     conf: np.ndarray, relabelled: np.ndarray):
         """A track whose fused face keeps pointing against its labelled torso (`unsure_checks`
         checks in a row) has its whole labelling mirrored: turn its reference around, so that
         the flip repair relabels its bodies from now on. Any track, any time: the decision is
         revised whenever the evidence changes. (Walking direction is not evidence: people step
-        back, lunge and turn in place.)"""
+        back, lunge and turn in place.)
+
+        Only groups none of whose bodies was relabelled count: a tracker that mirrors someone
+        seen from behind puts the face on its camera's side of the head too (real k4abt fits a
+        body facing the sensor, issue 10), so once the repair rightly swaps that body's labels
+        its face points backwards and drags the fused face against a torso that is right. A
+        relabelled body's face is the tracker's guess for the other labelling: no evidence."""
         c = face_torso_cos(pos, conf, self.up.vector, self.js)
         against = c <= -0.5
+        if relabelled.any():  # groups with a relabelled body say nothing (NaN keeps the count)
+            for i, g in enumerate(groups):
+                if relabelled.take(g.members).any():
+                    against[i] = False
+                    c[i] = np.nan
         if not against.any() and not any(g.person.votes for g in groups):
             return
         for i, (g, bad) in enumerate(zip(groups, against.tolist(), strict=True)):
