@@ -23,7 +23,11 @@ whose face points against its labelled torso is relabelled whatever the track sa
 whose fused face keeps doing so is turned around (revised whenever the evidence changes); with
 sensor poses (`sensor_to_world`), a labelling that would make a body facing away from its sensor
 the mirror image is impossible (a tracker's mirror images face the sensor), which is how sensors
-on different sides of a person settle it. Walking direction is not evidence (people step back).
+on different sides of a person settle it. A fused face is evidence only while none of the
+group's bodies was relabelled (a mirrored body's face is on its camera's side). Walking
+direction is weak evidence (people step back): it turns a track only after checks in a row and
+where the fused face clearly disagrees with the labelled torso too (the paper matcher's facing
+check, kinfuse.fuse.flip.FacingCheck).
 
 Track state lives in arrays (positions (T, J, 3), velocities, times, descriptors) so a frame
 costs a few vectorised numpy operations whatever the number of people; Track objects only hold
@@ -35,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.fuse.assign import linear_sum_assignment
-from kinfuse.fuse.flip import mirror_model
+from kinfuse.fuse.flip import FacingCheck, mirror_model
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.sides import face_torso_cos
 from kinfuse.fuse.up import UpDirection
@@ -221,6 +225,9 @@ class TrackedMatcher:
         self.unsure_checks = unsure_checks  # face checks in a row that turn a track
         self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
         self.turned_by_face = 0
+        self.walk_every = 5  # frames between walking checks
+        self._walk: FacingCheck | None = None
+        self.turned_by_walking = 0
         self._persons: list[Track] = []
         self.bank = DescriptorBank(self.bones.n_groups)
         self._fresh: list[int] = []  # rows revived this frame (their reference is stale)
@@ -662,6 +669,9 @@ class TrackedMatcher:
             self._describe(groups, rows, obs, self.frame % self.reid_every != 0)
         if self.face_check and groups and self.frame % 3 == 0 and self.up.vector is not None:
             self._check_faces(groups, rows, pos, conf, obs.relabelled)
+        if self.face_check and groups and self.frame % self.walk_every == 0 and (
+                self.up.vector is not None):
+            self._check_walking(groups, rows, pos, conf)
         if len(groups) > 1:
             self._merge_duplicates(groups, obs, pos)
         else:
@@ -705,6 +715,34 @@ class TrackedMatcher:
             self.turned_by_face += 1
             tr.votes = 0
             tr.unsure = False
+
+    def _check_walking(self, groups: list[Group], rows: np.ndarray, pos: np.ndarray,
+                       conf: np.ndarray):
+        """The paper matcher's facing check on the tracks (kinfuse.fuse.flip.FacingCheck): a
+        track whose fused skeleton keeps facing against the way it moves, fast, is turned
+        around, unless its fused face agrees with its labelled torso. Weak evidence, hence the
+        checks in a row and the face's veto: people step back and lunge (issue 10), but a person
+        stepping back with their face seen keeps labels whose face agrees. What it catches is
+        the track mirrored from its start (a sensor behind alone first): every body after is
+        relabelled to fit it, nothing pins it while no sensor reports the back as a back
+        (DESIGN.md: seen from behind, sometimes reported facing the camera), and walking
+        forwards is what people mostly do."""
+        if self._walk is None:
+            self._walk = FacingCheck(self.js, up=self.up.vector, every=1)
+        persons = [g.person for g in groups]
+        turn = self._walk.check(self.frame, persons, pos, self.vel.take(rows, 0) * 1e6, conf)
+        if not turn:
+            return
+        # ... and only where the fused face clearly points against the labelled torso: a track
+        # turned wrongly by walking backwards would need its face to agree with it too.
+        c = face_torso_cos(pos[turn], conf[turn], self.up.vector, self.js)
+        for i, against in zip(turn, (c <= -0.5).tolist(), strict=True):
+            if not against:
+                continue
+            r = rows[i]
+            self.pos[r] = self.pos[r][self.js.mirror]
+            self.conf[r] = self.conf[r][self.js.mirror]
+            self.turned_by_walking += 1
 
     def _end_tracks(self, t: int):
         unseen = self.t < t
