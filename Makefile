@@ -63,7 +63,7 @@ demo: $(STAMP)
 	$(KINFUSE) inspect $(DEMO_OUT)/fused.jsonl $(DEMO_OUT)/extrinsics.json --truth sample_data --plot $(DEMO_OUT)/top_view.png
 	@echo
 	@echo "outputs in $(DEMO_OUT)/:"
-	@echo "  extrinsics.json   sensor poses (calibration.png shows the point clouds before/after ICP)"
+	@echo "  extrinsics.json   sensor poses (calibration.png: the point clouds before/after the depth refinement)"
 	@echo "  fused.jsonl       one line per frame of fused people (try: head -3 $(DEMO_OUT)/fused.jsonl | jq .)"
 	@echo "  fused.mcap        open in Foxglove (File > Open local file), add a 3D panel on /fused/scene"
 	@echo "  top_view.png      sensors, fields of view and the fused people's paths"
