@@ -458,6 +458,28 @@ def scene_entities(t_usec: int, prefix: str, ids, positions_mm: np.ndarray,
     return entities
 
 
+def fused_scene(frame: FusedFrame, joint_set_: JointSet, t_usec: int) -> dict:
+    """The fused people of a frame as a foxglove.SceneUpdate dict stamped t_usec (one colour per
+    id): what the MCAP's /fused/scene and `fuse --foxglove` both show."""
+    colors = _PALETTE[frame.ids % len(_PALETTE)]
+    return {"deletions": [], "entities": scene_entities(
+        t_usec, "person/", frame.ids.tolist(), frame.positions_mm, frame.confidence, joint_set_,
+        colors)}
+
+
+def frame_transforms(poses: dict[str, np.ndarray], sensors, t_usec: int) -> dict:
+    """A foxglove.FrameTransforms dict: world -> each sensor (poses: sensor_to_world, mm)."""
+    tfs = []
+    for s in sensors:
+        T = poses[s]
+        w, x, y, z = matrix_to_quat(T[:3, :3]).tolist()
+        tx, ty, tz = (T[:3, 3] / 1000.0).tolist()
+        tfs.append({"timestamp": _time(t_usec), "parent_frame_id": "world", "child_frame_id": s,
+                    "translation": {"x": tx, "y": ty, "z": tz},
+                    "rotation": {"x": x, "y": y, "z": z, "w": w}})
+    return {"transforms": tfs}
+
+
 _MCAP_END_USEC = 2**64 // 1000
 
 
@@ -520,30 +542,17 @@ class FusedMcapWriter:
         data = obj if isinstance(obj, bytes) else orjson.dumps(obj, option=_NUMPY)
         self.writer.add_message(channel, log_time=ns, publish_time=ns, data=data)
 
-    def _transforms(self, t_usec: int) -> dict:
-        tfs = []
-        for s in self.sensors:
-            T = self.poses[s]
-            w, x, y, z = matrix_to_quat(T[:3, :3]).tolist()
-            tx, ty, tz = (T[:3, 3] / 1000.0).tolist()
-            tfs.append({"timestamp": _time(t_usec), "parent_frame_id": "world",
-                        "child_frame_id": s, "translation": {"x": tx, "y": ty, "z": tz},
-                        "rotation": {"x": x, "y": y, "z": z, "w": w}})
-        return {"transforms": tfs}
-
     def write(self, frame: FusedFrame, inputs: dict[str, BodyFrame] | None = None) -> None:
         t = frame.timestamp_usec
         if not 0 <= self._stamp_usec(t) < _MCAP_END_USEC:  # MCAP log times are unsigned 64-bit ns
             raise UsageError(f"{self.out.path}: master time {t} us cannot be an MCAP log time "
                              "(0 to 2^64 ns); shift the sensors' clocks with --time-offset")
         if not self._tf_written:
-            self._add(self.ch_tf, t, self._transforms(self._stamp_usec(t)))
+            self._add(self.ch_tf, t, frame_transforms(self.poses, self.sensors,
+                                                      self._stamp_usec(t)))
             self._tf_written = True
         self._add(self.ch_bodies, t, frame_line(frame)[:-1])  # the JSONL line's object
-        colors = _PALETTE[frame.ids % len(_PALETTE)]
-        self._add(self.ch_scene, t, {"deletions": [], "entities": scene_entities(
-            self._stamp_usec(t), "person/", frame.ids.tolist(), frame.positions_mm,
-            frame.confidence, self.js, colors)})
+        self._add(self.ch_scene, t, fused_scene(frame, self.js, self._stamp_usec(t)))
         if self.with_inputs and inputs:
             for k, s in enumerate(self.sensors):
                 f = inputs.get(s)

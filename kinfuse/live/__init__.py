@@ -1,0 +1,1 @@
+"""Live rigs: sensors publish body frames, a fuser subscribes, viewers watch (issue 14)."""
