@@ -223,3 +223,46 @@ def test_a_track_mirrored_at_the_start_is_revised_when_a_front_side_sensor_sees_
     out = _run(m, frames, face_conf={0: 1})
     assert _left_hip_x(out[10]) > 0  # nobody can know yet
     assert all(_left_hip_x(f) < 0 for f in out[25:] if f)
+
+
+def _turned(xy, heading_rad, rng, mirrored=False) -> np.ndarray:
+    """_body turned about the vertical through its pelvis: it faces (-sin, cos) of heading."""
+    pose = _body((0, 0), rng, mirrored=mirrored)
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    pelvis = pose[K4ABT32.pelvis_index] * [1, 1, 0]
+    return (pose - pelvis) @ R.T + pelvis + [xy[0], xy[1], 0.0]
+
+
+def _left_of_facing(frame_out, heading_rad) -> float:
+    """How far the fused left hip is on the person's left (mm; negative: mirrored)."""
+    (pos,) = frame_out.values()
+    left = np.array([-np.cos(heading_rad), -np.sin(heading_rad), 0.0])  # facing x up
+    return float((pos[HIP_LEFT] - pos[K4ABT32.pelvis_index]) @ left)
+
+
+def test_a_mirrored_track_that_turns_with_the_person_is_still_repaired():
+    """Sensor 1 sees a person from behind and reports them mirrored (facing it); sensor 0, in
+    front, reports them right. Sensor 0 loses them; they turn round to face sensor 1, whose
+    track stays mirrored (real k4abt: for the whole life of the track), so its body now faces
+    away from sensor 1 as labelled. That is no proof of a right labelling (a mirrored track
+    turns with the person): the history's repair stands."""
+    rng = np.random.default_rng(9)
+    poses = [np.eye(4), np.eye(4)]
+    poses[0][:3, 3] = [0.0, 0.0, 1500.0]
+    poses[1][:3, 3] = [0.0, 4500.0, 1500.0]
+    xy, away = (0.0, 2200.0), np.pi  # facing -y: towards sensor 0, their back to sensor 1
+    frames, headings = [], []
+    for k in range(90):
+        h = away if k < 30 else max(0.0, away - np.radians(6.0) * (k - 30))  # turn to face +y
+        bodies = [(1, 5, _turned(xy, h, rng, mirrored=True))]
+        if k < 25:
+            bodies.insert(0, (0, 3, _turned(xy, h, rng)))
+        frames.append(bodies)
+        headings.append(h)
+    for k in range(90):
+        assert (k < 25) == (len(frames[k]) == 2)
+    m = TrackedMatcher(K4ABT32, 2, up=UP, sensor_to_world=poses)
+    out = _run(m, frames, face_conf={1: 1})  # sensor 1 a little less sure: the vote picks it
+    side = [_left_of_facing(f, h) for f, h in zip(out, headings, strict=True) if f]
+    assert len(side) > 80 and all(x > 0 for x in side)

@@ -132,12 +132,15 @@ def lateral_costs(X, C, members, ref, lateral, lateral_m):
     return d[..., 0], d[..., 1]
 
 
-def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_cos, flipped):
+def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_cos, flipped,
+                 right=None):
     """The tracker's mirror images face their sensor: a member facing away from its sensor
     (cosine <= mirror_cos about `up`; sensor_mm (S, 3) where each sensor stands) cannot be the
     mirrored one. Per group, when the repair's labelling (flipped (P, S), in place) is
     impossible and the turned one is not, turn it. Returns how many groups turned and which
-    groups (P,) someone facing away pins the labelling of.
+    groups (P,) someone facing away pins the labelling of. right (N,), if given, replaces
+    "faces away now" per body: the bodies known to be labelled right (the tracked matcher's
+    label segments, kinfuse.fuse.segments: a mirrored track turns with the person).
 
     This is the sensors' evidence of kinfuse.fuse.sides: sensors on different sides of a person
     cannot all see the back, so one of them sees the person facing away and pins the labelling
@@ -145,7 +148,11 @@ def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_
     valid = members >= 0
     idx = members[valid]
     away = np.zeros(members.shape, bool)
-    away[valid] = facing_sensor_cos(X[idx], sensor_mm[sensor[idx]], up, joint_set) <= mirror_cos
+    if right is None:
+        away[valid] = facing_sensor_cos(X[idx], sensor_mm[sensor[idx]], up,
+                                        joint_set) <= mirror_cos
+    else:
+        away[valid] = right[idx]
     if not away.any():
         return 0, np.zeros(len(members), bool)
     # A few groups: plain Python on lists beats a dozen small array calls.

@@ -21,9 +21,10 @@ Left/right (kinfuse.fuse.sides; nothing assumes a world axis: "up" is the extrin
 people's, kinfuse.fuse.up): the flip repair follows each track's labelling (history); a body
 whose face points against its labelled torso is relabelled whatever the track says, and a track
 whose fused face keeps doing so is turned around (revised whenever the evidence changes); with
-sensor poses (`sensor_to_world`), a labelling that would make a body facing away from its sensor
-the mirror image is impossible (a tracker's mirror images face the sensor), which is how sensors
-on different sides of a person settle it. A fused face is evidence only while none of the
+sensor poses (`sensor_to_world`), a labelling that would make a body the mirror image whose
+track's labelling began facing away from its sensor is impossible (a tracker's mirror image is
+born facing its sensor, and then turns with the person, so facing away later proves nothing:
+kinfuse.fuse.segments), which is how sensors on different sides of a person settle it. A fused face is evidence only while none of the
 group's bodies was relabelled (a mirrored body's face is on its camera's side). Walking
 direction is weak evidence (people step back): it turns a track only after checks in a row and
 where the fused face clearly disagrees with the labelled torso too (the paper matcher's facing
@@ -41,7 +42,8 @@ import numpy as np
 from kinfuse.fuse.assign import linear_sum_assignment
 from kinfuse.fuse.flip import FacingCheck, mirror_model
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
-from kinfuse.fuse.sides import face_torso_cos
+from kinfuse.fuse.segments import LabelSegments
+from kinfuse.fuse.sides import face_torso_cos, facing_sensor_cos
 from kinfuse.fuse.up import UpDirection
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
@@ -224,6 +226,7 @@ class TrackedMatcher:
         self.up = UpDirection(joint_set, None if up is None else np.asarray(up, float))
         self.unsure_checks = unsure_checks  # face checks in a row that turn a track
         self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
+        self.segments = LabelSegments(joint_set)  # where each body track's labelling began
         self.turned_by_face = 0
         self.walk_every = 5  # frames between walking checks
         self._walk: FacingCheck | None = None
@@ -259,6 +262,7 @@ class TrackedMatcher:
 
     def step(self, t: int, obs: Observations) -> list[Group]:
         self.frame += 1
+        self._t = t
         members: dict[Track, list[int]] = {}
         self._fresh = []
         # Per body: torso distance to its track as reported and mirrored (flip repair reads
@@ -267,7 +271,7 @@ class TrackedMatcher:
         if obs.n and not self.up.settled:
             self.up.update(obs.positions_mm, obs.confidence)
         if obs.n:
-            keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
+            keys = self._keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
             free: list[int] = []
             if self.tracks:
                 dt = t - self.t
@@ -626,12 +630,17 @@ class TrackedMatcher:
         return flipped
 
     def _mirror_model(self, obs, members, up, flipped):
-        """With sensor poses: the tracker's mirror images face their sensor. A labelling that
-        makes a body mirrored which faces away from its sensor (as reported) is impossible;
-        if the repair's is, and the other one is not, turn the group. Someone seen from
-        behind and reported so settles their track's labelling."""
+        """With sensor poses: the tracker's mirror images are born facing their sensor. A
+        labelling that makes a body mirrored whose label segment began facing away from its
+        sensor (as reported; kinfuse.fuse.segments) is impossible; if the repair's is, and the
+        other one is not, turn the group. Someone seen from behind and reported so settles
+        their track's labelling. (Facing away now is not enough: a track mirrored from behind
+        stays mirrored while the person turns to face the sensor, issue 10.)"""
+        away = facing_sensor_cos(obs.positions_mm, self._sensor_mm[obs.sensor], up,
+                                 self.js) <= self.mirror_cos
+        right = self.segments.update(self._t, self._keys, obs.positions_mm, obs.confidence, away)
         turned, settled = mirror_model(obs.positions_mm, members, obs.sensor, self._sensor_mm,
-                                       up, self.js, self.mirror_cos, flipped)
+                                       up, self.js, self.mirror_cos, flipped, right)
         self.turned_by_sensor += turned
         if self._n_unsure and settled.any():
             for i in np.nonzero(settled)[0].tolist():

@@ -6,8 +6,9 @@ Three kinds, each from a real property of body trackers and rigs:
   so the nose (and the eyes' midpoint) points one way and the torso's labelled facing
   (left-to-right axis x up) the other. Face and torso disagreeing is evidence of a swap; when a
   tracker mirrors the face as well, they agree and this evidence is silent, not wrong.
-- Sensors: a tracker's mirror image always faces its sensor (it took the back for the front),
-  so a body that, as labelled, faces away from its sensor is labelled right; sensors on
+- Sensors: a tracker's mirror image is born facing its sensor (it took the back for the front),
+  so a body track whose labelling began facing away from its sensor is labelled right (it may
+  turn later: a mirrored track turns with the person, kinfuse.fuse.segments); sensors on
   different sides of a person that agree settle the labelling, sensors that all see the back
   can all be wrong together (handled in flip.mirror_model).
 - History: a person's labelling carries over from frame to frame (the flip repair against the
