@@ -5,7 +5,8 @@ Examples are the lines starting with `kinfuse ` in the README's ```sh blocks and
 run in order (README first, then `kinfuse --help`, then record, calibrate, fuse, inspect help) in one scratch directory
 holding sample_data/ and examples/, through bash with pipefail, so that the outputs of one
 (extrinsics.json, fused.jsonl) feed the next as they would for a user pasting them. An example
-marked "# needs a Kinect" or "# needs a running publisher" is skipped; the test says which.
+marked "# needs a Kinect", "# needs a running publisher" / "router" or "# runs until Ctrl-C" is
+skipped; the test says which.
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ from typer.testing import CliRunner
 from kinfuse.cli.app import app
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ("record", "calibrate", "fuse", "inspect")
-MARKERS = ("needs a Kinect", "needs a running publisher")  # examples that need what CI lacks
+COMMANDS = ("record", "calibrate", "fuse", "inspect", "publish", "router")
+# examples that need what CI lacks, or that run until stopped
+MARKERS = ("needs a Kinect", "needs a running publisher", "needs a running router",
+           "runs until Ctrl-C")
 
 
 def readme_examples(text: str) -> list[str]:
@@ -115,4 +118,5 @@ def test_readme_and_help_examples_run(scratch):
             failures.append(f"{source}: {example}\n  exit {result.returncode}: {tail}")
     assert not failures, "examples that fail when pasted:\n" + "\n".join(failures)
     assert len(done) >= 10
-    assert all(re.search(r"needs a (Kinect|running publisher)", s) for s in skipped)
+    assert all(re.search(r"needs a (Kinect|running publisher|running router)|runs until Ctrl-C",
+                         s) for s in skipped)

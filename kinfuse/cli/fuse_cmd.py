@@ -11,9 +11,11 @@ from rich.table import Table
 
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
+from kinfuse.cli.live_options import connect_option, listen_option
 from kinfuse.errors import UsageError
 
 PIPELINE_PANEL = "Pipeline"
+LIVE_PANEL = "Live rig (--subscribe)"
 FILTER_PANEL = "Filters"
 
 
@@ -86,7 +88,7 @@ def register(app: typer.Typer) -> None:
     @app.command("fuse", cls=KinfuseCommand)
     def fuse(
         streams: list[Path] = typer.Argument(
-            ..., metavar="STREAM", show_default=False, help="Body streams (.bodies.jsonl, offline_processor .json, NTU .skeleton, capture "
+            None, metavar="STREAM", show_default=False, help="Body streams (.bodies.jsonl, offline_processor .json, NTU .skeleton, capture "
                       ".mcap with all its sensors); '-' reads a body stream JSONL from stdin."),
         extrinsics: Path = typer.Option(..., "--extrinsics", "-e", metavar="FILE",
                                         help="Sensor poses (from `kinfuse calibrate`)."),
@@ -134,6 +136,25 @@ def register(app: typer.Typer) -> None:
                                     "that are still being written."),
         with_inputs: bool = typer.Option(False, "--with-inputs", help="MCAP only: also write "
                                          "every sensor's own bodies in the world frame."),
+        subscribe: str = typer.Option(None, "--subscribe", metavar="RIG", help="Fuse the live "
+                                      "rig RIG (kinfuse/RIG/*/bodies over Zenoh, from `kinfuse "
+                                      "record --publish` or `kinfuse publish`) instead of files.",
+                                      rich_help_panel=LIVE_PANEL),
+        seconds: float = typer.Option(None, "--seconds", metavar="S", help="Live: stop S seconds "
+                                      "after the first fused instant (default: until Ctrl-C).",
+                                      rich_help_panel=LIVE_PANEL),
+        max_wait_ms: float = typer.Option(50.0, "--max-wait-ms", metavar="MS", help="Live: fuse "
+                                          "an instant this long after its first frame arrived "
+                                          "even if a sensor has not reported it yet.",
+                                          rich_help_panel=LIVE_PANEL),
+        publish_fused: bool = typer.Option(False, "--publish-fused", help="Live: also publish "
+                                           "every fused frame on kinfuse/RIG/fused.",
+                                           rich_help_panel=LIVE_PANEL),
+        stats: Path = typer.Option(None, "--stats", metavar="FILE", help="Live: write the "
+                                   "run's figures (per sensor counts, offsets, latencies) to "
+                                   "FILE as JSON.", rich_help_panel=LIVE_PANEL),
+        listen: list[str] = listen_option(),
+        connect: list[str] = connect_option(),
     ):
         """Match and merge the skeletons of every sensor into one list of people per instant.
 
@@ -145,8 +166,25 @@ def register(app: typer.Typer) -> None:
           kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json | jq -c .bodies
           kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.jsonl
           kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.mcap
+          kinfuse fuse --subscribe lab -e extrinsics.json # needs a running publisher
         """
         from kinfuse.cli import signals
+
+        if subscribe is not None:
+            return _fuse_live(subscribe, streams, extrinsics, output, matcher, paper_exact, area,
+                              min_distance, max_range, isolated, weights, seconds, max_wait_ms,
+                              publish_fused, listen, connect, stats,
+                              given={"--rate": rate, "--reference": reference,
+                                     "--time-offset": time_offset or None,
+                                     "--follow": follow or None,
+                                     "--with-inputs": with_inputs or None})
+        for flag, value in (("--seconds", seconds), ("--publish-fused", publish_fused or None),
+                            ("--stats", stats),
+                            ("--listen", listen or None), ("--connect", connect or None)):
+            if value is not None:
+                raise UsageError(f"{flag} is for a live rig (--subscribe RIG)")
+        if not streams:
+            raise UsageError("give body streams to fuse (or --subscribe RIG for a live rig)")
         from kinfuse.fuse import fuse_streams
 
         if with_inputs and not output.lower().endswith(".mcap"):
@@ -174,3 +212,68 @@ def register(app: typer.Typer) -> None:
             console.error(f"interrupted ({signals.name(signum)}) after {summary.frames} frames; "
                           f"{'stdout' if output == '-' else output} holds them, complete")
             raise typer.Exit(signals.exit_code(signum))
+
+
+def _ms(v) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
+def _live_table(summary) -> Table:
+    """Per sensor of a live run: frames received, fused, late, missed (an instant fused while
+    it was waited for and had not reported), dropped (warm-up after a (re)start, bad messages,
+    no header yet, a second publisher...), restarts, clock offset to the anchor sensor, and the
+    latency from its frames being sent to their fused line being written."""
+    lat = summary.latency_ms()
+    table = Table(box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left",
+                  title=f"fused {summary.frames} instants live from rig {escape(summary.rig)} "
+                        f"({summary.wall_s:.1f} s), {summary.people} people; latency p50 "
+                        f"{_ms(lat['p50'])} ms, p99 {_ms(lat['p99'])} ms (p50, p99: per sensor, "
+                        "ms from sent to written)")
+    for name in ("sensor", "recv", "fused", "late", "miss", "drop", "rst", "off ms", "p50",
+                 "p99"):
+        table.add_column(name, justify="left" if name == "sensor" else "right",
+                         style="bold cyan" if name == "sensor" else None)
+    counted = {"received", "used", "late", "missed", "restarts", "vanished", "clock_jumps",
+               "bodies_used"}
+    for sensor, s in summary.sensors.items():
+        dropped = sum(v for k, v in s.items() if isinstance(v, int) and k not in counted
+                      and k != "offset_usec")
+        off = s.get("offset_usec")
+        table.add_row(escape(sensor), str(s.get("received", 0)), str(s.get("used", 0)),
+                      str(s.get("late", 0)), str(s.get("missed", 0)), str(dropped),
+                      str(s.get("restarts", 0)), "-" if off is None else f"{off / 1000:+.1f}",
+                      _ms(s["latency_ms"]["p50"]), _ms(s["latency_ms"]["p99"]))
+    return table
+
+
+def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min_distance,
+               max_range, isolated, weights, seconds, max_wait_ms, publish_fused, listen,
+               connect, stats, given):
+    from kinfuse.cli import signals
+    from kinfuse.fuse.live import fuse_live
+
+    if streams:
+        raise UsageError("--subscribe fuses a live rig: give no body streams with it")
+    for flag, value in given.items():
+        if value is not None:
+            raise UsageError(f"{flag} is for body stream files, not a live rig (--subscribe)")
+    with console.progress("fusing live") as update, signals.cooperative() as stop:
+        summary = fuse_live(rig, extrinsics, output,
+                            matcher=matcher or ("paper" if paper_exact else "tracked"),
+                            listen=listen, connect=connect, max_wait_ms=max_wait_ms,
+                            seconds=seconds, publish_fused=publish_fused, area=area,
+                            min_distance_mm=min_distance, max_range_mm=max_range or None,
+                            isolated=isolated, weights=_parse_weights(weights),
+                            paper_exact=paper_exact, stop=stop, progress=update,
+                            stats=None if stats is None else str(stats))
+    for w in summary.warnings:
+        console.warn(w)
+    if not console.state["quiet"]:
+        console.console.print(_live_table(summary))
+    if output != "-" and summary.frames:
+        console.info(f"wrote {output}")
+    if summary.interrupted or signals.requested():
+        signum = signals.state.signum
+        console.error(f"interrupted ({signals.name(signum)}) after {summary.frames} instants; "
+                      f"{'stdout' if output == '-' else output} holds them, complete")
+        raise typer.Exit(signals.exit_code(signum))

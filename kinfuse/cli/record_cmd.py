@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import threading
 from pathlib import Path
@@ -14,6 +15,7 @@ from rich.table import Table
 
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
+from kinfuse.cli.live_options import connect_option, listen_option
 from kinfuse.errors import UsageError
 
 DEVICES = ("k4a", "playback", "sim")
@@ -21,6 +23,7 @@ LIVE_PANEL = "Live devices (--device k4a)"
 PLAYBACK_PANEL = "Playback (--device playback)"
 TRACKING_PANEL = "Body tracking (live and playback)"
 SIM_PANEL = "Simulated rig (--device sim)"
+LIVE_RIG_PANEL = "Live rig (--publish)"
 
 
 def _stats_table(stats: dict, roles: dict, title: str | None = None, final: bool = False) -> Table:
@@ -132,8 +135,8 @@ def _parse_clock_offsets(items: list[str]) -> dict[str, int]:
 def register(app: typer.Typer) -> None:
     @app.command("record", cls=KinfuseCommand)
     def record_cmd(
-        out: Path = typer.Option(..., "--out", "-o", metavar="DIR",
-                                 help="Session directory to create."),
+        out: Path = typer.Option(None, "--out", "-o", metavar="DIR",
+                                 help="Session directory to create (not with --no-files)."),
         seconds: float = typer.Option(None, "--seconds", "-s", min=0.0, metavar="SEC",
                                       help="Stop after this many seconds of device time (default: "
                                       "until Ctrl-C, the end of the recordings, or the scene's "
@@ -212,6 +215,15 @@ def register(app: typer.Typer) -> None:
                                            "and restarts, orientation bias; multipath and "
                                            "flying pixels). Default: the scene's.",
                                            rich_help_panel=SIM_PANEL),
+        publish: str = typer.Option(None, "--publish", metavar="RIG", help="Also publish every "
+                                    "sensor's body frames as they are tracked, as the live rig "
+                                    "RIG (kinfuse/RIG/<sensor>/bodies over Zenoh) for `kinfuse "
+                                    "fuse --subscribe RIG`. Simulated and played-back frames go "
+                                    "out at their real pace.", rich_help_panel=LIVE_RIG_PANEL),
+        no_files: bool = typer.Option(False, "--no-files", help="With --publish: publish only, "
+                                      "write no session.", rich_help_panel=LIVE_RIG_PANEL),
+        listen: list[str] = listen_option(),
+        connect: list[str] = connect_option(),
     ):
         """Record a session: per sensor an MKV and a body stream, plus session.json.
 
@@ -223,8 +235,18 @@ def register(app: typer.Typer) -> None:
           kinfuse record --device sim --scene paper -s 5 --no-depth -o sim_session
           kinfuse record -o replay sample_data/sensor0.mkv sample_data/sensor1.mkv
           kinfuse record -o session --seconds 60    # needs a Kinect (all connected)
+          kinfuse record -o session --publish lab   # needs a Kinect (all connected)
         """
         from kinfuse.record.session import record_session
+
+        if no_files and publish is None:
+            raise UsageError("--no-files records nothing: it goes with --publish RIG")
+        if (listen or connect) and publish is None:
+            raise UsageError("--listen / --connect are for --publish RIG")
+        if out is None and not no_files:
+            raise UsageError("give the session directory: -o DIR (or --publish RIG --no-files)")
+        if out is not None and no_files:
+            raise UsageError("--no-files writes no session: drop -o")
 
         for name, value in (("--seconds", seconds), ("--depth-fps", depth_fps),
                             ("--depth-from", depth_from)):
@@ -257,20 +279,34 @@ def register(app: typer.Typer) -> None:
                                   for s in backend.sensors})
                 live.update(_stats_table(stats, roles, f"recording {out}  (Ctrl-C to stop)"))
 
-        with _Signals() as signals:
+        with _Signals() as signals, contextlib.ExitStack() as stack:
+            rig = None
+            if publish is not None:
+                from kinfuse.record.publish import LIVE_BACKENDS, RigPublisher, stream_rig
+
+                if not no_files:
+                    rig = stack.enter_context(RigPublisher(
+                        publish, listen, connect, paced=backend.name not in LIVE_BACKENDS))
             if live is not None:
                 live.start()
             try:
-                summary = record_session(backend, out, seconds=seconds, force=force,
-                                         stop=signals.event.is_set, monitor=monitor)
+                if no_files:
+                    summary = stream_rig(backend, publish, seconds=seconds, listen=listen,
+                                         connect=connect, stop=signals.event.is_set,
+                                         monitor=monitor)
+                else:
+                    summary = record_session(backend, out, seconds=seconds, force=force,
+                                             stop=signals.event.is_set, monitor=monitor,
+                                             publish=rig)
             finally:
                 if live is not None:
                     live.stop()
         roles = {sid: _role(s["wired_sync_mode"], s["subordinate_delay_usec"])
                  for sid, s in summary.sensors.items()}
+        title = (f"session {summary.session_dir}" if summary.session_dir is not None
+                 else f"published rig {publish}")
         if not console.state["quiet"]:
-            console.out.print(_stats_table(summary.sensors, roles, f"session {summary.session_dir}",
-                                           final=True))
+            console.out.print(_stats_table(summary.sensors, roles, title, final=True))
         for note in summary.notes:
             console.warn(note)
         if summary.truth:

@@ -78,6 +78,86 @@ def _open_streams(paths, stack: contextlib.ExitStack, follow: bool):
     return streams
 
 
+def check_options(matcher: str, paper_exact: bool, isolated: str | None, rate_hz=None,
+                  max_gap_ms: float = 50.0, max_jump_s: float = 60.0,
+                  min_distance_mm: float = 500.0, max_range_mm: float | None = 6000.0) -> str:
+    """The fuse options checked (UsageError); returns the isolated mode to use."""
+    if matcher not in MATCHERS:
+        raise UsageError(f"unknown matcher {matcher!r} (choose {', '.join(MATCHERS)})")
+    if paper_exact:
+        if matcher != "paper":
+            raise UsageError(f"--paper-exact is the paper matcher's method, not {matcher!r}'s "
+                             "(use --matcher paper)")
+        if isolated not in (None, "include"):
+            raise UsageError(f"--paper-exact includes isolated people (the paper reports them); "
+                             f"--isolated {isolated} contradicts it")
+        isolated = "include"
+    isolated = "confirm" if isolated is None else isolated
+    if isolated not in ISOLATED:
+        raise UsageError(f"--isolated must be one of {', '.join(ISOLATED)}, got {isolated!r}")
+    if rate_hz is not None and not 0 < rate_hz < 1e6:
+        raise UsageError(f"--rate must be a positive number of Hz, got {rate_hz}")
+    for name, value, hi in (("--max-gap", max_gap_ms, 3.6e6), ("--max-jump", max_jump_s, 1e7),
+                            ("--min-distance", min_distance_mm, 1e9),
+                            ("--max-range", max_range_mm or 0.0, 1e9)):
+        if not 0 <= value <= hi:  # NaN fails this too
+            raise UsageError(f"{name} must be a number from 0 to {hi:g}, got {value}")
+    return isolated
+
+
+def open_writer(output, js, sensors: list[str], extrinsics: Extrinsics, header: dict,
+                with_inputs: bool = False, clock=None):
+    """The fused output for `output`: MCAP by its suffix, else JSONL (a file or "-")."""
+    if str(output).lower().endswith(".mcap"):
+        return FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
+                                                     for s in sensors}, with_inputs,
+                               clock=clock, **header)
+    return FusedJsonlWriter(output, js, sensors, **header)
+
+
+@dataclass
+class Fusion:
+    """The per-instant machinery of one run (files or live): sensor poses, the body filter, the
+    matcher, flip repair and the merger, and the fused output's header fields."""
+
+    sensors: list[str]
+    joint_set: object
+    poses: RigPoses
+    filt: BodyFilter
+    matcher: object
+    flipper: FlipDetector | None
+    merger: Merger
+    header: dict
+
+
+def build_fusion(extrinsics: Extrinsics, sensors: list[str], js, matcher: str, isolated: str,
+                 weights, area, min_distance_mm: float, max_range_mm: float | None,
+                 min_confident_joints: int = 1, matcher_options: dict | None = None,
+                 paper_exact: bool = False) -> Fusion:
+    """What fuse_instant needs for these sensors (in this order: observations carry their index)."""
+    poses = RigPoses([extrinsics.sensor_to_world[s] for s in sensors])
+    filt = BodyFilter(js.pelvis_index, len(sensors), min_distance_mm, max_range_mm, area,
+                      min_confident_joints)
+    options = dict(matcher_options or {})
+    if matcher == "tracked":  # where the sensors stand tells which labelling can be a mirror
+        options.setdefault("sensor_to_world", [extrinsics.sensor_to_world[s] for s in sensors])
+        options.setdefault("up", up_from_world(extrinsics.world))  # None: from the people
+    if paper_exact:
+        options.setdefault("facing_check", False)
+    m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **options)
+    # paper-exact: no flip repair; the paper's weighted mean (no consensus down-weighting,
+    # no limb lengths held)
+    flipper = None if paper_exact else FlipDetector(js, up=up_from_world(extrinsics.world))
+    merger = (Merger(weights, iterations=0, ref_weight=0.0) if paper_exact
+              else Merger(weights, chains=limb_chains(js)))
+    # the world and poses go along so that a reader (and scoring) knows the frame
+    header = {"matcher": matcher, **({"paper_exact": True} if paper_exact else {}),
+              "world": extrinsics.world,
+              "sensor_to_world": {s: np.round(extrinsics.sensor_to_world[s], 6).tolist()
+                                  for s in sensors}}
+    return Fusion(sensors, js, poses, filt, m, flipper, merger, header)
+
+
 def fuse_streams(
     streams,
     extrinsics,
@@ -115,26 +195,8 @@ def fuse_streams(
     isolated: include, confirm (default) or drop. paper_exact (matcher paper): the paper's method
     as kinfuse.fuse.match_paper reads it: no flip repair, no facing check, isolated people
     included, the merge a plain confidence-weighted mean."""
-    if matcher not in MATCHERS:
-        raise UsageError(f"unknown matcher {matcher!r} (choose {', '.join(MATCHERS)})")
-    if paper_exact:
-        if matcher != "paper":
-            raise UsageError(f"--paper-exact is the paper matcher's method, not {matcher!r}'s "
-                             "(use --matcher paper)")
-        if isolated not in (None, "include"):
-            raise UsageError(f"--paper-exact includes isolated people (the paper reports them); "
-                             f"--isolated {isolated} contradicts it")
-        isolated = "include"
-    isolated = "confirm" if isolated is None else isolated
-    if isolated not in ISOLATED:
-        raise UsageError(f"--isolated must be one of {', '.join(ISOLATED)}, got {isolated!r}")
-    if rate_hz is not None and not 0 < rate_hz < 1e6:
-        raise UsageError(f"--rate must be a positive number of Hz, got {rate_hz}")
-    for name, value, hi in (("--max-gap", max_gap_ms, 3.6e6), ("--max-jump", max_jump_s, 1e7),
-                            ("--min-distance", min_distance_mm, 1e9),
-                            ("--max-range", max_range_mm or 0.0, 1e9)):
-        if not 0 <= value <= hi:  # NaN fails this too
-            raise UsageError(f"{name} must be a number from 0 to {hi:g}, got {value}")
+    isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
+                             min_distance_mm, max_range_mm)
     if not streams:
         raise UsageError("no body streams given")
     ext_path = None
@@ -178,41 +240,19 @@ def fuse_streams(
         timelines = [SensorTimeline(s, offsets[s.info.sensor], max_gap_usec=int(max_gap_ms * 1000),
                                     max_jump_usec=int(max_jump_s * 1e6))
                      for s in opened]
-        poses = RigPoses([extrinsics.sensor_to_world[s] for s in sensors])
-        filt = BodyFilter(js.pelvis_index, len(sensors), min_distance_mm, max_range_mm, area,
-                          min_confident_joints)
-        options = dict(matcher_options or {})
-        if matcher == "tracked":  # where the sensors stand tells which labelling can be a mirror
-            options.setdefault("sensor_to_world", [extrinsics.sensor_to_world[s] for s in sensors])
-            options.setdefault("up", up_from_world(extrinsics.world))  # None: from the people
-        if paper_exact:
-            options.setdefault("facing_check", False)
-        m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **options)
-        # paper-exact: no flip repair; the paper's weighted mean (no consensus down-weighting,
-        # no limb lengths held)
-        flipper = None if paper_exact else FlipDetector(js, up=up_from_world(extrinsics.world))
-        merger = (Merger(weights, iterations=0, ref_weight=0.0) if paper_exact
-                  else Merger(weights, chains=limb_chains(js)))
-        # the world and poses go along so that a reader (and scoring) knows the frame
-        header = {"matcher": matcher, **({"paper_exact": True} if paper_exact else {}),
-                  "world": extrinsics.world,
-                  "sensor_to_world": {s: np.round(extrinsics.sensor_to_world[s], 6).tolist()
-                                      for s in sensors}}
-        if str(output).lower().endswith(".mcap"):
-            clock = find_wall_clock([s.info.path for s in opened], reference or sensors[0])
-            writer = FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
-                                                           for s in sensors}, with_inputs,
-                                     clock=clock, **header)
-        else:
-            writer = FusedJsonlWriter(output, js, sensors, **header)
+        fusion = build_fusion(extrinsics, sensors, js, matcher, isolated, weights, area,
+                              min_distance_mm, max_range_mm, min_confident_joints,
+                              matcher_options, paper_exact)
+        wall = (find_wall_clock([s.info.path for s in opened], reference or sensors[0])
+                if str(output).lower().endswith(".mcap") else None)
+        writer = open_writer(output, js, sensors, extrinsics, fusion.header, with_inputs, wall)
         clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
         try:
-            _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
-                 progress, with_inputs, stop)
+            _run(timelines, clock, fusion, writer, summary, progress, with_inputs, stop)
         except BaseException:
             writer.abandon()
             raise
-        _finish(summary, timelines, opened, filt, sensors, m, clock)
+        _finish(summary, timelines, opened, fusion.filt, sensors, fusion.matcher, clock)
         writer.commit()
     return summary
 
@@ -269,6 +309,12 @@ def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):
         f = tl.at(t)
         if f is not None and f.n_bodies:
             frames.append((k, f))
+    return observe(frames, poses, filt, J)
+
+
+def observe(frames: list[tuple[int, BodyFrame]], poses: RigPoses, filt: BodyFilter, J: int):
+    """(sensor index, frame with bodies) of one instant -> the bodies in the world, filtered
+    (Observations), and the frames."""
     if not frames:
         return Observations.empty(J), frames
     pelvis = filt.pelvis
@@ -320,42 +366,52 @@ def fuse_instant(t: int, obs: Observations, matcher, flipper: FlipDetector | Non
     return groups, pos, quat, conf
 
 
-def _run(timelines, clock, poses, filt, m, flipper, merger, writer, sensors, js, summary,
-         progress, with_inputs, stop=None):
-    J = js.n_joints
-    S = len(sensors)
-    used = np.zeros(S, np.int64)
+def _run(timelines, clock, fusion: Fusion, writer, summary, progress, with_inputs, stop=None):
+    J = fusion.joint_set.n_joints
     ids_seen: set[int] = set()
-    nobody = (np.zeros(0, np.int64), np.zeros((0, J, 3)), np.zeros((0, J, 4)),  # shared, read-only
-              np.zeros((0, J), np.uint8), [], np.zeros(0, bool), np.zeros(0, bool))
+    used = np.zeros(len(fusion.sensors), np.int64)
     for t in clock:
-        obs, frames = _gather(t, timelines, poses, filt, J)
-        inputs = _inputs(t, obs, frames, sensors) if with_inputs else None
-        groups, pos, quat, conf = fuse_instant(t, obs, m, flipper, merger)
-        if obs.n:
-            used += np.bincount(obs.sensor, minlength=S)
-        out = [i for i, g in enumerate(groups) if g.output]
-        if out:
-            frame = _fused_frame(t, groups, out, obs, pos, quat, conf, sensors)
-            ids_seen.update(frame.ids.tolist())
-            summary.person_frames += len(out)
-            summary.multi_source_person_frames += len(out) - np.count_nonzero(frame.isolated)
-            summary.relabelled_bodies += np.count_nonzero(frame.relabelled)
-        else:
-            frame = FusedFrame(t, *nobody)
+        obs, frames = _gather(t, timelines, fusion.poses, fusion.filt, J)
+        frame, inputs = fuse_observed(t, obs, frames, fusion, summary, ids_seen, used,
+                                      with_inputs)
         writer.write(frame, inputs)
-        summary.frames += 1
-        if summary.first_usec is None:
-            summary.first_usec = t
-        summary.last_usec = t
         if progress is not None and summary.frames % 30 == 0:
-            progress(summary.frames, None, f"{len(out)} people")
+            progress(summary.frames, None, f"{frame.n_people} people")
         if stop is not None and stop():
             summary.interrupted = True
             break
     summary.people = len(ids_seen)
-    for k, s in enumerate(sensors):
-        summary.sensors[s] = {"bodies_used": int(used[k])}
+    for k, s in enumerate(fusion.sensors):
+        summary.sensors.setdefault(s, {})["bodies_used"] = int(used[k])
+
+
+def fuse_observed(t: int, obs: Observations, frames, fusion: Fusion, summary: FuseSummary,
+                  ids_seen: set, used: np.ndarray, with_inputs: bool = False):
+    """One instant's observations -> its FusedFrame (and, with_inputs, every sensor's bodies in
+    the world), counted into summary, ids_seen and used (bodies per sensor)."""
+    inputs = _inputs(t, obs, frames, fusion.sensors) if with_inputs else None
+    groups, pos, quat, conf = fuse_instant(t, obs, fusion.matcher, fusion.flipper, fusion.merger)
+    if obs.n:
+        used += np.bincount(obs.sensor, minlength=len(used))
+    out = [i for i, g in enumerate(groups) if g.output]
+    if out:
+        frame = _fused_frame(t, groups, out, obs, pos, quat, conf, fusion.sensors)
+        ids_seen.update(frame.ids.tolist())
+        summary.person_frames += len(out)
+        summary.multi_source_person_frames += len(out) - np.count_nonzero(frame.isolated)
+        summary.relabelled_bodies += np.count_nonzero(frame.relabelled)
+    else:
+        frame = empty_frame(t, fusion.joint_set.n_joints)
+    summary.frames += 1
+    if summary.first_usec is None:
+        summary.first_usec = t
+    summary.last_usec = t
+    return frame, inputs
+
+
+def empty_frame(t: int, J: int) -> FusedFrame:
+    return FusedFrame(t, np.zeros(0, np.int64), np.zeros((0, J, 3)), np.zeros((0, J, 4)),
+                      np.zeros((0, J), np.uint8), [], np.zeros(0, bool), np.zeros(0, bool))
 
 
 def _fused_frame(t: int, groups, out: list[int], obs: Observations, pos, quat, conf,

@@ -56,6 +56,13 @@ def read_header(path) -> StreamInfo:
         raise FormatError(path, None, "file not found") from None
 
 
+def parse_header_line(source: str, line: bytes) -> tuple[dict, StreamInfo]:
+    """A header line from anywhere (a file's line 1, a network message named `source`): the
+    header and its StreamInfo, or a FormatError naming the source."""
+    header = _parse_header(source, line)
+    return header, _info_from_header(source, header)
+
+
 def _info_from_header(path: str, header: dict) -> StreamInfo:
     return StreamInfo(
         path=path,

@@ -318,12 +318,15 @@ def record_session(
     *,
     monitor: Callable[[dict[str, SensorStats]], None] | None = None,
     monitor_interval_s: float = 0.25,
+    publish=None,
 ) -> SessionSummary:
     """Record `backend` into the session directory `out_dir` until it is exhausted, `seconds` of
     device time have been recorded per sensor, or `stop()` returns True.
 
     `progress(done_s, total_s, note)` and `monitor(stats per sensor)` are called a few times a
-    second. Raises UsageError for an existing session (without `force`) and RecordError when
+    second. `publish` (record --publish: an open kinfuse.record.publish.RigPublisher, closed by
+    its owner) declares the sensors, then is called with (sensor id, BodyFrame) for every body
+    frame as it is written. Raises UsageError for an existing session (without `force`) and RecordError when
     recording fails; the files written until then are closed and kept.
     """
     out = Path(out_dir)
@@ -333,6 +336,8 @@ def record_session(
     try:
         sensors = list(backend.sensors)
         _check_sensors(sensors)
+        if publish is not None:
+            run.on_bodies = publish.declare(sensors)
     except BaseException:
         backend.__exit__(None, None, None)
         raise
@@ -352,6 +357,7 @@ class _Run:
         self.error: RecordError | None = None
         self.problems: list[str] = []
         self.user_stopped = self.hard_stop = False
+        self.on_bodies: Callable | None = None
 
     def should_stop(self) -> bool:
         if self.stop():
@@ -377,7 +383,10 @@ class _Run:
                 o = self.outputs.get(cap.sensor)
                 if o is None:
                     raise RecordError(f"the device backend delivered a capture of unknown sensor {cap.sensor!r}")
+                written = o.stats.body_frames
                 o.write(cap, self.limit_usec)
+                if self.on_bodies is not None and o.stats.body_frames > written:
+                    self.on_bodies(cap.sensor, cap.bodies)
                 now = time.monotonic()
                 if now - last_report >= self.interval_s:
                     last_report = now

@@ -1,0 +1,590 @@
+"""fuse_live: a rig's sensors heard over Zenoh, fused as their frames arrive.
+
+The fusion is the file pipeline's (kinfuse.fuse.pipeline: build_fusion, observe, fuse_observed);
+only the source differs: frames come from kinfuse/<rig>/*/bodies, each sensor's clock mapped to
+the fuser's (kinfuse.fuse.live_clock). Bounded latency: an instant is fused once every sensor
+being waited for has reported it (or a later one), or max_wait after its first frame arrived;
+a frame for an instant already written is late: counted and dropped, the output never goes
+back. A sensor is waited for while its publisher's liveliness token lives and its last frame
+is no older than STALE_USEC; a returning publisher (a new token, or a jump of its clock) learns
+its offset again for WARMUP_FRAMES frames and is back. The matcher keeps its tracks meanwhile,
+so people seen by the other sensors keep their ids across the gap.
+
+Bad messages never stop the fuser: each is counted per sensor (malformed, no header, joint set,
+not in the extrinsics, another publisher of the sensor, time going backwards) and summarised.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinfuse.errors import FormatError, UsageError
+from kinfuse.fuse.live_clock import (
+    WARMUP_FRAMES,
+    InstantGrid,
+    OffsetEstimator,
+    frame_period_usec,
+)
+from kinfuse.fuse.pipeline import (
+    FuseSummary,
+    build_fusion,
+    check_options,
+    fuse_observed,
+    observe,
+    open_writer,
+)
+from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
+from kinfuse.io.fused import frame_line
+from kinfuse.io.fused import header_record as fused_header_record
+from kinfuse.io.output import check_target
+from kinfuse.transport import keys, wire
+
+# A device clock steps by a frame period, a few after dropped frames; a step up to this is the
+# same clock even when the frame came late
+MAX_DEVICE_STEP_USEC = 1_000_000
+STALE_USEC = 200_000  # a live sensor silent this long is not waited for (6 frames at 30 Hz)
+HEADER_RETRY_USEC = 500_000  # ask a sensor without a header again this often
+_POLL_S = 0.02  # longest wait for a message when no instant is due
+
+
+def _now_usec() -> int:
+    return time.time_ns() // 1000
+
+
+class LatencyHistogram:
+    """Latencies in 0.1 ms bins up to 10 s (fixed memory however long the run)."""
+
+    BIN_USEC = 100
+    BINS = 100_000
+
+    def __init__(self):
+        self.counts = np.zeros(self.BINS + 1, np.int64)
+        self.n = 0
+
+    def add(self, usec: float) -> None:
+        self.counts[min(max(int(usec // self.BIN_USEC), 0), self.BINS)] += 1
+        self.n += 1
+
+    def percentile_ms(self, p: float) -> float | None:
+        if not self.n:
+            return None
+        i = int(np.searchsorted(np.cumsum(self.counts), p / 100 * self.n))
+        return (i + 0.5) * self.BIN_USEC / 1000
+
+
+@dataclass
+class LiveSummary(FuseSummary):
+    rig: str = ""
+    period_usec: float | None = None
+    anchor: str | None = None  # the sensor whose first frames set the instants
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)  # per instant
+    wall_s: float = 0.0
+
+    def latency_ms(self) -> dict:
+        return {"p50": self.latency.percentile_ms(50), "p99": self.latency.percentile_ms(99),
+                "instants": self.latency.n}
+
+    def as_dict(self) -> dict:
+        """The run's figures as JSON-ready values (--stats)."""
+        return {"kinfuse": "live_fuse_stats", "rig": self.rig, "instants": self.frames,
+                "people": self.people, "wall_s": round(self.wall_s, 3),
+                "period_usec": self.period_usec, "anchor": self.anchor,
+                "latency_ms": self.latency_ms(), "sensors": self.sensors,
+                "warnings": self.warnings, "interrupted": self.interrupted}
+
+
+def write_stats(path, summary: LiveSummary) -> None:
+    import orjson
+
+    from kinfuse.io.output import Output
+
+    out = Output(str(path))
+    try:
+        out.file.write(orjson.dumps(summary.as_dict(), option=orjson.OPT_INDENT_2) + b"\n")
+    except BaseException:
+        out.abandon()
+        raise
+    out.commit()
+
+
+class _Sensor:
+    def __init__(self, name: str, index: int | None):
+        self.name = name
+        self.index = index  # in the fusion's sensors; None: not in the extrinsics
+        self.tokens: dict[str, int] = {}  # live publisher ids -> when their token came
+        self.ever_tokened: set[str] = set()  # publishers without a token are judged by silence
+        self.headers: dict = {}  # publisher id (None: without one) -> (header, info, decoder)
+        self.publisher: str | None = None  # whose frames are fused
+        self.hosts: set[str] = set()
+        self.clock: OffsetEstimator | None = None
+        self.warm: list[int] = []
+        self.live = False
+        self.last_device: int | None = None
+        self.last_k: int | None = None
+        self.last_arrival: int | None = None
+        self.header_asked = -10**18
+        self.counts: Counter = Counter()
+        self.errors: dict[str, str] = {}  # first message per kind of bad input
+        self.latency = LatencyHistogram()
+        self.offsets: list[float] = []  # the clock's estimate at each admission (restarts)
+
+    def restart(self, publisher: str | None) -> None:
+        """A new publisher or a new device clock: learn the offset again."""
+        if self.clock is not None:
+            self.counts["restarts"] += 1
+        self.publisher = publisher
+        self.clock = None
+        self.warm = []
+        self.live = False
+        self.last_device = self.last_k = None
+
+    def bad(self, kind: str, message: str) -> None:
+        self.counts[kind] += 1
+        self.errors.setdefault(kind, message)
+
+    def alive(self) -> bool:
+        return self.publisher in self.tokens or self.publisher not in self.ever_tokened
+
+
+class _Instant:
+    __slots__ = ("first_arrival", "frames")
+
+    def __init__(self, arrival: int):
+        self.first_arrival = arrival
+        self.frames: dict[int, tuple] = {}  # sensor index -> (frame, sent usec, _Sensor)
+
+
+class LiveFuser:
+    """The state of one live fuse; `run()` drives it until stop() or `seconds`."""
+
+    def __init__(self, session, rig: str, extrinsics: Extrinsics, output, fusion_options: dict,
+                 max_wait_ms: float, seconds: float | None, publish_fused: bool,
+                 stop: Callable[[], bool] | None, progress: Callable | None,
+                 sink_factory: Callable | None = None):
+        self.session = session
+        self.rig = rig
+        self.extrinsics = extrinsics
+        self.sensors = extrinsics.sensors
+        self.output = output
+        self.options = fusion_options
+        self.max_wait_usec = int(max_wait_ms * 1000)
+        self.seconds = seconds
+        self.publish_fused = publish_fused
+        self.stop = stop
+        self.progress = progress
+        self.sink_factory = sink_factory
+        self.sink = None  # anything with send(FusedFrame) and close() (the Foxglove server)
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.by_name: dict[str, _Sensor] = {}
+        self.fusion = None
+        self.writer = None
+        self.js = None
+        self.grid: InstantGrid | None = None
+        self.pending: dict[int, _Instant] = {}
+        self.emitted_k: int | None = None
+        self.speed0_anchor: float | None = None
+        self.summary = LiveSummary(output=str(output), matcher=fusion_options["matcher"], rig=rig)
+        self.ids_seen: set[int] = set()
+        self.used = np.zeros(len(self.sensors), np.int64)
+        self.first_emit_wall: float | None = None
+        self._entities = []
+        self._fused_pub = None
+        self._fused_header = None
+
+    # --- messages, on Zenoh's threads: only queued -------------------------------------------
+
+    def _on_bodies(self, sample) -> None:
+        att = sample.attachment
+        self.queue.put(("frame", str(sample.key_expr), sample.payload.to_bytes(),
+                        att.to_bytes() if att is not None else None, _now_usec()))
+
+    def _on_header(self, sample) -> None:
+        self.queue.put(("header", str(sample.key_expr), sample.payload.to_bytes(), None,
+                        _now_usec()))
+
+    def _on_reply(self, reply) -> None:
+        if reply.ok is not None:
+            self._on_header(reply.ok)
+
+    def _on_token(self, sample) -> None:
+        import zenoh
+
+        kind = "token+" if sample.kind == zenoh.SampleKind.PUT else "token-"
+        self.queue.put((kind, str(sample.key_expr), b"", None, _now_usec()))
+
+    def _ask_header(self, sensor: str | None, now: int) -> None:
+        if sensor is not None:
+            s = self.by_name[sensor]
+            if now - s.header_asked < HEADER_RETRY_USEC:
+                return
+            s.header_asked = now
+        key = keys.header_key(self.rig, sensor) if sensor else keys.rig_pattern(self.rig,
+                                                                                 "header")
+        self.session.get(key, self._on_reply, timeout=2.0)
+
+    # --- the loop ------------------------------------------------------------------------------
+
+    def run(self) -> LiveSummary:
+        s = self.session
+        self._entities = [
+            s.declare_subscriber(keys.rig_pattern(self.rig, "bodies"), self._on_bodies),
+            s.declare_subscriber(keys.rig_pattern(self.rig, "header"), self._on_header),
+            s.liveliness().declare_subscriber(keys.tokens_pattern(self.rig), self._on_token,
+                                              history=True),
+        ]
+        self._ask_header(None, _now_usec())
+        start = time.monotonic()
+        try:
+            while not self._done():
+                self._step()
+            self._flush_pending()
+        finally:
+            for e in reversed(self._entities):
+                e.undeclare()
+            if self._fused_pub is not None:
+                self._fused_pub.undeclare()
+                self._fused_header.undeclare()
+        self.summary.wall_s = time.monotonic() - start
+        return self._finish()
+
+    def _done(self) -> bool:
+        if self.stop is not None and self.stop():
+            self.summary.interrupted = True
+            return True
+        return (self.seconds is not None and self.first_emit_wall is not None
+                and time.monotonic() - self.first_emit_wall >= self.seconds)
+
+    def _step(self) -> None:
+        now = _now_usec()
+        due = min((i.first_arrival + self.max_wait_usec for i in self.pending.values()),
+                  default=now + int(_POLL_S * 1e6))
+        timeout = min(max((due - now) / 1e6, 0.0), _POLL_S)
+        try:
+            event = self.queue.get(timeout=timeout) if timeout > 0 else self.queue.get_nowait()
+        except queue.Empty:
+            event = None
+        while event is not None:
+            self._handle(*event)
+            try:
+                event = self.queue.get_nowait()
+            except queue.Empty:
+                event = None
+        self._emit_ready(_now_usec())
+
+    def _sensor(self, name: str) -> _Sensor:
+        s = self.by_name.get(name)
+        if s is None:
+            index = self.sensors.index(name) if name in self.sensors else None
+            s = self.by_name[name] = _Sensor(name, index)
+        return s
+
+    def _handle(self, kind: str, key: str, payload: bytes, att, arrival: int) -> None:
+        name = keys.sensor_of(key)
+        if name == keys.FUSED or not name:
+            return
+        s = self._sensor(name)
+        if kind == "frame":
+            self._frame(s, payload, att, arrival)
+        elif kind == "header":
+            self._header(s, key, payload)
+        elif kind == "token+":
+            self._token_up(s, keys.publisher_of(key), arrival)
+        else:
+            self._token_down(s, keys.publisher_of(key))
+
+    def _token_up(self, s: _Sensor, pub: str, now: int) -> None:
+        s.tokens[pub] = now
+        s.ever_tokened.add(pub)
+        if s.publisher is not None and s.publisher != pub and s.publisher in s.tokens:
+            s.bad("other_publisher", f"sensor {s.name}: a second publisher ({pub}) while "
+                  f"{s.publisher} publishes it")
+        elif s.publisher != pub:
+            s.restart(pub)
+        if pub not in s.headers:
+            s.header_asked = -10**18
+            self._ask_header(s.name, now)
+
+    def _token_down(self, s: _Sensor, pub: str) -> None:
+        s.tokens.pop(pub, None)
+        if pub == s.publisher:
+            s.live = False  # no longer waited for; its frames already in instants stay
+            s.counts["vanished"] += 1
+            if s.tokens:  # a second publisher of the name takes over
+                s.restart(next(iter(s.tokens)))
+
+    def _header(self, s: _Sensor, key: str, payload: bytes) -> None:
+        try:
+            header, info = wire.parse_header(key, payload)
+        except FormatError as e:
+            s.bad("bad_header", str(e))
+            return
+        if info.sensor != s.name:
+            s.bad("bad_header", f"{key}: header names sensor {info.sensor!r}")
+            return
+        pub = header.get("publisher") if isinstance(header.get("publisher"), str) else None
+        if isinstance(header.get("host"), str):
+            s.hosts.add(header["host"])
+        if pub in s.headers and s.headers[pub][0] == header:
+            return  # the put and the query's answer: the same header twice
+        if self.js is None and s.index is not None:
+            self._start(info.joint_set)
+        s.headers[pub] = (header, info, wire.FrameDecoder(info, keys.bodies_key(self.rig, s.name)))
+
+    def _start(self, js) -> None:
+        """The first header fixes the joint set: the fusion and the output open now."""
+        self.js = js
+        o = self.options
+        self.fusion = build_fusion(self.extrinsics, self.sensors, js, o["matcher"], o["isolated"],
+                                   o["weights"], o["area"], o["min_distance_mm"],
+                                   o["max_range_mm"], paper_exact=o["paper_exact"])
+        header = {**self.fusion.header, "rig": self.rig, "clock": "fuser"}
+        self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header)
+        if self.sink_factory is not None:
+            self.sink = self.sink_factory(self.extrinsics.sensor_to_world, js)
+        if self.publish_fused:
+            head = orjson_dumps(fused_header_record(js, self.sensors, **header))
+            fkey = keys.fused_header_key(self.rig)
+            self._fused_header = self.session.declare_queryable(
+                fkey, lambda q: q.reply(fkey, head))
+            self.session.put(fkey, head)
+            self._fused_pub = self.session.declare_publisher(keys.fused_key(self.rig),
+                                                             express=True)
+
+    def _frame(self, s: _Sensor, payload: bytes, att, arrival: int) -> None:
+        s.counts["received"] += 1
+        if s.index is None:
+            s.bad("not_in_extrinsics", f"sensor {s.name} is not in the extrinsics (it has "
+                  f"{', '.join(self.sensors)}): its frames are dropped")
+            return
+        pub, sent = wire.parse_attachment(att)
+        if pub != s.publisher:
+            if s.publisher is not None and s.alive():
+                s.bad("other_publisher", f"sensor {s.name}: frames from a second publisher "
+                      f"({pub}) while {s.publisher} publishes it: dropped")
+                return
+            s.restart(pub)
+        entry = s.headers.get(pub) or (s.headers.get(None) if pub is None else None)
+        if entry is None:
+            s.counts["no_header"] += 1
+            self._ask_header(s.name, arrival)
+            return
+        header, info, decoder = entry
+        if info.joint_set is not self.js:
+            s.bad("joint_set", f"sensor {s.name}: joint set {info.joint_set.name}, the rig's is "
+                  f"{self.js.name}: its frames are dropped")
+            return
+        try:
+            frame = decoder.decode(payload)
+        except FormatError as e:
+            s.bad("malformed", str(e))
+            return
+        self._place(s, header, frame, sent if sent is not None else arrival, arrival)
+
+    def _place(self, s: _Sensor, header: dict, frame, sent: int, arrival: int) -> None:
+        d = int(frame.timestamp_usec)
+        # frames delivered late (a stalled tracker, a backlog) keep their device time's steps;
+        # a new clock (a reset device, a looping replay) does not
+        step = None if s.last_device is None else d - s.last_device
+        if s.clock is not None and s.clock.jumped(d, arrival) and not (
+                step is not None and 0 < step <= MAX_DEVICE_STEP_USEC):
+            if s.last_device is not None and d <= s.last_device:
+                s.bad("backwards", f"sensor {s.name}: time went back from {s.last_device} to "
+                      f"{d} usec (a looping replay or a reset clock): offset learnt again")
+            s.counts["clock_jumps"] += 1
+            s.restart(s.publisher)  # a new device clock: learn it again
+        elif s.last_device is not None and d <= s.last_device:
+            s.bad("backwards", f"sensor {s.name}: timestamp {d} after {s.last_device} (time "
+                  "went backwards): dropped")
+            return
+        if s.clock is None:
+            s.clock = self._clock_for(header, d, arrival)
+        s.clock.add(d, arrival)
+        s.last_arrival = arrival
+        if not s.live:
+            s.warm.append(d)
+            s.last_device = d
+            if len(s.warm) < WARMUP_FRAMES:
+                s.counts["warmup"] += 1
+                return
+            self._admit(s)
+        k = self.grid.nearest(s.clock.device_to_rig(d))
+        s.last_device = d
+        if self.emitted_k is not None and k <= self.emitted_k:
+            s.counts["late"] += 1
+            s.last_k = k
+            return
+        if s.last_k is not None and k <= s.last_k:
+            s.counts["duplicate"] += 1  # two frames on one instant: the first is kept
+            return
+        s.last_k = k
+        inst = self.pending.get(k)
+        if inst is None:
+            inst = self.pending[k] = _Instant(arrival)
+        inst.frames[s.index] = (frame, sent, s)
+
+    def _clock_for(self, header: dict, d: int, arrival: int) -> OffsetEstimator:
+        speed = header.get("speed", 1.0)
+        speed = float(speed) if isinstance(speed, (int, float)) and 0 <= speed <= 1e6 else 1.0
+        if speed > 0:
+            return OffsetEstimator(speed)
+        # a replay as fast as possible: the recording's one clock, anchored at the first arrival
+        offset = header.get("time_offset_usec", 0)
+        if self.speed0_anchor is None:
+            self.speed0_anchor = arrival - d - offset
+        return OffsetEstimator(0.0, fixed_usec=self.speed0_anchor + offset)
+
+    def _admit(self, s: _Sensor) -> None:
+        if self.grid is None:
+            period = frame_period_usec(s.warm, s.clock.speed)
+            period = period or 33_333.0
+            self.grid = InstantGrid(s.clock.device_to_rig(s.warm[-1]), period,
+                                    period * (s.clock.speed or 1.0))
+            self.summary.period_usec = self.grid.period_usec
+            self.summary.anchor = s.name
+        s.live = True
+        s.last_k = None
+        s.offsets.append(s.clock.value)
+
+    # --- output --------------------------------------------------------------------------------
+
+    def _waited(self, s: _Sensor, now: int) -> bool:
+        return (s.live and s.alive() and s.last_arrival is not None
+                and now - s.last_arrival <= STALE_USEC)
+
+    def _emit_ready(self, now: int) -> None:
+        while self.pending:
+            k = min(self.pending)
+            inst = self.pending[k]
+            waited = [s for s in self.by_name.values() if self._waited(s, now)]
+            complete = all(s.index in inst.frames or (s.last_k is not None and s.last_k > k)
+                           for s in waited)
+            if not complete and now < inst.first_arrival + self.max_wait_usec:
+                return
+            del self.pending[k]
+            self._emit(k, inst, waited)
+
+    def _flush_pending(self) -> None:
+        for k in sorted(self.pending):
+            self._emit(k, self.pending.pop(k), [])
+
+    def _emit(self, k: int, inst: _Instant, waited) -> None:
+        t = self.grid.time(k)
+        order = sorted(inst.frames)
+        frames = [(i, inst.frames[i][0]) for i in order if inst.frames[i][0].n_bodies]
+        obs, frames = observe(frames, self.fusion.poses, self.fusion.filt, self.js.n_joints)
+        frame, _ = fuse_observed(t, obs, frames, self.fusion, self.summary, self.ids_seen,
+                                 self.used)
+        self.writer.write(frame)
+        line = None
+        if self._fused_pub is not None:
+            line = frame_line(frame).rstrip(b"\n")
+            self._fused_pub.put(line)
+        if self.sink is not None:
+            self.sink.send(frame)
+        written = _now_usec()
+        self.emitted_k = k
+        if self.first_emit_wall is None:
+            self.first_emit_wall = time.monotonic()
+        self.summary.latency.add(written - max(inst.frames[i][1] for i in order))
+        for i in order:
+            _, sent, s = inst.frames[i]
+            s.counts["used"] += 1
+            s.latency.add(written - sent)
+        for s in waited:
+            if s.index not in inst.frames:
+                s.counts["missed"] += 1
+        if self.progress is not None and self.summary.frames % 30 == 0:
+            self.progress(self.summary.frames, None, f"{frame.n_people} people")
+
+    def _finish(self) -> LiveSummary:
+        summary = self.summary
+        summary.people = len(self.ids_seen)
+        if self.writer is not None:
+            self.writer.commit()
+        for name, s in sorted(self.by_name.items()):
+            c = s.counts
+            info = {k: int(v) for k, v in c.items()}
+            info.update(bodies_used=int(self.used[s.index]) if s.index is not None else 0,
+                        hosts=sorted(s.hosts),
+                        latency_ms={"p50": s.latency.percentile_ms(50),
+                                    "p99": s.latency.percentile_ms(99)})
+            anchor = self.by_name.get(summary.anchor)
+            if s.clock is not None and s.clock.value is not None and anchor is not None \
+                    and anchor.clock is not None:
+                # relative to the anchor's clock: what a device clock offset means
+                info["offset_usec"] = int(round(
+                    (s.clock.value - anchor.clock.value) * (s.clock.speed or 1.0)))
+            summary.sensors[name] = info
+            for kind, message in s.errors.items():
+                summary.warnings.append(f"{message} ({c[kind]} message(s))" if c[kind] > 1
+                                        else message)
+            if c["no_header"] and not s.headers:
+                summary.warnings.append(
+                    f"sensor {name}: {c['no_header']} frames dropped before its header arrived "
+                    f"(no answer from {keys.header_key(self.rig, name)})")
+        if not self.by_name:
+            summary.warnings.append(f"nothing heard from rig {self.rig!r} "
+                                    f"({keys.rig_pattern(self.rig, 'bodies')})")
+        elif summary.frames == 0:
+            summary.warnings.append("no output frames: no sensor of the rig was fused")
+        return summary
+
+
+def orjson_dumps(obj) -> bytes:
+    import orjson
+
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def fuse_live(rig: str, extrinsics, output="-", matcher: str = "tracked", listen=(),
+              connect=(), max_wait_ms: float = 50.0, seconds: float | None = None,
+              publish_fused: bool = False, area=None, min_distance_mm: float = 500.0,
+              max_range_mm: float | None = 6000.0, isolated: str | None = None, weights=None,
+              paper_exact: bool = False, stop: Callable[[], bool] | None = None,
+              progress: Callable | None = None, sink_factory: Callable | None = None,
+              stats=None) -> LiveSummary:
+    """Fuse rig `rig` live into `output` (fused JSONL file, "-", or .mcap) until stop() or
+    `seconds` after the first fused instant; `stats`: a JSON file for the figures of the run
+    (LiveSummary.as_dict). sink_factory(sensor_to_world, joint_set), when
+    given, makes a second consumer of every fused frame (.send(frame), .close())."""
+    from kinfuse.fuse.filters import as_polygon, read_area
+    from kinfuse.transport.session import open_session
+
+    keys.check_name(rig, "rig")
+    isolated = check_options(matcher, paper_exact, isolated, None, 50.0, 60.0,
+                             min_distance_mm, max_range_mm)
+    if not 0 <= max_wait_ms <= 60_000:
+        raise UsageError(f"--max-wait-ms must be a number from 0 to 60000, got {max_wait_ms}")
+    if seconds is not None and not 0 < seconds <= 1e7:
+        raise UsageError(f"--seconds must be a number from 0 to 1e7, got {seconds}")
+    if not isinstance(extrinsics, Extrinsics):
+        extrinsics = read_extrinsics(extrinsics)
+    if area is not None:
+        area = read_area(area) if not hasattr(area, "shape") else as_polygon(area)
+    for path in (output, stats):
+        if path is not None and str(path) != "-":
+            check_target(str(path))
+    options = dict(matcher=matcher, isolated=isolated, weights=weights, area=area,
+                   min_distance_mm=min_distance_mm, max_range_mm=max_range_mm,
+                   paper_exact=paper_exact)
+    with open_session(listen, connect) as session:
+        fuser = LiveFuser(session, rig, extrinsics, output, options, max_wait_ms, seconds,
+                          publish_fused, stop, progress, sink_factory)
+        try:
+            summary = fuser.run()
+            if stats is not None:
+                write_stats(stats, summary)
+            return summary
+        except BaseException:
+            if fuser.writer is not None:
+                fuser.writer.abandon()
+            raise
+        finally:
+            if fuser.sink is not None:
+                fuser.sink.close()

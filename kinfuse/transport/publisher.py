@@ -1,0 +1,75 @@
+"""One sensor on the network: its header (put once, and answered as a query for late joiners),
+its frames, and a liveliness token that goes when the process does."""
+
+from __future__ import annotations
+
+import socket
+import time
+from datetime import datetime, timezone
+
+from kinfuse.skeleton import BodyFrame
+from kinfuse.transport import keys, wire
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+class SensorPublisher:
+    """Publishes one sensor's body frames under kinfuse/<rig>/<sensor>/...; a context manager.
+    `header` is the body-stream header record (kinfuse.io.bodies_jsonl.header_record)."""
+
+    def __init__(self, session, rig: str, header: dict):
+        import zenoh
+
+        self.rig = keys.check_name(rig, "rig")
+        self.sensor = keys.check_name(str(header["sensor"]), "sensor")
+        self.session = session
+        self.publisher_id = str(session.zid())
+        self.header_bytes = wire.header_payload(header, socket.gethostname(), self.publisher_id,
+                                                utc_now())
+        self._header_key = keys.header_key(self.rig, self.sensor)
+        self.frames_published = 0
+        self._entities = []
+        try:
+            self._queryable = session.declare_queryable(self._header_key, self._answer)
+            self._entities.append(self._queryable)
+            # express: each frame leaves at once instead of waiting for a batch to fill
+            self._bodies = session.declare_publisher(
+                keys.bodies_key(self.rig, self.sensor), encoding=zenoh.Encoding.APPLICATION_JSON,
+                express=True)
+            self._entities.append(self._bodies)
+            self._token = session.liveliness().declare_token(
+                keys.token_key(self.rig, self.sensor, self.publisher_id))
+            self._entities.append(self._token)
+            session.put(self._header_key, self.header_bytes,
+                        encoding=zenoh.Encoding.APPLICATION_JSON)
+        except BaseException:
+            self.close()
+            raise
+
+    def _answer(self, query) -> None:
+        query.reply(self._header_key, self.header_bytes)
+
+    def publish(self, frame: BodyFrame) -> None:
+        self.publish_line(wire.frame_payload(frame))
+
+    def publish_line(self, line: bytes) -> None:
+        """One frame line as it is (a recorded line needs no re-encoding)."""
+        self._bodies.put(line, attachment=wire.attachment(self.publisher_id,
+                                                          time.time_ns() // 1000))
+        self.frames_published += 1
+
+    def close(self) -> None:
+        for entity in reversed(self._entities):
+            try:
+                entity.undeclare()
+            except Exception:  # the session may already be closed; nothing left to undo
+                pass
+        self._entities = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
