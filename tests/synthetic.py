@@ -72,6 +72,9 @@ class Rig:
     fov_deg: float = 70.0
     max_range_mm: float = 6000.0
     flips: bool = True
+    # A mirrored body's face goes to the camera's side of the head too, as real k4abt does (it
+    # fits a body facing the sensor); False: only the labels swap (a face that gives it away).
+    mirror_face: bool = True
     people_ids: list[int] = field(default_factory=list)
 
 
@@ -120,6 +123,10 @@ def people_at(rig: Rig, t_s: float) -> tuple[np.ndarray, np.ndarray]:
     world = np.einsum("pij,pkj->pki", R, local)
     world[:, :, :2] += centre[:, None, :]
     return world, tangent
+
+
+_HEAD = K4ABT32.index("HEAD")
+_FACE = [K4ABT32.index(n) for n in ("NOSE", "EYE_LEFT", "EYE_RIGHT", "EAR_LEFT", "EAR_RIGHT")]
 
 
 @dataclass
@@ -175,6 +182,10 @@ def simulate_frames(rig: Rig, seconds: float, sensors: list[str] | None = None):
                 joints = cam[person] + noise + st.bias[bid]
                 if rig.flips and away[person]:
                     joints, conf = joints[mirror], conf[mirror]
+                    if rig.mirror_face:  # reflected through the head's frontal plane
+                        f = world_to_sensor[s][:3, :2] @ facing[person]
+                        ahead = (joints[_FACE] - joints[_HEAD]) @ f
+                        joints[_FACE] -= 2 * ahead[:, None] * f
                     flipped[person].append(s)
                 ids.append(bid)
                 rows.append(joints)

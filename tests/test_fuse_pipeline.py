@@ -43,11 +43,28 @@ def test_people_are_matched_merged_and_kept(session, tmp_path, matcher):
     assert figures["missed_rate"] < 0.02  # only the frames before a new person is confirmed
     assert figures["merge_recall"] > 0.98
     assert figures["id_switches"] == 0
-    # Flipped bodies (people walking away from a sensor) are relabelled before merging.
-    assert figures["flipped_sources"] > 50 and figures["flip_recall"] > 0.95
-    assert figures["mirrored_rate"] < 0.05
+    # Flipped bodies (people walking away from a sensor) are relabelled before merging. The
+    # mirror images are realistic (the face on the camera's side too), so where a person
+    # first comes into view of both sensors, one seeing the back, nothing but the walking
+    # direction tells which of the two disagreeing bodies is the mirror image: a newcomer's
+    # first frames may come out mirrored (with faces that give the swap away, recall is 1.0).
+    assert figures["flipped_sources"] > 50 and figures["flip_recall"] > 0.9
+    assert figures["mirrored_rate"] < 0.1
     # Merging two noisy views with the flips repaired beats any single sensor by far.
     assert figures["mpjpe_fused_mm"] < 0.5 * figures["mpjpe_single_mm"]
+
+
+def test_tracked_is_no_less_accurate_than_paper(session, tmp_path):
+    """Issue 10: on the same input the tracked matcher's output is no more often mirrored and
+    no less accurate than the paper matcher's."""
+    d, paths, ext = session
+    figures = {}
+    for matcher in ("tracked", "paper"):
+        out = tmp_path / f"{matcher}.jsonl"
+        fuse_streams(paths, ext, out, matcher=matcher)
+        figures[matcher] = score_fused(out, d)
+    assert figures["tracked"]["mirrored_rate"] <= figures["paper"]["mirrored_rate"]
+    assert figures["tracked"]["mpjpe_fused_mm"] <= figures["paper"]["mpjpe_fused_mm"]
 
 
 def test_output_format(session, tmp_path):

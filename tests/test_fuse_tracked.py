@@ -96,3 +96,24 @@ def test_association_holds_then_lets_go():
     out = _run(m, frames)
     assert (1, 4) not in out[10] and (1, 4) not in out[11] and m.held >= 2
     assert out[-1][(1, 4)] != out[-1][(0, 1)]  # it became a person of its own
+
+
+def test_the_merge_reference_moves_with_walkers_only():
+    """A walker's reference for the merge is where they are now (one step of their velocity);
+    someone swaying in place (the pelvis reversing) is compared with where they were seen."""
+    walker, swayer = TrackedMatcher(K4ABT32, 1), TrackedMatcher(K4ABT32, 1)
+    walk = [[(0, 1, (40.0 * k, 2000.0))] for k in range(30)]  # 1.2 m/s along x
+    sway = [[(0, 1, (12.0 * (k % 4 < 2), 2000.0))] for k in range(30)]  # back and forth
+    _run(walker, walk)
+    _run(swayer, sway)
+    for m, frames in ((walker, walk), (swayer, sway)):
+        t = len(frames) * FRAME
+        groups = m.step(t, _obs(frames[-1]))
+        ref, has = m.references(t, groups)
+        assert has.tolist() == [True]
+        seen = m.pos[groups[0].person.row]
+        step = ref[0, K4ABT32.pelvis_index, 0] - seen[K4ABT32.pelvis_index, 0]
+        if m is walker:
+            assert 30.0 < step < 50.0  # about one frame at 1.2 m/s
+        else:
+            assert step == 0.0

@@ -51,6 +51,7 @@ from kinfuse.skeleton import Confidence, JointSet
 _BIG = 1e9
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
+_WALKING = 5e-4  # mm per usec (0.5 m/s): faster, the merge's reference moves with the person
 _LOW = int(Confidence.LOW)
 _ONES3 = np.ones(3)
 
@@ -597,14 +598,23 @@ class TrackedMatcher:
         return groups
 
     def references(self, t: int, groups: list[Group]):
-        """(P, J, 3) predicted skeletons of the groups' tracks and a (P,) mask of which exist."""
+        """(P, J, 3) skeletons of the groups' tracks for the merge (predicted for walkers, as
+        last seen for everyone else) and a (P,) mask of which exist."""
         rows = self._rows
         has = rows >= 0
         if self._fresh:  # just revived: where and how they stood before says nothing now
             has &= ~np.isin(rows, self._fresh)
         if not has.any():
             return np.zeros((len(groups), self.js.n_joints, 3)), has
-        return self._pred[np.maximum(rows, 0)], has
+        # The merge's consensus: where a walker is now (one step of their velocity), but where
+        # anyone else was last seen, as the paper matcher does. People walk at 1-1.5 m/s and
+        # keep their pace over a frame; exercising or stepping back (0.4-0.6 m/s, issue 10) the
+        # pelvis reverses within a second, so a smoothed velocity lags and overshoots.
+        r = np.maximum(rows, 0)
+        walking = np.square(self._floor(self.vel.take(r, 0))) @ _ONES3 > _WALKING * _WALKING
+        if not walking.any():
+            return self.pos.take(r, 0), has
+        return np.where(walking[:, None, None], self._pred.take(r, 0), self.pos.take(r, 0)), has
 
     def flips(self, obs: Observations, members: np.ndarray, ref_mm: np.ndarray,
               has_ref: np.ndarray, detector) -> np.ndarray:
