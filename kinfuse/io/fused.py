@@ -13,10 +13,10 @@ per joint and a line list of bones per person, metres, one colour per id), /worl
 /inputs/<sensor>/scene: each sensor's own bodies in the world frame, for comparison.
 
 MCAP clock: log times (and the Foxglove messages' timestamps) are UTC when the session's
-wall-clock start is known (`find_wall_clock`: session.json's start_time_utc beside the streams,
-else the DateUTC of the sensor's MKV), as the session start plus device time since the first
-frame; the kinfuse payloads keep device time (`timestamp_usec`). Without either, log time is
-device time. The metadata record "kinfuse.clock" says which, and from where. Profile "kinfuse"
+wall-clock start is known (`find_wall_clock`: a capture MCAP's own kinfuse.clock, session.json's
+start_time_utc beside the streams, else the DateUTC of the sensor's MKV), as the session start
+plus device time since the first frame; the kinfuse payloads keep device time
+(`timestamp_usec`). Without any of them, log time is device time. The metadata record "kinfuse.clock" says which, and from where. Profile "kinfuse"
 (custom: json messages, jsonschema schemas, Foxglove's for the 3D topics).
 """
 
@@ -98,7 +98,13 @@ def find_wall_clock(stream_paths, sensor: str | None = None) -> WallClock | None
     """When the session of these body streams started, in UTC, and at which device time of
     `sensor` (the one whose clock the fused output keeps): from session.json beside a stream,
     else from the sensor's MKV beside it (<sensor>.mkv, or the stream's own stem). None when
-    neither says (bare body streams, stdin)."""
+    neither says (bare body streams, stdin). A capture MCAP says itself (its kinfuse.clock)."""
+    from kinfuse.io.mcap import capture_clock
+
+    for p in dict.fromkeys(str(p) for p in stream_paths if str(p).lower().endswith(".mcap")):
+        found = capture_clock(p, sensor)
+        if found is not None:
+            return WallClock(*found)
     dirs = [Path(p).parent for p in stream_paths if str(p) != "-"]
     for d in dict.fromkeys(dirs):
         clock = _session_clock(d, sensor)

@@ -7,8 +7,16 @@ Per sensor, all with json message encoding and jsonschema schemas (Foxglove open
   once, at the sensor's first frame time.
 - `/<sensor>/depth` (optional), schema `foxglove.RawImage`: encoding 16UC1 (little-endian mm),
   data base64 as the JSON encoding of Foxglove schemas requires.
-Log time (and publish time) is device time in ns. Channels of different sensors run on
-different device clocks, so readers take each sensor's messages in file order, not log time.
+Clock: the payloads keep device time (`timestamp_usec`, the RawImage `timestamp`). Log time (and
+publish time) is a real date when the session's wall-clock start is given (`start_time_utc`,
+session.json's, when the session's first frame was taken): per sensor, that start plus the
+sensor's device time since its first frame (`first_timestamp_usec`, else its first message), so
+that Foxglove shows the recording's date and lines it up with anything else recorded then. Without
+a start, log time is device time in ns. The metadata record "kinfuse.clock" says which clock
+(`log_time`: `utc` or `device`) and, with a start, each sensor's device time at it; the fused
+MCAP of a capture takes its clock from there. Channels of different sensors run on different
+device clocks, so readers take each sensor's messages in file order and payload device time,
+never log time.
 
 Writing goes to `<path>.partial`, renamed when finished. Chunks are flushed whenever any sensor's
 device time has advanced `flush_interval_usec` since the last flush, so a crash loses about that
@@ -85,6 +93,23 @@ RAW_IMAGE_JSONSCHEMA = {
 }
 
 
+def utc_text_ns(text: str) -> int:
+    """ISO 8601 text (Z or an offset; naive means UTC) -> Unix ns, to the microsecond."""
+    from datetime import datetime, timezone
+
+    t = datetime.fromisoformat(str(text).strip().replace("Z", "+00:00"))
+    if t.tzinfo is None:
+        t = t.replace(tzinfo=timezone.utc)
+    return int(round(t.timestamp() * 1e6)) * 1000
+
+
+def utc_ns_text(ns: int) -> str:
+    from datetime import datetime, timedelta, timezone
+
+    t = datetime(1970, 1, 1, tzinfo=timezone.utc) + timedelta(microseconds=int(ns) // 1000)
+    return t.isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
 def _topic(sensor: str, kind: str) -> str:
     return f"/{sensor}/{kind}"
 
@@ -102,7 +127,11 @@ class McapCaptureWriter:
     add_sensor() every sensor first, then write_bodies() / write_depth() in any interleaving.
     """
 
-    def __init__(self, path, chunk_size: int = 256 * 1024, flush_interval_usec: int = 1_000_000):
+    def __init__(self, path, chunk_size: int = 256 * 1024, flush_interval_usec: int = 1_000_000,
+                 start_time_utc: str | None = None, clock_source: str = "session start"):
+        """start_time_utc: ISO 8601 UTC of the session's first frame (session.json's
+        start_time_utc) for log times in real dates; None keeps device time as log time.
+        clock_source: where that start comes from (goes into the kinfuse.clock metadata)."""
         from mcap.writer import CompressionType, Writer
 
         from kinfuse import __version__
@@ -114,6 +143,10 @@ class McapCaptureWriter:
         self.writer = Writer(self.out.file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         # a custom profile (json + jsonschema, log time = device time), as the fused MCAP says
         self.writer.start(profile="kinfuse", library=f"kinfuse {__version__}")
+        self.start_utc_ns = None if start_time_utc is None else utc_text_ns(start_time_utc)
+        self.start_time_utc = start_time_utc
+        self.clock_source = clock_source
+        self._anchor_usec: dict[str, int] = {}  # per sensor: its device time at the session start
         self.flush_interval_usec = flush_interval_usec
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
@@ -139,13 +172,17 @@ class McapCaptureWriter:
 
     def add_sensor(self, sensor: str, calibration_json: bytes | None = None,
                    joint_set_: JointSet = K4ABT32, frame: str = "depth_camera",
-                   time_offset_usec: int = 0) -> None:
-        """Declare a sensor: its body channel, and its factory calibration if known."""
+                   time_offset_usec: int = 0, first_timestamp_usec: int | None = None) -> None:
+        """Declare a sensor: its body channel, and its factory calibration if known.
+        first_timestamp_usec: its device time when the session started (default: its first
+        message's), the instant its log times count from when there is a start_time_utc."""
         if sensor in self._joint_sets:
             raise ValueError(f"sensor {sensor!r} added twice")
         if not sensor or sensor != sensor.strip("/ "):
             raise ValueError(f"bad sensor id {sensor!r} (topics are /<sensor>/bodies)")
         self._joint_sets[sensor] = joint_set_
+        if first_timestamp_usec is not None:
+            self._anchor_usec[sensor] = int(first_timestamp_usec)
         metadata = {"joint_set": joint_set_.name, "frame": frame, "units": "mm",
                     "time_offset_usec": str(int(time_offset_usec))}
         schema = self._schema(BODIES_SCHEMA, BODY_FRAME_JSONSCHEMA)
@@ -164,7 +201,7 @@ class McapCaptureWriter:
     def _add(self, sensor: str, kind: str, channel: int, timestamp_usec: int, data: bytes):
         if timestamp_usec < 0:
             raise ValueError(f"sensor {sensor!r}: negative device time {timestamp_usec} us")
-        log_time = int(timestamp_usec) * 1000
+        log_time = self._log_ns(sensor, int(timestamp_usec))
         calibration = self._pending_calibration.pop(sensor, None)
         if calibration is not None:
             self._message(self._channels[(sensor, "calibration")], log_time, calibration)
@@ -175,6 +212,31 @@ class McapCaptureWriter:
                 >= self.flush_interval_usec:
             self.writer.flush()
             self._flushed_usec = dict(self._latest_usec)
+
+    def _log_ns(self, sensor: str, t_usec: int) -> int:
+        """Device time -> log time: UTC from the session start when known, else device time."""
+        if self.start_utc_ns is None:
+            return t_usec * 1000
+        anchor = self._anchor_usec.setdefault(sensor, t_usec)
+        ns = self.start_utc_ns + (t_usec - anchor) * 1000
+        if ns < 0:
+            raise ValueError(f"sensor {sensor!r}: device time {t_usec} us is before 1970 on "
+                             f"the session clock (start {self.start_time_utc})")
+        return ns
+
+    def _clock_metadata(self) -> dict[str, str]:
+        if self.start_utc_ns is None:
+            return {"log_time": "device", "payload_time": "device",
+                    "note": "no session start time was given: log times are the sensors' "
+                            "device time (since each device started), not a date"}
+        meta = {"log_time": "utc", "payload_time": "device", "source": self.clock_source,
+                "utc_at_device_time": utc_ns_text(self.start_utc_ns),
+                "note": "log time of /<sensor>/* = utc_at_device_time + (device time - "
+                        "device_time_usec.<sensor>); payloads (timestamp_usec, the RawImage "
+                        "timestamp) stay device time"}
+        for sensor, anchor in self._anchor_usec.items():
+            meta[f"device_time_usec.{sensor}"] = str(anchor)
+        return meta
 
     def _message(self, channel: int, log_time: int, data: bytes):
         seq = self._sequence.get(channel, 0)
@@ -222,8 +284,12 @@ class McapCaptureWriter:
         if self._finished:
             return
         for sensor, calibration in list(self._pending_calibration.items()):
-            self._message(self._channels[(sensor, "calibration")], 0, calibration)
+            # a sensor that sent nothing: at the session start (or device time 0)
+            self._message(self._channels[(sensor, "calibration")],
+                          self.start_utc_ns or 0, calibration)
         self._pending_calibration.clear()
+        # at the end, when every sensor's first device time is known
+        self.writer.add_metadata("kinfuse.clock", self._clock_metadata())
         self.writer.finish()
         self._finished = True
         self.out.commit()
@@ -355,8 +421,46 @@ class _McapFile:
         self.warnings.append(f"{self.path}:{where}: cut short or damaged ({why}); read {n} "
                              f"{topic} messages before it, the rest is lost")
 
+    def metadata(self, name: str) -> dict[str, str] | None:
+        """The named metadata record's map (the first one), None if the file has none."""
+        if self.complete:
+            try:
+                for record in self.reader.iter_metadata():
+                    if record.name == name:
+                        return dict(record.metadata)
+                return None
+            except _damage_errors():
+                return None
+        from mcap.records import Metadata
+
+        for record in self._records():
+            if isinstance(record, Metadata) and record.name == name:
+                return dict(record.metadata)
+        return None
+
     def close(self):
         self.file.close()
+
+
+def capture_clock(path, sensor: str | None = None) -> tuple[int, int, str] | None:
+    """(UTC ns, device usec at that instant, source) of a capture MCAP's sensor (default: its
+    first sensor with a clock), from its kinfuse.clock metadata; None when its log times are
+    device time or it says nothing (older files, a capture cut short)."""
+    f = _McapFile(path)
+    try:
+        meta = f.metadata("kinfuse.clock") or {}
+        anchors = {k.removeprefix("device_time_usec."): v for k, v in meta.items()
+                   if k.startswith("device_time_usec.")}
+        if meta.get("log_time") != "utc" or not anchors:
+            return None
+        device = anchors.get(sensor) if sensor else next(iter(anchors.values()))
+        if device is None:
+            return None  # that sensor is not in this capture
+        return utc_text_ns(meta["utc_at_device_time"]), int(device), str(path)
+    except (KeyError, ValueError):
+        return None  # not a clock this version wrote: log times are not trusted either way
+    finally:
+        f.close()
 
 
 def mcap_sensors(path) -> list[str]:
