@@ -6,6 +6,11 @@ walk (one person walking, 2 sensors ~90 deg apart), paper (the paper's set-up wi
 room4 (4 sensors in the corners of a room). Timings include reading the files: JSONL body streams
 for skeleton, MKV recordings written by the session writer for planes. The paper's ICP beside
 planes: bench_icp.py.
+
+`make bench` (quick): seed 1; the depth scenes at 1 depth frame/s for 20 s (paper's is the one
+bench_icp uses, made once per run), the walk for the skeleton figures and the 40-s JSONL timing
+made once, and the planes-from-MKV timing on the quick paper session written to files (the full
+run records 40 s at 2 frames/s, the size of its target). The sizes are in benchmarks/run.py.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.run import quick_size, simulated
 from kinfuse.calibrate import calibrate
 from kinfuse.calibrate.api import relative_to_reference
 from kinfuse.calibrate.bodies import SensorBodies
@@ -149,13 +155,15 @@ def _skeleton_scenes(seeds, quick: bool) -> list[dict]:
     from kinfuse.errors import CalibrationError
     from kinfuse.record.sim.simulate import simulate
 
-    scenes = {"exercise": 20.0, "standing": 10.0, "exercise2": 15.0, "walk": 15.0}
+    scenes = {"exercise": 20.0, "standing": 10.0, "exercise2": 15.0,
+              "walk": quick_size("bench_calibrate", "walk_seconds", 40.0)}
     rows = []
     for scene, short in scenes.items():
         runs = {"skeleton": [], "skeleton-average": [], "kabsch": []}
         refused, covisible, times = [], [], []
         for seed in seeds:
-            sim = simulate(scene, seed=seed, depth=False, seconds=short if quick else None)
+            sim = (simulated(scene, seed=seed, depth=False, seconds=short) if quick
+                   else simulate(scene, seed=seed, depth=False))
             inputs = _inputs(sim, depth=False)
             for method in ("skeleton", "skeleton-average"):
                 t0 = time.perf_counter()
@@ -221,9 +229,44 @@ def _skeleton_scenes(seeds, quick: bool) -> list[dict]:
     return rows
 
 
+class _Replay:
+    """A finished simulation as a record backend, so that the session writer puts it in files
+    without simulating it again."""
+
+    name = "sim"
+
+    def __init__(self, sim):
+        self.sim, self.sensors = sim, list(sim.sensors)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
+
+    def captures(self, stop):
+        yield from self.sim.captures
+
+    def session_info(self) -> dict:
+        return dict(self.sim.info)
+
+    def finish(self, session_dir) -> dict:
+        return {}
+
+
+def _depth_options(quick: bool, seconds: float, depth_fps: float = 2.0) -> dict:
+    """simulate()'s options of a depth scene: the quick run's size from benchmarks/run.py."""
+    if quick:
+        seconds = quick_size("bench_calibrate", "depth_seconds", 20.0)
+        depth_fps = quick_size("bench_calibrate", "depth_fps", 1.0)
+    return {"seconds": seconds, "depth": True, "depth_fps": depth_fps}
+
+
 def run(quick: bool = False) -> list[dict]:
     from kinfuse.record.sim.simulate import simulate
 
+    if quick:  # made once per run: bench_icp and the timing below use the same ones
+        simulate = simulated  # noqa: F811
     seeds = [1] if quick else [1, 2, 3]
     rows = []
 
@@ -244,7 +287,7 @@ def run(quick: bool = False) -> list[dict]:
     # bench_icp.py)
     icp, skel_p = [], []
     for seed in seeds:
-        sim = simulate("paper", seed=seed, seconds=30.0, depth=True, depth_fps=2.0)
+        sim = simulate("paper", seed=seed, **_depth_options(quick, 30.0))
         inputs = _inputs(sim, depth=True)
         icp.append(_errors(calibrate(inputs, method="planes", world="sensor"), sim.extrinsics))
         skel_p.append(_errors(calibrate(inputs, method="skeleton", world="sensor"),
@@ -260,7 +303,7 @@ def run(quick: bool = False) -> list[dict]:
     ]
 
     # 3. poor overlap: planes on the walk scene (no calibration objects) must not be worse
-    sim = simulate("walk", seed=1, seconds=30.0, depth=True, depth_fps=2.0)
+    sim = simulate("walk", seed=1, **_depth_options(quick, 30.0))
     inputs = _inputs(sim, depth=True)
     ri, ti = _errors(calibrate(inputs, method="planes", world="sensor"), sim.extrinsics)
     rs, ts = _errors(calibrate(inputs, method="skeleton", world="sensor"), sim.extrinsics)
@@ -276,7 +319,7 @@ def run(quick: bool = False) -> list[dict]:
     ]
 
     # 4. four sensors around a room
-    sim = simulate("room4", seed=1, seconds=20.0 if quick else 30.0, depth=True, depth_fps=2.0)
+    sim = simulate("room4", seed=1, **_depth_options(quick, 30.0))
     inputs = _inputs(sim, depth=True)
     for method in ("planes", "skeleton"):
         res = calibrate(inputs, method=method, world="sensor")
@@ -296,7 +339,8 @@ def run(quick: bool = False) -> list[dict]:
 
     with tempfile.TemporaryDirectory() as tmp:
         sess = Path(tmp) / "walk"
-        record_session(SimBackend("walk", seed=1, seconds=40.0, depth=False), sess)
+        record_session(_Replay(simulated("walk", seed=1, depth=False, seconds=40.0)) if quick
+                       else SimBackend("walk", seed=1, seconds=40.0, depth=False), sess)
         paths = sorted(str(p) for p in sess.glob("*.bodies.jsonl"))
         times = []
         for _ in range(1 if quick else 3):
@@ -307,14 +351,23 @@ def run(quick: bool = False) -> list[dict]:
         rows.append(_row("skeleton, 2 sensors x 40 s from JSONL: time", dt, "s", "< 5", dt < 5,
                          digits=2))
         sess = Path(tmp) / "paper"
-        record_session(SimBackend("paper", seed=1, seconds=40.0, depth=True, depth_fps=2.0),
-                       sess)
+        opts = _depth_options(quick, 40.0)
+        record_session(_Replay(simulated("paper", seed=1, **opts)) if quick
+                       else SimBackend("paper", seed=1, **opts), sess)
         paths = sorted(str(p) for p in sess.glob("*.bodies.jsonl")) + \
             sorted(str(p) for p in sess.glob("*.mkv"))
         t0 = time.perf_counter()
         res = calibrate(paths, method="planes")
         dt = time.perf_counter() - t0
-        rows.append(_row("planes, 2 sensors x 40 s incl. MKV decode: time", dt, "s", "< 20",
-                         dt < 20, note=f"planes from MKV: {res.pairs[0]['method']} "
-                              f"{res.pairs[0].get('icp_reason') or 'accepted'}", digits=2))
+        size = f"{opts['seconds']:.0f} s" + ("" if opts["depth_fps"] == 2.0
+                                           else f" at {opts['depth_fps']:g} depth frame/s")
+        note = f"planes from MKV: {res.pairs[0]['method']} " \
+               f"{res.pairs[0].get('icp_reason') or 'accepted'}"
+        if quick:  # the target is for 40 s at 2 depth frames/s: the full run's
+            rows.append(_row(f"planes, 2 sensors x {size} incl. MKV decode: time", dt, "s",
+                             note=note + "; the target (< 20 s for 40 s at 2 depth frames/s) "
+                             "is the full run's", digits=2))
+        else:
+            rows.append(_row(f"planes, 2 sensors x {size} incl. MKV decode: time", dt, "s",
+                             "< 20", dt < 20, note=note, digits=2))
     return rows

@@ -16,8 +16,9 @@ matcher: `tracked`, `paper` and, where fuse_streams has it, the paper's method a
   the smoothest sensor's (< 1);
 - ids: distinct fused ids against true people, and id switches.
 Issue 5's bars (duplicates, misses, wrong merges, merge recall, id switches, MPJPE ratio) stay on
-crowd and facing (floor world, tracked). `make bench` (quick): seed 1, 15 s per scene (about two
-minutes of quality); `make bench-full`: seeds 1-3, 60 s, the worst seed against each bar.
+crowd and facing (floor world, tracked). `make bench` (quick): seed 1, 10 s per scene (its sizes
+are in benchmarks/run.py QUICK); `make bench-full`: seeds 1-3, 60 s, the worst seed against each
+bar.
 
 Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, tests/synthetic.py), pinned to
 one core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures
@@ -40,6 +41,8 @@ import time
 from pathlib import Path
 
 import orjson
+
+from benchmarks.run import quick_size
 
 QUALITY_BARS = [
     ("duplicate_rate", "<=", 0.005, "%"),
@@ -285,7 +288,7 @@ def quality_rows(quick: bool) -> list[dict]:
     from kinfuse.io.extrinsics import read_extrinsics
     from kinfuse.score import score_fused
 
-    seconds = 15.0 if quick else 60.0  # quick: about two minutes for the four scenes
+    seconds = quick_size("bench_fuse", "quality_seconds", 15.0) if quick else 60.0
     seeds = SEEDS[:1] if quick else SEEDS
     matchers = _matchers()
     rows = []

@@ -44,11 +44,12 @@ def _objective(sim) -> dict:
 
 
 def run(quick: bool = False) -> list[dict]:
-    from kinfuse.record.sim.simulate import simulate
+    from benchmarks.run import simulated
 
     rows, table = [], {}
     for scene in QUICK_SCENES if quick else FULL_SCENES:
-        sim = simulate(scene, seed=1, seconds=20.0, depth=True, depth_fps=1.0)
+        # made once per run: bench_calibrate's quick paper scene is this one
+        sim = simulated(scene, seed=1, seconds=20.0, depth=True, depth_fps=1.0)
         inputs = _inputs(sim, depth=True)
         for method in METHODS:
             t0 = time.perf_counter()

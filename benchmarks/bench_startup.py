@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import orjson
 
+from benchmarks.run import quick_size
+
 ROOT = Path(__file__).resolve().parent.parent
 BASELINE = [sys.executable, "-c", "import numpy, typer, orjson"]
 STARTUP_TARGETS = {"--help": 2.0, "--version": 2.0, "fuse, 3 frames": 3.0,
@@ -212,7 +214,8 @@ def fresh_venv(tmp: Path, pip_bytecode: bool) -> tuple[list[str], dict]:
     return [str(python), "-m", "kinfuse"], env
 
 
-def fresh_install_rows(small: list[Path], extrinsics: Path, tmp: Path) -> list[dict]:
+def fresh_install_rows(small: list[Path], extrinsics: Path, tmp: Path,
+                       warm_repeats: int = 2) -> list[dict]:
     rows = []
     for kind, pip_bytecode in (("as pip installs it", True), ("no bytecode caches", False)):
         for name, args in (("fuse, 3 frames", ["--quiet", "fuse", *small, "-e", extrinsics,
@@ -223,12 +226,12 @@ def fresh_install_rows(small: list[Path], extrinsics: Path, tmp: Path) -> list[d
             cmd, env = fresh_venv(where, pip_bytecode)
             cmd = cmd + [str(a) for a in args]
             first = wall(cmd, env)[0]
-            warm = float(np.median([wall(cmd, env)[0] for _ in range(2)]))
+            warm = float(np.median([wall(cmd, env)[0] for _ in range(warm_repeats)]))
             ratio = first / warm
             rows.append({"name": f"fresh install ({kind}): first {name} / warm", "value":
                          round(ratio, 2), "unit": "x", "target": "<= 2", "ok": ratio <= 2.0,
                          "note": f"fresh install ({kind}), {name}: first run {first:.2f} s, "
-                                 f"warm (same venv, median of 2) {warm:.2f} s"})
+                                 f"warm (same venv, median of {warm_repeats}) {warm:.2f} s"})
     rows[0]["note"] += (
         ". A fresh install is a new venv (python -m venv) with a fresh copy of the kinfuse "
         "package and a .pth to this environment's installed dependencies; HOME and "
@@ -294,10 +297,14 @@ def run(quick: bool = True) -> list[dict]:
         short = record(tmp / "short", 12, 6)
         small = cut(short, tmp / "small", 300, 3)
         extrinsics = short / "truth" / "extrinsics.json"
-        rows += startup_rows(small, extrinsics, tmp, 5 if quick else 9)
-        rows += import_rows(3 if quick else 7)
-        rows += fresh_install_rows(small, extrinsics, tmp)
-        rows += layout_rows(short, tmp / "l12", 3, "crowd 12 s")
+        rows += startup_rows(small, extrinsics, tmp,
+                             quick_size("bench_startup", "repeats", 5) if quick else 9)
+        rows += import_rows(quick_size("bench_startup", "import_repeats", 3) if quick else 7)
+        rows += fresh_install_rows(small, extrinsics, tmp,
+                                   quick_size("bench_startup", "warm_repeats", 2) if quick else 2)
+        rows += layout_rows(short, tmp / "l12",
+                            quick_size("bench_startup", "layout_repeats", 3) if quick else 3,
+                            "crowd 12 s")
         if not quick:
             long = record(tmp / "long", 300, 6)
             (tmp / "l300").mkdir()

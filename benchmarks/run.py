@@ -15,6 +15,12 @@ Both print measurements; targets and whether they are met go to RESULTS.md, whic
 latest figures of each run apart and says, per section, which run and when they come from.
 A missed target is a figure to read, not a failed command: the exit status is 0 unless a section
 raises.
+
+The quick run's 10 minutes are shared out in QUICK_BUDGET_S (CPU seconds per section, on an idle
+2-core machine); a section reads its quick sizes with `quick_size(section, key, default)` from
+QUICK, so that the run's whole budget is set here, in one place. A section not listed gets
+DEFAULT_BUDGET_S and a line saying so: give it its share here. Simulated scenes that several
+sections need are made once per run (`simulated`).
 """
 
 from __future__ import annotations
@@ -35,6 +41,56 @@ RUNS = {  # results subfolder -> how the run is started and what it is for
     "full": ("`make bench-full`", "full run: every figure the issues' \"Done when\" lists"),
     "quick": ("`make bench`", "quick run: sized for 10 minutes on a 2-core machine"),
 }
+
+
+QUICK_TOTAL_S = 600  # `make bench`: 10 minutes on a 2-core machine like CI's
+DEFAULT_BUDGET_S = 30
+QUICK_BUDGET_S = {  # CPU seconds per section in the quick run; they sum to under QUICK_TOTAL_S
+    "bench_calibrate": 110,
+    "bench_camera": 5,
+    "bench_fuse": 150,
+    "bench_icp": 60,
+    "bench_io": 60,
+    "bench_live": 30,
+    "bench_mkv": 10,
+    "bench_record": 20,
+    "bench_sim": 30,
+    "bench_startup": 90,
+}
+QUICK: dict[str, dict[str, float]] = {  # the quick run's sizes (the full run's are the sections')
+    # depth scenes at 1 frame/s for 20 s (rendering depth is ~0.17 s CPU a sensor-frame); the
+    # walk of the skeleton figures is the 40-s one the JSONL timing needs, made once
+    "bench_calibrate": {"depth_seconds": 20.0, "depth_fps": 1.0, "walk_seconds": 40.0},
+    # 10 s per quality scene: scoring is ~45 % of the section's quality part, simulating ~20 %
+    "bench_fuse": {"quality_seconds": 10.0},
+    # a fresh process is ~1 s of CPU: medians of 3 start-ups, 2 imports and 2 layout rounds
+    "bench_startup": {"repeats": 3, "import_repeats": 2, "warm_repeats": 2, "layout_repeats": 2},
+}
+
+
+def quick_size(section: str, key: str, default):
+    """The quick run's size `key` of `section` (QUICK here), else the section's own default."""
+    return QUICK.get(section, {}).get(key, default)
+
+
+_SIMULATED: dict = {}
+_SIMULATED_KEEP = 12  # the quick run's depth scenes are 60-120 MB each; a few hundred MB in all
+
+
+def simulated(scene: str, **options):
+    """kinfuse.record.sim.simulate(scene, **options), made once per run for each set of
+    arguments: the sections that need the same scene share it (the simulator is deterministic
+    for a seed, so the figures are the same as from a fresh one). Treat the result as read-only."""
+    from kinfuse.record.sim.simulate import simulate
+
+    key = (scene, tuple(sorted(options.items())))
+    if key not in _SIMULATED:
+        while len(_SIMULATED) >= _SIMULATED_KEEP:
+            _SIMULATED.pop(next(iter(_SIMULATED)))
+        _SIMULATED[key] = simulate(scene, **options)
+    else:
+        _SIMULATED[key] = _SIMULATED.pop(key)  # most recently used last
+    return _SIMULATED[key]
 
 
 def full_run() -> bool:
@@ -75,11 +131,14 @@ def load_average() -> str:
 
 
 def section_markdown(name: str, rows: list[dict], seconds: float, stamp: str, run: str,
-                     cpu: float | None = None, load: str | None = None) -> str:
+                     cpu: float | None = None, load: str | None = None,
+                     budget: float | None = None) -> str:
     how, _ = RUNS[run]
     took = f"the section took {seconds:.0f} s"
     if cpu is not None:
         took += f" wall clock, {cpu:.0f} s CPU (load average {load} at its end)"
+    if budget is not None:
+        took += f"; its quick-run budget is {budget:g} s CPU"
     out = [f"### {name.removeprefix('bench_')}", "",
            f"From {how} ({run} run), measured {stamp}; {took}.", "",
            "| measure | value | unit | target | met |", "|---|---|---|---|---|"]
@@ -123,21 +182,42 @@ def main(argv: list[str]) -> int:
     print(f"{RUNS[run][0]}: {len(modules)} sections ({RUNS[run][1]})", flush=True)
     stamp = f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC on {machine()}"
     t_all, cpu_all = time.perf_counter(), cpu_seconds()
+    times = []
     for name in modules:
         t0, c0 = time.perf_counter(), cpu_seconds()
-        print(f"running {name} ...", flush=True)
+        budget = None if full else QUICK_BUDGET_S.get(name)
+        print(f"running {name} ..." + (f" (quick budget {budget} s CPU)" if budget else ""),
+              flush=True)
+        if not full and budget is None:
+            print(f"  {name} has no quick budget in benchmarks/run.py QUICK_BUDGET_S: "
+                  f"{DEFAULT_BUDGET_S} s assumed", flush=True)
         rows = importlib.import_module(f"benchmarks.{name}").run(quick=not full)
         seconds, cpu = time.perf_counter() - t0, cpu_seconds() - c0
         for r in rows:
             print(f"  {r['name']}: {r['value']} {r['unit']}", flush=True)
-        print(f"  ({seconds:.0f} s wall clock, {cpu:.0f} s CPU)", flush=True)
+        print(f"  ({seconds:.0f} s wall clock, {cpu:.0f} s CPU, load average "
+              f"{load_average()})", flush=True)
+        times.append((name, seconds, cpu, budget or DEFAULT_BUDGET_S))
         (out_dir / f"{name}.md").write_text(
-            section_markdown(name, rows, seconds, stamp, run, cpu, load_average()))
+            section_markdown(name, rows, seconds, stamp, run, cpu, load_average(),
+                             None if full else budget or DEFAULT_BUDGET_S))
+    _SIMULATED.clear()
     path = write_results()
-    print(f"wrote {path} ({time.perf_counter() - t_all:.0f} s wall clock, "
-          f"{cpu_seconds() - cpu_all:.0f} s CPU in all; targets are in it)")
+    total, cpu_total = time.perf_counter() - t_all, cpu_seconds() - cpu_all
+    print("per section (wall s / CPU s" + ("" if full else " / quick budget CPU s") + "): "
+          + ", ".join(f"{n.removeprefix('bench_')} {w:.0f}/{c:.0f}" + ("" if full else f"/{b}")
+                      for n, w, c, b in times))
+    print(f"wrote {path} ({total:.0f} s wall clock, {cpu_total:.0f} s CPU in all, load average "
+          f"{load_average()}; targets are in it)")
+    if not full and cpu_total > QUICK_TOTAL_S:
+        print(f"the quick run took {cpu_total:.0f} s CPU, over its {QUICK_TOTAL_S} s: "
+              "shrink the sections over their budget (QUICK in benchmarks/run.py)")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    # through the package's module, so that the sections' `from benchmarks.run import ...` see
+    # the same QUICK and the same scenes made once (not a second copy of this file)
+    from benchmarks import run as _run
+
+    sys.exit(_run.main(sys.argv[1:]))

@@ -145,6 +145,9 @@ def register(app: typer.Typer) -> None:
                                    help="k4a (live), playback or sim. Default: playback with "
                                    "--from, sim with --scene, else k4a."),
         force: bool = typer.Option(False, "--force", help="Replace an existing session in --out."),
+        mcap: bool = typer.Option(False, "--mcap", help="Also write session.mcap: every sensor's "
+                                  "bodies, factory calibration and depth in one file that "
+                                  "Foxglove opens, dated by the session's start."),
         recordings: list[Path] = typer.Argument(None, show_default=False, metavar="FILE.mkv",
                                                 help="More recordings to replay (like --from)."),
         from_: list[Path] = typer.Option([], "--from", metavar="FILE.mkv",
@@ -233,6 +236,7 @@ def register(app: typer.Typer) -> None:
         \b
         Examples:
           kinfuse record --device sim --scene paper -s 5 --no-depth -o sim_session
+          kinfuse record --device sim --scene crowd -s 3 --no-depth --mcap -o crowd
           kinfuse record -o replay sample_data/sensor0.mkv sample_data/sensor1.mkv
           kinfuse record -o session --seconds 60    # needs a Kinect (all connected)
           kinfuse record -o session --publish lab   # needs a Kinect (all connected)
@@ -247,6 +251,8 @@ def register(app: typer.Typer) -> None:
             raise UsageError("give the session directory: -o DIR (or --publish RIG --no-files)")
         if out is not None and no_files:
             raise UsageError("--no-files writes no session: drop -o")
+        if mcap and no_files:
+            raise UsageError("--mcap writes session.mcap into the session: not with --no-files")
 
         for name, value in (("--seconds", seconds), ("--depth-fps", depth_fps),
                             ("--depth-from", depth_from)):
@@ -297,7 +303,7 @@ def register(app: typer.Typer) -> None:
                 else:
                     summary = record_session(backend, out, seconds=seconds, force=force,
                                              stop=signals.event.is_set, monitor=monitor,
-                                             publish=rig)
+                                             publish=rig, mcap=mcap)
             finally:
                 if live is not None:
                     live.stop()

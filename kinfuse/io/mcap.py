@@ -198,6 +198,12 @@ class McapCaptureWriter:
             # back to device time 0.
             self._pending_calibration[sensor] = bytes(calibration_json)
 
+    def sensor_started(self, sensor: str, first_timestamp_usec: int) -> None:
+        """The sensor's device time when the session started (its first capture), if
+        add_sensor was not told: its log times count from there."""
+        self._sensor(sensor)
+        self._anchor_usec.setdefault(sensor, int(first_timestamp_usec))
+
     def _add(self, sensor: str, kind: str, channel: int, timestamp_usec: int, data: bytes):
         if timestamp_usec < 0:
             raise ValueError(f"sensor {sensor!r}: negative device time {timestamp_usec} us")

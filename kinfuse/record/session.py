@@ -3,7 +3,9 @@
 A session directory holds, per sensor, the MKV (Azure Kinect layout: depth, IR, IMU, the factory
 calibration) and the body stream (only for sensors with body tracking), plus `session.json`
 describing the sensors, their modes and sync roles, the start time and the backend, and the
-ground-truth paths a simulated backend writes in `finish`.
+ground-truth paths a simulated backend writes in `finish`. With `mcap`, also `session.mcap`: every
+sensor's bodies, factory calibration and depth in one capture MCAP (kinfuse.io.mcap), its log
+times from session.json's start_time_utc plus each sensor's device time since its first capture.
 
 Every file is written under a `.partial` name and renamed when it was closed properly; a stop
 (the `stop` callable, e.g. set by a SIGINT handler), a time limit or the end of the backend's
@@ -38,6 +40,7 @@ from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.record.backend import Backend, Capture, SensorSpec, SessionSummary
 
 SESSION_FILE = "session.json"
+MCAP_FILE = "session.mcap"
 SESSION_VERSION = 1
 RESERVE_FILE = ".session.reserve"  # removed just before the final session.json is written
 RESERVE_BYTES = 256 * 1024  # session.json of many sensors is a few kB; a file system block more
@@ -116,6 +119,8 @@ class _SensorOutput:
         self.start_offset_usec = spec.start_offset_usec
         self.stats = SensorStats(spec.id, spec.serial, body_tracking=spec.body_tracking)
         self.bodies = None
+        self.mcap = None  # the session's capture MCAP, when recording one (shared by sensors)
+        self.mcap_path = out_dir / MCAP_FILE
         if self.bodies_path is not None:
             self.bodies = self._guard(self.bodies_path, lambda: BodiesJsonlWriter(
                 self.bodies_path, spec.id, spec.joint_set, serial=spec.serial,
@@ -147,6 +152,8 @@ class _SensorOutput:
         st = self.stats
         if st.first_usec is None:
             st.first_usec = cap.timestamp_usec
+            if self.mcap is not None:  # its log times count from here, as session.json says
+                self.mcap.sensor_started(self.spec.id, st.first_usec)
         cutoff = None if limit_usec is None else limit_usec - _period(self.spec) // 2
         within = cutoff is None or cap.timestamp_usec - st.first_usec < cutoff
         st.dropped += cap.dropped
@@ -155,6 +162,9 @@ class _SensorOutput:
             if self.mkv is not None:
                 ir = cap.ir if self.has_ir else None
                 self._guard(self.mkv_path, lambda: self.mkv.write_capture(cap.timestamp_usec, cap.depth, ir))
+            if self.mcap is not None:
+                self._guard(self.mcap_path, lambda: self.mcap.write_depth(
+                    self.spec.id, cap.timestamp_usec, cap.depth))
             st.frames += 1
             st._recent.append(time.monotonic())
             st.last_usec = cap.timestamp_usec
@@ -168,6 +178,8 @@ class _SensorOutput:
             frame = cap.bodies
             if cutoff is None or frame.timestamp_usec - st.first_usec < cutoff:
                 self._guard(self.bodies_path, lambda: self.bodies.write(frame))
+                if self.mcap is not None:
+                    self._guard(self.mcap_path, lambda: self.mcap.write_bodies(self.spec.id, frame))
                 st.body_frames += 1
                 st.bodies = frame.n_bodies
                 st.body_ids.update(frame.ids.tolist())
@@ -248,7 +260,7 @@ def prepare_session_dir(out_dir: Path, force: bool) -> None:
             name = p.name
             if p.is_dir() and name == "truth":
                 shutil.rmtree(p)
-            elif p.is_file() and (name in (SESSION_FILE, RESERVE_FILE)
+            elif p.is_file() and (name in (SESSION_FILE, RESERVE_FILE, MCAP_FILE)
                                   or name.endswith((".mkv", ".partial"))
                                   or name.endswith(".bodies.jsonl")):
                 p.unlink()
@@ -277,7 +289,7 @@ def _utc(ts: float) -> str:
 
 
 def _session_doc(backend: Backend, outputs: dict[str, _SensorOutput], started: float, status: str,
-                 truth: dict, notes: list[str], error: str | None) -> dict:
+                 truth: dict, notes: list[str], error: str | None, mcap: bool = False) -> dict:
     doc = {"kinfuse": "session", "version": SESSION_VERSION, "kinfuse_version": __version__,
            "device_backend": backend.name, "status": status, "start_time_utc": _utc(started),
            "end_time_utc": _utc(time.time())}
@@ -293,6 +305,8 @@ def _session_doc(backend: Backend, outputs: dict[str, _SensorOutput], started: f
         entry.update(o.stats.as_dict())
         sensors.append(entry)
     doc["sensors"] = sensors
+    if mcap:
+        doc["mcap"] = MCAP_FILE
     for k, v in backend.session_info().items():
         doc.setdefault(k, v)
     doc["truth"] = truth
@@ -319,6 +333,7 @@ def record_session(
     monitor: Callable[[dict[str, SensorStats]], None] | None = None,
     monitor_interval_s: float = 0.25,
     publish=None,
+    mcap: bool = False,
 ) -> SessionSummary:
     """Record `backend` into the session directory `out_dir` until it is exhausted, `seconds` of
     device time have been recorded per sensor, or `stop()` returns True.
@@ -326,12 +341,14 @@ def record_session(
     `progress(done_s, total_s, note)` and `monitor(stats per sensor)` are called a few times a
     second. `publish` (record --publish: an open kinfuse.record.publish.RigPublisher, closed by
     its owner) declares the sensors, then is called with (sensor id, BodyFrame) for every body
-    frame as it is written. Raises UsageError for an existing session (without `force`) and RecordError when
-    recording fails; the files written until then are closed and kept.
+    frame as it is written. `mcap`: also write session.mcap (every sensor's bodies,
+    calibration and depth). Raises UsageError for an existing session (without `force`) and
+    RecordError when recording fails; the files written until then are closed and kept.
     """
     out = Path(out_dir)
     prepare_session_dir(out, force)
-    run = _Run(backend, out, seconds, stop or (lambda: False), progress, monitor, monitor_interval_s)
+    run = _Run(backend, out, seconds, stop or (lambda: False), progress, monitor, monitor_interval_s,
+               mcap)
     backend.__enter__()
     try:
         sensors = list(backend.sensors)
@@ -348,8 +365,10 @@ def record_session(
 class _Run:
     """One recording: the capture loop, then finalising files, session.json and the outcome."""
 
-    def __init__(self, backend, out, seconds, stop, progress, monitor, monitor_interval_s):
+    def __init__(self, backend, out, seconds, stop, progress, monitor, monitor_interval_s,
+                 mcap: bool = False):
         self.backend, self.out, self.seconds, self.stop = backend, out, seconds, stop
+        self.with_mcap, self.mcap = mcap, None
         self.progress, self.monitor, self.interval_s = progress, monitor, monitor_interval_s
         self.limit_usec = None if seconds is None else int(round(seconds * 1e6))
         self.started = time.time()
@@ -375,6 +394,10 @@ class _Run:
             self._reserve()
             for s in sensors:
                 self.outputs[s.id] = _SensorOutput(self.out, s, external)
+            if self.with_mcap:
+                self.mcap = self._open_mcap(sensors)
+                for o in self.outputs.values():
+                    o.mcap = self.mcap
             self.write_session("recording", {}, [])
             if external:
                 backend.start_recording({sid: o.mkv_tmp for sid, o in self.outputs.items()})
@@ -403,6 +426,12 @@ class _Run:
         finally:  # also on unexpected errors, which keep their traceback
             for o in self.outputs.values():
                 self.problems += o.close()
+            if self.mcap is not None:
+                mcap, self.mcap = self.mcap, None
+                try:
+                    mcap.close()
+                except (OSError, OutputError) as e:
+                    self.problems.append(f"{MCAP_FILE}: {_reason(e)}")
             try:
                 backend.__exit__(None, None, None)
             except (RecordError, OSError) as e:
@@ -451,6 +480,21 @@ class _Run:
                      for sid, o in self.outputs.items()},
             truth=truth, interrupted=self.user_stopped, notes=notes)
 
+    def _open_mcap(self, sensors: list[SensorSpec]):
+        from kinfuse.io.mcap import McapCaptureWriter
+
+        path = self.out / MCAP_FILE
+        try:
+            w = McapCaptureWriter(path, start_time_utc=_utc(self.started),
+                                  clock_source=f"{SESSION_FILE} start_time_utc")
+            for s in sensors:
+                w.add_sensor(s.id, s.calibration_json, s.joint_set)
+        except (OSError, OutputError) as e:
+            raise _WriteFailed(path, e) from e
+        except ValueError as e:
+            raise RecordError(f"{path}: {e}") from None
+        return w
+
     def _reserve(self) -> None:
         """Keep room for the final session.json: a full disk must still let it say "failed"."""
         try:
@@ -469,7 +513,7 @@ class _Run:
 
     def write_session(self, status: str, truth: dict, notes: list[str]) -> None:
         doc = _session_doc(self.backend, self.outputs, self.started, status, truth, notes,
-                           str(self.error) if self.error else None)
+                           str(self.error) if self.error else None, self.with_mcap)
         _write_json(self.out / SESSION_FILE, doc)
 
     def report(self, now: float) -> None:
