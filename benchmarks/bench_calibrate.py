@@ -262,6 +262,11 @@ def _depth_options(quick: bool, seconds: float, depth_fps: float = 2.0) -> dict:
     return {"seconds": seconds, "depth": True, "depth_fps": depth_fps}
 
 
+def _size(quick: bool, seconds: float) -> str:
+    o = _depth_options(quick, seconds)
+    return f"{o['seconds']:.0f} s at {o['depth_fps']:g} depth frame/s"
+
+
 def run(quick: bool = False) -> list[dict]:
     from kinfuse.record.sim.simulate import simulate
 
@@ -295,7 +300,7 @@ def run(quick: bool = False) -> list[dict]:
     (r, t), (rs, ts) = _median_errors(icp), _median_errors(skel_p)
     rows += [
         _row("planes, paper set-up: rotation error", r, "deg", "<= 0.3", r <= 0.3,
-             note=f"planes per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in icp]}; "
+             note=f"planes ({_size(quick, 30.0)}) per seed (deg, mm): {[(round(a, 3), round(b, 1)) for a, b in icp]}; "
                   f"skeleton on the same: {[(round(a, 3), round(b, 1)) for a, b in skel_p]}"),
         _row("planes, paper set-up: translation error", t, "mm", "<= 5", t <= 5, digits=1),
         _row("skeleton, paper set-up: rotation error", rs, "deg"),
@@ -311,7 +316,7 @@ def run(quick: bool = False) -> list[dict]:
         _row("planes vs skeleton, walk (poor overlap): rotation error planes - skeleton", ri - rs,
              "deg",
              "<= 0.05", ri - rs <= 0.05,
-             note=f"walk with depth: planes {ri:.3f} deg / {ti:.1f} mm, skeleton {rs:.3f} deg / "
+             note=f"walk with depth ({_size(quick, 30.0)}): planes {ri:.3f} deg / {ti:.1f} mm, skeleton {rs:.3f} deg / "
                   f"{ts:.1f} mm"),
         _row("planes vs skeleton, walk (poor overlap): translation error planes - skeleton",
              ti - ts,
@@ -327,7 +332,7 @@ def run(quick: bool = False) -> list[dict]:
         loop = max((e["rot_deg"] for e in res.loop_closure), default=0.0)
         rows += [
             _row(f"room4 ({method}): worst rotation error", r, "deg", "<= 0.5", r <= 0.5,
-                 note=f"room4 {method}: worst {r:.3f} deg / {t:.1f} mm; loop closure worst "
+                 note=f"room4 {method} ({_size(quick, 30.0)}): worst {r:.3f} deg / {t:.1f} mm; loop closure worst "
                       f"{loop:.3f} deg"),
             _row(f"room4 ({method}): worst translation error", t, "mm", "<= 10", t <= 10,
                  digits=1),

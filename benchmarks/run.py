@@ -46,16 +46,17 @@ RUNS = {  # results subfolder -> how the run is started and what it is for
 QUICK_TOTAL_S = 600  # `make bench`: 10 minutes on a 2-core machine like CI's
 DEFAULT_BUDGET_S = 30
 QUICK_BUDGET_S = {  # CPU seconds per section in the quick run; they sum to under QUICK_TOTAL_S
-    "bench_calibrate": 110,
+    # (measured 2026-12-17 at load average 10: calibrate 112, fuse 113, icp 66, sim 28, io 12)
+    "bench_calibrate": 120,
     "bench_camera": 5,
     "bench_fuse": 150,
-    "bench_icp": 60,
-    "bench_io": 60,
+    "bench_icp": 70,
+    "bench_io": 30,
     "bench_live": 30,
-    "bench_mkv": 10,
-    "bench_record": 20,
-    "bench_sim": 30,
-    "bench_startup": 90,
+    "bench_mkv": 5,
+    "bench_record": 15,
+    "bench_sim": 35,
+    "bench_startup": 100,
 }
 QUICK: dict[str, dict[str, float]] = {  # the quick run's sizes (the full run's are the sections')
     # depth scenes at 1 frame/s for 20 s (rendering depth is ~0.17 s CPU a sensor-frame); the
@@ -155,7 +156,9 @@ def write_results() -> Path:
              "`python -m benchmarks.run [--full] NAME` re-runs one section. Figures are medians of "
              "repeated runs within one run of that section; the machines are shared and noisy, so "
              "compare ratios measured together. The target column is the issue's target; "
-             "\"met\" says whether this run's figure meets it.", ""]
+             "\"met\" says whether this run's figure meets it. The quick run is sized in "
+             "benchmarks/run.py (QUICK: its sizes; QUICK_BUDGET_S: each section's share of its "
+             "10 minutes, in CPU seconds).", ""]
     decisions = HERE / "DECISIONS.md"  # decisions taken on these figures, kept across runs
     if decisions.exists():
         parts += [decisions.read_text().rstrip(), ""]
