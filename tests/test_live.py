@@ -39,18 +39,34 @@ def test_a_replay_fused_live_matches_fuse_of_the_files(tmp_path):
     port = free_port()
     files_out = tmp_path / "files.jsonl"
     stats = tmp_path / "stats.json"
+    from kinfuse.transport.session import open_session
+
     with Procs() as procs:
         files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q")
         fuser, lines = procs.start_reading(
             "fuse", "--subscribe", "lab", "-e", EXTRINSICS, "-o", "-", "--listen",
-            endpoint(port), "--seconds", "5", "--max-wait-ms", "400", "--stats", stats)
+            endpoint(port), "--seconds", "5", "--max-wait-ms", "400", "--stats", stats,
+            "--publish-fused")
         assert wait_for(lambda: listening(port), 30)  # the publisher connects to the fuser
-        pub = procs.start("publish", *STREAMS, "--rig", "lab", "--speed", "2", "--connect",
-                          endpoint(port))
-        code, err = procs.wait(fuser, 60)
-        assert code == 0, err
+        with open_session(connect=[endpoint(port)]) as session:
+            published = []
+            sub = session.declare_subscriber("kinfuse/lab/fused", lambda s: published.append(
+                s.payload.to_bytes()))
+            pub = procs.start("publish", *STREAMS, "--rig", "lab", "--speed", "2", "--connect",
+                              endpoint(port))
+            assert wait_for(lambda: len(published) > 20, 60)
+            fused_header = [r.ok.payload.to_bytes() for r in
+                            session.get("kinfuse/lab/fused/header", timeout=5.0) if r.ok]
+            code, err = procs.wait(fuser, 60)
+            assert code == 0, err
+            sub.undeclare()
         procs.interrupt(pub)
         assert procs.wait(files, 120)[0] == 0
+    # --publish-fused: the same lines on kinfuse/lab/fused, the header answered as a query
+    assert fused_header and orjson.loads(fused_header[0]) == orjson.loads(lines[0][1])
+    stdout = [x.rstrip(b"\n") for _, x in lines[1:]]
+    first = stdout.index(published[0])  # joined a little late, may miss the very last one
+    assert published == stdout[first:first + len(published)]
     live = _frames(lines)
     header = orjson.loads(lines[0][1])
     assert header["kinfuse"] == "fused" and header["rig"] == "lab"
@@ -159,7 +175,8 @@ def test_a_late_subscriber_learns_the_header_by_query(tmp_path):
                                          "--stats", tmp_path / "stats.json")
         code, err = procs.wait(fuser, 40)
         assert code == 0, err
-        procs.interrupt(pub)
+        code, err = procs.interrupt(pub)
+        assert code == 130 and err.strip().splitlines()[-1] == "error: interrupted (SIGINT)", err
     assert len(out) > 20  # header line + ~45 instants
     s0 = json.loads((tmp_path / "stats.json").read_text())["sensors"]["sensor0"]
     assert s0["used"] > 20

@@ -147,6 +147,10 @@ def register(app: typer.Typer) -> None:
                                           "an instant this long after its first frame arrived "
                                           "even if a sensor has not reported it yet.",
                                           rich_help_panel=LIVE_PANEL),
+        foxglove: str = typer.Option(None, "--foxglove", metavar="[HOST:]PORT", help="Live: "
+                                     "also serve the fused scene to Foxglove (Open connection > "
+                                     "Foxglove WebSocket), on 127.0.0.1 unless HOST is given.",
+                                     rich_help_panel=LIVE_PANEL),
         publish_fused: bool = typer.Option(False, "--publish-fused", help="Live: also publish "
                                            "every fused frame on kinfuse/RIG/fused.",
                                            rich_help_panel=LIVE_PANEL),
@@ -173,13 +177,13 @@ def register(app: typer.Typer) -> None:
         if subscribe is not None:
             return _fuse_live(subscribe, streams, extrinsics, output, matcher, paper_exact, area,
                               min_distance, max_range, isolated, weights, seconds, max_wait_ms,
-                              publish_fused, listen, connect, stats,
+                              publish_fused, listen, connect, stats, foxglove,
                               given={"--rate": rate, "--reference": reference,
                                      "--time-offset": time_offset or None,
                                      "--follow": follow or None,
                                      "--with-inputs": with_inputs or None})
         for flag, value in (("--seconds", seconds), ("--publish-fused", publish_fused or None),
-                            ("--stats", stats),
+                            ("--stats", stats), ("--foxglove", foxglove),
                             ("--listen", listen or None), ("--connect", connect or None)):
             if value is not None:
                 raise UsageError(f"{flag} is for a live rig (--subscribe RIG)")
@@ -248,7 +252,7 @@ def _live_table(summary) -> Table:
 
 def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min_distance,
                max_range, isolated, weights, seconds, max_wait_ms, publish_fused, listen,
-               connect, stats, given):
+               connect, stats, foxglove, given):
     from kinfuse.cli import signals
     from kinfuse.fuse.live import fuse_live
 
@@ -257,6 +261,16 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
     for flag, value in given.items():
         if value is not None:
             raise UsageError(f"{flag} is for body stream files, not a live rig (--subscribe)")
+    sink_factory = None
+    if foxglove is not None:
+        from kinfuse.live.foxglove_live import FoxgloveLive, parse_address
+
+        host, port = parse_address(foxglove)
+
+        def sink_factory(sensor_to_world, joint_set):
+            server = FoxgloveLive(host, port, sensor_to_world, joint_set)
+            console.info(f"Foxglove: open connection {server.url} (3D panel: /fused/scene)")
+            return server
     with console.progress("fusing live") as update, signals.cooperative() as stop:
         summary = fuse_live(rig, extrinsics, output,
                             matcher=matcher or ("paper" if paper_exact else "tracked"),
@@ -265,7 +279,8 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
                             min_distance_mm=min_distance, max_range_mm=max_range or None,
                             isolated=isolated, weights=_parse_weights(weights),
                             paper_exact=paper_exact, stop=stop, progress=update,
-                            stats=None if stats is None else str(stats))
+                            stats=None if stats is None else str(stats),
+                            sink_factory=sink_factory)
     for w in summary.warnings:
         console.warn(w)
     if not console.state["quiet"]:

@@ -43,6 +43,7 @@ from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import frame_line
 from kinfuse.io.fused import header_record as fused_header_record
 from kinfuse.io.output import check_target
+from kinfuse.skeleton import K4ABT32
 from kinfuse.transport import keys, wire
 
 # A device clock steps by a frame period, a few after dropped frames; a step up to this is the
@@ -180,6 +181,9 @@ class LiveFuser:
         self.progress = progress
         self.sink_factory = sink_factory
         self.sink = None  # anything with send(FusedFrame) and close() (the Foxglove server)
+        self.sink_js = None
+        if sink_factory is not None:  # at once, so that a port in use fails at start
+            self._open_sink(K4ABT32)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.by_name: dict[str, _Sensor] = {}
         self.fusion = None
@@ -345,8 +349,10 @@ class LiveFuser:
                                    o["max_range_mm"], paper_exact=o["paper_exact"])
         header = {**self.fusion.header, "rig": self.rig, "clock": "fuser"}
         self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header)
-        if self.sink_factory is not None:
-            self.sink = self.sink_factory(self.extrinsics.sensor_to_world, js)
+        if self.sink is not None and self.sink_js is not js:  # the rig's joint set differs
+            self.sink.close()
+            self.sink = None
+            self._open_sink(js)
         if self.publish_fused:
             head = orjson_dumps(fused_header_record(js, self.sensors, **header))
             fkey = keys.fused_header_key(self.rig)
@@ -355,6 +361,10 @@ class LiveFuser:
             self.session.put(fkey, head)
             self._fused_pub = self.session.declare_publisher(keys.fused_key(self.rig),
                                                              express=True)
+
+    def _open_sink(self, js) -> None:
+        self.sink = self.sink_factory(self.extrinsics.sensor_to_world, js)
+        self.sink_js = js
 
     def _frame(self, s: _Sensor, payload: bytes, att, arrival: int) -> None:
         s.counts["received"] += 1
@@ -551,8 +561,9 @@ def fuse_live(rig: str, extrinsics, output="-", matcher: str = "tracked", listen
               stats=None) -> LiveSummary:
     """Fuse rig `rig` live into `output` (fused JSONL file, "-", or .mcap) until stop() or
     `seconds` after the first fused instant; `stats`: a JSON file for the figures of the run
-    (LiveSummary.as_dict). sink_factory(sensor_to_world, joint_set), when
-    given, makes a second consumer of every fused frame (.send(frame), .close())."""
+    (LiveSummary.as_dict). sink_factory(sensor_to_world, joint_set), when given, makes a second
+    consumer of every fused frame (.send(frame), .close(); `fuse --foxglove`'s server): at start
+    for k4abt32, again should the rig's first header say another joint set."""
     from kinfuse.fuse.filters import as_polygon, read_area
     from kinfuse.transport.session import open_session
 
@@ -574,17 +585,18 @@ def fuse_live(rig: str, extrinsics, output="-", matcher: str = "tracked", listen
                    min_distance_mm=min_distance_mm, max_range_mm=max_range_mm,
                    paper_exact=paper_exact)
     with open_session(listen, connect) as session:
-        fuser = LiveFuser(session, rig, extrinsics, output, options, max_wait_ms, seconds,
-                          publish_fused, stop, progress, sink_factory)
+        fuser = None
         try:
+            fuser = LiveFuser(session, rig, extrinsics, output, options, max_wait_ms, seconds,
+                              publish_fused, stop, progress, sink_factory)
             summary = fuser.run()
             if stats is not None:
                 write_stats(stats, summary)
             return summary
         except BaseException:
-            if fuser.writer is not None:
+            if fuser is not None and fuser.writer is not None:
                 fuser.writer.abandon()
             raise
         finally:
-            if fuser.sink is not None:
+            if fuser is not None and fuser.sink is not None:
                 fuser.sink.close()
