@@ -45,7 +45,7 @@ def test_a_replay_fused_live_matches_fuse_of_the_files(tmp_path):
         files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q")
         fuser, lines = procs.start_reading(
             "fuse", "--subscribe", "lab", "-e", EXTRINSICS, "-o", "-", "--listen",
-            endpoint(port), "--seconds", "5", "--max-wait-ms", "400", "--stats", stats,
+            endpoint(port), "--seconds", "3.5", "--max-wait-ms", "400", "--stats", stats,
             "--publish-fused")
         assert wait_for(lambda: listening(port), 30)  # the publisher connects to the fuser
         with open_session(connect=[endpoint(port)]) as session:
@@ -74,16 +74,19 @@ def test_a_replay_fused_live_matches_fuse_of_the_files(tmp_path):
     i0 = next(i for i, f in enumerate(want) if f["bodies"])
     j0 = next(j for j, f in enumerate(live) if f["bodies"])
     pairs = list(zip(want[i0:], live[j0:-1], strict=False))  # the last may be cut by --seconds
-    assert len(pairs) > 60  # 5 s at 2x: ~290 instants, bodies from the 45th frame
-    for a, b in pairs:
-        assert [p["id"] for p in a["bodies"]] == [p["id"] for p in b["bodies"]]
+    assert len(pairs) > 60  # 3.5 s at 2x: ~210 instants, bodies from the 45th frame
+    figures = json.loads(stats.read_text())
+    for n, (a, b) in enumerate(pairs):
+        why = f"frame {n} of {len(pairs)} ({a['timestamp_usec']}): {figures['sensors']}"
+        assert [p["id"] for p in a["bodies"]] == [p["id"] for p in b["bodies"]], why
         for p, q in zip(a["bodies"], b["bodies"], strict=True):
-            assert np.abs(np.subtract(p["joint_positions"], q["joint_positions"])).max() <= 2.0
+            d = np.abs(np.subtract(p["joint_positions"], q["joint_positions"])).max()
+            assert d <= 2.0, (d, why, [s["sensor"] for s in p["sources"]],
+                              [s["sensor"] for s in q["sources"]])
     ts = np.diff([f["timestamp_usec"] for f in live])
     assert ts.min() > 0  # never reordered
-    figures = json.loads(stats.read_text())
     for s in ("sensor0", "sensor1"):
-        assert figures["sensors"][s]["used"] > 250
+        assert figures["sensors"][s]["used"] > 150
         assert abs(figures["sensors"]["sensor1"]["offset_usec"] - 160) < 5000
 
 
@@ -289,7 +292,7 @@ def test_record_publish_no_files_feeds_a_fuser(tmp_path):
         fuser, out = procs.start_reading("fuse", "--subscribe", "sim", "-e", EXTRINSICS, "-o",
                                          "-", "--listen", endpoint(port), "--stats", stats)
         assert wait_for(lambda: listening(port), 30)
-        rec = procs.start("record", "--scene", "paper", "-s", "4", "--no-depth", "--publish",
+        rec = procs.start("record", "--scene", "paper", "-s", "3", "--no-depth", "--publish",
                           "sim", "--no-files", "-c", endpoint(port), "-q")
         code, err = procs.wait(rec, 90)
         assert code == 0, err

@@ -99,3 +99,17 @@ def test_latency_percentiles():
         h.add(v * 1000)
     assert h.percentile_ms(50) == pytest.approx(50, abs=1)
     assert h.percentile_ms(99) == pytest.approx(99, abs=1)
+
+
+def test_the_anchors_frames_keep_their_instants_when_its_offset_improves():
+    """Its first frames came 20 ms late (a busy start); a faster one lowers its offset by
+    20 ms, more than half a 30 ms period at 2x: it still lands on its own instant."""
+    est = OffsetEstimator(speed=2.0)
+    for i in range(8):
+        est.add(i * 33_333, 10**9 + i * 16_667 + 20_000)
+    g = InstantGrid(est.device_to_rig(7 * 33_333), 16_666.5, 33_333)
+    g.follow(est.value)
+    est.add(8 * 33_333, 10**9 + 8 * 16_667)  # on time
+    g.follow(est.value)
+    assert g.nearest(est.device_to_rig(8 * 33_333)) == 1
+    assert abs(g.time(1) - g.time(0) - 33_333) <= 1  # timestamps keep their grid

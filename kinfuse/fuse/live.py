@@ -184,12 +184,15 @@ class LiveFuser:
         self.sink_js = None
         if sink_factory is not None:  # at once, so that a port in use fails at start
             self._open_sink(K4ABT32)
-        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        # queue.Queue, not SimpleQueue: with CPython 3.11's SimpleQueue, get(timeout) interrupted
+        # by Ctrl-C went on waiting for good (seen in 2 runs of 5; none in 6 with Queue)
+        self.queue: queue.Queue = queue.Queue()
         self.by_name: dict[str, _Sensor] = {}
         self.fusion = None
         self.writer = None
         self.js = None
         self.grid: InstantGrid | None = None
+        self.grid_clock: OffsetEstimator | None = None  # the anchor's, while it keeps its clock
         self.pending: dict[int, _Instant] = {}
         self.emitted_k: int | None = None
         self.speed0_anchor: float | None = None
@@ -359,8 +362,11 @@ class LiveFuser:
             self._fused_header = self.session.declare_queryable(
                 fkey, lambda q: q.reply(fkey, head))
             self.session.put(fkey, head)
-            self._fused_pub = self.session.declare_publisher(keys.fused_key(self.rig),
-                                                             express=True)
+            import zenoh
+
+            self._fused_pub = self.session.declare_publisher(
+                keys.fused_key(self.rig), express=True,
+                congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _open_sink(self, js) -> None:
         self.sink = self.sink_factory(self.extrinsics.sensor_to_world, js)
@@ -423,6 +429,8 @@ class LiveFuser:
                 s.counts["warmup"] += 1
                 return
             self._admit(s)
+        if s.clock is self.grid_clock:
+            self.grid.follow(s.clock.value)
         k = self.grid.nearest(s.clock.device_to_rig(d))
         s.last_device = d
         if self.emitted_k is not None and k <= self.emitted_k:
@@ -455,6 +463,7 @@ class LiveFuser:
             period = period or 33_333.0
             self.grid = InstantGrid(s.clock.device_to_rig(s.warm[-1]), period,
                                     period * (s.clock.speed or 1.0))
+            self.grid_clock = s.clock
             self.summary.period_usec = self.grid.period_usec
             self.summary.anchor = s.name
         s.live = True

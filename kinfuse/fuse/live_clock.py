@@ -11,7 +11,9 @@ as possible) has no timing to learn from: the header's time_offset_usec keeps th
 one clock (a recording's), anchored once at the first arrival.
 
 The rig's instants are a grid of the first live sensor's frame period from its first mapped
-frame; a sensor's frame goes to the nearest instant. No hysteresis: the offset only improves
+frame, moving with that sensor's offset estimate while it lives on the same clock (so its frames
+keep their instants and the others snap by their offset relative to it: delays that the two
+share cancel); a sensor's frame goes to the nearest instant. No hysteresis: the offset only improves
 (a new minimum), and a sensor whose estimate was too late at its start must move back to the
 right instant at once; a sensor whose frames sit halfway between two instants (an
 unsynchronised rig) crosses over at most when its estimate moves, costing one frame.
@@ -77,12 +79,23 @@ class InstantGrid:
         self.origin_usec = float(origin_usec)
         self.period_usec = float(period_usec)
         self.step_usec = float(step_usec if step_usec is not None else period_usec)
+        # where instant 0 lies now on the fuser's clock: it moves with the anchor sensor's offset
+        # estimate (follow), so that the anchor's frames stay on their instants however that
+        # estimate improves and the others snap relative to it; the timestamps keep origin_usec
+        self.snap_origin_usec = self.origin_usec
+        self._anchor_base: float | None = None
 
     def time(self, k: int) -> int:
         return int(round(self.origin_usec + k * self.step_usec))
 
     def nearest(self, rig_usec: float) -> int:
-        return int(np.floor((rig_usec - self.origin_usec) / self.period_usec + 0.5))
+        return int(np.floor((rig_usec - self.snap_origin_usec) / self.period_usec + 0.5))
+
+    def follow(self, offset_usec: float) -> None:
+        """The anchor sensor's current offset estimate (its first call fixes the base)."""
+        if self._anchor_base is None:
+            self._anchor_base = offset_usec
+        self.snap_origin_usec = self.origin_usec + offset_usec - self._anchor_base
 
 
 def frame_period_usec(device_usec: list[int], speed: float) -> float | None:

@@ -34,10 +34,13 @@ class SensorPublisher:
         try:
             self._queryable = session.declare_queryable(self._header_key, self._answer)
             self._entities.append(self._queryable)
-            # express: each frame leaves at once instead of waiting for a batch to fill
+            # express: each frame leaves at once instead of waiting for a batch to fill; block:
+            # a frame is never dropped when the link's queue is full (Zenoh's default for puts
+            # drops them), it goes late, and the fuser counts it late: measured on a loaded
+            # 2-core machine, a fuser starved for 0.6 s otherwise lost frames of every sensor
             self._bodies = session.declare_publisher(
                 keys.bodies_key(self.rig, self.sensor), encoding=zenoh.Encoding.APPLICATION_JSON,
-                express=True)
+                express=True, congestion_control=zenoh.CongestionControl.BLOCK)
             self._entities.append(self._bodies)
             self._token = session.liveliness().declare_token(
                 keys.token_key(self.rig, self.sensor, self.publisher_id))
