@@ -23,11 +23,11 @@ import numpy as np
 
 from benchmarks.run import quick_size, simulated
 from kinfuse.calibrate import calibrate
-from kinfuse.calibrate.api import relative_to_reference
 from kinfuse.calibrate.bodies import SensorBodies
-from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+from kinfuse.calibrate.sources import SensorInput
 from kinfuse.camera import CameraCalibration
 from kinfuse.geometry import invert_transform, transform_error
+from tests.support import ArrayDepthSource, relative_to_reference
 
 
 def _inputs(sim, depth: bool) -> list[SensorInput]:
@@ -132,7 +132,7 @@ def _uses_the_covisible_person(result, sim) -> bool:
     both sensors see) rather than exercise2's bystander (the scene's last person), whom only
     sensor0 sees."""
     from kinfuse.calibrate.bodies import SensorBodies
-    from kinfuse.record.sim.simulate import truth_in_sensor
+    from tests.support import truth_in_sensor
 
     ref = result.reference
     used = {p[1] for row in result.pairs for p in row.get("body_pairs", [])}

@@ -40,8 +40,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import orjson
-
 from benchmarks.run import quick_size
 
 QUALITY_BARS = [
@@ -58,27 +56,13 @@ QUALITY_BARS = [
 
 
 def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
-    """Seconds to parse every input line and write every output line with orjson only."""
-    with open(fused, "rb") as f:
-        header = f.readline()
-        records = [orjson.loads(line) for line in f]
-    files = [open(p, "rb") for p in inputs]
+    """CPU seconds to parse every input line and write every output line with orjson only."""
+    from benchmarks.orjson_loop import load_fused, parse_and_write
+
+    header, records = load_fused(fused)
     t0 = time.process_time()
-    with open(out, "wb") as o:
-        o.write(header)
-        for f in files:
-            f.readline()
-        for rec in records:
-            for f in files:
-                line = f.readline()
-                if line:
-                    orjson.loads(line)
-            o.write(orjson.dumps(rec) + b"\n")
-            o.flush()
-    elapsed = time.process_time() - t0
-    for f in files:
-        f.close()
-    return elapsed
+    parse_and_write(inputs, header, records, out)
+    return time.process_time() - t0
 
 
 def _stages(inputs: list[Path], fused: Path, out: Path) -> tuple[float, float]:

@@ -39,25 +39,7 @@ BASELINE = [sys.executable, "-c", "import numpy, typer, orjson"]
 STARTUP_TARGETS = {"--help": 2.0, "--version": 2.0, "fuse, 3 frames": 3.0,
                    "inspect, 3-frame body stream": 3.0}
 
-_LOOP = """
-import sys, orjson
-inputs, fused, out = sys.argv[1:-2], sys.argv[-2], sys.argv[-1]
-with open(fused, "rb") as f:
-    header = f.readline()
-    records = [orjson.loads(line) for line in f]
-files = [open(p, "rb") for p in inputs]
-with open(out, "wb") as o:
-    o.write(header)
-    for f in files:
-        f.readline()
-    for rec in records:
-        for f in files:
-            line = f.readline()
-            if line:
-                orjson.loads(line)
-        o.write(orjson.dumps(rec) + b"\\n")
-        o.flush()
-"""
+LOOP = ROOT / "benchmarks" / "orjson_loop.py"  # the orjson parse+write baseline
 
 
 _PYCACHE = {"dir": None}  # where the warm runs keep bytecode (set by run)
@@ -253,7 +235,7 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
                                   tmp / "dumps.fused.jsonl"),
             "own": kinfuse("--quiet", "fuse", *own, "-e", extrinsics, "-o", fused)}
     wall(cmds["own"])  # the fused output the loop writes
-    cmds["orjson loop"] = [sys.executable, "-c", _LOOP, *map(str, dumps), str(fused),
+    cmds["orjson loop"] = [sys.executable, str(LOOP), *map(str, dumps), str(fused),
                            str(tmp / "loop.jsonl")]
     med = medians(cmds, repeats)
     frames = sum(1 for _ in open(fused, "rb")) - 1

@@ -118,20 +118,6 @@ def quat_slerp(a: np.ndarray, b: np.ndarray, t) -> np.ndarray:
     return quat_normalize(wa * a + wb * b)
 
 
-def quat_weighted_mean(q: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted mean of quaternions over axis 0: sign-aligned to the heaviest, then normalised.
-
-    q: (K, ..., 4), weights: (K, ...). Always a valid rotation; where every weight is 0 the
-    first quaternion is returned. For rotations within ~30 degrees this is within 0.1 degree of
-    the eigenvector (chordal) mean, at a fraction of the cost.
-    """
-    heaviest = np.take_along_axis(q, np.argmax(weights, axis=0)[None, ..., None], axis=0)[0]
-    sign = np.where(np.sum(q * heaviest, axis=-1) < 0, -1.0, 1.0)
-    acc = np.sum(q * (sign * weights)[..., None], axis=0)
-    acc = np.where(np.sum(weights, axis=0)[..., None] > 0, acc, q[0])
-    return quat_normalize(acc)
-
-
 # --- rigid alignment and rotation averaging ------------------------------------------------------
 
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from support import relative_to_reference
 from test_calibrate_synth import (
     BodyFrame,
     J,
@@ -15,7 +16,6 @@ from test_calibrate_synth import (
 )
 
 from kinfuse.calibrate import calibrate, graph
-from kinfuse.calibrate.api import relative_to_reference
 from kinfuse.calibrate.associate import associate
 from kinfuse.calibrate.average import estimate_skeleton_average
 from kinfuse.calibrate.bodies import SensorBodies, interpolate_track

@@ -252,11 +252,12 @@ def test_manual_poses_are_checked_before_writing(tmp_path):
 
 
 def test_checkerboard_refuses_a_sensor_bumped_between_views():
+    from support import ArrayDepthSource
     from test_calibrate_icp import _board_image, _pinhole
     from test_calibrate_synth import look_at
 
     from kinfuse.calibrate.bodies import SensorBodies
-    from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+    from kinfuse.calibrate.sources import SensorInput
 
     intr = _pinhole()
     board = look_at((0, 0, 1200), (0, -1000, 1200))
@@ -275,10 +276,12 @@ def test_checkerboard_refuses_a_sensor_bumped_between_views():
 
 
 def test_a_second_person_in_one_view_is_never_the_reference_person():
+    from support import truth_in_sensor
+
     from kinfuse.calibrate.bodies import SensorBodies
     from kinfuse.calibrate.sources import SensorInput
     from kinfuse.geometry import invert_transform
-    from kinfuse.record.sim.simulate import simulate, truth_in_sensor
+    from kinfuse.record.sim.simulate import simulate
 
     sim = simulate("exercise2", seed=2, depth=False, seconds=10.0)
     inputs = [SensorInput(s.id, SensorBodies.from_frames(s.id, s.joint_set, sim.bodies(s.id)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from support import relative_to_reference
 from test_calibrate_synth import (
     depth_intrinsics,
     look_at,
@@ -15,7 +16,7 @@ from test_calibrate_synth import (
 )
 
 from kinfuse.calibrate import calibrate
-from kinfuse.calibrate.api import AUTO_DEPTH_METHOD, relative_to_reference
+from kinfuse.calibrate.api import AUTO_DEPTH_METHOD
 from kinfuse.calibrate.clouds import static_depth, trim_depth_edges
 from kinfuse.calibrate.planes import align_floors, refine_planes
 from kinfuse.errors import CalibrationError, FormatError, UsageError
@@ -325,8 +326,10 @@ def _board_image(intr, camera_to_world, board_to_world, board=(7, 5), square=60.
 
 
 def test_checkerboard_recovers_the_relative_pose():
+    from support import ArrayDepthSource
+
     from kinfuse.calibrate.bodies import SensorBodies
-    from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+    from kinfuse.calibrate.sources import SensorInput
     from kinfuse.skeleton import K4ABT32
 
     intr = _pinhole()

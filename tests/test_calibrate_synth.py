@@ -231,8 +231,10 @@ def sensor_inputs(session, poses, depth_every=15, noise_mm=1.5, with_depth=True,
                   boxes=BOXES_MM, person=True):
     """SensorInput objects with bodies and ray-cast depth (2 fps) for every synthetic sensor;
     `boxes` and `person` choose what stands in the depth besides the floor."""
+    from support import ArrayDepthSource
+
     from kinfuse.calibrate.bodies import SensorBodies
-    from kinfuse.calibrate.sources import ArrayDepthSource, SensorInput
+    from kinfuse.calibrate.sources import SensorInput
     from kinfuse.skeleton import BodyFrame
 
     rng = np.random.default_rng(seed)

@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 from synthetic import rest_pose
 
-from kinfuse.fuse.flip import FlipDetector, seen_from_behind
+from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.pipeline import fuse_instant
+from kinfuse.fuse.sides import facing_sensor_cos
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import K4ABT32
 
@@ -58,6 +59,11 @@ def _run(m: TrackedMatcher, frames, face_conf=None):
 def _left_hip_x(frame_out) -> float:
     (pos,) = frame_out.values()
     return float(pos[HIP_LEFT, 0] - pos[K4ABT32.pelvis_index, 0])
+
+
+def seen_from_behind(pos_mm, sensor_mm, up, joint_set):
+    """Bodies whose labelling faces away from their sensor (mirror_model's test)."""
+    return facing_sensor_cos(pos_mm, sensor_mm, up, joint_set) < -0.5
 
 
 def test_seen_from_behind_is_about_the_labelling_and_the_sensor():

@@ -17,7 +17,6 @@ from kinfuse.geometry import (
     quat_normalize,
     quat_slerp,
     quat_to_matrix,
-    quat_weighted_mean,
     rotation_angle_deg,
     rotation_chordal_mean,
     transform_error,
@@ -101,26 +100,6 @@ def test_slerp_endpoints_and_midpoint(rng):
     np.testing.assert_allclose(np.linalg.norm(mid, axis=-1), 1.0)
     near = quat_normalize(a + 1e-9)  # the small-angle branch
     np.testing.assert_allclose(quat_slerp(a, near, 0.3), a, atol=1e-8)
-
-
-def test_weighted_quaternion_mean(rng):
-    q = axis_angle([1, 2, 3], 40)
-    np.testing.assert_allclose(quat_weighted_mean(np.stack([q, -q]), np.ones(2)), q,
-                               atol=1e-12)  # sign-flipped copies do not cancel out
-    other = axis_angle([0, 0, 1], 150)
-    np.testing.assert_allclose(quat_weighted_mean(np.stack([q, other]), np.array([1.0, 0.0])), q)
-    np.testing.assert_allclose(quat_weighted_mean(np.stack([other, q]), np.zeros(2)), other)
-    # rotations within ~30 degrees: within 0.1 degree of the chordal mean
-    qs = quat_normalize(q + rng.normal(0, 0.12, (8, 4)))
-    w = rng.uniform(0.2, 1.0, 8)
-    mean = quat_weighted_mean(qs, w)
-    chordal = matrix_to_quat(rotation_chordal_mean(quat_to_matrix(qs), w))
-    assert angle_between(mean, chordal) < 0.1
-    # vectorised over joints: (K, N, J, 4) with weights (K, N, J)
-    many = np.broadcast_to(qs[:, None, None, :], (8, 2, 5, 4))
-    out = quat_weighted_mean(many, np.broadcast_to(w[:, None, None], (8, 2, 5)))
-    assert out.shape == (2, 5, 4)
-    np.testing.assert_allclose(out[1, 3], mean, atol=1e-12)
 
 
 def test_chordal_mean_of_symmetric_rotations(rng):

@@ -399,9 +399,3 @@ def _skeleton_samples(bodies, corrs, reference: str, n: int = 6) -> dict[str, np
         if ok.any():
             out[name] = b.positions_mm[r[k[ok]]]
     return out
-
-
-def relative_to_reference(result: CalibrationResult, sensor: str) -> np.ndarray:
-    """reference <- sensor from a result (handy for comparing against ground truth)."""
-    ext = result.extrinsics
-    return invert_transform(ext.pose(result.reference)) @ ext.pose(sensor)

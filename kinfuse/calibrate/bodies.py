@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kinfuse.geometry import quat_slerp
-from kinfuse.skeleton import BodyFrame, JointSet
+from kinfuse.skeleton import JointSet
 
 MAX_GAP_USEC = 50_000  # farther than this from a sample of the other sensor: no interpolation
 
@@ -80,13 +80,6 @@ class SensorBodies:
                   int(time_offset_usec))
         out.non_finite = int(bad.sum())
         return out
-
-
-def frames_of(bodies: SensorBodies, t_usec: int) -> BodyFrame:
-    """The bodies at one exact timestamp as a BodyFrame (for tests and plots)."""
-    m = bodies.t_usec == t_usec
-    return BodyFrame(int(t_usec), 0, bodies.body_id[m], bodies.positions_mm[m],
-                     bodies.quat_wxyz[m].astype(float), bodies.confidence[m])
 
 
 def interpolate_track(bodies: SensorBodies, rows: slice, t_query: np.ndarray,

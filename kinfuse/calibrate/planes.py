@@ -481,12 +481,6 @@ class PlanesResult:
     person_points: int = 0  # points of people seen by both at once that were used
 
 
-def floor_plane(points: np.ndarray, up_hint: np.ndarray):
-    """(unit up normal, d) of the floor in a sensor's static depth, or None."""
-    obs = floor_observation("", points, up_hint)
-    return None if obs is None else (obs.normal, obs.d_mm)
-
-
 def floor_observation(sensor: str, points: np.ndarray, up_hint: np.ndarray):
     """The floor plane of a sensor's static depth with its uncertainty (a pose-graph floor
     factor, graph.FloorObservation), or None."""

@@ -121,27 +121,6 @@ class McapDepthSource(DepthSource):
                 yield t + self.time_offset_usec, d
 
 
-class ArrayDepthSource(DepthSource):
-    """In-memory depth (simulator captures, tests)."""
-
-    def __init__(self, sensor: str, frames: list, intrinsics, gravity_down=None,
-                 path: str = "<memory>", ir: list | None = None):
-        self.sensor, self.path = sensor, path
-        self._frames, self._intr, self._g, self._ir = frames, intrinsics, gravity_down, ir or []
-
-    def ir_frames(self):
-        yield from self._ir
-
-    def intrinsics(self):
-        return self._intr
-
-    def frames(self):
-        yield from self._frames
-
-    def gravity_down(self):
-        return None if self._g is None else np.asarray(self._g, dtype=float)
-
-
 @dataclass
 class SensorInput:
     """Everything given for one sensor."""

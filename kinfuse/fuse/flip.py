@@ -168,13 +168,6 @@ def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_
     return turned, np.array(settled, bool)
 
 
-def seen_from_behind(pos_mm: np.ndarray, sensor_mm: np.ndarray, up: np.ndarray,
-                     joint_set: JointSet, cos_max: float = -0.5) -> np.ndarray:
-    """(N,) bodies whose labelling faces away from their sensors (N, 3): seen from behind and
-    reported so (see kinfuse.fuse.sides.facing_sensor_cos)."""
-    return facing_sensor_cos(pos_mm, sensor_mm, up, joint_set) < cos_max
-
-
 def face_flips(obs: Observations, members: np.ndarray, up: np.ndarray, joint_set: JointSet,
                cos_max: float = -0.5, cos_min: float = 0.5) -> np.ndarray:
     """(P, S) per member: 1 where its face and its labelled torso point opposite ways (its

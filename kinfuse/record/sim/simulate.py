@@ -5,8 +5,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from kinfuse.io.extrinsics import Extrinsics
 from kinfuse.io.truth import TruthFrame
 from kinfuse.record.backend import Capture, SensorSpec
@@ -55,10 +53,3 @@ def simulate(scene: str = "paper", seed: int = 0, *, progress: Callable | None =
             progress(k + 1, backend.n_frames)
     return Simulation(list(backend.sensors), captures, truth, backend.extrinsics(),
                       backend.session_info(), backend)
-
-
-def truth_in_sensor(sim: Simulation, sensor: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
-    """(person ids (P,), true joints (P, J, 3)) of master frame `frame` in `sensor`'s frame."""
-    T = np.linalg.inv(sim.extrinsics.pose(sensor))
-    t = sim.truth[frame]
-    return t.person_ids, t.positions_mm @ T[:3, :3].T + T[:3, 3]
