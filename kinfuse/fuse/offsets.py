@@ -8,7 +8,9 @@ two, over features that do not change when a tracker swaps left and right (midli
 the midpoints of each left/right pair: real trackers mirror people seen from behind, DESIGN.md).
 The lag that minimises the pooled cost of the pairs that look like one person, refined to
 2 ms, is the sensor's offset error; the estimate is trusted only where the cost curve has
-a clear minimum (someone standing still gives a flat curve and no estimate).
+a clear minimum (someone standing still gives a flat curve and no estimate). It reads a
+bounded sample, the streams' first 20 s (longer only while the motion cannot tell yet; see
+SAMPLE_USEC), and keeps those frames for fusing, so every input is parsed once.
 
 Real behaviour relied on: hardware-synchronised Azure Kinects share a clock up to a constant
 offset (the header's, or --time-offset), so one lag per sensor explains the whole recording; a
@@ -22,6 +24,7 @@ body tracks have gaps, id restarts and 3-D multi-joint samples, so the cost is c
 
 from __future__ import annotations
 
+import collections
 import warnings
 from dataclasses import dataclass
 
@@ -30,13 +33,27 @@ import numpy as np
 from kinfuse.errors import FormatError
 from kinfuse.skeleton import Confidence, JointSet
 
-DEFAULT_WINDOW_USEC = 30_000_000  # the first 30 s of each stream: enough motion, little reading
+# The sample the estimate reads: the first SAMPLE_USEC of each stream, doubled while the motion
+# cannot tell the offset yet, up to MAX_SAMPLE_USEC; the frames read are kept for fusing
+# (Lookahead), so no input is parsed twice. Real behaviour relied on: the lag search needs track
+# pairs that overlap MIN_OVERLAP (2 s) at every lag up to DEFAULT_MAX_LAG_USEC (3 s), and the
+# minimum must rest on several movements, not one: people in a tracked room walk a few steps
+# before turning and repeat an exercise every 2-4 s, so 20 s holds several of either per pair.
+# Where the first seconds hold nobody two sensors see, or only people standing still (a
+# session's start: people walk in and wait), the sample grows until someone moves in view of
+# two sensors; nobody doing so for two minutes gives no estimate from motion at any length.
+SAMPLE_USEC = 20_000_000
+MAX_SAMPLE_USEC = 120_000_000
 DEFAULT_MAX_LAG_USEC = 3_000_000  # offsets beyond 3 s are not a wrong constant, they are a bug
 MIN_OVERLAP = 60  # samples (2 s at 30 Hz) a track pair must share to be compared
 PAIR_GATE_MM = 250.0  # one person in two calibrated sensors: midline features this close
 SMOOTH_SAMPLES = 5  # 1/6 s at 30 Hz: keeps squats and steps, drops per-frame tracker noise
 CLIP_MM = 500.0  # per-instant distances are clipped: one bad instant cannot dominate
 MIN_CONTRAST_MM = 15.0  # the cost at the best lag must be this far below the typical lag's
+# A sample stops growing once every sensor's best lag stands out this clearly (twice the least
+# contrast trusted at all): a margin against a short sample's noise deciding the minimum.
+CONFIDENT_CONTRAST_MM = 2 * MIN_CONTRAST_MM
+CONFIDENT_PAIRS = 2  # ... from two track pairs at least: one pair can be two people who met
 
 
 @dataclass
@@ -92,7 +109,7 @@ class TrackRecorder:
     sensor's first `window_usec` of frames."""
 
     def __init__(self, joint_set: JointSet, sensor_to_world: np.ndarray,
-                 window_usec: int = DEFAULT_WINDOW_USEC):
+                 window_usec: int = SAMPLE_USEC):
         self.a, self.b = mirror_free_features(joint_set)
         T = np.asarray(sensor_to_world, float)
         self.R, self.t = T[:3, :3], T[:3, 3]
@@ -187,9 +204,9 @@ def _rough_min(ref, other, lags: np.ndarray, max_gap_usec: float) -> float:
     instant) over the lags, all lags at once: a cheap test of whether they can be one person."""
     tr, Xr = ref
     to, Xo = other
-    cr = np.nanmean(Xr[::10], axis=1, keepdims=True) if Xr.size else Xr
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: nothing confident
+        cr = np.nanmean(Xr[::10], axis=1, keepdims=True) if Xr.size else Xr
         co = np.nanmean(Xo, axis=1, keepdims=True)
         Y = _resample(to, co, tr[::10][None] - lags[:, None], max_gap_usec)  # (L, n, 1, 3)
         d = np.sqrt(((cr[None] - Y) ** 2).sum(-1))[..., 0]  # (L, n)
@@ -279,31 +296,114 @@ def estimate_offsets(recorders: dict[str, TrackRecorder], given: dict[str, int],
     return out
 
 
+class Lookahead:
+    """A body stream whose first frames are read ahead (by the offset estimate) and kept, then
+    iterated from its first frame again: the file is read and parsed once. A reader's error
+    while reading ahead is raised again where it happened, after the frames before it."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.info = stream.info
+        self._it = iter(stream)
+        self._kept: collections.deque = collections.deque()
+        self._error: Exception | None = None
+        self._done = False
+
+    def read(self):
+        """The next frame (kept for the iteration), or None at the end or at damage."""
+        if self._done:
+            return None
+        try:
+            frame = next(self._it)
+        except StopIteration:
+            self._done = True
+            return None
+        except FormatError as e:  # the frames before still count; fusing reports the damage
+            self._done, self._error = True, e
+            return None
+        self._kept.append(frame)
+        return frame
+
+    def __iter__(self):
+        kept = self._kept
+        while kept:
+            yield kept.popleft()
+        if self._error is not None:
+            raise self._error
+        if not self._done:
+            yield from self._it
+
+
 def measure_offsets(streams, sensor_to_world: dict, given: dict[str, int], reference: str,
-                    window_usec: int = DEFAULT_WINDOW_USEC,
+                    sample_usec: int = SAMPLE_USEC, max_sample_usec: int = MAX_SAMPLE_USEC,
                     max_lag_usec: float = DEFAULT_MAX_LAG_USEC) -> dict[str, OffsetEstimate]:
-    """Read the first `window_usec` of each (freshly opened) body stream, on the master clock
-    with the `given` offsets, and estimate every sensor's offset error against `reference`."""
+    """Estimate every sensor's offset error against `reference` from the first `sample_usec`
+    of each body stream (Lookahead, or any fresh stream), on the master clock with the `given`
+    offsets; the sample doubles, up to `max_sample_usec`, until every estimate is confident
+    (CONFIDENT_CONTRAST_MM) or the streams end."""
+    readers = []
     recorders: dict[str, TrackRecorder] = {}
-    period = None
     for stream in streams:
         info = stream.info
         rec = recorders[info.sensor] = TrackRecorder(info.joint_set,
-                                                     sensor_to_world[info.sensor], window_usec)
-        off = int(given.get(info.sensor, 0))
-        step = 1e6 / info.rate_hz
-        first = last = None
+                                                     sensor_to_world[info.sensor], sample_usec)
+        it = stream.read if isinstance(stream, Lookahead) else _reader(stream)
+        readers.append(_Sampler(rec, it, int(given.get(info.sensor, 0)), info))
+    window = sample_usec
+    while True:
+        for r in readers:
+            r.fill(window)
+        ref = next(r for r in readers if r.info.sensor == reference)
+        period = ((ref.last - ref.first) / (ref.rec.frames - 1) if ref.rec.frames > 1
+                  else 1e6 / 30.0)
+        if not period > 0:
+            period = 1e6 / 30.0
+        estimates = estimate_offsets(recorders, given, reference, period, max_lag_usec)
+        confident = all(e.error_usec is not None and e.contrast_mm >= CONFIDENT_CONTRAST_MM
+                        and e.pairs >= CONFIDENT_PAIRS
+                        for s, e in estimates.items() if s != reference)
+        if confident or window >= max_sample_usec or all(r.ended for r in readers):
+            return estimates
+        window = min(2 * window, max_sample_usec)
+
+
+def _reader(stream):
+    it = iter(stream)
+
+    def read():
         try:
-            for i, f in enumerate(stream):
-                t = (int(f.timestamp_usec) if info.has_timestamps else int(round(i * step))) + off
-                if not rec.add(t, f.ids, f.positions_mm, f.confidence):
-                    break
-                first = t if first is None else first
-                last = t
+            return next(it, None)
         except FormatError:
-            pass  # the frames before the damage still count; fusing reports the damage itself
-        if info.sensor == reference and rec.frames > 1:
-            period = (last - first) / (rec.frames - 1)
-    if period is None or not period > 0:
-        period = 1e6 / 30.0
-    return estimate_offsets(recorders, given, reference, period, max_lag_usec)
+            return None
+    return read
+
+
+class _Sampler:
+    """Feeds one stream's frames, on the master clock, to its TrackRecorder up to a window."""
+
+    def __init__(self, rec: TrackRecorder, read, offset_usec: int, info):
+        self.rec, self.read, self.offset, self.info = rec, read, offset_usec, info
+        self.step = 1e6 / info.rate_hz
+        self.index = 0
+        self.pending = None  # the first frame past the window so far: (t, frame)
+        self.ended = False
+        self.first = self.last = None
+
+    def fill(self, window_usec: int) -> None:
+        self.rec.window_usec = window_usec
+        while not self.ended:
+            if self.pending is None:
+                f = self.read()
+                if f is None:
+                    self.ended = True
+                    return
+                t = (int(f.timestamp_usec) if self.info.has_timestamps
+                     else int(round(self.index * self.step))) + self.offset
+                self.index += 1
+                self.pending = (t, f)
+            t, f = self.pending
+            if not self.rec.add(t, f.ids, f.positions_mm, f.confidence):
+                return  # past the window: kept for a longer one
+            self.pending = None
+            self.first = t if self.first is None else self.first
+            self.last = t

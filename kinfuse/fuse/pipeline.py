@@ -21,7 +21,7 @@ from kinfuse.fuse.limbs import limb_chains
 from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
-from kinfuse.fuse.offsets import measure_offsets
+from kinfuse.fuse.offsets import Lookahead, measure_offsets
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
@@ -235,11 +235,11 @@ def fuse_streams(
                                 f"{opened[0].info.path} ({js.name}); fuse streams of one joint set")
         if reference is not None and reference not in sensors:
             raise UsageError(f"reference sensor {reference!r} is not among {', '.join(sensors)}")
-        offsets = _time_offsets(streams, opened, extrinsics, time_offsets, reference or sensors[0],
-                                follow, check_time, summary)
+        offsets, sources = _time_offsets(opened, extrinsics, time_offsets,
+                                         reference or sensors[0], follow, check_time, summary)
         timelines = [SensorTimeline(s, offsets[s.info.sensor], max_gap_usec=int(max_gap_ms * 1000),
                                     max_jump_usec=int(max_jump_s * 1e6))
-                     for s in opened]
+                     for s in sources]
         fusion = build_fusion(extrinsics, sensors, js, matcher, isolated, weights, area,
                               min_distance_mm, max_range_mm, min_confident_joints,
                               matcher_options, paper_exact)
@@ -257,11 +257,13 @@ def fuse_streams(
     return summary
 
 
-def _time_offsets(paths, opened, extrinsics, requested: dict, reference: str, follow: bool,
-                  check: bool, summary: FuseSummary) -> dict[str, int]:
+def _time_offsets(opened, extrinsics, requested: dict, reference: str, follow: bool,
+                  check: bool, summary: FuseSummary):
     """Each sensor's offset to use: --time-offset, else its header's; "auto" takes the estimate
-    from the people's motion. Estimates (files only: they are read twice) go into the summary,
-    with a warning where the offset used is more than a frame away from one."""
+    from the people's motion. Estimates (not with --follow: they read the streams' first
+    seconds ahead) go into the summary, with a warning where the offset used is more than a
+    frame away from one. Returns the offsets and the streams to fuse (the frames read ahead
+    kept in them, kinfuse.fuse.offsets.Lookahead: every input is parsed once)."""
     every = requested.get("*")
     given = {s.info.sensor: s.info.time_offset_usec for s in opened}
     auto = set()
@@ -272,16 +274,13 @@ def _time_offsets(paths, opened, extrinsics, requested: dict, reference: str, fo
         elif v is not None:
             given[sensor] = int(v)
     auto.discard(reference)  # the reference's clock is the master clock
-    rereadable = not follow and all(
-        str(p[0] if isinstance(p, tuple) else p) != "-" for p in paths)
-    if auto and not rereadable:
-        raise UsageError("--time-offset auto needs body stream files (not stdin or --follow): "
-                         "they are read twice")
-    if not (check or auto) or not rereadable or len(given) < 2:
-        return given
-    with contextlib.ExitStack() as stack:
-        estimates = measure_offsets(_open_streams(paths, stack, False),
-                                    extrinsics.sensor_to_world, given, reference)
+    if auto and follow:
+        raise UsageError("--time-offset auto needs the streams' first seconds ahead of fusing "
+                         "(not --follow): pass the offsets instead")
+    if not (check or auto) or follow or len(given) < 2:
+        return given, opened
+    sources = [Lookahead(s) for s in opened]
+    estimates = measure_offsets(sources, extrinsics.sensor_to_world, given, reference)
     frame_usec = 1e6 / max(opened[0].info.rate_hz, 1.0)
     for sensor, est in estimates.items():
         used = given[sensor]
@@ -299,7 +298,7 @@ def _time_offsets(paths, opened, extrinsics, requested: dict, reference: str, fo
                 f"offset, or pass --time-offset {sensor}={est.estimated_usec} or auto")
         given[sensor] = used
         summary.time_offsets[sensor] = dict(est.as_dict(), used_usec=used, auto=sensor in auto)
-    return given
+    return given, sources
 
 
 def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):

@@ -57,16 +57,25 @@ def side_joints(joint_set: JointSet) -> dict:
 
 def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
     """v (..., 3) with its component along up removed, normalised (zero where it vanishes)."""
+    # Called for every body of every instant, several times: few numpy calls (np.add.reduce
+    # is what .sum() runs, without its Python wrapper), the same arithmetic as the plain form.
     h = v - (v @ up)[..., None] * up
-    n = np.sqrt(np.square(h).sum(-1, keepdims=True))  # np.linalg.norm's sum, fewer calls
-    return np.where(n > 1e-9, h / np.maximum(n, 1e-9), 0.0)
+    n = np.sqrt(_sum(h * h, -1, keepdims=True))
+    big = n > 1e-9
+    h /= np.maximum(n, 1e-9)
+    return h if big.all() else np.where(big, h, 0.0)
+
+
+_sum = np.add.reduce
 
 
 def torso_facing(pos_mm: np.ndarray, up: np.ndarray, joint_set: JointSet) -> np.ndarray:
     """(N, 3) horizontal unit directions bodies (N, J, 3) face as labelled: the right-to-left
     axis (hips and shoulders) crossed with up."""
     j = side_joints(joint_set)
-    lr = (pos_mm[:, j["left"]] - pos_mm[:, j["right"]]).sum(1)
+    lr = pos_mm.take(j["left"], 1)
+    lr -= pos_mm.take(j["right"], 1)
+    lr = lr[:, 0] + lr[:, 1] if lr.shape[1] == 2 else _sum(lr, 1)  # hip + shoulder
     return _horizontal(_cross(lr, up), up)
 
 
@@ -77,6 +86,7 @@ def _cross(v: np.ndarray, up: np.ndarray) -> np.ndarray:
 
 
 _YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
+_LOW = int(Confidence.LOW)
 
 
 def face_forward(pos_mm: np.ndarray, conf: np.ndarray, up: np.ndarray,
@@ -88,20 +98,21 @@ def face_forward(pos_mm: np.ndarray, conf: np.ndarray, up: np.ndarray,
     if not j["has_face"]:
         return np.zeros((N, 3)), np.zeros(N, bool)
     nose = pos_mm[:, j["nose"][0]]
-    ok = conf[:, j["nose"][0]] >= Confidence.LOW
+    ok = conf[:, j["nose"][0]] >= _LOW
     if len(j["ears"]) == 2:
-        back = pos_mm[:, j["ears"]].mean(1)
-        ears_ok = (conf[:, j["ears"]] >= Confidence.LOW).all(1)
+        e0, e1 = j["ears"].tolist()
+        back = (pos_mm[:, e0] + pos_mm[:, e1]) / 2  # their mean, as np.mean computes it
+        ears_ok = (conf[:, e0] >= _LOW) & (conf[:, e1] >= _LOW)
         if len(j["head"]):
             head = pos_mm[:, j["head"][0]]
             back = np.where(ears_ok[:, None], back, head)
-            ears_ok |= conf[:, j["head"][0]] >= Confidence.LOW
+            ears_ok |= conf[:, j["head"][0]] >= _LOW
         ok &= ears_ok
     else:
         back = pos_mm[:, j["head"][0]]
-        ok &= conf[:, j["head"][0]] >= Confidence.LOW
+        ok &= conf[:, j["head"][0]] >= _LOW
     f = _horizontal(nose - back, up)
-    ok &= np.abs(f).sum(1) > 0
+    ok &= _sum(np.abs(f), 1) > 0
     return f, ok
 
 
@@ -110,8 +121,9 @@ def face_torso_cos(pos_mm: np.ndarray, conf: np.ndarray, up: np.ndarray,
     """(N,) cosine between where the face points and where the torso faces as labelled; NaN
     without face evidence. Near -1: the lateral labels are swapped."""
     f, ok = face_forward(pos_mm, conf, up, joint_set)
-    c = (f * torso_facing(pos_mm, up, joint_set)).sum(1)
-    return np.where(ok, c, np.nan)
+    f *= torso_facing(pos_mm, up, joint_set)
+    c = _sum(f, 1)
+    return c if ok.all() else np.where(ok, c, np.nan)
 
 
 def facing_sensor_cos(pos_mm: np.ndarray, sensor_mm: np.ndarray, up: np.ndarray,
@@ -121,4 +133,5 @@ def facing_sensor_cos(pos_mm: np.ndarray, sensor_mm: np.ndarray, up: np.ndarray,
     labelled facing away (negative) was seen from behind and labelled right."""
     j = side_joints(joint_set)
     to_sensor = _horizontal(sensor_mm - pos_mm[:, j["pelvis"]], up)
-    return (torso_facing(pos_mm, up, joint_set) * to_sensor).sum(1)
+    to_sensor *= torso_facing(pos_mm, up, joint_set)
+    return _sum(to_sensor, 1)
