@@ -77,6 +77,7 @@ def _plan(chains: list[np.ndarray]):
 
 
 _PLANS: dict[tuple, tuple | None] = {}
+_sum = np.add.reduce  # what .sum() runs, without its Python wrapper (called every instant)
 
 
 def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: list[np.ndarray],
@@ -116,12 +117,13 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
             if not keep.any():
                 continue
             bones, a, b, below = bones[keep], a[keep], b[keep], below[keep]
-        pa, pb = pos[:, a], pos[:, b]  # (P, chains, 3)
+        pa, pb = pos.take(a, 1), pos.take(b, 1)  # (P, chains, 3)
         d = pb - pa
-        n = np.sqrt(np.square(d).sum(-1))
-        okb = ok[:, bones] & (n > 1e-6)
-        scale = np.where(okb, length[:, bones] / np.where(okb, n, 1.0), 1.0)
-        moved = pa + d * scale[..., None]
+        n = np.sqrt(_sum(d * d, -1))
+        okb = ok.take(bones, 1) & (n > 1e-6)
+        scale = np.where(okb, length.take(bones, 1) / np.where(okb, n, 1.0), 1.0)
+        moved = d * scale[..., None]
+        moved += pa
         pos[:, b] = moved
         if below.shape[1]:  # the joints below follow (the next bone keeps its merged direction)
             pos[:, below] += (moved - pb)[:, :, None]

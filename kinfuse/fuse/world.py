@@ -96,7 +96,7 @@ class Group:
 def member_matrix(groups: list[Group]) -> np.ndarray:
     """(P, S) observation indices of each group, padded with -1 on the right."""
     width = max(max((len(g.members) for g in groups), default=0), 1)
-    M = np.full((len(groups), width), -1, np.int64)
-    for i, g in enumerate(groups):
-        M[i, :len(g.members)] = g.members
-    return M
+    if not groups:
+        return np.full((0, width), -1, np.int64)
+    # one array from padded lists: a frame's few groups cost one numpy call, not one each
+    return np.array([[*g.members, *[-1] * (width - len(g.members))] for g in groups], np.int64)
