@@ -25,7 +25,7 @@ one core: fused frames/s in process CPU time (the machine is shared, so wall tim
 the neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
 with orjson (interleaved in the same run, medians), with how much of fuse its own reading and
 writing take; the time check before fusing (kinfuse.fuse.offsets, a fixed cost per run: it reads
-the first 30 s of every stream) is measured on its own and left out of the per-frame figures;
+the first 20 s of every stream, kept for fusing) is measured on its own and left out of the per-frame figures;
 peak memory (max RSS of a fresh process) for a 10-minute input against a 1-minute one (after a
 warm-up run, so that compiling kernels is not what is measured).
 """

@@ -12,7 +12,7 @@ from kinfuse.fuse.offsets import estimate_offset, mirror_free_features
 from kinfuse.io import open_stream
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.score import score_fused
-from kinfuse.skeleton import K4ABT32
+from kinfuse.skeleton import K4ABT32, BodyFrame
 
 FRAME_USEC = 33_334
 
@@ -123,3 +123,63 @@ def test_cli_warns_and_shows_the_estimate(session, tmp_path):
     res = CliRunner().invoke(app, ["fuse", *map(str, paths), "-e", str(ext), "-o",
                                    str(tmp_path / "g.jsonl"), "--time-offset", "auto"])
     assert res.exit_code == 0 and "auto" in res.output and "more than a frame" not in res.output
+
+
+def _late_start(src, dst, empty_usec: int):
+    """A copy of a body stream that first holds `empty_usec` of frames without anybody (people
+    walk in later), the same bodies after, its header unchanged."""
+    with open_stream(src) as s, BodiesJsonlWriter(dst, s.info.sensor,
+                                                  time_offset_usec=s.info.time_offset_usec) as w:
+        frames = list(s)
+        t0 = frames[0].timestamp_usec
+        for k in range(int(empty_usec // FRAME_USEC)):
+            w.write(BodyFrame.empty(K4ABT32.n_joints, t0 + k * FRAME_USEC, k))
+        for f in frames:
+            f.timestamp_usec += empty_usec
+            w.write(f)
+    return dst
+
+
+def test_the_sample_grows_until_two_sensors_see_someone_move(session, tmp_path):
+    """Nobody in view for the first 35 s (longer than the sample, and than the 30 s main read):
+    the estimate reads on until people come."""
+    from kinfuse.fuse.offsets import SAMPLE_USEC
+
+    d, paths, ext = session
+    empty = 35_000_000
+    assert empty > SAMPLE_USEC
+    late = [_late_start(p, tmp_path / p.name, empty) for p in paths]
+    shifted = _hidden_shift(late[1], tmp_path / "s1_shifted.bodies.jsonl", 300_000)
+    summary = fuse_streams([late[0], shifted], ext, tmp_path / "f.jsonl", time_offsets="auto")
+    t = summary.time_offsets["s1"]
+    assert t["error_usec"] is not None and abs(t["error_usec"] + 300_000) <= FRAME_USEC
+
+
+def test_the_check_parses_every_input_line_once(session, tmp_path, monkeypatch):
+    """The frames the offset estimate reads ahead are the ones fused: no line is parsed twice."""
+    from kinfuse.io.body_lines import BodyLineParser
+
+    d, paths, ext = session
+    parsed = []
+    real = BodyLineParser.parse
+    monkeypatch.setattr(BodyLineParser, "parse",
+                        lambda self, line, fid=0: parsed.append(line) or real(self, line, fid))
+    summary = fuse_streams(paths, ext, tmp_path / "f.jsonl")
+    assert summary.time_offsets["s1"]["error_usec"] is not None  # the check ran
+    lines = sum(len(p.read_bytes().splitlines()) - 1 for p in paths)
+    assert len(parsed) == lines  # main read the first 30 s twice
+
+
+def test_damage_inside_the_sample_is_reported_where_it_is(session, tmp_path):
+    """A broken line the estimate reads ahead is the fuse's error, at its line, after the frames
+    before it; nothing is left under the output's name."""
+    from kinfuse.errors import FormatError
+
+    d, paths, ext = session
+    lines = paths[1].read_bytes().splitlines(keepends=True)
+    broken = tmp_path / "s1.bodies.jsonl"
+    broken.write_bytes(b"".join(lines[:100] + [b'{"timestamp_usec": oops\n'] + lines[101:]))
+    out = tmp_path / "f.jsonl"
+    with pytest.raises(FormatError, match="line 101"):
+        fuse_streams([paths[0], broken], ext, out)
+    assert not out.exists()
