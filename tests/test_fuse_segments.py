@@ -62,3 +62,16 @@ def test_own_label_swap_is_a_fresh_guess_and_a_jump_is_not():
     _feed(seg, [(_pose((0, 2000), rng=rng), False)] * 3)
     assert not any(_feed(seg, [(_pose((0, 2000), rng=rng), True)] * 3, start=20))
     assert all(_feed(seg, [(_pose((0, 2000), rng=rng), True)] * 3, key=(0, 2), start=23))
+
+
+def test_a_swap_half_seen_ends_the_evidence():
+    """A frame whose labels fit the frame before neither as reported nor mirrored (a swap
+    seen through a few confident joints) carries nothing over: whatever the body faced where
+    its segment began, it proves nothing from then on."""
+    rng = np.random.default_rng(3)
+    seg = LabelSegments(K4ABT32)
+    assert all(_feed(seg, [(_pose((0, 2000), rng=rng), True)] * 5))
+    pose = _pose((0, 2000), rng=rng)
+    half = 0.5 * (pose + pose[:, K4ABT32.mirror])  # every lateral joint halfway to its partner
+    said = _feed(seg, [(half, True)] + [(half, True)] * 3, start=5)
+    assert said == [False] * 4

@@ -28,8 +28,10 @@ class LabelSegments:
 
     A frame-to-frame label swap is the flip repair's test on the body's own previous frame
     (mirrored clearly closer: below `ratio` of the distance as reported and `min_gain_mm`
-    better); a jump is the torso's mean moving more than `jump_mm` in a frame (3 m/s at 30 Hz is
-    100 mm); a gap is more than `gap_usec` unseen."""
+    better); where neither labelling fits the frame before clearly (few confident joints, a
+    swap half seen) the evidence ends as after a jump; a jump is the torso's mean moving more
+    than `jump_mm` in a frame (3 m/s at 30 Hz is 100 mm); a gap is more than `gap_usec`
+    unseen."""
 
     def __init__(self, joint_set: JointSet, ratio: float = 0.6, min_gain_mm: float = 40.0,
                  jump_mm: float = 150.0, gap_usec: int = 200_000):
@@ -72,11 +74,18 @@ class LabelSegments:
                     # before: whichever way it faces now, it was not born here.
                     away = False
                     self.began += 1
-                elif self._swapped(lat[n], pos_mm[n, self.lateral_m], ok[n] & st[2], st[1]):
-                    # The tracker's own labels swapped (a flip starting or ending): a fresh guess.
-                    away = bool(away_now[n])
-                    self.began += 1
-                    self.swaps += 1
+                else:
+                    same = self._continues(lat[n], pos_mm[n, self.lateral_m], ok[n] & st[2],
+                                           st[1])
+                    if same is None:  # too few joints, or no clear fit: nothing carries over
+                        away = False
+                        self.began += 1
+                    elif not same:
+                        # The tracker's own labels swapped (a flip starting or ending): a fresh
+                        # guess.
+                        away = bool(away_now[n])
+                        self.began += 1
+                        self.swaps += 1
             new_state[key] = (t, lat[n], ok[n], torso[n], away)
             out[n] = away
         # bodies unseen this frame keep their state until the gap ends it
@@ -86,12 +95,18 @@ class LabelSegments:
         self._state = new_state
         return out
 
-    def _swapped(self, lat, lat_m, both, before) -> bool:
-        """Whether lateral joints lat (L, 3) (lat_m: mirrored) fit the ones of the frame before
-        clearly better mirrored, over the joints confident in both (both (L,))."""
+    def _continues(self, lat, lat_m, both, before) -> bool | None:
+        """Whether lateral joints lat (L, 3) (lat_m: mirrored) clearly fit the ones of the frame
+        before as reported (True) or mirrored (False), over the joints confident in both (both
+        (L,)); None when neither fits clearly (below `ratio` of the other and `min_gain_mm`
+        better) or no joint is confident in both."""
         k = int(np.count_nonzero(both))
         if not k:
-            return False
+            return None
         d = np.sqrt(np.square(lat - before).sum(1))[both].sum() / k
         dm = np.sqrt(np.square(lat_m - before).sum(1))[both].sum() / k
-        return dm < self.ratio * d and d - dm > self.min_gain_mm
+        if dm < self.ratio * d and d - dm > self.min_gain_mm:
+            return False
+        if d < self.ratio * dm and dm - d > self.min_gain_mm:
+            return True
+        return None
