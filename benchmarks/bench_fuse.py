@@ -188,6 +188,26 @@ def speed_rows(quick: bool) -> list[dict]:
 # --- quality -----------------------------------------------------------------------------------
 
 
+def score_session(paths, d: Path, matchers, scores: dict) -> None:
+    """Fuse a simulated session in both worlds with every matcher; append each score to
+    scores[(world, matcher)]."""
+    from kinfuse.fuse import fuse_streams
+    from kinfuse.io.extrinsics import read_extrinsics
+    from kinfuse.score import score_fused
+
+    truth_ext = read_extrinsics(d / "truth" / "extrinsics.json")
+    for world in WORLDS:
+        ext = truth_ext if world == "floor" else sensor_world(
+            truth_ext, paths[0].name.split(".")[0])
+        for label, kw in matchers:
+            out = d / f"fused_{world}_{label}.jsonl"
+            summary = fuse_streams(paths, ext, out, **kw)
+            f = score_fused(out, d)
+            f["people_out"] = summary.people
+            f["people_true"] = _true_people(d)
+            scores.setdefault((world, label), []).append(f)
+
+
 def _write_sim_session(scene: str, seconds: float, seed: int, d: Path, **options) -> list[Path]:
     """A simulated session on disk: one body stream per sensor, truth and true extrinsics."""
     from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
@@ -268,9 +288,6 @@ def quality_rows(quick: bool) -> list[dict]:
     """Per scene, world and matcher, each bar's worst value over the seeds (quick: seed 1, 15 s;
     full: seeds 1-3, 60 s)."""
     from kinfuse.errors import UsageError
-    from kinfuse.fuse import fuse_streams
-    from kinfuse.io.extrinsics import read_extrinsics
-    from kinfuse.score import score_fused
 
     seconds = quick_size("bench_fuse", "quality_seconds", 15.0) if quick else 60.0
     seeds = SEEDS[:1] if quick else SEEDS
@@ -286,17 +303,7 @@ def quality_rows(quick: bool) -> list[dict]:
                     d = tmp / f"{scene}_{seed}"
                     paths = _write_sim_session(scene, seconds, seed, d, **options)
                     n_sensors = len(paths)
-                    truth_ext = read_extrinsics(d / "truth" / "extrinsics.json")
-                    for world in WORLDS:
-                        ext = truth_ext if world == "floor" else sensor_world(
-                            truth_ext, paths[0].name.split(".")[0])
-                        for label, kw in matchers:
-                            out = d / f"fused_{world}_{label}.jsonl"
-                            summary = fuse_streams(paths, ext, out, **kw)
-                            f = score_fused(out, d)
-                            f["people_out"] = summary.people
-                            f["people_true"] = _true_people(d)
-                            scores.setdefault((world, label), []).append(f)
+                    score_session(paths, d, matchers, scores)
                     shutil.rmtree(d, ignore_errors=True)
             except UsageError as e:  # a scene this simulator does not have
                 rows.append({"name": f"{scene}: skipped", "value": "-", "unit": "",

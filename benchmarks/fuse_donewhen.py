@@ -27,9 +27,6 @@ PEOPLE = {"facing": 3}  # as bench_fuse.SCENES
 
 
 def scene_rows(label: str, seconds: float, seeds: tuple[int, ...]) -> list[dict]:
-    from kinfuse.fuse import fuse_streams
-    from kinfuse.io.extrinsics import read_extrinsics
-    from kinfuse.score import score_fused
 
     scene, _, realism = label.partition("-")
     options = {"people": PEOPLE[scene]} if scene in PEOPLE else {}
@@ -44,17 +41,7 @@ def scene_rows(label: str, seconds: float, seeds: tuple[int, ...]) -> list[dict]
             d = tmp / str(seed)
             paths = bench_fuse._write_sim_session(scene, seconds, seed, d, **options)
             n_sensors = len(paths)
-            truth_ext = read_extrinsics(d / "truth" / "extrinsics.json")
-            for world in bench_fuse.WORLDS:
-                ext = truth_ext if world == "floor" else bench_fuse.sensor_world(
-                    truth_ext, paths[0].name.split(".")[0])
-                for name, kw in matchers:
-                    out = d / f"fused_{world}_{name}.jsonl"
-                    summary = fuse_streams(paths, ext, out, **kw)
-                    f = score_fused(out, d)
-                    f["people_out"] = summary.people
-                    f["people_true"] = bench_fuse._true_people(d)
-                    scores.setdefault((world, name), []).append(f)
+            bench_fuse.score_session(paths, d, matchers, scores)
             shutil.rmtree(d, ignore_errors=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
