@@ -403,21 +403,45 @@ def _stream_with(session, edit):
     (lambda x: re.sub(rb'"joint_positions":\[\[[^,]+', b'"joint_positions":[[true', x, count=1),
      "boolean"),
     (lambda x: x.replace(b'"body_id":', b'"body_id":[[1,2]],"b":', 1), "body_id"),
-    # ragged: one joint with 4 values next to one with 2 (the same count of numbers); the
-    # simdjson fast path (kinfuse.io.body_lines) still takes it: not fixed yet
-    pytest.param(None, "32x3", marks=pytest.mark.xfail(
-        strict=True, reason="body_lines fast path counts numbers per field, not per joint")),
+    # ragged: one joint with 4 values next to one with 2 (the same count of numbers), in the
+    # positions and in the orientations; both the simdjson fast path (kinfuse.io.body_lines)
+    # and the general path refuse it
+    (None, "32x3"),
+    (None, "32x4"),
 ])
 def test_strict_body_readers(session, tmp_path, edit, expect):
-    if expect == "32x3":
+    if edit is None:
+        key = b'"joint_positions":[[' if expect == "32x3" else b'"joint_orientations":[['
+
         def edit(x):  # noqa: F811 - [a,b,c],[d,e,f] -> [a,b,c,99999],[d,e]
-            head, rest = x.split(b'"joint_positions":[[', 1)
+            head, rest = x.split(key, 1)
             first, rest = rest.split(b"],[", 1)
             second, rest = rest.split(b"]", 1)
-            second = b",".join(second.split(b",")[:2])
-            return head + b'"joint_positions":[[' + first + b",99999],[" + second + b"]" + rest
+            second = b",".join(second.split(b",")[:-1])
+            return head + key + first + b",0.5],[" + second + b"]" + rest
     _stream_with(session, edit)
     for args in (["inspect", session["s0"]], fuse_args(session, tmp_path / "f.jsonl")):
         line = one_line_error(kinfuse(*args))
         assert "line 6" in line and expect in line, line
     assert not (tmp_path / "f.jsonl").exists()
+
+
+# --- the same bad input, the same exit in every command --------------------------------------------
+
+def test_a_duplicate_sensor_is_bad_input_in_calibrate_and_fuse(session, tmp_path):
+    copy = tmp_path / "copy.bodies.jsonl"
+    copy.write_bytes(session["s0"].read_bytes())
+    for args in (["calibrate", session["s0"], copy, "-o", tmp_path / "e.json"],
+                 ["calibrate", session["s0"], session["s0"], "-o", tmp_path / "e.json"],
+                 ["fuse", session["s0"], copy, "-e", session["extrinsics"], "-o",
+                  tmp_path / "f.jsonl"]):
+        line = one_line_error(kinfuse(*args))
+        assert "sensor0" in line and "given twice" in line, line
+    assert not (tmp_path / "e.json").exists() and not (tmp_path / "f.jsonl").exists()
+
+
+def test_record_refuses_a_negative_seed(tmp_path):
+    # found by the fuzz run (record_args:253): numpy's "expected non-negative integer" traceback
+    one_line_error(kinfuse("record", "--device", "sim", "--scene", "paper", "--seconds", "0.2",
+                           "--no-depth", "--out", tmp_path / "rec", "--seed", "-1"))
+    assert not (tmp_path / "rec").exists()

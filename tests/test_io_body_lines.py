@@ -434,3 +434,39 @@ def test_joint_fields_of_another_type_go_to_the_general_path(tmp_path, monkeypat
     header = orjson.dumps({"kinfuse": "bodies", "version": 1, "sensor": "s"}) + b"\n"
     path.write_bytes(header + line + bad)
     _same(_read(path, True, monkeypatch), _read(path, False, monkeypatch))
+
+
+def _ragged(line: bytes, field: bytes, body: int, joints: tuple[int, int]) -> bytes:
+    """Move the last value of joint `joints[1]` of `field` into joint `joints[0]` (of the
+    `body`-th body): the same count of numbers and of brackets, ragged joints."""
+    rec = orjson.loads(line)
+    arr = rec["bodies"][body][field.decode()]
+    a, b = joints
+    arr[a].append(arr[b].pop())
+    return orjson.dumps(rec) + b"\n"
+
+
+@pytest.mark.parametrize("field, joints", [(b"joint_positions", (0, 1)),
+                                           (b"joint_positions", (31, 0)),
+                                           (b"joint_orientations", (3, 17))])
+def test_ragged_joints_are_left_to_the_general_path(tmp_path, monkeypatch, field, joints):
+    """`[x,y,z,w],[x,y]` has the same numbers and brackets as two joints: the fast path must
+    not repack it into shifted coordinates; the general path names the line and the shape."""
+    rng = np.random.default_rng(11)
+    frame = _random_frame(rng, 0)
+    while len(frame.ids) < 2:
+        frame = _random_frame(rng, 1)
+    from kinfuse.io.bodies_jsonl import frame_line
+
+    line = frame_line(frame) + b"\n"
+    parser = BodyLineParser(32)
+    assert parser.parse(line) is not None
+    for bad in (_ragged(line, field, 0, joints), _ragged(line, field, 1, joints)):
+        assert parser.parse(bad) is None
+        assert parser.parse(json.dumps(orjson.loads(bad)).encode()) is None  # spaces too
+        path = tmp_path / "s.bodies.jsonl"
+        header = orjson.dumps({"kinfuse": "bodies", "version": 1, "sensor": "s"}) + b"\n"
+        path.write_bytes(header + line + bad)
+        message = _read(path, True, monkeypatch)
+        assert isinstance(message, str) and "line 3" in message and "32x" in message, message
+        _same(message, _read(path, False, monkeypatch))

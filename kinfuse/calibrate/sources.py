@@ -219,8 +219,9 @@ def group_inputs(paths, progress=None) -> dict[str, SensorInput]:
     def add_bodies(b: SensorBodies, path: str):
         s = slot(b.sensor)
         if s.bodies is not None:
-            raise CalibrationError(f"two body streams for sensor {b.sensor}: {s.bodies_path} and "
-                                   f"{path}; give one per sensor")
+            # bad input (exit 2), as fuse says it: the same streams must fail the same way
+            raise UsageError(f"{path}: sensor {b.sensor!r} is given twice (also "
+                             f"{s.bodies_path}); give one body stream per sensor")
         s.bodies, s.bodies_path = b, path
         s.warnings += b.warnings
 
@@ -309,8 +310,8 @@ def _mcap_has_depth(reader, sensor: str) -> bool:
 
 def _set_depth(s: SensorInput, src: DepthSource) -> None:
     if s.depth is not None:
-        raise CalibrationError(f"two depth sources for sensor {s.sensor}: {s.depth.path} and "
-                               f"{src.path}; give one per sensor")
+        raise UsageError(f"{src.path}: a second depth source for sensor {s.sensor!r} (also "
+                         f"{s.depth.path}); give one per sensor")
     s.depth = src
 
 

@@ -190,7 +190,7 @@ def register(app: typer.Typer) -> None:
                                   "facing, room4, walk, exercise (1 person exercising in place), "
                                   "standing, exercise2 (+ a bystander seen by sensor0 only), "
                                   "stepback.", rich_help_panel=SIM_PANEL),
-        seed: int = typer.Option(0, "--seed", metavar="N",
+        seed: int = typer.Option(0, "--seed", min=0, metavar="N",  # numpy seeds are >= 0
                                  help="Random seed; a seed gives identical files.",
                                  rich_help_panel=SIM_PANEL),
         sensors: int = typer.Option(None, "--sensors", min=1, metavar="N",

@@ -15,10 +15,14 @@ numbers simdjson cannot hold (1e400, integers past 64 bits), ids or timestamps t
 integers, confidences outside 0..3, joint arrays of another shape, lines with arrays beyond the
 schema's, and objects with a duplicate key (the general path keeps the last, simdjson finds the
 first). Shapes: `as_buffer` flattens any nesting, so each field must have J entries and J x 3,
-J x 4 or J values, and the line exactly the schema's count of '[' (one numpy pass, ~4 us of a
-6-body line's ~55): no number can then sit in an array of its own, and, as on the general
-path, only a joint with too many values next to one with too few in the same body would slip
-through (checking each joint's length would cost as much again as the parse).
+J x 4 or J values, and the line's structure (its brackets and commas in order, numbers and
+whitespace dropped) exactly the schema's count of '[', no array of fewer than 3 values, and
+exactly one array of 3 values per joint position and one of 4 per joint orientation. With the
+per-field totals that pins every joint: a joint with too many values next to one with too few
+(`[x,y,z,w],[x,y]`) leaves a short array or one 3-array too few. Asking simdjson for each
+joint's length would cost about as much again as the parse; the structure costs one
+bytes.translate pass and byte counts on a string a fifth of the line's length (its cost:
+benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ from kinfuse.skeleton import BodyFrame, Confidence
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 _MEDIUM, _HIGH = int(Confidence.MEDIUM), int(Confidence.HIGH)
 _MIN_INT64, _MAX_INT64 = -2**63, 2**63 - 1
-_LBRACKET = ord("[")
+# every byte but the ones that give an array its shape ("[", "]", ",")
+_NOT_STRUCTURE = bytes(c for c in range(256) if c not in b"[],")
 _MAX_USEC = 10**16  # kinfuse.io.values.TIMESTAMP_LIMIT_USEC: beyond it, the general path says so
 # What simdjson raises for a line or a value it does not take (RuntimeError: a parser still
 # referenced by a live proxy, which the finally below prevents; kept as a safety net).
@@ -78,8 +83,7 @@ class BodyLineParser:
         has_quat = "joint_orientations" in first
         has_conf = "joint_confidences" in first
         del first
-        per_body = 1 + J + (1 + J if has_quat else 0) + (1 if has_conf else 0)
-        if np.count_nonzero(np.frombuffer(line, np.uint8) == _LBRACKET) != 1 + n * per_body:
+        if not _shaped(line, n, J, has_quat, has_conf):
             return None
         ids = []
         pos, quat, conf = bytearray(), bytearray(), bytearray()
@@ -116,3 +120,16 @@ class BodyLineParser:
         else:
             confidence = np.full((n, J), _MEDIUM, np.uint8)
         return BodyFrame(ts, fid, np.array(ids, np.int64), positions, orientations, confidence)
+
+
+def _shaped(line: bytes, n: int, J: int, has_quat: bool, has_conf: bool) -> bool:
+    """Whether the line's arrays have the schema's structure (see the module docstring): as many
+    '[' as the schema's arrays, none with fewer than 3 values, one of 3 values per joint
+    position, one of 4 per joint orientation (a confidence array of J values counts where J is
+    3 or 4). Brackets or commas inside strings can only make it refuse: the general path runs."""
+    s = line.translate(None, _NOT_STRUCTURE)  # one C pass; numpy's compress measured slower
+    per_body = 1 + J + (1 + J if has_quat else 0) + (1 if has_conf else 0)
+    conf = n if has_conf else 0
+    return (s.count(b"[") == 1 + n * per_body and b"[]" not in s and b"[,]" not in s
+            and s.count(b"[,,]") == n * J + (conf if J == 3 else 0)
+            and s.count(b"[,,,]") == (n * J if has_quat else 0) + (conf if J == 4 else 0))
