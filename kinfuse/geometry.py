@@ -34,6 +34,8 @@ def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
+    if np.abs(R).max() > 1.0 + tol:  # no orthonormal entry is; and R @ R.T would overflow
+        return False
     return (
         np.allclose(R @ R.T, np.eye(3), atol=tol)
         and abs(np.linalg.det(R) - 1.0) < tol

@@ -271,7 +271,7 @@ def test_custom_weights_change_the_merge(session, tmp_path):
 
 
 def test_follow_reads_streams_that_are_still_growing(session, tmp_path):
-    """--follow: frames appended while fusing are fused too (the reader stops after 2 s idle)."""
+    """--follow: frames appended while fusing are fused too (the reader stops after 1 s idle)."""
     import threading
     import time
 
@@ -292,6 +292,7 @@ def test_follow_reads_streams_that_are_still_growing(session, tmp_path):
 
     writer = threading.Thread(target=append)
     writer.start()
-    s = fuse_streams([q for q, _ in grown], ext, tmp_path / "o.jsonl", follow=True)
+    s = fuse_streams([q for q, _ in grown], ext, tmp_path / "o.jsonl", follow=True,
+                     follow_timeout_s=1.0)
     writer.join()
     assert s.frames == 90 and s.multi_source_person_frames > 100

@@ -13,37 +13,45 @@ import pytest
 from kinfuse.io import bodies_jsonl, fused
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedReader
+from kinfuse.io.values import ORIENTATION_LIMIT, POSITION_LIMIT_MM, WORLD_POSITION_LIMIT_MM
 from kinfuse.skeleton import K4ABT32, KINECT_V2_25, BodyFrame
 
 _NAMES = ["kinect_a", "b", 'quo"te', "back\\slash", "tab\t", "ünï", "", "x" * 40]
 
 
-def _values(rng, shape, decimals: int) -> np.ndarray:
+def _values(rng, shape, decimals: int, limit: float | None = None) -> np.ndarray:
     """Values that stress rounding: any scale, exact ties, -0.0 and tiny negatives (which
-    round to -0.0), integers, values just below and above a rounding boundary."""
-    scale = 10.0 ** rng.integers(-8, 14 - decimals)  # |x| * 10^decimals stays below 1e15
+    round to -0.0), integers, values just below and above a rounding boundary. `limit`: stay
+    within what a reader takes as plausible (kinfuse.io.values), a 20th of it at 5 sigma."""
+    top = 14 - decimals  # |x| * 10^decimals stays below 1e15
+    if limit is not None:
+        top = min(top, int(np.log10(limit)) - 2)
+    scale = 10.0 ** rng.integers(-8, top)
     x = rng.normal(0, scale, shape)
     r = rng.random(shape)
     unit = 10.0 ** -decimals
     x[r < 0.05] = -0.0
     x[(r >= 0.05) & (r < 0.1)] = -unit * 0.3
     ties = (r >= 0.1) & (r < 0.2)
-    x[ties] = (np.round(rng.normal(0, 1e4, shape)[ties] / unit) + 0.5) * unit
-    x[(r >= 0.2) & (r < 0.25)] = np.round(rng.normal(0, 100, shape)[(r >= 0.2) & (r < 0.25)])
+    tie_scale = 1e4 if limit is None else min(1e4, limit / 100)
+    x[ties] = (np.round(rng.normal(0, tie_scale, shape)[ties] / unit) + 0.5) * unit
+    x[(r >= 0.2) & (r < 0.25)] = np.round(rng.normal(0, min(100, tie_scale), shape)[
+        (r >= 0.2) & (r < 0.25)])
     near = (r >= 0.25) & (r < 0.3)
     x[near] = np.nextafter(x[near], np.inf if rng.random() < 0.5 else -np.inf)
     return x
 
 
-def _fused_frame(rng, js=K4ABT32) -> FusedFrame:
+def _fused_frame(rng, js=K4ABT32, plausible: bool = False) -> FusedFrame:
     P, J = int(rng.integers(0, 8)), js.n_joints
     ids = rng.integers(-2**63, 2**63 - 1, P, dtype=np.int64) if rng.random() < 0.2 \
         else rng.integers(0, 1000, P)
     sources = [[(_NAMES[int(rng.integers(0, len(_NAMES)))], int(rng.integers(-5, 2**40)),
                  bool(rng.random() < 0.3)) for _ in range(int(rng.integers(1, 4)))]
                for _ in range(P)]
-    return FusedFrame(int(rng.integers(-10**15, 10**16)), ids, _values(rng, (P, J, 3), 1),
-                      _values(rng, (P, J, 4), 5),
+    limits = (WORLD_POSITION_LIMIT_MM, ORIENTATION_LIMIT) if plausible else (None, None)
+    return FusedFrame(int(rng.integers(-10**15, 10**16)), ids,
+                      _values(rng, (P, J, 3), 1, limits[0]), _values(rng, (P, J, 4), 5, limits[1]),
                       rng.integers(0, 4, (P, J)).astype(np.uint8), sources,
                       rng.random(P) < 0.3, rng.random(P) < 0.2)
 
@@ -141,7 +149,7 @@ def test_other_dtypes_and_layouts():
 
 def test_written_files_read_back(tmp_path):
     rng = np.random.default_rng(25)
-    frames = [_fused_frame(rng) for _ in range(40)]
+    frames = [_fused_frame(rng, plausible=True) for _ in range(40)]
     path = tmp_path / "f.fused.jsonl"
     w = FusedJsonlWriter(path, K4ABT32, _NAMES)
     for f in frames:
@@ -167,7 +175,8 @@ def test_body_streams_written_read_back_exactly_by_the_fast_reader(tmp_path, mon
     for i in range(40):
         n = int(rng.integers(0, 5))
         frames.append(BodyFrame(10**12 + i, i, rng.integers(0, 10**6, n),
-                                _values(rng, (n, 32, 3), 2), _values(rng, (n, 32, 4), 6),
+                                _values(rng, (n, 32, 3), 2, POSITION_LIMIT_MM),
+                                _values(rng, (n, 32, 4), 6, ORIENTATION_LIMIT),
                                 rng.integers(0, 4, (n, 32)).astype(np.uint8)))
     path = tmp_path / "s.bodies.jsonl"
     with BodiesJsonlWriter(path, "s") as w:

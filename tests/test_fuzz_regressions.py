@@ -445,3 +445,325 @@ def test_record_refuses_a_negative_seed(tmp_path):
     one_line_error(kinfuse("record", "--device", "sim", "--scene", "paper", "--seconds", "0.2",
                            "--no-depth", "--out", tmp_path / "rec", "--seed", "-1"))
     assert not (tmp_path / "rec").exists()
+
+
+# --- --follow, FIFOs, unbounded lines ----------------------------------------------------------
+
+def _write_slowly(path, chunks, pause_s):
+    """A writer thread: each chunk appended and flushed, `pause_s` (a float or a list) between."""
+    import threading
+
+    pauses = pause_s if isinstance(pause_s, list) else [pause_s] * len(chunks)
+
+    def run():
+        with open(path, "ab") as f:
+            for chunk, pause in zip(chunks, pauses, strict=True):
+                time.sleep(pause)
+                f.write(chunk)
+                f.flush()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_follow_waits_through_a_pause_and_a_half_written_header(session, tmp_path):
+    lines = session["s0"].read_bytes().splitlines(keepends=True)
+    live = tmp_path / "live.bodies.jsonl"
+    live.write_bytes(lines[0][:25])  # the header is half written when fuse starts
+    rest = [lines[0][25:]] + lines[1:13] + [b"".join(lines[13:])]
+    pauses = [0.4] + [0.01] * 12 + [2.6]  # then the writer pauses longer than the old 2 s
+    writer = _write_slowly(live, rest, pauses)
+    out = tmp_path / "f.jsonl"
+    result = kinfuse("fuse", live, "-e", session["extrinsics"], "-o", out, "--follow",
+                     "--follow-timeout", "4")
+    writer.join()
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes().count(b"\n") == len(lines)  # the header and every frame
+    warnings = [x for x in result.stderr.splitlines() if x.startswith("warning:")]
+    assert len(warnings) == 1 and "no new data for 4 s (--follow-timeout)" in warnings[0]
+    assert f"after {len(lines) - 1} frames" in warnings[0]
+
+
+def test_follow_reads_a_recording_partial_and_ends_with_the_session(session, tmp_path):
+    """`kinfuse record` writes NAME.partial and renames it when the session ends: following
+    NAME before it exists reads the .partial, and ends at the rename, not after the timeout."""
+    lines = session["s0"].read_bytes().splitlines(keepends=True)
+    final = tmp_path / "sensor0.bodies.jsonl"
+    partial = tmp_path / "sensor0.bodies.jsonl.partial"
+    import threading
+
+    def recorder():
+        time.sleep(0.5)  # fuse starts before the recording does
+        with open(partial, "wb") as f:
+            for line in lines:
+                f.write(line)
+                f.flush()
+                time.sleep(0.01)
+        time.sleep(0.3)
+        os.rename(partial, final)
+
+    t = threading.Thread(target=recorder, daemon=True)
+    t.start()
+    out = tmp_path / "f.jsonl"
+    t0 = time.monotonic()
+    result = kinfuse("fuse", final, "-e", session["extrinsics"], "-o", out, "--follow",
+                     "--follow-timeout", "30")
+    t.join()
+    assert result.exit_code == 0, result.output
+    assert time.monotonic() - t0 < 15  # the rename ended it, not the 30 s timeout
+    assert out.read_bytes().count(b"\n") == len(lines)
+    assert "warning" not in result.stderr
+
+
+def test_follow_gives_up_on_a_file_that_never_appears(session, tmp_path):
+    t0 = time.monotonic()
+    line = one_line_error(kinfuse("fuse", tmp_path / "never.bodies.jsonl", "-e",
+                                  session["extrinsics"], "-o", tmp_path / "f.jsonl", "--follow",
+                                  "--follow-timeout", "0.5"))
+    assert time.monotonic() - t0 < 10
+    assert "never.bodies.jsonl" in line and "never.bodies.jsonl.partial" in line
+    assert not (tmp_path / "f.jsonl").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "0", "-1"])
+def test_follow_timeout_must_be_positive(session, tmp_path, value):
+    one_line_error(kinfuse(*fuse_args(session, tmp_path / "f.jsonl"), "--follow",
+                           "--follow-timeout", value))
+
+
+@pytest.mark.parametrize("follow", [[], ["--follow"]])
+def test_a_fifo_without_a_writer_does_not_block(session, tmp_path, follow):
+    fifo = tmp_path / "live.bodies.jsonl"
+    os.mkfifo(fifo)
+    t0 = time.monotonic()
+    line = one_line_error(kinfuse("fuse", fifo, "-e", session["extrinsics"], "-o",
+                                  tmp_path / "f.jsonl", "--follow-timeout", "0.5", *follow))
+    assert time.monotonic() - t0 < 10
+    assert "FIFO" in line and "0.5 s" in line
+    assert not (tmp_path / "f.jsonl").exists()
+
+
+def test_a_signal_ends_a_wait_for_a_fifo_writer(session, tmp_path):
+    fifo = tmp_path / "live.bodies.jsonl"
+    os.mkfifo(fifo)
+    proc = _cli("fuse", fifo, "-e", session["extrinsics"], "-o", tmp_path / "f.jsonl",
+                "--follow-timeout", "inf")
+    try:
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 143
+        err = proc.stderr.read().decode()
+        assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(
+            "error: interrupted (SIGTERM)"), err
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_an_endless_line_on_stdin_is_refused(session, tmp_path):
+    """`fuse - < /dev/zero` grew until MemoryError: a line has a length bound."""
+    header = session["s0"].read_bytes().split(b"\n", 1)[0] + b"\n"
+    out = tmp_path / "f.jsonl"
+    for data in (b"\0" * (3 << 20), header + b"\0" * (3 << 20),
+                 header + b'{"timestamp_usec":1,"bodies":[' + b"1," * (2 << 20) + b"1]}\n"):
+        line = one_line_error(kinfuse("fuse", "-", "-e", session["extrinsics"], "-o", out,
+                                      input=data))
+        assert "longer than 1048576 bytes" in line and ("line 1" in line or "line 2" in line)
+        assert not out.exists()
+
+
+def test_deep_nesting_on_stdin_is_one_line(session, tmp_path):
+    header = session["s0"].read_bytes().split(b"\n", 1)[0] + b"\n"
+    for data in (header + b"[" * 100_000 + b"]" * 100_000 + b"\n",
+                 header + b'{"timestamp_usec":1,"bodies":' + b"[" * 5000 + b"\n"):
+        one_line_error(kinfuse("fuse", "-", "-e", session["extrinsics"], "-o",
+                               tmp_path / "f.jsonl", input=data))
+
+
+# --- inputs the long fuzz run found bugs with (tests/data/fuzz/<target>_<seed>.*) ---------------
+
+def _found_cases():
+    return sorted(p.name for p in FUZZ.iterdir()
+                  if re.match(r"(ntu|extrinsics|bodies_jsonl|k4abt_json|fused_jsonl|truth)_\d+\.",
+                              p.name))
+
+
+@pytest.mark.parametrize("name", _found_cases())
+def test_inputs_the_fuzz_run_found_bugs_with(session, tmp_path, name):
+    """Each through every command that reads its kind: no traceback, no numpy RuntimeWarning
+    (an overflow reaching stderr), exit 0 or 2, nothing left by a failed run."""
+    from tests.fuzz.harness import check, run
+
+    kind = name.rsplit("_", 1)[0]
+    bad = tmp_path / ("sensor0" + "".join(Path(name).suffixes) if kind != "extrinsics"
+                      else name)
+    bad.write_bytes((FUZZ / name).read_bytes())
+    out = tmp_path / "f.jsonl"
+    if kind == "extrinsics":
+        runs = [["inspect", bad], ["fuse", session["s0"], session["s1"], "-e", bad, "-o", out]]
+    else:
+        runs = [["inspect", bad], ["fuse", bad, "-e", session["extrinsics"], "-o", out]]
+    for argv in runs:
+        result = run([str(a) for a in argv], time_bound_s=120)
+        assert not check(result, [out]), (argv, check(result, [out]), result.output)
+        assert result.exit_code in (0, 2)
+        out.unlink(missing_ok=True)
+
+
+def test_record_refuses_an_empty_out(tmp_path, monkeypatch):
+    # found by the fuzz run: `--out ''` is Path('.'), and with --force it recorded into the
+    # working directory (the repository, there)
+    monkeypatch.chdir(tmp_path)
+    for extra in ([], ["--force"]):
+        one_line_error(kinfuse("record", "--device", "sim", "--scene", "paper", "--seconds",
+                               "0.2", "--no-depth", "--out", "", *extra))
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- Found items that had no test of their own ---------------------------------------------------
+
+def _capture(tmp_path, session, flip_channel: bool = False, topics=("bodies",)):
+    """A real capture MCAP of the session's first stream (the mcap library's writer), with its
+    messages' channel id pointing at no channel when flip_channel."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "capture.mcap"
+    lines = session["s0"].read_bytes().splitlines()
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("kinfuse.BodyFrame", "jsonschema", b"{}")
+        for topic in topics:
+            channel = w.register_channel(f"/sensor0/{topic}", "json", schema,
+                                         {"joint_set": "k4abt32"})
+            for k, line in enumerate(lines[1:]):
+                w.add_message(channel + (7 if flip_channel else 0), log_time=1000 * (k + 1),
+                              data=line, publish_time=1000 * (k + 1))
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize("case", ["flipped channel id", "no body channel"])
+def test_odd_capture_mcaps_are_one_line(session, tmp_path, case):
+    path = _capture(tmp_path, session, flip_channel=case == "flipped channel id",
+                    topics=("bodies",) if case == "flipped channel id" else ("imu",))
+    out = tmp_path / "f.jsonl"
+    if case == "no body channel":  # a valid MCAP: inspect says it holds no sensors
+        result = kinfuse("inspect", path)
+        assert result.exit_code == 0 and result.exception is None, result.output
+    else:
+        assert "capture.mcap" in one_line_error(kinfuse("inspect", path))
+    line = one_line_error(kinfuse("fuse", path, "-e", session["extrinsics"], "-o", out))
+    assert "capture.mcap" in line
+    assert not out.exists()
+
+
+def test_calibrate_with_every_joint_at_1e308(session, tmp_path):
+    """Was a LinAlgError traceback (and numpy overflow warnings in fuse): positions beyond
+    +-1 km are refused by the reader, with the file, the line and the body."""
+    import warnings
+
+    for key in ("s0", "s1"):
+        lines = session[key].read_bytes().splitlines(keepends=True)
+        session[key].write_bytes(lines[0] + b"".join(
+            re.sub(rb'"joint_positions":\[\[.*?\]\]', b'"joint_positions":['
+                   + b",".join([b"[1e308,1e308,1e308]"] * 32) + b"]", x) for x in lines[1:]))
+    out = tmp_path / "e.json"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        for args in (["calibrate", session["s0"], session["s1"], "-o", out],
+                     fuse_args(session, tmp_path / "f.jsonl")):
+            line = one_line_error(kinfuse(*args))
+            assert "line 2 body 0" in line and "1e+308" in line and "1 km" not in line
+    assert not out.exists() and not (tmp_path / "f.jsonl").exists()
+
+
+def test_a_header_time_offset_beyond_any_clock(session, tmp_path):
+    lines = session["s0"].read_bytes().split(b"\n", 1)
+    session["s0"].write_bytes(lines[0][:-1] + b',"time_offset_usec":-1000000000000000000}\n'
+                              + lines[1])
+    line = one_line_error(kinfuse(*fuse_args(session, tmp_path / "f.jsonl")))
+    assert "line 1" in line and "time_offset_usec" in line
+    assert not (tmp_path / "f.jsonl").exists()
+
+
+def test_a_byte_order_mark_is_named(session, tmp_path):
+    session["s0"].write_bytes(b"\xef\xbb\xbf" + session["s0"].read_bytes())
+    for args in (["inspect", session["s0"]], fuse_args(session, tmp_path / "f.jsonl")):
+        assert "byte order mark" in one_line_error(kinfuse(*args))
+
+
+def test_usage_errors_are_one_line():
+    for args in (["fuse"], ["fuse", "x", "--bogus"], ["calibrate", "--method"], ["nope"],
+                 ["inspect", "--fail-if"]):
+        line = one_line_error(kinfuse(*args))
+        assert "--help" in line
+
+
+def test_an_unreadable_file_in_a_session_directory(session, tmp_path):
+    """chmod 000 on a body stream: one line naming it. Root reads anything (and this machine's
+    interpreter lives under /root, out of nobody's reach): as root, the commands run once as
+    root (to load every module they import) and then in process with the effective user
+    nobody, in a directory nobody may enter."""
+    import contextlib
+    import shutil
+    import tempfile
+
+    d = Path(tempfile.mkdtemp(prefix="kinfuse-unreadable-"))
+    try:
+        s = d / "session"
+        shutil.copytree(session["session"].parent, s)
+        for p in [d, s, *s.rglob("*")]:
+            os.chmod(p, 0o777 if p.is_dir() else 0o644)
+        runs = (["calibrate", s, "-o", d / "e.json", "--method", "skeleton"],
+                ["inspect", s], ["inspect", s / "sensor1.bodies.jsonl"],
+                ["fuse", s / "sensor0.bodies.jsonl", s / "sensor1.bodies.jsonl", "-e",
+                 s / "truth" / "extrinsics.json", "-o", d / "f.jsonl"])
+
+        @contextlib.contextmanager
+        def as_nobody():
+            if os.geteuid() != 0:
+                yield
+                return
+            os.setegid(65534)
+            os.seteuid(65534)
+            try:
+                yield
+            finally:
+                os.seteuid(0)
+                os.setegid(0)
+
+        if os.geteuid() == 0:
+            for args in runs:
+                kinfuse(*args)
+            for p in (d / "e.json", d / "f.jsonl"):
+                p.unlink(missing_ok=True)
+        os.chmod(s / "sensor1.bodies.jsonl", 0)
+        for args in runs:
+            with as_nobody():
+                result = kinfuse(*args)
+            line = one_line_error(result)
+            assert "sensor1.bodies.jsonl" in line and "permission denied" in line, line
+        assert not (d / "e.json").exists() and not (d / "f.jsonl").exists()
+    finally:
+        shutil.rmtree(d)
+
+
+def test_full_disk_in_calibrate_report_and_inspect_plot(session, tmp_path):
+    disk = tmp_path / "disk"
+    if not _tmpfs(disk, "16k"):
+        pytest.skip("needs root to mount a small tmpfs")
+    try:
+        src = ROOT / "sample_data"
+        ext = tmp_path / "e.json"
+        for args, written in (
+                (["calibrate", src / "sensor0.bodies.jsonl", src / "sensor1.bodies.jsonl",
+                  "-o", ext, "--method", "skeleton", "--report", disk / "r.png"], [ext]),
+                (["inspect", src / "sensor0.bodies.jsonl", "--plot", disk / "p.png"], [])):
+            line = one_line_error(kinfuse(*args), code=1)
+            assert "No space left on device" in line and str(disk) in line
+            assert list(disk.iterdir()) == []
+            assert not any(p.exists() for p in written)  # calibrate keeps nothing either
+    finally:
+        subprocess.run(["umount", str(disk)], check=True)

@@ -15,12 +15,13 @@ import pytest
 from kinfuse.errors import FormatError
 from kinfuse.io.bodies_jsonl import BodiesJsonlReader, BodiesJsonlWriter, frame_from_record
 from kinfuse.io.body_lines import BodyLineParser
+from kinfuse.io.values import ORIENTATION_LIMIT, POSITION_LIMIT_MM
 from kinfuse.skeleton import K4ABT32, KINECT_V2_25, BodyFrame
 
 
 def _random_frame(rng, i: int, J: int = 32) -> BodyFrame:
     n = int(rng.integers(0, 8))
-    scale = rng.choice([1e-7, 1e-3, 1.0, 400.0, 1e6])  # tiny values print with exponents
+    scale = rng.choice([1e-7, 1e-3, 1.0, 400.0, 1e5])  # tiny values print with exponents
     pos = rng.normal(0, scale, (n, J, 3)) + rng.choice([0.0, 2500.0])
     pos[rng.random((n, J, 3)) < 0.02] = -0.0
     pos[rng.random((n, J, 3)) < 0.02] = 7.0  # integral floats
@@ -233,10 +234,12 @@ _CONF_SPECIALS = ["4", "-1", "-0", "2.0", "1e0", "255", "256", "00", "01", "null
 _NUMBER = re.compile(r"-?(0|[1-9][0-9]*)(\.[0-9]+)?([eE][+-]?[0-9]+)?\Z")
 
 
-def _float_text(rng, short: bool) -> str:
+def _float_text(rng, short: bool, top: int = 17) -> str:
     """A number as some JSON writer may print it (shortest, fixed, exponent forms); short:
-    rounded to a few significant digits, as a writer of rounded values prints them."""
-    x = float(rng.normal(0, 10.0 ** (rng.integers(-7, 9) if short else rng.integers(-9, 17))))
+    rounded to a few significant digits, as a writer of rounded values prints them. `top`:
+    scales below 10^top (the plausible bounds' scale keeps most lines in the fast domain)."""
+    x = float(rng.normal(0, 10.0 ** (rng.integers(-7, min(9, top)) if short
+                                     else rng.integers(-9, top))))
     digits = int(rng.integers(0, 9 if short else 19))
     if short:
         x = float(f"{x:.{digits}g}")
@@ -269,9 +272,11 @@ def _in_fast_domain(text: str, kind: str) -> bool:
         return integral and -10**16 <= int(text) <= 10**16
     if kind == "int":
         return integral and -2**63 <= int(text) < 2**63
-    if integral:
-        return -2**63 <= int(text) < 2**64
-    return math.isfinite(float(text))
+    if integral and not -2**63 <= int(text) < 2**64:
+        return False
+    # positions and orientations: finite, within the plausible bounds (kinfuse.io.values)
+    return math.isfinite(float(text)) and abs(float(text)) <= (
+        POSITION_LIMIT_MM if kind == "pos" else ORIENTATION_LIMIT)
 
 
 def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
@@ -282,13 +287,14 @@ def _line(rng, J: int, specials: int) -> tuple[bytes, bool]:
     slots = [("ts", str(int(rng.integers(-10**15, 10**15)))), ("int", str(int(rng.integers(0, 99))))]
     for _ in range(n):
         slots.append(("int", str(int(rng.integers(-2**40, 2**40)))))
-        slots += [("float", _float_text(rng, short)) for _ in range(7 * J)]
+        slots += [("pos", _float_text(rng, short, 5)) for _ in range(3 * J)]
+        slots += [("quat", _float_text(rng, short, 2)) for _ in range(4 * J)]
         slots += [("conf", str(int(rng.integers(0, 4)))) for _ in range(J)]
     for _ in range(specials):
         k = int(rng.integers(0, len(slots)))
         kind = slots[k][0]
-        pool = {"int": _INT_SPECIALS, "ts": _INT_SPECIALS, "float": _FLOAT_SPECIALS,
-                "conf": _CONF_SPECIALS}[kind]
+        pool = {"int": _INT_SPECIALS, "ts": _INT_SPECIALS, "pos": _FLOAT_SPECIALS,
+                "quat": _FLOAT_SPECIALS, "conf": _CONF_SPECIALS}[kind]
         slots[k] = (kind, pool[int(rng.integers(0, len(pool)))])
     take = all(_in_fast_domain(t, kind) for kind, t in slots)
     texts = iter(t for _, t in slots)
@@ -416,6 +422,8 @@ def test_each_odd_number_alone_is_taken_exactly_when_it_should_be(tmp_path, kind
             odd = line[:at] + text.encode() + line[end:]
             fast = parser.parse(odd)
             slot = "ts" if key == b'"timestamp_usec":' else kind
+            if kind == "float":
+                slot = "pos" if key == b'"joint_positions":[[' else "quat"
             assert (fast is not None) == _in_fast_domain(text, slot), (text, key)
             if fast is not None:
                 _same_frame(fast, general(odd))

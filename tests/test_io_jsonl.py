@@ -253,10 +253,10 @@ def test_follow_waits_for_a_growing_file(tmp_path):
 
     t = threading.Thread(target=append)
     t.start()
-    reader, frames = read_all(path, follow=True, idle_timeout_s=0.5, poll_s=0.01)
+    reader, frames = read_all(path, follow=True, follow_timeout_s=0.5, poll_s=0.01)
     t.join()
     assert [f.timestamp_usec for f in frames] == [0, 1, 2]
-    assert reader.warnings == []
+    assert len(reader.warnings) == 1 and "no new data for 0.5 s" in reader.warnings[0]
 
 
 def test_general_path_reads_every_value():

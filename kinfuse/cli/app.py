@@ -41,8 +41,8 @@ class KinfuseGroup(HelpMixin, TyperGroup):
         except BrokenPipeError:
             _quiet_stdout()
             ctx.exit(0)
-        except KeyboardInterrupt as e:
-            signum = getattr(e, "signum", None)
+        except KeyboardInterrupt as e:  # a library's wait ends on stop() with a plain one
+            signum = getattr(e, "signum", None) or signals.state.signum
             console.error(f"interrupted ({signals.name(signum)})")
             ctx.exit(signals.exit_code(signum))
 

@@ -133,7 +133,13 @@ def register(app: typer.Typer) -> None:
                                         help="Drop bodies farther than this from their sensor "
                                         "(0: no limit).", rich_help_panel=FILTER_PANEL),
         follow: bool = typer.Option(False, "--follow", help="Keep reading body stream files "
-                                    "that are still being written."),
+                                    "that are still being written (a recording's NAME.partial "
+                                    "too, until the session ends)."),
+        follow_timeout: float = typer.Option(10.0, "--follow-timeout", metavar="S",
+                                             help="How long --follow waits for a stream's "
+                                             "next line (or for the file to appear) before "
+                                             "ending it with a warning, and a FIFO for its "
+                                             "writer; inf: no limit."),
         with_inputs: bool = typer.Option(False, "--with-inputs", help="MCAP only: also write "
                                          "every sensor's own bodies in the world frame."),
         subscribe: str = typer.Option(None, "--subscribe", metavar="RIG", help="Fuse the live "
@@ -199,6 +205,7 @@ def register(app: typer.Typer) -> None:
                 matcher=matcher or ("paper" if paper_exact else "tracked"), rate_hz=rate,
                 area=area, min_distance_mm=min_distance, max_range_mm=max_range or None,
                 isolated=isolated, time_offsets=_parse_offsets(time_offset), follow=follow,
+                follow_timeout_s=follow_timeout,
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
                 reference=reference, max_gap_ms=max_gap, max_jump_s=max_jump, stop=stop,
                 paper_exact=paper_exact)

@@ -135,8 +135,8 @@ def _parse_clock_offsets(items: list[str]) -> dict[str, int]:
 def register(app: typer.Typer) -> None:
     @app.command("record", cls=KinfuseCommand)
     def record_cmd(
-        out: Path = typer.Option(None, "--out", "-o", metavar="DIR",
-                                 help="Session directory to create (not with --no-files)."),
+        out: str = typer.Option(None, "--out", "-o", metavar="DIR",
+                                help="Session directory to create (not with --no-files)."),
         seconds: float = typer.Option(None, "--seconds", "-s", min=0.0, metavar="SEC",
                                       help="Stop after this many seconds of device time (default: "
                                       "until Ctrl-C, the end of the recordings, or the scene's "
@@ -247,12 +247,15 @@ def register(app: typer.Typer) -> None:
             raise UsageError("--no-files records nothing: it goes with --publish RIG")
         if (listen or connect) and publish is None:
             raise UsageError("--listen / --connect are for --publish RIG")
+        if out is not None and not out.strip():  # Path("") is ".": the working directory
+            raise UsageError("--out is empty: give the session directory to create")
         if out is None and not no_files:
             raise UsageError("give the session directory: -o DIR (or --publish RIG --no-files)")
         if out is not None and no_files:
             raise UsageError("--no-files writes no session: drop -o")
         if mcap and no_files:
             raise UsageError("--mcap writes session.mcap into the session: not with --no-files")
+        out = Path(out) if out is not None else None
 
         for name, value in (("--seconds", seconds), ("--depth-fps", depth_fps),
                             ("--depth-from", depth_from)):

@@ -25,7 +25,8 @@ from kinfuse.fuse.offsets import Lookahead, measure_offsets
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
-from kinfuse.io import detect_kind, open_stream, stream_sensors
+from kinfuse.io import detect_kind, followed_as_jsonl, open_stream, stream_sensors
+from kinfuse.io.bodies_jsonl import FOLLOW_TIMEOUT_S
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
 from kinfuse.skeleton import BodyFrame
@@ -63,18 +64,19 @@ class FuseSummary:
         return (self.last_usec - self.first_usec) / 1e6
 
 
-def _open_streams(paths, stack: contextlib.ExitStack, follow: bool):
+def _open_streams(paths, stack: contextlib.ExitStack, options: dict):
     streams = []
     for entry in paths:
         path, sensor = (entry if isinstance(entry, tuple) else (entry, None))
         path = str(path)
-        if sensor is None and path != "-" and detect_kind(path) == "mcap":
+        if sensor is None and path != "-" and not (
+                options["follow"] and followed_as_jsonl(path)) and detect_kind(path) == "mcap":
             if not stream_sensors(path):
                 raise FormatError(path, None, "holds no /<sensor>/bodies topic to fuse")
             for s in stream_sensors(path):
                 streams.append(stack.enter_context(open_stream(path, sensor=s)))
         else:
-            streams.append(stack.enter_context(open_stream(path, sensor=sensor, follow=follow)))
+            streams.append(stack.enter_context(open_stream(path, sensor=sensor, **options)))
     return streams
 
 
@@ -170,6 +172,7 @@ def fuse_streams(
     isolated: str | None = None,
     time_offsets: dict[str, int | str] | str | None = None,
     follow: bool = False,
+    follow_timeout_s: float = FOLLOW_TIMEOUT_S,
     with_inputs: bool = False,
     weights=None,
     progress: Callable | None = None,
@@ -190,13 +193,18 @@ def fuse_streams(
     "auto" (for one sensor, or as the whole argument for every sensor) to use the offset the
     people's motion gives. check_time (files only): estimate every offset first and warn where
     it disagrees with the one used by more than a frame. `stop()`, polled after each output
-    frame, ends the run early with a complete output (summary.interrupted).
+    frame (and by --follow's waits), ends the run early with a complete output
+    (summary.interrupted). follow: read body stream JSONL files still being written, waiting up
+    to follow_timeout_s for each next line (kinfuse.io.bodies_jsonl.BodiesJsonlReader).
 
     isolated: include, confirm (default) or drop. paper_exact (matcher paper): the paper's method
     as kinfuse.fuse.match_paper reads it: no flip repair, no facing check, isolated people
     included, the merge a plain confidence-weighted mean."""
     isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
                              min_distance_mm, max_range_mm)
+    if not follow_timeout_s > 0:  # NaN fails this too; inf: wait as long as it takes
+        raise UsageError(f"--follow-timeout must be a positive number of seconds (inf: no "
+                         f"limit), got {follow_timeout_s}")
     if not streams:
         raise UsageError("no body streams given")
     ext_path = None
@@ -213,7 +221,8 @@ def fuse_streams(
             raise UsageError(f"--time-offset {s}={v!r}: expected whole microseconds or auto")
     summary = FuseSummary(output=str(output), matcher="paper-exact" if paper_exact else matcher)
     with contextlib.ExitStack() as stack:
-        opened = _open_streams(streams, stack, follow)
+        opened = _open_streams(streams, stack, dict(follow=follow, stop=stop,
+                                                    follow_timeout_s=follow_timeout_s))
         sensors = [s.info.sensor for s in opened]
         seen = set()
         for s in opened:

@@ -60,12 +60,25 @@ def detect_kind(path) -> str:
     raise FormatError(p, None, "unknown file type (expected .bodies.jsonl, .json, .skeleton, .mkv or .mcap)")
 
 
+def followed_as_jsonl(path) -> bool:
+    """With --follow, whether `path` is read as a body stream JSONL that may still be growing
+    (or not exist yet: the recorder writes `<name>.partial` first) without looking inside: its
+    content may not be there yet."""
+    p = str(path)
+    return p == "-" or p.lower().endswith((".jsonl", ".partial")) or not os.path.exists(p)
+
+
 def open_stream(path, sensor: str | None = None, **options) -> BodyStream:
     """Open one sensor's body stream from any supported format; use as a context manager.
 
     `sensor` picks a sensor inside a multi-sensor MCAP, or names the sensor of a format that
-    has none (offline_processor JSON, NTU).
+    has none (offline_processor JSON, NTU). `options` go to the body stream JSONL reader
+    (follow, follow_timeout_s, stop: kinfuse.io.bodies_jsonl.BodiesJsonlReader).
     """
+    if options.get("follow") and followed_as_jsonl(path):
+        from kinfuse.io.bodies_jsonl import BodiesJsonlReader
+
+        return BodiesJsonlReader(path, **options)
     kind = detect_kind(path)
     if kind == "bodies_jsonl":
         from kinfuse.io.bodies_jsonl import BodiesJsonlReader
@@ -97,4 +110,5 @@ def stream_sensors(path) -> list[str]:
         return [s.info.sensor]
 
 
-__all__ = ["BodyStream", "StreamInfo", "detect_kind", "open_stream", "stream_sensors"]
+__all__ = ["BodyStream", "StreamInfo", "detect_kind", "followed_as_jsonl", "open_stream",
+           "stream_sensors"]

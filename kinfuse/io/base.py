@@ -9,7 +9,14 @@ import numpy as np
 
 from kinfuse.errors import FormatError
 from kinfuse.io.output import Output
-from kinfuse.io.values import as_array, as_int, as_timestamp
+from kinfuse.io.values import (
+    ORIENTATION_LIMIT,
+    POSITION_LIMIT_MM,
+    as_array,
+    as_int,
+    as_timestamp,
+    check_limit,
+)
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
@@ -86,6 +93,8 @@ def frame_from_bodies(
     pos, quat, conf = frame.positions_mm, frame.quat_wxyz, frame.confidence
     if positions_scale != 1.0:
         pos *= positions_scale
+    check_limit(pos, POSITION_LIMIT_MM, path, where, "joint_positions", " mm")
+    check_limit(quat, ORIENTATION_LIMIT, path, where, "joint_orientations")
     # One sum is much cheaper than isfinite per joint, and is finite iff every value is
     # (barring overflow, which only costs the exact check).
     if not isfinite(pos.sum() + quat.sum()):

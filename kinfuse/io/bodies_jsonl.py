@@ -9,19 +9,32 @@ optional (identity and MEDIUM). NaN joints are written as null and read back as 
 
 from __future__ import annotations
 
+import os
+import select
+import stat
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import orjson
 
 from kinfuse.errors import FormatError
 from kinfuse.io.base import AtomicOutput, BodyStream, StreamInfo, frame_from_bodies, frame_to_record
 from kinfuse.io.body_lines import BodyLineParser
+from kinfuse.io.output import PARTIAL
+from kinfuse.io.values import as_timestamp
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 VERSION = 1
 _BUFFER_BYTES = 1 << 20  # big reads: line iteration is ~3x faster than with the 8 KiB default
+# A frame line is ~2 KB per body in kinfuse's layout (~4 KB with 17-digit floats); 1 MiB is
+# hundreds of bodies, beyond any tracker's frame. Longer is not a body stream (`- < /dev/zero`
+# grew until MemoryError): refused with its line number before it is held in memory.
+MAX_LINE_BYTES = 1 << 20
+# How long --follow waits for a stream's next data (or for the file, or a FIFO's writer, to
+# appear) before it ends the stream with a warning: a recorder starting its sensors or pausing
+# between takes is silent for seconds (the old fixed 2 s cut real recordings short).
+FOLLOW_TIMEOUT_S = 10.0
 
 
 def _parse_header(path: str, line: bytes) -> dict:
@@ -43,6 +56,8 @@ def _parse_header(path: str, line: bytes) -> dict:
         if key in header and not isinstance(header[key], kind):
             raise FormatError(path, "line 1", f"header {key} must be a {kind.__name__}, "
                               f"got {header[key]!r}")
+    if "time_offset_usec" in header:  # as --time-offset: beyond any clock (10^16 us: 317 years)
+        as_timestamp(header["time_offset_usec"], path, "line 1", "header time_offset_usec")
     return header
 
 
@@ -51,9 +66,17 @@ def read_header(path) -> StreamInfo:
     path = str(path)
     try:
         with open(path, "rb") as f:
-            return _info_from_header(path, _parse_header(path, f.readline()))
+            line = f.readline(MAX_LINE_BYTES + 1)
     except FileNotFoundError:
         raise FormatError(path, None, "file not found") from None
+    _check_length(path, line, 1)
+    return _info_from_header(path, _parse_header(path, line))
+
+
+def _check_length(path: str, line: bytes, lineno: int) -> None:
+    if len(line) > MAX_LINE_BYTES:
+        raise FormatError(path, f"line {lineno}", f"longer than {MAX_LINE_BYTES} bytes: not a "
+                          "body stream line")
 
 
 def parse_header_line(source: str, line: bytes) -> tuple[dict, StreamInfo]:
@@ -83,29 +106,43 @@ class BodiesJsonlReader(BodyStream):
     """Stream frames from a body stream JSONL file (or stdin for "-"); a context manager.
 
     A cut last line (no newline, not JSON) is counted in `lines_lost` with a warning; a bad
-    line before the end is a FormatError naming the line. With `follow`, waits for a growing
-    file until `idle_timeout_s` passes without new data.
+    line before the end is a FormatError naming the line; a line longer than MAX_LINE_BYTES is
+    one too. A FIFO is opened without blocking: no writer within `follow_timeout_s` is a
+    FormatError (`open` alone would wait forever).
+
+    With `follow`, the reader waits for a file that is still being written: for the file
+    itself to appear, for its header, and for each next line, each for up to
+    `follow_timeout_s` (inf: as long as it takes); giving up ends the stream with a warning.
+    `kinfuse record` writes `<name>.partial` until the session ends and then renames it:
+    following `<name>` reads `<name>.partial` while it exists, and the stream ends at once when
+    the rename shows the recording finished. `stop()` (polled while waiting) ends it early.
     """
 
-    def __init__(self, path, follow: bool = False, idle_timeout_s: float = 2.0,
-                 poll_s: float = 0.05):
+    def __init__(self, path, follow: bool = False, follow_timeout_s: float = FOLLOW_TIMEOUT_S,
+                 poll_s: float = 0.05, stop: Callable[[], bool] | None = None):
         super().__init__()
         self.path = str(path)
         self.follow = follow
-        self.idle_timeout_s = idle_timeout_s
+        self.follow_timeout_s = follow_timeout_s
         self.poll_s = poll_s
+        self.stop = stop or (lambda: False)
         self.lines_lost = 0
+        # the recorder's `<name>.partial` being read, and the name it gets when complete
+        self.partial, self.final = (self.path, self.path[:-len(PARTIAL)]) \
+            if self.path.endswith(PARTIAL) else (None, None)
         if self.path == "-":
             self.file = sys.stdin.buffer
         else:
-            try:
-                self.file = open(self.path, "rb", buffering=_BUFFER_BYTES)
-            except FileNotFoundError:
-                raise FormatError(self.path, None, "file not found") from None
-            except IsADirectoryError:
-                raise FormatError(self.path, None, "is a directory, expected a file") from None
+            self.file = self._open()
         try:
-            first = self.file.readline()
+            first = next(self._follow_lines(), b"") if follow else \
+                self.file.readline(MAX_LINE_BYTES + 1)
+            _check_length(self.path, first, 1)
+            if follow and not first and self.stop():
+                raise KeyboardInterrupt
+            if follow and not first:
+                raise FormatError(self.path, "line 1", f"no header within {self._waited()} "
+                                  "(--follow-timeout)")
             if not first.strip():
                 raise FormatError(self.path, "line 1", "empty file, expected a body stream header")
             self.header = _parse_header(self.path, first)
@@ -114,21 +151,91 @@ class BodiesJsonlReader(BodyStream):
             self.close()
             raise
 
+    def _open(self):
+        path = self.path
+        if self.follow:
+            path = self._wait_for_file()
+        try:
+            if stat.S_ISFIFO(os.stat(path).st_mode):
+                return self._open_fifo(path)
+            return open(path, "rb", buffering=_BUFFER_BYTES)
+        except FileNotFoundError:
+            raise FormatError(self.path, None, "file not found") from None
+        except IsADirectoryError:
+            raise FormatError(self.path, None, "is a directory, expected a file") from None
+        except PermissionError:
+            raise FormatError(self.path, None, "cannot be read (permission denied)") from None
+
+    def _wait_for_file(self) -> str:
+        """The name to read: the file, or the recorder's `.partial` of it; waits for either."""
+        partial = self.path + PARTIAL
+        deadline = time.monotonic() + self.follow_timeout_s
+        while True:
+            if os.path.exists(self.path):
+                return self.path
+            if os.path.exists(partial):
+                self.partial, self.final = partial, self.path
+                return partial
+            if self.stop():
+                raise KeyboardInterrupt  # the signal stop() reports ends the wait
+            if time.monotonic() > deadline:
+                raise FormatError(self.path, None, f"file not found (waited {self._waited()} "
+                                  f"for it or {os.path.basename(partial)} to appear)")
+            time.sleep(self.poll_s)
+
+    def _waited(self) -> str:
+        return f"{self.follow_timeout_s:g} s"
+
+    def _open_fifo(self, path: str):
+        """Open a FIFO without blocking, and wait (bounded) for its writer's first bytes."""
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        try:
+            poller = select.poll()
+            poller.register(fd, select.POLLIN)
+            deadline = time.monotonic() + self.follow_timeout_s
+            while not poller.poll(min(0.2, max(0.0, deadline - time.monotonic())) * 1000):
+                if self.stop():
+                    raise KeyboardInterrupt
+                if time.monotonic() >= deadline:
+                    raise FormatError(self.path, None, f"a FIFO no writer wrote to within "
+                                      f"{self._waited()} (--follow-timeout)")
+            os.set_blocking(fd, True)
+            return os.fdopen(fd, "rb", buffering=_BUFFER_BYTES)
+        except BaseException:
+            os.close(fd)
+            raise
+
     def close(self):
         if self.file is not sys.stdin.buffer:
             self.file.close()
 
+    def _writer_done(self) -> bool:
+        """The recorder renamed the `.partial` being read to its final name: nothing follows."""
+        if self.partial is None or os.path.exists(self.partial):
+            return False
+        try:
+            return os.path.samestat(os.stat(self.final), os.fstat(self.file.fileno()))
+        except OSError:
+            return False
+
     def _follow_lines(self) -> Iterator[bytes]:
         """Complete lines of a file that is still being written; a last partial line at the
-        end (no newline after the idle timeout) is yielded as is."""
+        end (no newline when the wait ends) is yielded as is."""
         readline = self.file.readline
         pending = b""
         idle_since = None
         while True:
-            line = readline()
+            line = readline(MAX_LINE_BYTES + 1)
             if not line:
                 idle_since = idle_since or time.monotonic()
-                if time.monotonic() - idle_since > self.idle_timeout_s:
+                if self._writer_done() or self.stop():
+                    if pending:
+                        yield pending
+                    return
+                if time.monotonic() - idle_since > self.follow_timeout_s:
+                    self.warnings.append(
+                        f"{self.path}: no new data for {self._waited()} (--follow-timeout): "
+                        f"stopped following it after {self.frames_read} frames")
                     if pending:
                         yield pending
                     return
@@ -137,9 +244,14 @@ class BodiesJsonlReader(BodyStream):
             idle_since = None
             if pending:
                 line, pending = pending + line, b""
-            if not line.endswith(b"\n"):
+            if not line.endswith(b"\n") and len(line) <= MAX_LINE_BYTES:
                 pending = line  # the writer has not finished this line yet
                 continue
+            yield line
+
+    def _lines(self) -> Iterator[bytes]:
+        readline = self.file.readline
+        while line := readline(MAX_LINE_BYTES + 1):
             yield line
 
     def __iter__(self) -> Iterator[BodyFrame]:
@@ -148,8 +260,10 @@ class BodiesJsonlReader(BodyStream):
         loads = orjson.loads
         fast = BodyLineParser(J).parse  # any layout; None: the general path
         lineno = 1
-        for line in self._follow_lines() if self.follow else self.file:
+        for line in self._follow_lines() if self.follow else self._lines():
             lineno += 1
+            if len(line) > MAX_LINE_BYTES:
+                _check_length(path, line, lineno)
             frame = fast(line, lineno - 2)
             if frame is not None:
                 self.frames_read += 1

@@ -12,7 +12,8 @@ This path never raises: anything it does not take returns None and the reader ru
 path (orjson and kinfuse.io.base.frame_from_bodies), so results and error messages for odd or
 malformed lines are that path's. Not taken: non-numbers among the joints (null, booleans),
 numbers simdjson cannot hold (1e400, integers past 64 bits), ids or timestamps that are not
-integers, confidences outside 0..3, joint arrays of another shape, lines with arrays beyond the
+integers, confidences outside 0..3, positions or orientations beyond kinfuse.io.values'
+plausible bounds, joint arrays of another shape, lines with arrays beyond the
 schema's, and objects with a duplicate key (the general path keeps the last, simdjson finds the
 first). Shapes: `as_buffer` flattens any nesting, so each field must have J entries and J x 3,
 J x 4 or J values, and the line's structure (its brackets and commas in order, numbers and
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from kinfuse.io.values import ORIENTATION_LIMIT, POSITION_LIMIT_MM
 from kinfuse.skeleton import BodyFrame, Confidence
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -37,6 +39,7 @@ _MIN_INT64, _MAX_INT64 = -2**63, 2**63 - 1
 # every byte but the ones that give an array its shape ("[", "]", ",")
 _NOT_STRUCTURE = bytes(c for c in range(256) if c not in b"[],")
 _MAX_USEC = 10**16  # kinfuse.io.values.TIMESTAMP_LIMIT_USEC: beyond it, the general path says so
+_POSITION_LIMIT, _ORIENTATION_LIMIT = POSITION_LIMIT_MM, ORIENTATION_LIMIT  # (kinfuse.io.values)
 # What simdjson raises for a line or a value it does not take (RuntimeError: a parser still
 # referenced by a live proxy, which the finally below prevents; kept as a safety net).
 _NOT_TAKEN = (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError,
@@ -107,9 +110,15 @@ class BodyLineParser:
         if len(pos) != n * J * 24 or len(quat) != (n * J * 32 if has_quat else 0) \
                 or len(conf) != (n * J * 8 if has_conf else 0):
             return None
-        positions = np.frombuffer(pos, np.float64).reshape(n, J, 3)  # writable: a bytearray's
+        flat = np.frombuffer(pos, np.float64)  # writable: a bytearray's
+        if not _within(flat, _POSITION_LIMIT):
+            return None
+        positions = flat.reshape(n, J, 3)
         if has_quat:
-            orientations = np.frombuffer(quat, np.float64).reshape(n, J, 4)
+            flat = np.frombuffer(quat, np.float64)
+            if not _within(flat, _ORIENTATION_LIMIT):
+                return None
+            orientations = flat.reshape(n, J, 4)
         else:
             orientations = np.broadcast_to(_IDENTITY, (n, J, 4)).copy()
         if has_conf:
@@ -120,6 +129,12 @@ class BodyLineParser:
         else:
             confidence = np.full((n, J), _MEDIUM, np.uint8)
         return BodyFrame(ts, fid, np.array(ids, np.int64), positions, orientations, confidence)
+
+
+def _within(flat: np.ndarray, limit: float) -> bool:
+    """Every value within +-limit (the general path says which is not). Two reductions: a sum
+    of squares would be one, but overflows (a warning) on the very values it is to refuse."""
+    return bool(-limit <= flat.min() and flat.max() <= limit)
 
 
 def _shaped(line: bytes, n: int, J: int, has_quat: bool, has_conf: bool) -> bool:

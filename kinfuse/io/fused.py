@@ -31,7 +31,16 @@ import orjson
 from kinfuse.errors import FormatError, UsageError
 from kinfuse.geometry import matrix_to_quat
 from kinfuse.io.output import Output
-from kinfuse.io.values import as_array, as_dict, as_int, as_list, as_timestamp
+from kinfuse.io.values import (
+    ORIENTATION_LIMIT,
+    WORLD_POSITION_LIMIT_MM,
+    as_array,
+    as_dict,
+    as_int,
+    as_list,
+    as_timestamp,
+    check_limit,
+)
 from kinfuse.skeleton import BodyFrame, Confidence, JointSet, joint_set
 
 VERSION = 1
@@ -218,7 +227,9 @@ def _frame_from_record(rec, J: int, path: str, where: str) -> FusedFrame:
                 raise FormatError(path, at, f"a fused body needs {key}")
         ids.append(as_int(b["id"], path, at, "id"))
         pos.append(as_array(b["joint_positions"], (J, 3), path, at, "joint_positions"))
+        check_limit(pos[-1], WORLD_POSITION_LIMIT_MM, path, at, "joint_positions", " mm")
         quat.append(as_array(b["joint_orientations"], (J, 4), path, at, "joint_orientations"))
+        check_limit(quat[-1], ORIENTATION_LIMIT, path, at, "joint_orientations")
         c = as_array(b["joint_confidences"], (J,), path, at, "joint_confidences", np.int64)
         if c.size and (c.min() < 0 or c.max() > 3):
             raise FormatError(path, at, "joint_confidences must be levels 0..3")

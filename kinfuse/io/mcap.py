@@ -37,6 +37,7 @@ from kinfuse.io.base import BodyStream, StreamInfo
 from kinfuse.io.bodies_jsonl import frame_from_record, frame_line
 from kinfuse.io.body_lines import BodyLineParser
 from kinfuse.io.output import Output
+from kinfuse.io.values import as_timestamp
 from kinfuse.skeleton import K4ABT32, BodyFrame, JointSet, joint_set
 
 BODIES_SCHEMA = "kinfuse.BodyFrame"
@@ -506,6 +507,7 @@ class McapBodyReader(BodyStream):
             except ValueError:
                 raise FormatError(self.path, self.topic, "time_offset_usec metadata must be an "
                                   "integer") from None
+            as_timestamp(offset, self.path, self.topic, "time_offset_usec metadata")
             self.info = StreamInfo(
                 path=self.path, format="mcap", sensor=sensor,
                 joint_set=joint_set(meta.get("joint_set", "k4abt32"), self.path, self.topic),

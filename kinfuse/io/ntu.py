@@ -30,6 +30,7 @@ import numpy as np
 from kinfuse.errors import FormatError
 from kinfuse.geometry import quat_multiply
 from kinfuse.io.base import BodyStream, StreamInfo
+from kinfuse.io.values import ORIENTATION_LIMIT, POSITION_LIMIT_MM, check_limit
 from kinfuse.skeleton import KINECT_V2_25, BodyFrame
 
 FRAME_USEC = 33_333  # 30 Hz, the Kinect v2 frame rate
@@ -155,6 +156,15 @@ class NtuReader(BodyStream):
             return BodyFrame.empty(_J, ts, index)
         ids = np.array([self._small_id(t) for t, _ in bodies], dtype=np.int64)
         joints = np.stack([j for _, j in bodies])  # (N, 25, 12)
+        # NaN or infinite joints are dropped (counted), before any arithmetic sees them
+        bad = ~np.isfinite(joints[..., 0:3]).all(axis=2) | ~np.isfinite(joints[..., 7:11]).all(axis=2)
+        if bad.any():
+            self.dropped_joints += int(bad.sum())
+            joints[bad, 0:3] = 0.0
+            joints[bad, 7:11] = 0.0  # all-zero: identity, as for the end joints
+        check_limit(joints[..., 0:3], POSITION_LIMIT_MM / 1000, self.path, where,
+                    "joint positions", " m")
+        check_limit(joints[..., 7:11], ORIENTATION_LIMIT, self.path, where, "joint orientations")
         pos = joints[..., 0:3] * _AXES
         quat = joints[..., 7:11]
         norm = np.linalg.norm(quat, axis=-1, keepdims=True)
@@ -165,12 +175,7 @@ class NtuReader(BodyStream):
         if not np.isin(state, (0, 1, 2)).all():
             raise FormatError(self.path, where, "joint trackingState must be 0, 1 or 2")
         conf = state.astype(np.uint8)  # 0 / 1 / 2 are exactly NONE / LOW / MEDIUM
-        bad = ~np.isfinite(pos).all(axis=2) | ~np.isfinite(quat).all(axis=2)
-        if bad.any():
-            self.dropped_joints += int(bad.sum())
-            pos[bad] = 0.0
-            quat[bad] = (1.0, 0.0, 0.0, 0.0)
-            conf[bad] = 0
+        conf[bad] = 0
         return BodyFrame(ts, index, ids, pos, quat, conf)
 
     def _small_id(self, tracking_id: int) -> int:

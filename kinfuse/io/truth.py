@@ -18,7 +18,15 @@ import orjson
 
 from kinfuse.errors import FormatError
 from kinfuse.io.output import Output
-from kinfuse.io.values import as_array, as_dict, as_int, as_list, as_timestamp
+from kinfuse.io.values import (
+    WORLD_POSITION_LIMIT_MM,
+    as_array,
+    as_dict,
+    as_int,
+    as_list,
+    as_timestamp,
+    check_limit,
+)
 from kinfuse.skeleton import K4ABT32, JointSet, joint_set
 
 VERSION = 1
@@ -87,6 +95,8 @@ class TruthReader:
                 ids.append(as_int(p.get("person"), self.path, where, "person"))
                 pos.append(as_array(p.get("joint_positions"), (J, 3), self.path, where,
                                     "joint_positions"))
+                check_limit(pos[-1], WORLD_POSITION_LIMIT_MM, self.path, where,
+                            "joint_positions", " mm")
                 src = as_dict(p.get("sources", {}), self.path, where, "sources")
                 sources.append({str(k): as_int(v, self.path, where, "a source body id")
                                 for k, v in src.items()})

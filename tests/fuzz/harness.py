@@ -4,7 +4,9 @@ A case is an argv for `kinfuse` plus the files it names, made from real kinfuse 
 outputs by one or more mutations (truncation, byte flips, odd numbers in number slots, wrong
 shapes, odd headers, odd paths). Pass criteria per case (`check`): no exception but SystemExit
 (a traceback is a bug to fix at its cause), exit status 0, 1 or 2, a time bound, and a failed
-run leaves nothing under its output name and no temporary file beside it.
+run leaves nothing under its output name and no temporary file beside it, and no numpy
+RuntimeWarning (an overflow or an invalid value reaching stderr is a bug at its cause: a reader
+that let an implausible value through).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import random
 import re
 import signal
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +37,10 @@ NUMBER = re.compile(rb"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
 
 class Hang(BaseException):
-    """A case ran past its time bound (raised by SIGALRM, so that nothing catches it)."""
+    """A case ran past its time bound (raised by SIGPROF or SIGALRM, so that nothing catches
+    it). The bound is on CPU time (ITIMER_PROF: an endless loop), with ten times as much wall
+    time for a case that blocks (a FIFO nobody writes): on this shared machine at a load of 10 a
+    4 s case took over 30 s of wall time, which is not a hang."""
 
 
 def _alarm(signum, frame):
@@ -48,28 +54,37 @@ class Result:
     output: str
     exception: BaseException | None
     seconds: float
+    warnings: tuple[str, ...] = ()
 
 
 def run(argv: list[str], time_bound_s: float = 20.0, input: bytes | None = None) -> Result:
     old = signal.signal(signal.SIGALRM, _alarm)
-    signal.setitimer(signal.ITIMER_REAL, time_bound_s)
+    old_prof = signal.signal(signal.SIGPROF, _alarm)
+    signal.setitimer(signal.ITIMER_PROF, time_bound_s)
+    signal.setitimer(signal.ITIMER_REAL, 10 * time_bound_s)
     t0 = time.monotonic()
     try:
-        r = runner.invoke(app, argv, input=input, catch_exceptions=True)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", RuntimeWarning)
+            r = runner.invoke(app, argv, input=input, catch_exceptions=True)
         exc = r.exception if not isinstance(r.exception, SystemExit) else None
-        return Result(argv, r.exit_code, r.output, exc, time.monotonic() - t0)
+        seen = tuple(f"{w.category.__name__}: {w.message} at {Path(w.filename).name}:{w.lineno}"
+                     for w in caught if issubclass(w.category, RuntimeWarning))
+        return Result(argv, r.exit_code, r.output, exc, time.monotonic() - t0, seen)
     except Hang as e:
         return Result(argv, None, "", e, time.monotonic() - t0)
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.setitimer(signal.ITIMER_PROF, 0)
         signal.signal(signal.SIGALRM, old)
+        signal.signal(signal.SIGPROF, old_prof)
 
 
 def check(result: Result, outputs: list[Path] = ()) -> list[str]:
     """What is wrong with a case's result (empty: it passed)."""
     bad = []
     if isinstance(result.exception, Hang):
-        bad.append(f"hang (> {result.seconds:.0f} s)")
+        bad.append(f"hang ({result.seconds:.0f} s wall)")
     elif result.exception is not None:
         import traceback
 
@@ -81,6 +96,7 @@ def check(result: Result, outputs: list[Path] = ()) -> list[str]:
         bad.append(f"exit {result.exit_code}")
     if "Traceback" in result.output:
         bad.append("traceback text in output")
+    bad += [f"warning: {w}" for w in dict.fromkeys(result.warnings)]
     outputs = [o for o in outputs if _usable(o)]
     if result.exit_code not in (0, None):
         for out in outputs:

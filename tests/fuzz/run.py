@@ -5,6 +5,7 @@ exits 1 when any case failed. The seed of a case reproduces it: `--seed TARGET:S
 
 from __future__ import annotations
 
+import os
 import random
 import sys
 import tempfile
@@ -17,10 +18,17 @@ from tests.fuzz.targets import TARGETS, make_base
 
 
 def run_case(name: str, seed: int, base: dict, work: Path, time_bound_s: float = 30.0):
+    """One case, run from inside `work`: a relative name a case writes to (`record --out ''`
+    wrote a session into the repository) stays in it."""
     rng = random.Random(f"{name}:{seed}")
     clean_dir(work)
     argv, outputs = TARGETS[name](rng, base, work)
-    result = run(argv, time_bound_s)
+    cwd = os.getcwd()
+    os.chdir(work)
+    try:
+        result = run(argv, time_bound_s)
+    finally:
+        os.chdir(cwd)
     return result, check(result, outputs)
 
 
