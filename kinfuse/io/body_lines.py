@@ -17,10 +17,10 @@ plausible bounds, joint arrays of another shape, lines with arrays beyond the
 schema's, and objects with a duplicate key (the general path keeps the last, simdjson finds the
 first). Shapes: `as_buffer` flattens any nesting, so each field must have J entries and J x 3,
 J x 4 or J values, and the line's structure (its brackets and commas in order, numbers and
-whitespace dropped) exactly the schema's count of '[', no array of fewer than 3 values, and
-exactly one array of 3 values per joint position and one of 4 per joint orientation. With the
-per-field totals that pins every joint: a joint with too many values next to one with too few
-(`[x,y,z,w],[x,y]`) leaves a short array or one 3-array too few. Asking simdjson for each
+whitespace dropped) exactly the schema's count of '[' and exactly one array of 3 values per
+joint position and one of 4 per joint orientation. With the per-field totals that pins every
+joint: a joint with too many values next to one with too few (`[x,y,z,w],[x,y]`) leaves one
+3-array too few, which no other field can make up without leaving a 4-array too few. Asking simdjson for each
 joint's length would cost about as much again as the parse; the structure costs one
 bytes.translate pass and byte counts on a string a fifth of the line's length (its cost:
 benchmarks/RESULTS.md).
@@ -139,12 +139,14 @@ def _within(flat: np.ndarray, limit: float) -> bool:
 
 def _shaped(line: bytes, n: int, J: int, has_quat: bool, has_conf: bool) -> bool:
     """Whether the line's arrays have the schema's structure (see the module docstring): as many
-    '[' as the schema's arrays, none with fewer than 3 values, one of 3 values per joint
-    position, one of 4 per joint orientation (a confidence array of J values counts where J is
+    '[' as the schema's arrays, one of 3 values per joint position, one of 4 per joint
+    orientation (a confidence array of J values counts where J is
     3 or 4). Brackets or commas inside strings can only make it refuse: the general path runs."""
     s = line.translate(None, _NOT_STRUCTURE)  # one C pass; numpy's compress measured slower
     per_body = 1 + J + (1 + J if has_quat else 0) + (1 if has_conf else 0)
     conf = n if has_conf else 0
-    return (s.count(b"[") == 1 + n * per_body and b"[]" not in s and b"[,]" not in s
+    # No test for arrays of 0-2 values is needed: with J arrays per field and the fields'
+    # totals, exactly n*J arrays of 3 and n*J of 4 leave no room for one of another length.
+    return (s.count(b"[") == 1 + n * per_body
             and s.count(b"[,,]") == n * J + (conf if J == 3 else 0)
             and s.count(b"[,,,]") == (n * J if has_quat else 0) + (conf if J == 4 else 0))
