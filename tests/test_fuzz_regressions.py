@@ -585,7 +585,8 @@ def test_deep_nesting_on_stdin_is_one_line(session, tmp_path):
 
 def _found_cases():
     return sorted(p.name for p in FUZZ.iterdir()
-                  if re.match(r"(ntu|extrinsics|bodies_jsonl|k4abt_json|fused_jsonl|truth)_\d+\.",
+                  if re.match(r"(ntu|extrinsics|bodies_jsonl|k4abt_json|fused_jsonl|fused_mcap|"
+                               r"truth)_\d+\.",
                               p.name))
 
 
@@ -602,6 +603,8 @@ def test_inputs_the_fuzz_run_found_bugs_with(session, tmp_path, name):
     out = tmp_path / "f.jsonl"
     if kind == "extrinsics":
         runs = [["inspect", bad], ["fuse", session["s0"], session["s1"], "-e", bad, "-o", out]]
+    elif kind == "fused_mcap":
+        runs = [["inspect", bad], ["inspect", bad, "--truth", session["session"].parent]]
     else:
         runs = [["inspect", bad], ["fuse", bad, "-e", session["extrinsics"], "-o", out]]
     for argv in runs:

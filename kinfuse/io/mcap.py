@@ -317,9 +317,10 @@ class McapCaptureWriter:
 def _damage_errors() -> tuple[type[BaseException], ...]:
     from mcap.exceptions import McapError
 
-    # MemoryError: a damaged length field makes the library allocate that many bytes
+    # MemoryError: a damaged length field makes the library allocate that many bytes;
+    # OverflowError: one past 2^63, which it cannot even ask for (fuzz fused_mcap:195)
     errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError, OSError,
-                                          MemoryError]
+                                          MemoryError, OverflowError]
     try:
         import zstandard
 
