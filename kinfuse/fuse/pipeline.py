@@ -26,7 +26,6 @@ from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
 from kinfuse.io import detect_kind, followed_as_jsonl, open_stream, stream_sensors
-from kinfuse.io.bodies_jsonl import FOLLOW_TIMEOUT_S
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
 from kinfuse.skeleton import BodyFrame
@@ -172,7 +171,7 @@ def fuse_streams(
     isolated: str | None = None,
     time_offsets: dict[str, int | str] | str | None = None,
     follow: bool = False,
-    follow_timeout_s: float = FOLLOW_TIMEOUT_S,
+    follow_timeout_s: float = 10.0,  # kinfuse.io.bodies_jsonl.FOLLOW_TIMEOUT_S
     with_inputs: bool = False,
     weights=None,
     progress: Callable | None = None,
