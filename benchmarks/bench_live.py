@@ -20,8 +20,11 @@ Figures:
 - instants lost: instants of the file fuse within the live output's span with no live line;
   sensor frames not fused (late or missed, per the fuser's counts).
 - CPU per process: user + system seconds (os.wait4's rusage) over its wall time.
-- agreement with `kinfuse fuse` of the same files: person-frames with the same id, and the
-  largest joint position difference.
+- agreement with `kinfuse fuse` of the same files: of exactly the frames the live fuser fused
+  (its --stats list them as runs of device times), person-frames with the same id and the
+  largest joint position difference; the frames it did not fuse (late after --max-wait-ms,
+  missed, a restarted sensor's warm-up) counted apart, with the agreement against a file fuse
+  of the complete streams.
 - the same with one publisher killed (SIGKILL) a third in and restarted half-way, fed from the
   instant the rig is at then (its device clock runs on): instants lost (0: fusion goes on with
   the others) and the time from its first frame back to the first fused person it is a source
@@ -365,75 +368,97 @@ def _live_frames(run: dict) -> tuple[list[dict], list[int]]:
     return recs, times
 
 
-def same_streams(run: dict, recs, times, shift: int, ref: Frames, streams, extrinsics,
-                 tmp: Path) -> list[dict]:
-    """A file fuse of the streams as the live fuser had them: from its first instant (the
-    sensors' warm-up before is not fused) and, for a killed publisher, without the sensor from
-    its last fused frame before the kill to its first after the restart."""
-    devs = [g["t"] if g else None for g in (ref.near(r["t"] - shift, FRAME_USEC // 3)
-                                            for r in recs)]
-    first = min(t for t in devs if t is not None)
-    gap = None
-    ev, victim = run["events"], run["victim"]
-    if "killed_ns" in ev:
-        def with_victim(after: bool):
-            return [d for d, r, t_ns in zip(devs, recs, times, strict=True) if d is not None
-                    and (t_ns > ev["killed_ns"]) == after and any(victim in x for x in
-                                                                  r["sources"])]
-        before, again = with_victim(False), with_victim(True)
-        gap = (max(before) if before else first, min(again) if again else 2**62)
-    out = tmp / "same_streams"
+def _in_spans(t: int, spans) -> bool:
+    return any(a <= t <= b for a, b, _ in spans)
+
+
+def fused_streams(run: dict, streams, extrinsics, tmp: Path, name: str, exact: bool):
+    """A file fuse (`--rate` the rig's frame rate, so that an instant is there whatever sensor
+    misses it) of the streams as the live fuser fused them. exact: only the frames it fused
+    (its --stats' fused_spans_device_usec); else every frame handed to its publisher from the
+    sensor's first fused frame to its last (what late, missed and warm-up frames in between
+    would have given).
+    Returns (the fused frames, per sensor the device times of frames left out in exact's
+    sense within that span)."""
+    sensors = (run["stats"] or {}).get("sensors", {})
+    out = tmp / name
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
-    paths = []
+    paths, left_out = [], {}
     for path in streams:
         sensor = path.name.split(".")[0]
         header, frames = read_stream(path)
-        keep = [line for t, line in frames if t >= first - FRAME_USEC // 3
-                and not (sensor == victim and gap and gap[0] < t < gap[1] - FRAME_USEC // 3)]
+        spans = sensors.get(sensor, {}).get("fused_spans_device_usec") or []
+        lo = min((a for a, _, _ in spans), default=None)
+        hi = max((b for _, b, _ in spans), default=None)
+        inside = [(t, line) for t, line in frames if lo is not None and lo <= t <= hi]
+        fed = run["fed"].get(sensor, {})  # a killed publisher's gap was never handed over
+        left_out[sensor] = [t for t, _ in inside if t in fed and not _in_spans(t, spans)]
+        keep = [line for t, line in inside if (_in_spans(t, spans) if exact else t in fed)]
         paths.append(out / path.name)
         paths[-1].write_bytes(header + b"".join(keep))
-    return read_fused(file_fuse(paths, extrinsics, out / "fused.jsonl").read_bytes().splitlines())
+    fused = out / "fused.jsonl"
+    subprocess.run(_kinfuse("fuse", *paths, "-e", extrinsics, "-o", fused, "-q", "--rate",
+                            round(1e6 / FRAME_USEC, 6)), check=True, env=_env(), timeout=1800)
+    return read_fused(fused.read_bytes().splitlines()), left_out
 
 
-def analyse(run: dict, ref_frames: list[dict], streams, extrinsics, tmp: Path) -> dict:
-    recs, times = _live_frames(run)
-    full = Frames(ref_frames)
-    shift = align(recs, full)
-    ref = Frames(same_streams(run, recs, times, shift, full, streams, extrinsics, tmp))
-    latencies, id_same, compared, diffs, other_sources, unmatched = [], 0, 0, [], 0, 0
+def compare(recs, ref: Frames, shift: int) -> dict:
+    """Live frames against a file fuse: the same person by nearest pelvis whatever the ids."""
+    id_same, compared, diffs, other_sources, unmatched, people_differ = 0, 0, [], 0, 0, 0
     pairs: dict[tuple[int, int], int] = {}  # (live id, file id) -> person-frames
-    fused_dev = []
-    for rec, t_ns in zip(recs, times, strict=True):
+    for rec in recs:
         g = ref.near(rec["t"] - shift, tol=FRAME_USEC // 3)
         if g is None:
             unmatched += 1
             continue
-        fused_dev.append(g["t"])
-        handed = [fed[t] for fed in run["fed"].values() for t in _near_keys(fed, g["t"])]
-        if handed:
-            latencies.append((t_ns - max(handed)) / 1e6)
-        if rec["ids"] and g["ids"]:  # the same person: nearest pelvis; do the ids agree?
+        people_differ += len(rec["ids"]) != len(g["ids"])
+        if rec["ids"] and g["ids"]:
             d = np.linalg.norm(rec["pos"][:, None, 0] - g["pos"][None, :, 0], axis=-1)
             for i, j in enumerate(d.argmin(1)):
                 if rec["sources"][i] != g["sources"][j]:
-                    other_sources += 1  # a sensor's frame came late (or missed) live
+                    other_sources += 1
                     continue
                 compared += 1
                 pair = (rec["ids"][i], g["ids"][j])
                 pairs[pair] = pairs.get(pair, 0) + 1
                 id_same += rec["ids"][i] == g["ids"][j]
                 diffs.append(float(np.nanmax(np.abs(rec["pos"][i] - g["pos"][j]))))
+    return {"ids_same": id_same, "compared": compared, "other_sources": other_sources,
+            "pairs": pairs, "unmatched": unmatched, "people_differ": people_differ,
+            "max_diff_mm": max(diffs, default=0.0),
+            "within_2mm": float(np.mean(np.array(diffs) <= 2.0)) if diffs else 0.0,
+            "p99_diff_mm": float(np.percentile(diffs, 99)) if diffs else 0.0}
+
+
+def analyse(run: dict, ref_frames: list[dict], streams, extrinsics, tmp: Path) -> dict:
+    recs, times = _live_frames(run)
+    full = Frames(ref_frames)
+    shift = align(recs, full)
+    exact_frames, left_out = fused_streams(run, streams, extrinsics, tmp, "exact", exact=True)
+    ref = Frames(exact_frames)
+    whole = Frames(fused_streams(run, streams, extrinsics, tmp, "whole", exact=False)[0])
+    latencies, fused_dev = [], []
+    for rec, t_ns in zip(recs, times, strict=True):
+        g = ref.near(rec["t"] - shift, tol=FRAME_USEC // 3)
+        if g is None:
+            continue
+        fused_dev.append(g["t"])
+        handed = [fed[t] for fed in run["fed"].values() for t in _near_keys(fed, g["t"])]
+        if handed:
+            latencies.append((t_ns - max(handed)) / 1e6)
     first, last = min(fused_dev), max(fused_dev)
-    span = [f["t"] for f in ref.frames if first <= f["t"] <= last]
-    lost = sorted(set(span) - set(fused_dev))
-    before = sum(1 for f in full.frames if f["t"] < first)
-    out = {"frames": len(recs), "unmatched": unmatched, "lost": lost, "before_first": before,
-           "span": len(span), "latency_ms": np.array(latencies), "ids_same": id_same,
-           "compared": compared, "other_sources": other_sources, "pairs": pairs,
-           "max_diff_mm": max(diffs, default=0.0),
-           "within_2mm": float(np.mean(np.array(diffs) <= 2.0)) if diffs else 0.0,
-           "p99_diff_mm": float(np.percentile(diffs, 99)) if diffs else 0.0, "shift_usec": shift}
+    span = [f["t"] for f in full.frames if first - FRAME_USEC // 3 <= f["t"] <= last + FRAME_USEC // 3]
+    got = Frames([{"t": t} for t in fused_dev])
+    lost = [t for t in span if got.near(t, FRAME_USEC // 3) is None]
+    before = sum(1 for f in full.frames if f["t"] < first - FRAME_USEC // 3)
+    # the frames a file fuse of the complete streams has and the live output does not: late
+    # (after --max-wait-ms), missed, or a restarted sensor's warm-up; per instant of the grid
+    gaps = sorted({int(round(t / FRAME_USEC)) for ts in left_out.values() for t in ts})
+    out = {"frames": len(recs), "lost": lost, "before_first": before, "span": len(span),
+           "latency_ms": np.array(latencies), "shift_usec": shift,
+           "exact": compare(recs, ref, shift), "whole": compare(recs, whole, shift),
+           "left_out": {s: len(v) for s, v in left_out.items()}, "gap_instants": len(gaps)}
     ev, victim = run["events"], run["victim"]
     if ev.get("restarted_from_usec") is not None:
         back_in = [ns for t, ns in run["fed"][victim].items() if t >= ev["restarted_from_usec"]]
@@ -489,7 +514,7 @@ def _rows(label: str, run: dict, a: dict, steady: bool) -> list[dict]:
          "target": "0", "ok": not a["lost"],
          "note": f"{label}: {a['frames']} fused lines for the {a['span']} instants of the file "
                  f"fuse in their span ({a['before_first']} instants before the first line: "
-                 f"start-up, not counted; {a['unmatched']} lines match no file instant); lost: "
+                 f"start-up, not counted; {a['exact']['unmatched']} lines match no file instant); lost: "
                  f"{a['lost'][:8]}"},
     ]
     sensors = stats.get("sensors", {})
@@ -501,12 +526,14 @@ def _rows(label: str, run: dict, a: dict, steady: bool) -> list[dict]:
                      f"{v.get('late', 0)}, missed {v.get('missed', 0)}, warm-up "
                      f"{v.get('warmup', 0)}, restarts {v.get('restarts', 0)}"
                      for s, v in sorted(sensors.items()))})
-    same = a["ids_same"] / a["compared"] if a["compared"] else 0.0
+    e, w = a["exact"], a["whole"]
+    same = e["ids_same"] / e["compared"] if e["compared"] else 0.0
     best: dict[int, int] = {}
-    for (live_id, _), n in a["pairs"].items():
+    for (live_id, _), n in e["pairs"].items():
         best[live_id] = max(best.get(live_id, 0), n)
-    mapped = sum(best.values()) / a["compared"] if a["compared"] else 0.0
-    top = sorted(((lid, fid) for (lid, fid), n in a["pairs"].items() if n == best[lid]))
+    mapped = sum(best.values()) / e["compared"] if e["compared"] else 0.0
+    top = sorted(((lid, fid) for (lid, fid), n in e["pairs"].items() if n == best[lid]))
+    left = sum(a["left_out"].values())
     rows += [
         {"name": f"{label}: person-frames agreeing with one live-to-file id mapping", "value":
          round(100 * mapped, 2), "unit": "%",
@@ -514,17 +541,28 @@ def _rows(label: str, run: dict, a: dict, steady: bool) -> list[dict]:
                  + ", ".join(f"{lid}->{fid}" for lid, fid in top[:12])},
         {"name": f"{label}: person-frames with the file fuse's id", "value":
          round(100 * same, 2), "unit": "%", "target": "100", "ok": same == 1.0,
-         "note": f"{label}: against `kinfuse fuse` of the same streams as the live fuser had "
-                 f"them (from its first instant{'; the killed sensor without its gap' if not steady else ''}); "
-                 f"{a['compared']} person-frames with the same sources compared, "
-                 f"{a['other_sources']} left out: a sensor's frame was late or missed live"},
+         "note": f"{label}: against `kinfuse fuse --rate 30` of exactly the frames the live "
+                 f"fuser fused (its --stats' fused spans); {e['compared']} person-frames "
+                 f"compared, {e['other_sources']} with other sources, {e['people_differ']} "
+                 f"instants with another number of people, {e['unmatched']} lines without a "
+                 "file instant"},
         {"name": f"{label}: max joint position difference from the file fuse",
-         "value": round(a["max_diff_mm"], 2), "unit": "mm", "target": "<= 2",
-         "ok": a["max_diff_mm"] <= 2.0,
-         "note": f"{label}: the same person matched by nearest pelvis whatever the ids, with "
-                 f"the same sources; {100 * a['within_2mm']:.2f}% of {a['compared']} "
-                 f"person-frames within 2 mm, p99 {a['p99_diff_mm']:.2f} mm; live instants = "
-                 f"file instants + {a['shift_usec']} us"},
+         "value": round(e["max_diff_mm"], 2), "unit": "mm", "target": "<= 2",
+         "ok": e["max_diff_mm"] <= 2.0,
+         "note": f"{label}: the same person matched by nearest pelvis whatever the ids; "
+                 f"{100 * e['within_2mm']:.2f}% of {e['compared']} person-frames within 2 mm, "
+                 f"p99 {e['p99_diff_mm']:.2f} mm; live instants = file instants + "
+                 f"{a['shift_usec']} us"},
+        {"name": f"{label}: sensor frames not fused within the sensors' spans (late after "
+                 "--max-wait-ms, missed, a restart's warm-up)", "value": left,
+         "unit": "frames",
+         "note": f"{label}: {left} frames (" + ", ".join(
+             f"{k} {v}" for k, v in sorted(a["left_out"].items())) + f") on {a['gap_instants']} "
+             f"instants; against a file fuse of the complete streams (those frames in) "
+             f"{100 * w['within_2mm']:.2f}% of {w['compared']} person-frames within 2 mm, max "
+             f"{w['max_diff_mm']:.1f} mm, {100 * w['ids_same'] / max(w['compared'], 1):.2f}% "
+             f"with its id, {w['other_sources']} person-frames with other sources (the "
+             "difference is those frames, and the smoothing re-converging after them)"},
     ]
     if "back_after_s" in a:
         back = a["back_after_s"]

@@ -86,7 +86,13 @@ def test_a_replay_fused_live_matches_fuse_of_the_files(tmp_path):
     ts = np.diff([f["timestamp_usec"] for f in live])
     assert ts.min() > 0  # never reordered
     for s in ("sensor0", "sensor1"):
-        assert figures["sensors"][s]["used"] > 150
+        info = figures["sensors"][s]
+        assert info["used"] > 150
+        # the first instant waited for both sensors' warm-up, whose frames are fused too
+        assert info.get("warmup", 0) == 0, info
+        spans = info["fused_spans_device_usec"]
+        assert sum(n for _, _, n in spans) == info["used"]  # every fused frame in a span
+        assert all(a <= b for a, b, _ in spans)
         assert abs(figures["sensors"]["sensor1"]["offset_usec"] - 160) < 5000
 
 

@@ -7,8 +7,12 @@ being waited for has reported it (or a later one), or max_wait after its first f
 a frame for an instant already written is late: counted and dropped, the output never goes
 back. A sensor is waited for while its publisher's liveliness token lives and its last frame
 is no older than STALE_USEC; a returning publisher (a new token, or a jump of its clock) learns
-its offset again for WARMUP_FRAMES frames and is back. The matcher keeps its tracks meanwhile,
-so people seen by the other sensors keep their ids across the gap.
+its offset again for WARMUP_FRAMES frames and is back, those frames then placed on the instants
+not yet written. The first instant waits (START_HOLD_USEC at most) for every sensor heard from
+to be through its warm-up, so that people are first tracked from all their views, as in a file
+fuse of the same streams. The matcher keeps its tracks meanwhile, so people seen by the other
+sensors keep their ids across a sensor's gap. Which frames the output holds is in the summary
+(fused_spans_device_usec per sensor): a file fuse of exactly those frames gives the same output.
 
 Bad messages never stop the fuser: each is counted per sensor (malformed, no header, joint set,
 not in the extrinsics, another publisher of the sensor, time going backwards) and summarised.
@@ -50,6 +54,12 @@ from kinfuse.transport import keys, wire
 # same clock even when the frame came late
 MAX_DEVICE_STEP_USEC = 1_000_000
 STALE_USEC = 200_000  # a live sensor silent this long is not waited for (6 frames at 30 Hz)
+# At the start the first instant waits for every sensor heard from to finish its warm-up (they
+# start within a frame or two of each other when a rig starts together), so that the tracks are
+# born from every view as a file fuse of the same streams would; a sensor that announced itself
+# but sends nothing holds the start this long at most
+START_HOLD_USEC = 1_000_000
+MAX_SPANS = 1000  # fused spans listed per sensor in --stats (a long run with gaps keeps the first)
 HEADER_RETRY_USEC = 500_000  # ask a sensor without a header again this often
 _POLL_S = 0.02  # longest wait for a message when no instant is due
 
@@ -124,7 +134,7 @@ class _Sensor:
         self.publisher: str | None = None  # whose frames are fused
         self.hosts: set[str] = set()
         self.clock: OffsetEstimator | None = None
-        self.warm: list[int] = []
+        self.warm: list[tuple] = []  # (device usec, frame, sent, arrival) while learning
         self.live = False
         self.last_device: int | None = None
         self.last_k: int | None = None
@@ -134,6 +144,11 @@ class _Sensor:
         self.errors: dict[str, str] = {}  # first message per kind of bad input
         self.latency = LatencyHistogram()
         self.offsets: list[float] = []  # the clock's estimate at each admission (restarts)
+        # the device times fused, as [first, last, frames] runs of consecutive frames (a run
+        # ends at a frame not fused: late, missed, warm-up, a gap): which frames the output holds
+        self.spans: list[list[int]] = []
+        self.broken = True  # a frame was not fused since the last fused one
+        self.period_usec: float | None = None  # device time between frames (from the warm-up)
 
     def restart(self, publisher: str | None) -> None:
         """A new publisher or a new device clock: learn the offset again."""
@@ -144,9 +159,11 @@ class _Sensor:
         self.warm = []
         self.live = False
         self.last_device = self.last_k = None
+        self.broken = True
 
     def bad(self, kind: str, message: str) -> None:
         self.counts[kind] += 1
+        self.broken = True
         self.errors.setdefault(kind, message)
 
     def alive(self) -> bool:
@@ -200,6 +217,8 @@ class LiveFuser:
         self.ids_seen: set[int] = set()
         self.used = np.zeros(len(self.sensors), np.int64)
         self.first_emit_wall: float | None = None
+        self.started = False  # the start-up hold is over (START_HOLD_USEC)
+        self.grid_made: int | None = None  # when the first sensor was admitted (fuser usec)
         self._entities = []
         self._fused_pub = None
         self._fused_header = None
@@ -271,6 +290,8 @@ class LiveFuser:
         now = _now_usec()
         due = min((i.first_arrival + self.max_wait_usec for i in self.pending.values()),
                   default=now + int(_POLL_S * 1e6))
+        if self.pending and self._start_held(now):
+            due = now + int(_POLL_S * 1e6)
         timeout = min(max((due - now) / 1e6, 0.0), _POLL_S)
         try:
             event = self.queue.get(timeout=timeout) if timeout > 0 else self.queue.get_nowait()
@@ -388,6 +409,7 @@ class LiveFuser:
         entry = s.headers.get(pub) or (s.headers.get(None) if pub is None else None)
         if entry is None:
             s.counts["no_header"] += 1
+            s.broken = True
             self._ask_header(s.name, arrival)
             return
         header, info, decoder = entry
@@ -422,23 +444,34 @@ class LiveFuser:
             s.clock = self._clock_for(header, d, arrival)
         s.clock.add(d, arrival)
         s.last_arrival = arrival
-        if not s.live:
-            s.warm.append(d)
-            s.last_device = d
-            if len(s.warm) < WARMUP_FRAMES:
-                s.counts["warmup"] += 1
-                return
-            self._admit(s)
+        s.last_device = d
+        if s.live:
+            self._slot(s, d, frame, sent, arrival)
+            return
+        s.warm.append((d, frame, sent, arrival))
+        if len(s.warm) < WARMUP_FRAMES:
+            return
+        self._admit(s, arrival)
+        # the warm-up frames too, now that the offset is known: on instants not yet written
+        # (at the start, every sensor's first frames; after a restart they are mostly past)
+        for entry in s.warm:
+            self._slot(s, *entry, warm=True)
+        s.warm = []
+
+    def _slot(self, s: _Sensor, d: int, frame, sent: int, arrival: int,
+              warm: bool = False) -> None:
+        """A live sensor's frame onto its instant (pending), or counted late / duplicate."""
         if s.clock is self.grid_clock:
             self.grid.follow(s.clock.value)
         k = self.grid.nearest(s.clock.device_to_rig(d))
-        s.last_device = d
         if self.emitted_k is not None and k <= self.emitted_k:
-            s.counts["late"] += 1
-            s.last_k = k
+            s.counts["warmup" if warm else "late"] += 1
+            s.broken = True
+            s.last_k = k if s.last_k is None else max(s.last_k, k)
             return
         if s.last_k is not None and k <= s.last_k:
             s.counts["duplicate"] += 1  # two frames on one instant: the first is kept
+            s.broken = True
             return
         s.last_k = k
         inst = self.pending.get(k)
@@ -457,13 +490,16 @@ class LiveFuser:
             self.speed0_anchor = arrival - d - offset
         return OffsetEstimator(0.0, fixed_usec=self.speed0_anchor + offset)
 
-    def _admit(self, s: _Sensor) -> None:
+    def _admit(self, s: _Sensor, now: int) -> None:
+        devices = [w[0] for w in s.warm]
+        period = frame_period_usec(devices, s.clock.speed)
+        s.period_usec = period * (s.clock.speed or 1.0) if period else None
         if self.grid is None:
-            period = frame_period_usec(s.warm, s.clock.speed)
             period = period or 33_333.0
-            self.grid = InstantGrid(s.clock.device_to_rig(s.warm[-1]), period,
+            self.grid = InstantGrid(s.clock.device_to_rig(devices[-1]), period,
                                     period * (s.clock.speed or 1.0))
             self.grid_clock = s.clock
+            self.grid_made = now
             self.summary.period_usec = self.grid.period_usec
             self.summary.anchor = s.name
         s.live = True
@@ -476,7 +512,22 @@ class LiveFuser:
         return (s.live and s.alive() and s.last_arrival is not None
                 and now - s.last_arrival <= STALE_USEC)
 
+    def _start_held(self, now: int) -> bool:
+        """Whether the first instant still waits for a sensor that is warming up."""
+        if self.started:
+            return False
+        if self.grid_made is not None and now - self.grid_made < START_HOLD_USEC and any(
+                s.index is not None and not s.live and s.alive() and (
+                    s.warm or s.tokens or s.headers) and (
+                    s.last_arrival is None or now - s.last_arrival <= STALE_USEC)
+                for s in self.by_name.values()):
+            return True
+        self.started = True
+        return False
+
     def _emit_ready(self, now: int) -> None:
+        if self.pending and self._start_held(now):
+            return
         while self.pending:
             k = min(self.pending)
             inst = self.pending[k]
@@ -512,12 +563,14 @@ class LiveFuser:
             self.first_emit_wall = time.monotonic()
         self.summary.latency.add(written - max(inst.frames[i][1] for i in order))
         for i in order:
-            _, sent, s = inst.frames[i]
+            f, sent, s = inst.frames[i]
             s.counts["used"] += 1
             s.latency.add(written - sent)
+            _extend_spans(s, int(f.timestamp_usec))
         for s in waited:
             if s.index not in inst.frames:
                 s.counts["missed"] += 1
+                s.broken = True
         if self.progress is not None and self.summary.frames % 30 == 0:
             self.progress(self.summary.frames, None, f"{frame.n_people} people")
 
@@ -530,7 +583,7 @@ class LiveFuser:
             c = s.counts
             info = {k: int(v) for k, v in c.items()}
             info.update(bodies_used=int(self.used[s.index]) if s.index is not None else 0,
-                        hosts=sorted(s.hosts),
+                        hosts=sorted(s.hosts), fused_spans_device_usec=s.spans,
                         latency_ms={"p50": s.latency.percentile_ms(50),
                                     "p99": s.latency.percentile_ms(99)})
             anchor = self.by_name.get(summary.anchor)
@@ -553,6 +606,19 @@ class LiveFuser:
         elif summary.frames == 0:
             summary.warnings.append("no output frames: no sensor of the rig was fused")
         return summary
+
+
+def _extend_spans(s: _Sensor, d: int) -> None:
+    """Count device time d fused into s.spans: the run goes on unless a frame was dropped or
+    skipped since its last one (more than 1.5 frame periods of device time between them)."""
+    last = s.spans[-1] if s.spans else None
+    if (last is not None and not s.broken and s.period_usec is not None
+            and d - last[1] <= 1.5 * s.period_usec):
+        last[1] = d
+        last[2] += 1
+    elif len(s.spans) < MAX_SPANS:
+        s.spans.append([d, d, 1])
+    s.broken = False
 
 
 def orjson_dumps(obj) -> bytes:
