@@ -345,7 +345,7 @@ def _scene_rows(scene, n_sensors, seconds, seeds, scores, matchers) -> list[dict
                                  "unit": unit, "target": f"{op} {goal:g}",
                                  "ok": _ok(value, op, target)})
             per_seed = "; ".join(
-                f"seed {seed}: MPJPE {f['mpjpe_fused_mm']:.1f} / {f['mpjpe_single_mm']:.1f} mm, "
+                f"seed {seed}: MPJPE {f['mpjpe_fused_mm']:.2f} / {f['mpjpe_single_mm']:.1f} mm, "
                 f"mirrored {f['mirrored_rate']:.2%} (sensors "
                 + ", ".join(f"{v:.1%}" for v in f["mirrored_single_rate"].values())
                 + f"), shin std {f['shin_std_ratio']:.2f}x, forearm {f['forearm_std_ratio']:.2f}x,"
@@ -360,8 +360,9 @@ def _scene_rows(scene, n_sensors, seconds, seeds, scores, matchers) -> list[dict
             tracked = [f["mpjpe_fused_mm"] for f in scores[world, "tracked"]]
             paper = [f["mpjpe_fused_mm"] for f in scores[world, "paper"]]
             ratio = max(t / p for t, p in zip(tracked, paper, strict=True))
+            # Four decimals: a tie within 0.05% reads 1.000 at three, next to "no".
             rows.append({"name": f"{scene} ({seed_text}), {world} world: tracked MPJPE / paper "
-                                 "MPJPE (worst seed)", "value": round(ratio, 3), "unit": "x",
+                                 "MPJPE (worst seed)", "value": round(ratio, 4), "unit": "x",
                          "target": "<= 1", "ok": ratio <= 1.0})
     return rows
 

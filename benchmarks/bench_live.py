@@ -85,7 +85,9 @@ def make_session(d: Path, seconds: float) -> tuple[list[Path], Path]:
 
 
 def file_fuse(streams, extrinsics, out: Path) -> Path:
-    subprocess.run(_kinfuse("fuse", *streams, "-e", extrinsics, "-o", out, "-q"), check=True,
+    # --lookahead 0: live fusion writes each instant at once, so the file fuse compared must too
+    subprocess.run(_kinfuse("fuse", *streams, "-e", extrinsics, "-o", out, "-q", "--lookahead",
+                            "0"), check=True,
                    env=_env(), timeout=1800)
     return out
 

@@ -136,14 +136,16 @@ def test_people_stepping_back_are_not_turned_around():
 def test_a_track_labelled_mirrored_is_turned_when_its_face_disagrees():
     """The track's labelling came mirrored (face and all, so nothing could tell); later the
     same body comes with its face in front but still label-swapped: the face evidence turns
-    the track, and it stays turned once the tracker reports the body right."""
+    the track once it has done so face_frames frames in a row, and it stays turned once the
+    tracker reports the body right."""
     rng = np.random.default_rng(6)
     frames = ([[(0, 1, _body((0, 2000), rng, mirrored=True))] for _ in range(20)]
               + [[(0, 1, _body((0, 2000), rng, mirrored=True, face_too=False))] for _ in range(10)]
               + [[(0, 1, _body((0, 2000), rng))] for _ in range(20)])
-    out = _run(TrackedMatcher(K4ABT32, 1, up=UP), frames)
+    m = TrackedMatcher(K4ABT32, 1, up=UP)
+    out = _run(m, frames)
     assert _left_hip_x(out[10]) > 0  # nothing could tell yet
-    assert all(_left_hip_x(f) < 0 for f in out[21:])
+    assert all(_left_hip_x(f) < 0 for f in out[19 + m.face_frames:])
 
 
 def test_two_sensors_disagreeing_about_a_newcomer_the_mirror_image_faces_its_sensor():
@@ -272,3 +274,41 @@ def test_a_mirrored_track_that_turns_with_the_person_is_still_repaired():
     out = _run(m, frames, face_conf={1: 1})  # sensor 1 a little less sure: the vote picks it
     side = [_left_of_facing(f, h) for f, h in zip(out, headings, strict=True) if f]
     assert len(side) > 80 and all(x > 0 for x in side)
+
+
+def _face_behind(pose: np.ndarray) -> np.ndarray:
+    """pose with its face joints put on the back of the head (labels as they were): what the
+    small, often occluded face joints of a body seen at an angle look like for a frame or two."""
+    out = pose.copy()
+    head = out[K4ABT32.index("HEAD")]
+    out[FACE, :2] = 2 * head[:2] - out[FACE, :2]
+    return out
+
+
+def test_a_face_behind_the_head_for_a_frame_or_two_does_not_turn_a_known_person():
+    """A person tracked by one sensor, labelled right; for two frames their face joints point
+    backwards (noise: labels unchanged). Relabelling their only body would turn their track for
+    good (the repair then follows the track, and the relabelled body's face agrees with it), so
+    a known person's body needs its face against its torso several frames in a row."""
+    rng = np.random.default_rng(11)
+    frames = []
+    for k in range(60):
+        body = _body((0, 2000), rng)
+        frames.append([(0, 1, _face_behind(body) if k in (30, 31) else body)])
+    m = TrackedMatcher(K4ABT32, 1, up=UP)
+    out = _run(m, frames)
+    assert sum(bool(f) for f in out) > 50
+    assert all(_left_hip_x(f) < 0 for f in out if f)
+
+
+def test_a_tracker_swapping_only_the_labels_mid_track_is_repaired_after_a_few_frames():
+    """The same person; from frame 30 on the tracker swaps their labels but leaves the face in
+    front (sides.py: then face and labelled torso disagree). After face_frames frames in a row
+    the body is relabelled, and stays so."""
+    rng = np.random.default_rng(12)
+    frames = [[(0, 1, _body((0, 2000), rng, mirrored=k >= 30, face_too=False))]
+              for k in range(70)]
+    m = TrackedMatcher(K4ABT32, 1, up=UP)
+    out = _run(m, frames)
+    assert all(_left_hip_x(f) < 0 for f in out[30 + m.face_frames:] if f)
+    assert all(_left_hip_x(f) < 0 for f in out[:30] if f)

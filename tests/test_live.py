@@ -42,7 +42,9 @@ def test_a_replay_fused_live_matches_fuse_of_the_files(tmp_path):
     from kinfuse.transport.session import open_session
 
     with Procs() as procs:
-        files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q")
+        # live fusion writes each instant at once: so must the file fuse it is compared with
+        files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q",
+                            "--lookahead", "0")
         fuser, lines = procs.start_reading(
             "fuse", "--subscribe", "lab", "-e", EXTRINSICS, "-o", "-", "--listen",
             endpoint(port), "--seconds", "3.5", "--max-wait-ms", "400", "--stats", stats,

@@ -118,6 +118,11 @@ def register(app: typer.Typer) -> None:
         max_jump: float = typer.Option(60.0, "--max-jump", metavar="S", help="A frame more than "
                                        "this after the one before is a clock jump: dropped and "
                                        "counted.", rich_help_panel=PIPELINE_PANEL),
+        lookahead: float = typer.Option(None, "--lookahead", metavar="S", help="Tracked: hold "
+                                        "output frames S seconds for later evidence about a "
+                                        "newcomer's left and right (default 3; 0 with "
+                                        "--follow: every frame at once).",
+                                        rich_help_panel=PIPELINE_PANEL),
         isolated: str = typer.Option(None, "--isolated", metavar="MODE", help="People seen by one "
                                      "sensor only: include at once, confirm over a few frames "
                                      "first (default), or drop.", rich_help_panel=PIPELINE_PANEL),
@@ -187,6 +192,7 @@ def register(app: typer.Typer) -> None:
                               given={"--rate": rate, "--reference": reference,
                                      "--time-offset": time_offset or None,
                                      "--follow": follow or None,
+                                     "--lookahead": lookahead,
                                      "--with-inputs": with_inputs or None})
         for flag, value in (("--seconds", seconds), ("--publish-fused", publish_fused or None),
                             ("--stats", stats), ("--foxglove", foxglove),
@@ -208,7 +214,7 @@ def register(app: typer.Typer) -> None:
                 follow_timeout_s=follow_timeout,
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
                 reference=reference, max_gap_ms=max_gap, max_jump_s=max_jump, stop=stop,
-                paper_exact=paper_exact)
+                paper_exact=paper_exact, lookahead_s=lookahead)
         for w in summary.warnings:
             console.warn(w)
         if not console.state["quiet"]:

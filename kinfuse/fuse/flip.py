@@ -69,16 +69,17 @@ class FlipDetector:
         return flipped
 
     def face_repair(self, obs: Observations, members: np.ndarray, has_ref: np.ndarray,
-                    flipped: np.ndarray) -> np.ndarray:
+                    flipped: np.ndarray, face: np.ndarray | None = None) -> np.ndarray:
         """flipped (P, S) with every member whose face points against its labelled torso
         relabelled. Agreement is no evidence (a tracker may mirror the face too), except in a
         group without a reference where some member's swap shows: there the members whose face
-        agrees are the ones to keep."""
+        agrees are the ones to keep. face: face_flips' answer (P, S) if the caller has it."""
         if not self.up.settled:
             self.up.update(obs.positions_mm, obs.confidence)
         if self.up.vector is None or not len(members):
             return flipped
-        face = face_flips(obs, members, self.up.vector, self.js)
+        if face is None:
+            face = face_flips(obs, members, self.up.vector, self.js)
         swapped = face == 1
         if not swapped.any():
             return flipped
@@ -137,7 +138,7 @@ def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_
     """The tracker's mirror images face their sensor: a member facing away from its sensor
     (cosine <= mirror_cos about `up`; sensor_mm (S, 3) where each sensor stands) cannot be the
     mirrored one. Per group, when the repair's labelling (flipped (P, S), in place) is
-    impossible and the turned one is not, turn it. Returns how many groups turned and which
+    impossible and the turned one is not, turn it. Returns which groups (P,) turned and which
     groups (P,) someone facing away pins the labelling of. right (N,), if given, replaces
     "faces away now" per body: the bodies known to be labelled right (the tracked matcher's
     label segments, kinfuse.fuse.segments: a mirrored track turns with the person).
@@ -154,16 +155,16 @@ def mirror_model(X, members, sensor, sensor_mm, up, joint_set: JointSet, mirror_
     else:
         away[valid] = right[idx]
     if not away.any():
-        return 0, np.zeros(len(members), bool)
+        return np.zeros(len(members), bool), np.zeros(len(members), bool)
     # A few groups: plain Python on lists beats a dozen small array calls.
     settled = []
-    turned = 0
+    turned = np.zeros(len(members), bool)
     for p, (a_row, f_row) in enumerate(zip(away.tolist(), flipped.tolist(), strict=True)):
         bad_flip = any(a and f for a, f in zip(a_row, f_row, strict=True))  # the repair's
         bad_keep = any(a and not f for a, f in zip(a_row, f_row, strict=True))  # the other
         if bad_flip and not bad_keep:
             flipped[p] ^= valid[p]
-            turned += 1
+            turned[p] = True
         settled.append(any(a_row) and not (bad_flip and bad_keep))
     return turned, np.array(settled, bool)
 

@@ -40,7 +40,8 @@ from __future__ import annotations
 import numpy as np
 
 from kinfuse.fuse.assign import linear_sum_assignment
-from kinfuse.fuse.flip import FacingCheck, mirror_model
+from kinfuse.fuse.flip import FacingCheck, face_flips, mirror_model
+from kinfuse.fuse.lookahead import Revision
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
 from kinfuse.fuse.segments import LabelSegments
 from kinfuse.fuse.sides import face_torso_cos, facing_sensor_cos
@@ -58,7 +59,7 @@ _ONES3 = np.ones(3)
 
 class Track:
     __slots__ = ("row", "id", "born", "evidence", "confirmed", "alive", "keys", "pending",
-                 "appeared", "unsure", "votes", "known")
+                 "appeared", "unsure", "votes", "known", "guess_since")
 
     def __init__(self, born: int):
         self.row = -1  # index into the matcher's arrays once it has a fused skeleton
@@ -73,6 +74,9 @@ class Track:
         self.unsure = True  # left/right labelling taken from few bodies, not yet confirmed
         self.votes = 0  # face checks in a row against the labelled torso (negative)
         self.known = False  # their descriptor has enough samples (refreshed only now and then)
+        # Since when (usec) their left/right labelling has been a guess no evidence confirmed or
+        # turned (their birth, revival, or the last evidence); None: not yet seen.
+        self.guess_since: int | None = None
 
 
 def predict(pos, vel, seen, t, max_usec) -> np.ndarray:
@@ -190,7 +194,8 @@ class TrackedMatcher:
                  reid_weight: float = 0.4, reid_every: int = 3, revive_margin: float = 1.0,
                  pending_frames: int = 5, reid_batch: int = 10,
                  reid_young: int = 60, reid_known: int = 200, sensor_to_world=None,
-                 unsure_checks: int = 3, mirror_cos: float = -0.2, up=None):
+                 unsure_checks: int = 3, mirror_cos: float = -0.2, up=None,
+                 face_frames: int = 3):
         self.js = joint_set
         self.n_sensors = n_sensors
         self.isolated = isolated
@@ -226,6 +231,8 @@ class TrackedMatcher:
         # The world's up: the extrinsics' (floor, gravity) when given, else from the people.
         self.up = UpDirection(joint_set, None if up is None else np.asarray(up, float))
         self.unsure_checks = unsure_checks  # face checks in a row that turn a track
+        self.face_frames = face_frames  # frames in a row a body's face must disagree
+        self._face_runs: dict = {}  # (sensor, body_id) -> frames in a row its face disagreed
         self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
         self.segments = LabelSegments(joint_set)  # where each body track's labelling began
         self.turned_by_face = 0
@@ -258,6 +265,10 @@ class TrackedMatcher:
         self.frame = 0
         self.held = 0  # bodies held out of the merge while their association is in doubt
         self.revived = 0
+        # Stretches of output whose labelling evidence turned after the fact
+        # (kinfuse.fuse.lookahead.Revision), collected only when a caller sets it to a list and
+        # takes them away (the file pipeline's look-ahead).
+        self.revisions: list | None = None
 
     # --- matching -----------------------------------------------------------------------------
 
@@ -490,6 +501,7 @@ class TrackedMatcher:
         self.revived += 1
         self._fresh.append(tr.row)
         tr.unsure = True
+        tr.guess_since = self._t  # labelled afresh: how they stood before says nothing now
         for body in bodies:
             self._link(keys[body], tr)
         members.setdefault(tr, []).extend(bodies)
@@ -523,6 +535,7 @@ class TrackedMatcher:
                 self._killed = True
                 lost.evidence += tr.evidence
                 lost.unsure = True
+                lost.guess_since = tr.guess_since
                 self.revived += 1
                 self._fresh.append(lost.row)
                 members[lost] = bodies
@@ -566,6 +579,7 @@ class TrackedMatcher:
         born = []
         for i, c in enumerate(clusters):
             tr = Track(self.frame)
+            tr.guess_since = self._t
             if i in self._pending_births:
                 tr.pending = self.pending_frames
                 tr.appeared = self._pending_births[i]
@@ -634,10 +648,31 @@ class TrackedMatcher:
         if up is None:
             return flipped
         if self.face_check:  # the face overrules the track and the vote
-            flipped = detector.face_repair(obs, members, has_ref, flipped)
+            flipped = detector.face_repair(obs, members, has_ref, flipped,
+                                           self._lasting_faces(obs, members, has_ref, up))
         if self._sensor_mm is not None:
             flipped = self._mirror_model(obs, members, up, flipped)
         return flipped
+
+    def _lasting_faces(self, obs, members, has_ref, up) -> np.ndarray:
+        """face_flips (P, S) of the members, where a body of a known person counts as swapped
+        only once its face has pointed against its labelled torso `face_frames` frames in a row:
+        the face joints are small and often occluded yet MEDIUM (DESIGN.md), so one frame's nose
+        behind the ears is noise as often as a swap, and relabelling a person's only body
+        against their track turns the track."""
+        face = face_flips(obs, members, up, self.js)
+        valid = members >= 0
+        against = (face == 1) & valid
+        runs = self._face_runs
+        new_runs = {}
+        keys = self._keys
+        for p, s in zip(*np.nonzero(against), strict=True):
+            key = keys[members[p, s]]
+            n = new_runs[key] = runs.get(key, 0) + 1
+            if n < self.face_frames and has_ref[p]:
+                face[p, s] = -1  # not yet: says nothing
+        self._face_runs = new_runs
+        return face
 
     def _mirror_model(self, obs, members, up, flipped):
         """With sensor poses: the tracker's mirror images are born facing their sensor. A
@@ -651,11 +686,26 @@ class TrackedMatcher:
         right = self.segments.update(self._t, self._keys, obs.positions_mm, obs.confidence, away)
         turned, settled = mirror_model(obs.positions_mm, members, obs.sensor, self._sensor_mm,
                                        up, self.js, self.mirror_cos, flipped, right)
-        self.turned_by_sensor += turned
-        if self._n_unsure and settled.any():
+        if turned.any():
+            self.turned_by_sensor += int(np.count_nonzero(turned))
+            # This frame is merged turned; the frames since the guess were mirrored.
+            for i in np.nonzero(turned)[0].tolist():
+                self._revise(self._persons[i], self._t - 1)
+        if settled.any():
             for i in np.nonzero(settled)[0].tolist():
-                self._persons[i].unsure = False
+                tr = self._persons[i]
+                tr.unsure = False
+                tr.guess_since = self._t  # confirmed: a later turn does not reach back past now
         return flipped
+
+    def _revise(self, tr: Track, last_usec: int):
+        """Evidence turned tr's labelling: its output from the time its labelling became a
+        guess up to last_usec was mirrored (kinfuse.fuse.lookahead). From now on its labelling
+        rests on that evidence."""
+        if self.revisions is not None and tr.id is not None and tr.guess_since is not None \
+                and last_usec >= tr.guess_since:
+            self.revisions.append(Revision(tr.id, tr.guess_since, last_usec))
+        tr.guess_since = self._t
 
     # --- after merging ------------------------------------------------------------------------
 
@@ -732,6 +782,7 @@ class TrackedMatcher:
             self.pos[r] = self.pos[r][self.js.mirror]
             self.conf[r] = self.conf[r][self.js.mirror]
             self.turned_by_face += 1
+            self._revise(tr, self._t)  # merged before the turn: this frame too
             tr.votes = 0
             tr.unsure = False
 
@@ -762,6 +813,7 @@ class TrackedMatcher:
             self.pos[r] = self.pos[r][self.js.mirror]
             self.conf[r] = self.conf[r][self.js.mirror]
             self.turned_by_walking += 1
+            self._revise(groups[i].person, self._t)
 
     def _end_tracks(self, t: int):
         unseen = self.t < t

@@ -18,6 +18,7 @@ from kinfuse.errors import FormatError, UsageError
 from kinfuse.fuse.filters import BodyFilter, as_polygon, read_area
 from kinfuse.fuse.flip import FlipDetector
 from kinfuse.fuse.limbs import limb_chains
+from kinfuse.fuse.lookahead import RevisionBuffer
 from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
@@ -33,6 +34,11 @@ from kinfuse.skeleton import BodyFrame
 MATCHERS = {"tracked": TrackedMatcher, "paper": PaperMatcher}
 ISOLATED = ("include", "confirm", "drop")
 EARLY_STOP_USEC = 1_000_000  # a stream ending this much before the others is worth a warning
+# How long file output waits for the tracked matcher's revisions (kinfuse.fuse.lookahead): a
+# newcomer's labelling, a guess at first, is settled by evidence that comes within a few seconds
+# (someone turning, stepping into another sensor's view from behind, walking).
+LOOKAHEAD_USEC = 3_000_000
+MAX_LOOKAHEAD_S = 600.0  # frames held in memory: about 1 MB a second for a crowd of 8
 
 
 @dataclass
@@ -48,6 +54,7 @@ class FuseSummary:
     relabelled_bodies: int = 0
     held_bodies: int = 0  # tracked: bodies held out while their association was in doubt
     revived: int = 0  # tracked: people who kept their id after being hidden from every sensor
+    revised_person_frames: int = 0  # tracked, files: relabelled after the fact (look-ahead)
     first_usec: int | None = None
     last_usec: int | None = None
     sensors: dict[str, dict] = field(default_factory=dict)
@@ -183,6 +190,7 @@ def fuse_streams(
     check_time: bool = True,
     stop: Callable[[], bool] | None = None,
     paper_exact: bool = False,
+    lookahead_s: float | None = None,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
@@ -198,9 +206,14 @@ def fuse_streams(
 
     isolated: include, confirm (default) or drop. paper_exact (matcher paper): the paper's method
     as kinfuse.fuse.match_paper reads it: no flip repair, no facing check, isolated people
-    included, the merge a plain confidence-weighted mean."""
+    included, the merge a plain confidence-weighted mean. lookahead_s (tracked): how long output
+    frames wait for later evidence about a person's left/right labelling (kinfuse.fuse.lookahead;
+    default LOOKAHEAD_USEC, 0 with follow: frames go out at once)."""
     isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
                              min_distance_mm, max_range_mm)
+    if lookahead_s is not None and not 0 <= lookahead_s <= MAX_LOOKAHEAD_S:
+        raise UsageError(f"--lookahead must be between 0 and {MAX_LOOKAHEAD_S:g} seconds, got "
+                         f"{lookahead_s}")
     if not follow_timeout_s > 0:  # NaN fails this too; inf: wait as long as it takes
         raise UsageError(f"--follow-timeout must be a positive number of seconds (inf: no "
                          f"limit), got {follow_timeout_s}")
@@ -255,8 +268,15 @@ def fuse_streams(
                 if str(output).lower().endswith(".mcap") else None)
         writer = open_writer(output, js, sensors, extrinsics, fusion.header, with_inputs, wall)
         clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
+        ahead = None
+        # A followed file is read as it grows: by default its frames go out at once.
+        horizon = (0 if follow else LOOKAHEAD_USEC) if lookahead_s is None else round(
+            lookahead_s * 1e6)
+        if horizon > 0 and hasattr(fusion.matcher, "revisions"):
+            ahead = RevisionBuffer(horizon, js.mirror)
+            fusion.matcher.revisions = []
         try:
-            _run(timelines, clock, fusion, writer, summary, progress, with_inputs, stop)
+            _run(timelines, clock, fusion, writer, summary, progress, with_inputs, stop, ahead)
         except BaseException:
             writer.abandon()
             raise
@@ -373,7 +393,10 @@ def fuse_instant(t: int, obs: Observations, matcher, flipper: FlipDetector | Non
     return groups, pos, quat, conf
 
 
-def _run(timelines, clock, fusion: Fusion, writer, summary, progress, with_inputs, stop=None):
+def _run(timelines, clock, fusion: Fusion, writer, summary, progress, with_inputs, stop=None,
+         ahead: RevisionBuffer | None = None):
+    """Fuse every instant of the clock into writer; with `ahead`, frames wait there for the
+    matcher's revisions (kinfuse.fuse.lookahead) before they are written."""
     J = fusion.joint_set.n_joints
     ids_seen: set[int] = set()
     used = np.zeros(len(fusion.sensors), np.int64)
@@ -381,12 +404,25 @@ def _run(timelines, clock, fusion: Fusion, writer, summary, progress, with_input
         obs, frames = _gather(t, timelines, fusion.poses, fusion.filt, J)
         frame, inputs = fuse_observed(t, obs, frames, fusion, summary, ids_seen, used,
                                       with_inputs)
-        writer.write(frame, inputs)
+        if ahead is None:
+            writer.write(frame, inputs)
+        else:
+            revisions = fusion.matcher.revisions
+            if revisions:
+                ahead.revise(revisions)
+                revisions.clear()
+            for f, i in ahead.push(frame, inputs):
+                writer.write(f, i)
         if progress is not None and summary.frames % 30 == 0:
             progress(summary.frames, None, f"{frame.n_people} people")
         if stop is not None and stop():
             summary.interrupted = True
             break
+    if ahead is not None:
+        for f, i in ahead.drain():
+            writer.write(f, i)
+        summary.revised_person_frames = ahead.revised_person_frames
+        summary.relabelled_bodies += ahead.relabelled_delta
     summary.people = len(ids_seen)
     for k, s in enumerate(fusion.sensors):
         summary.sensors.setdefault(s, {})["bodies_used"] = int(used[k])
