@@ -401,7 +401,8 @@ def fused_streams(run: dict, streams, extrinsics, tmp: Path, name: str, exact: b
         paths[-1].write_bytes(header + b"".join(keep))
     fused = out / "fused.jsonl"
     subprocess.run(_kinfuse("fuse", *paths, "-e", extrinsics, "-o", fused, "-q", "--rate",
-                            round(1e6 / FRAME_USEC, 6)), check=True, env=_env(), timeout=1800)
+                            round(1e6 / FRAME_USEC, 6), "--lookahead", "0"), check=True,
+                   env=_env(), timeout=1800)  # --lookahead 0: as live, see file_fuse
     return read_fused(fused.read_bytes().splitlines()), left_out
 
 

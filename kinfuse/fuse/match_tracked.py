@@ -28,7 +28,14 @@ kinfuse.fuse.segments), which is how sensors on different sides of a person sett
 group's bodies was relabelled (a mirrored body's face is on its camera's side). Walking
 direction is weak evidence (people step back): it turns a track only after checks in a row and
 where the fused face clearly disagrees with the labelled torso too (the paper matcher's facing
-check, kinfuse.fuse.flip.FacingCheck).
+check, kinfuse.fuse.flip.FacingCheck). A body of a known person is relabelled by its face only
+after `face_frames` frames in a row (face joints are small and often occluded, yet MEDIUM).
+
+A newcomer's labelling is often a guess (two sensors on opposite sides report mirror images of
+each other; one sensor alone, facing it, may be a mirror image). Each track remembers since when
+its labelling has been a guess (`Track.guess_since`: birth, revival, or the last evidence that
+pinned or turned it); when evidence turns it, the stretch since then is reported as a
+`Revision` (kinfuse.fuse.lookahead), which file output applies to the frames it still holds.
 
 Track state lives in arrays (positions (T, J, 3), velocities, times, descriptors) so a frame
 costs a few vectorised numpy operations whatever the number of people; Track objects only hold
@@ -623,7 +630,11 @@ class TrackedMatcher:
         # The merge's consensus: where a walker is now (one step of their velocity), but where
         # anyone else was last seen, as the paper matcher does. People walk at 1-1.5 m/s and
         # keep their pace over a frame; exercising or stepping back (0.4-0.6 m/s, issue 10) the
-        # pelvis reverses within a second, so a smoothed velocity lags and overshoots.
+        # pelvis reverses within a second, so a smoothed velocity lags and overshoots. Measured
+        # (20 s, seed 1): without the prediction tracked ties paper exactly on exercise and
+        # stepback (with it: +0.001 mm), but loses 0.1-0.5 mm on facing and crowd, and on
+        # facing-realistic seed 2 falls behind paper (37.12 vs 37.08 mm); thresholds of 0.7
+        # and 1 m/s did not remove the stepback difference. Kept.
         r = np.maximum(rows, 0)
         walking = np.square(self._floor(self.vel.take(r, 0))) @ _ONES3 > _WALKING * _WALKING
         if not walking.any():
