@@ -19,7 +19,7 @@ silently, 200 ms wrong put the fused wrist 43 mm off the master's).
 
 Hand-written: scipy.signal.correlate needs uniformly sampled, gap-free, single-channel series;
 body tracks have gaps, id restarts and 3-D multi-joint samples, so the cost is computed directly
-(a few hundred lags x a few track pairs, vectorised over time and joints).
+(a few hundred lags x a few track pairs, vectorised over blocks of lags, time and joints).
 """
 
 from __future__ import annotations
@@ -106,7 +106,12 @@ def mirror_free_features(joint_set: JointSet) -> tuple[np.ndarray, np.ndarray]:
 
 class TrackRecorder:
     """Collects, per body id, master times and mirror-free features (in the world) of one
-    sensor's first `window_usec` of frames."""
+    sensor's first `window_usec` of frames.
+
+    Frames are kept as they come (references, no copy) and turned into features a block of
+    BLOCK_FRAMES at a time: a few numpy calls per block instead of per frame."""
+
+    BLOCK_FRAMES = 64
 
     def __init__(self, joint_set: JointSet, sensor_to_world: np.ndarray,
                  window_usec: int = SAMPLE_USEC):
@@ -115,7 +120,8 @@ class TrackRecorder:
         self.R, self.t = T[:3, :3], T[:3, 3]
         self.window_usec = window_usec
         self.first: int | None = None
-        self._rows: dict[int, list] = {}
+        self._chunks: dict[int, list] = {}  # body id -> [(times (n,), features (n, F, 3))]
+        self._block: list = []  # frames with bodies not yet in _chunks
         self.frames = 0
 
     def add(self, t_usec: int, ids: np.ndarray, positions_mm: np.ndarray,
@@ -126,22 +132,43 @@ class TrackRecorder:
         if t_usec - self.first > self.window_usec:
             return False
         self.frames += 1
-        if not len(ids):
-            return True
-        ok = (confidence[:, self.a] >= Confidence.LOW) & (confidence[:, self.b] >= Confidence.LOW)
-        mid = 0.5 * (positions_mm[:, self.a] + positions_mm[:, self.b])
-        mid[~ok] = np.nan  # to the world in one product per track, in tracks()
-        for k, bid in enumerate(ids.tolist()):
-            self._rows.setdefault(bid, []).append((t_usec, mid[k]))
+        if len(ids):
+            self._block.append((t_usec, ids, positions_mm, confidence))
+            if len(self._block) >= self.BLOCK_FRAMES:
+                self._flush()
         return True
+
+    def _flush(self) -> None:
+        """The block's frames -> per body id, its times and features (sensor frame, NaN where
+        a joint of the pair is not confident), in frame order."""
+        block, self._block = self._block, []
+        if not block:
+            return
+        counts = [len(ids) for _, ids, _, _ in block]
+        t = np.repeat(np.array([b[0] for b in block], np.int64), counts)
+        ids = np.concatenate([b[1] for b in block])
+        pos = np.concatenate([b[2] for b in block])
+        conf = np.concatenate([b[3] for b in block])
+        ok = (conf[:, self.a] >= Confidence.LOW) & (conf[:, self.b] >= Confidence.LOW)
+        mid = 0.5 * (pos[:, self.a] + pos[:, self.b])
+        mid[~ok] = np.nan  # to the world in one product per track, in tracks()
+        order = np.argsort(ids, kind="stable")  # per id, frame order kept
+        ids_sorted = ids[order]
+        starts = np.flatnonzero(np.r_[True, ids_sorted[1:] != ids_sorted[:-1]])
+        ends = np.r_[starts[1:], len(ids)]
+        # ids new to the recorder go in by first appearance, as frame-by-frame adding would
+        for g in np.argsort(order[starts], kind="stable").tolist():
+            rows = order[starts[g]:ends[g]]
+            self._chunks.setdefault(int(ids_sorted[starts[g]]), []).append((t[rows], mid[rows]))
 
     def tracks(self, min_samples: int = MIN_OVERLAP) -> list[tuple[np.ndarray, np.ndarray]]:
         """(times (n,), features (n, F, 3)) per body id seen at least min_samples times."""
+        self._flush()
         out = []
-        for rows in self._rows.values():
-            if len(rows) >= min_samples:
-                world = np.stack([r[1] for r in rows]) @ self.R.T + self.t
-                out.append((np.array([r[0] for r in rows], np.int64), _smooth(world)))
+        for chunks in self._chunks.values():
+            if sum(len(c[0]) for c in chunks) >= min_samples:
+                world = np.concatenate([c[1] for c in chunks]) @ self.R.T + self.t
+                out.append((np.concatenate([c[0] for c in chunks]), _smooth(world)))
         return out
 
 
@@ -151,30 +178,52 @@ def _smooth(X: np.ndarray, width: int = SMOOTH_SAMPLES) -> np.ndarray:
     noise away more than the other's: without it the best lag leans to half a frame."""
     ok = ~np.isnan(X)
     k = np.ones(width)
-    num = np.apply_along_axis(np.convolve, 0, np.where(ok, X, 0.0), k, "same")
-    den = np.apply_along_axis(np.convolve, 0, ok.astype(float), k, "same")
+    # one np.convolve per feature coordinate (a few dozen), as columns of (n, F*3)
+    vals = np.where(ok, X, 0.0).reshape(len(X), -1).T
+    mask = ok.astype(float).reshape(len(X), -1).T
+    num = np.stack([np.convolve(c, k, "same") for c in vals], -1).reshape(X.shape)
+    den = np.stack([np.convolve(c, k, "same") for c in mask], -1).reshape(X.shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / den, np.nan)
 
 
-def _resample(t: np.ndarray, X: np.ndarray, q: np.ndarray, max_gap_usec: float) -> np.ndarray:
-    """X (n, F, 3) sampled at times t (increasing), linearly interpolated at q (m,); NaN outside
-    the track or across gaps longer than max_gap_usec."""
+def _resample(t: np.ndarray, X: np.ndarray, q: np.ndarray, max_gap_usec: float,
+              dX: np.ndarray | None = None) -> np.ndarray:
+    """X (n, F, 3) sampled at times t (increasing), linearly interpolated at q (any shape);
+    NaN outside the track or across gaps longer than max_gap_usec. dX: X[1:] - X[:-1] when the
+    caller has it (one gather less per call)."""
+    if len(t) < 2:
+        return np.full(np.shape(q) + X.shape[1:], np.nan)
     i = np.searchsorted(t, q, side="right")
     inside = (i > 0) & (i < len(t))
-    i = np.clip(i, 1, len(t) - 1)
-    t0, t1 = t[i - 1], t[i]
+    i = np.clip(i, 1, len(t) - 1) - 1
+    t0, t1 = t[i], t[i + 1]
     inside &= (t1 - t0) <= max_gap_usec
     w = ((q - t0) / np.maximum(t1 - t0, 1))[..., None, None]
-    out = X[i - 1] + w * (X[i] - X[i - 1])
+    if dX is None:
+        dX = X[1:] - X[:-1]
+    out = X[i] + w * dX[i]
     out[~inside] = np.nan
     return out
+
+
+def _distance(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """|A - B| over the last axis (3): the squares added one coordinate at a time, the same
+    numbers as ((A - B) ** 2).sum(-1) at a fifth of its time (numpy's reduction over an axis
+    of 3 is slow)."""
+    D = A - B
+    return np.sqrt(D[..., 0] ** 2 + D[..., 1] ** 2 + D[..., 2] ** 2)
+
+
+# Lags of one _pair_cost block: its arrays stay near a million numbers (8 MB) whatever the
+# sample's length.
+_BLOCK_VALUES = 1 << 20
 
 
 def _pair_cost(ref, other, lags: np.ndarray, max_gap_usec: float, decimate: int = 1):
     """Per lag: mean clipped feature distance between the reference track (every `decimate`-th
     sample) and the other track shifted by the lag (other's time t - lag against reference time
-    t), and how many reference samples that covers."""
+    t), and how many reference samples that covers. Vectorised over blocks of lags."""
     tr, Xr = ref
     to, Xo = other
     cost = np.full(len(lags), np.nan)
@@ -185,35 +234,44 @@ def _pair_cost(ref, other, lags: np.ndarray, max_gap_usec: float, decimate: int 
         return cost, used
     tr, Xr = tr[sel][::decimate], Xr[sel][::decimate]
     need = max(MIN_OVERLAP // decimate, 2)
-    for k, lag in enumerate(lags.tolist()):
-        Y = _resample(to, Xo, tr - lag, max_gap_usec)
-        d = np.sqrt(((Xr - Y) ** 2).sum(-1))  # (n, F), NaN where either is missing
+    step = max(1, _BLOCK_VALUES // max(Xr.size, 1))
+    dXo = np.diff(Xo, axis=0)
+    for k0 in range(0, len(lags), step):
+        block = lags[k0:k0 + step]
+        Y = _resample(to, Xo, tr[None, :] - block[:, None], max_gap_usec, dXo)  # (L, n, F, 3)
+        d = _distance(Xr, Y)  # (L, n, F), NaN where either is missing
         ok = ~np.isnan(d)
-        cnt = ok.sum(1)
+        cnt = ok.sum(-1)
         good = cnt > 0
-        n = int(good.sum())
-        if n >= need:
-            per_t = np.where(ok, d, 0.0).sum(1)[good] / cnt[good]
-            cost[k] = np.minimum(per_t, CLIP_MM).mean()
-            used[k] = n * decimate
+        n = good.sum(-1)
+        per_t = np.minimum(np.where(ok, d, 0.0).sum(-1) / np.maximum(cnt, 1), CLIP_MM)
+        for k in np.flatnonzero(n >= need).tolist():
+            cost[k0 + k] = per_t[k][good[k]].mean()  # the mean of those instants alone
+            used[k0 + k] = n[k] * decimate
     return cost, used
 
 
-def _rough_min(ref, other, lags: np.ndarray, max_gap_usec: float) -> float:
-    """The smallest mean distance between the two tracks' centroids (every 10th reference
-    instant) over the lags, all lags at once: a cheap test of whether they can be one person."""
-    tr, Xr = ref
-    to, Xo = other
+def _centroid(track) -> tuple[np.ndarray, np.ndarray]:
+    """(times, mean of the features per sample (n, 1, 3), NaN where none is confident)."""
+    t, X = track
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: nothing confident
-        cr = np.nanmean(Xr[::10], axis=1, keepdims=True) if Xr.size else Xr
-        co = np.nanmean(Xo, axis=1, keepdims=True)
-        Y = _resample(to, co, tr[::10][None] - lags[:, None], max_gap_usec)  # (L, n, 1, 3)
-        d = np.sqrt(((cr[None] - Y) ** 2).sum(-1))[..., 0]  # (L, n)
-        ok = ~np.isnan(d)
-        n = ok.sum(1)
-        m = np.where(n >= max(MIN_OVERLAP // 10, 2),
-                     np.minimum(np.where(ok, d, 0.0), CLIP_MM).sum(1) / np.maximum(n, 1), np.inf)
+        return t, (np.nanmean(X, axis=1, keepdims=True) if X.size else X)
+
+
+def _rough_min(ref, other, lags: np.ndarray, max_gap_usec: float) -> float:
+    """The smallest mean distance between two tracks' centroids (_centroid; every 10th
+    reference instant) over the lags, all lags at once: a cheap test of whether they can be one
+    person."""
+    tr, cr = ref
+    to, co = other
+    tr, cr = tr[::10], cr[::10]
+    Y = _resample(to, co, tr[None] - lags[:, None], max_gap_usec)  # (L, n, 1, 3)
+    d = _distance(cr[None], Y)[..., 0]  # (L, n)
+    ok = ~np.isnan(d)
+    n = ok.sum(1)
+    m = np.where(n >= max(MIN_OVERLAP // 10, 2),
+                 np.minimum(np.where(ok, d, 0.0), CLIP_MM).sum(1) / np.maximum(n, 1), np.inf)
     return float(m.min()) if len(m) else np.inf
 
 
@@ -232,9 +290,11 @@ def estimate_offset(ref_tracks, other_tracks, sensor: str, given_usec: int, peri
     curves = []  # per plausible pair: (cost over the coarse lags, weight)
     pairs = []
     rough = coarse[::6]  # every 3 frames: a person moves < 0.1 m in between
-    for a in ref_tracks:
-        for b in other_tracks:
-            if _rough_min(a, b, rough, max_gap) > PAIR_GATE_MM + 100.0:
+    ref_centroids = [_centroid(a) for a in ref_tracks]
+    other_centroids = [_centroid(b) for b in other_tracks]
+    for a, ca in zip(ref_tracks, ref_centroids, strict=True):
+        for b, cb in zip(other_tracks, other_centroids, strict=True):
+            if _rough_min(ca, cb, rough, max_gap) > PAIR_GATE_MM + 100.0:
                 continue  # never near each other at any lag: two different people
             c, used = _pair_cost(a, b, coarse, max_gap, decimate=4)
             if np.isnan(c).all() or np.nanmin(c) > PAIR_GATE_MM:
