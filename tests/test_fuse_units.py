@@ -113,7 +113,7 @@ def test_rig_poses_rotate_positions_and_orientations():
     poses = RigPoses([np.eye(4), make_transform(R, [100, 200, 300])])
     pos = np.ones((2, J, 3))
     q = np.tile(matrix_to_quat(R), (2, J, 1))
-    w, qw = poses.to_world([(0, pos[:1], q[:1]), (1, pos[1:], q[1:])])
+    w, qw = poses.stacked_to_world(np.array([0, 1]), pos, q)
     assert np.allclose(w[0], 1) and np.allclose(w[1], [99, 201, 301])
     assert np.allclose(qw[1], quat_multiply(matrix_to_quat(R), q[1]))
 
@@ -126,7 +126,7 @@ def test_rig_poses_transform_every_body_by_its_sensor():
     pos = rng.normal(0, 2000, (3, J, 3))
     q = rng.normal(size=(3, J, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, qw = poses.to_world([(1, pos[:2], q[:2]), (0, pos[2:], q[2:])])
+    w, qw = poses.stacked_to_world(np.array([1, 1, 0]), pos, q)
     # body by body: x -> R x + t, q -> q_R q (sensor 0 is the identity)
     np.testing.assert_allclose(w[:2], pos[:2] @ R.T + [100, -200, 3000], atol=1e-9)
     np.testing.assert_allclose(w[2], pos[2], atol=1e-12)

@@ -344,18 +344,18 @@ def observe(frames: list[tuple[int, BodyFrame]], poses: RigPoses, filt: BodyFilt
     (Observations), and the frames."""
     if not frames:
         return Observations.empty(J), frames
-    pelvis = filt.pelvis
-    world, quat = poses.to_world([(k, f.positions_mm, f.quat_wxyz) for k, f in frames])
     if len(frames) == 1:
         k, f = frames[0]
         sensor = poses.labels(k, f.n_bodies)
-        ids, conf = f.ids, f.confidence.copy()
-        pelvis_mm = f.positions_mm[:, pelvis]
-    else:
+        ids, conf, pos, quat = f.ids, f.confidence.copy(), f.positions_mm, f.quat_wxyz
+    else:  # every body of the instant in one stack: the world transform is one call
         sensor = np.concatenate([poses.labels(k, f.n_bodies) for k, f in frames])
         ids = np.concatenate([f.ids for _, f in frames])
         conf = np.concatenate([f.confidence for _, f in frames])
-        pelvis_mm = np.concatenate([f.positions_mm[:, pelvis] for _, f in frames])
+        pos = np.concatenate([f.positions_mm for _, f in frames])
+        quat = np.concatenate([f.quat_wxyz for _, f in frames])
+    pelvis_mm = pos[:, filt.pelvis]
+    world, quat = poses.stacked_to_world(sensor, pos, quat)
     keep = filt.keep(sensor, None, world, conf, pelvis_mm)
     if keep is not None:
         sensor, ids, world, quat, conf = sensor[keep], ids[keep], world[keep], quat[keep], conf[keep]

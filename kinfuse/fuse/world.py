@@ -35,7 +35,7 @@ class Observations:
 
 class RigPoses:
     """Every sensor's sensor_to_world, stacked: one instant's bodies of all sensors go to the
-    world in two matrix products per sensor (`to_world`)."""
+    world in two batched matrix products (`stacked_to_world`)."""
 
     def __init__(self, sensor_to_world: list[np.ndarray]):
         M = np.stack([np.asarray(T, dtype=float) for T in sensor_to_world])
@@ -59,22 +59,14 @@ class RigPoses:
             self._labels.flags.writeable = False
         return self._labels[k, :n]
 
-    def to_world(self, parts) -> tuple[np.ndarray, np.ndarray]:
-        """parts: (k, positions (n, J, 3), quat_wxyz (n, J, 4)) of sensors k -> every body's
-        positions (N, J, 3) and orientations (N, J, 4) in the world, stacked in that order."""
-        N = sum(len(p) for _, p, _ in parts)
-        J = parts[0][1].shape[1]
-        pos, quat = np.empty((N, J, 3)), np.empty((N, J, 4))
-        at = 0
-        for k, p, q in parts:
-            # as (n J, 3) @ (3, 3): one small matrix product, not n J of them
-            n = len(p) * J
-            out = pos.reshape(-1, 3)[at:at + n]
-            np.matmul(p.reshape(n, 3), self.RT[k], out=out)
-            out += self.t[k]
-            np.matmul(q.reshape(n, 4), self.LT[k], out=quat.reshape(-1, 4)[at:at + n])
-            at += n
-        return pos, quat
+    def stacked_to_world(self, sensor: np.ndarray, positions_mm: np.ndarray,
+                         quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bodies of any sensors stacked (sensor (N,), positions (N, J, 3), quat_wxyz
+        (N, J, 4)) -> their positions and orientations in the world: one batched matrix
+        product each, whichever sensors the bodies come from."""
+        pos = np.matmul(positions_mm, self.RT[sensor])
+        pos += self.t[sensor][:, None]
+        return pos, np.matmul(quat_wxyz, self.LT[sensor])
 
 
 class Group:

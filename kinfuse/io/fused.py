@@ -153,11 +153,19 @@ def header_record(joint_set_: JointSet, sensors: list[str], **extra) -> dict:
     return header
 
 
+def _rounded(x: np.ndarray, scale: float) -> np.ndarray:
+    """np.round(x, decimals) for scale = 10**decimals, as a new C-contiguous array (what orjson
+    serialises): numpy's own steps (multiply, rint, divide; the same numbers), without
+    np.round's Python-level dispatch, a measurable share of writing a frame."""
+    y = np.multiply(x, scale, order="C")
+    np.rint(y, out=y)
+    return np.divide(y, scale, out=y)
+
+
 def frame_record(frame: FusedFrame) -> dict:
     """A FusedFrame as its JSON-ready object (numpy arrays serialised by orjson)."""
-    # orjson serialises C-contiguous arrays only; np.round keeps a Fortran input's order
-    pos = np.ascontiguousarray(np.round(frame.positions_mm, 1))
-    quat = np.ascontiguousarray(np.round(frame.quat_wxyz, 5))
+    pos = _rounded(frame.positions_mm, 10.0)  # 0.1 mm
+    quat = _rounded(frame.quat_wxyz, 1e5)
     conf = frame.confidence  # orjson writes integer arrays of any width alike
     if conf.dtype.kind not in "iu" or not conf.flags.c_contiguous:
         conf = conf.astype(np.int64)
