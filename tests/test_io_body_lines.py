@@ -478,3 +478,33 @@ def test_ragged_joints_are_left_to_the_general_path(tmp_path, monkeypatch, field
         message = _read(path, True, monkeypatch)
         assert isinstance(message, str) and "line 3" in message and "32x" in message, message
         _same(message, _read(path, False, monkeypatch))
+
+
+@pytest.mark.parametrize("field", [b"joint_positions", b"joint_orientations",
+                                   b"joint_confidences"])
+def test_joint_counts_ragged_across_bodies_are_left_to_the_general_path(tmp_path, monkeypatch,
+                                                                        field):
+    """One joint moved from the second body to the first (J + 1 and J - 1 entries): the line's
+    totals are a valid frame's, so only a per-body count tells; a flat confidence array has no
+    brackets per joint to count (the fast path took such lines, misreading every joint of the
+    first body after the moved one)."""
+    rng = np.random.default_rng(12)
+    frame = _random_frame(rng, 0)
+    while len(frame.ids) < 2:
+        frame = _random_frame(rng, 1)
+    from kinfuse.io.bodies_jsonl import frame_line
+
+    line = frame_line(frame) + b"\n"
+    rec = orjson.loads(line)
+    rec["bodies"][0][field.decode()].append(rec["bodies"][1][field.decode()].pop())
+    bad = orjson.dumps(rec) + b"\n"
+    parser = BodyLineParser(32)
+    assert parser.parse(line) is not None
+    assert parser.parse(bad) is None
+    assert parser.parse(json.dumps(rec).encode()) is None
+    path = tmp_path / "s.bodies.jsonl"
+    header = orjson.dumps({"kinfuse": "bodies", "version": 1, "sensor": "s"}) + b"\n"
+    path.write_bytes(header + line + bad)
+    message = _read(path, True, monkeypatch)
+    assert isinstance(message, str) and "line 3" in message and field.decode() in message, message
+    _same(message, _read(path, False, monkeypatch))

@@ -104,8 +104,10 @@ class BodyLineParser:
                 if len(q) != J:
                     return None
                 quat += q.as_buffer(of_type="d")
-            if has_conf:
+            if has_conf:  # a flat array: its length is its bytes (J entries, 8 each)
                 conf += b["joint_confidences"].as_buffer(of_type="u")
+                if len(conf) != len(ids) * J * 8:
+                    return None
             del b
         if len(pos) != n * J * 24 or len(quat) != (n * J * 32 if has_quat else 0) \
                 or len(conf) != (n * J * 8 if has_conf else 0):
