@@ -21,6 +21,8 @@ import numpy as np
 from kinfuse.skeleton import Confidence, JointSet
 
 _LOW = int(Confidence.LOW)
+_ONES3 = np.ones(3)
+_sum = np.add.reduce  # what .sum() and .mean() run, without their Python wrappers
 
 
 class LabelSegments:
@@ -43,7 +45,9 @@ class LabelSegments:
         self.min_gain_mm = min_gain_mm
         self.jump_mm = jump_mm
         self.gap_usec = gap_usec
-        self._state: dict = {}  # key -> (t, lateral joints (L, 3), confident (L,), torso (3,), away)
+        # key -> (t, that frame's (lateral joints (N, L, 3), confident (N, L), torso means (N, 3)),
+        # the body's row in them, away)
+        self._state: dict = {}
         self.began = 0  # segments begun (new ids, gaps, jumps and swaps)
         self.swaps = 0  # of which label swaps within a body id
 
@@ -52,61 +56,107 @@ class LabelSegments:
         """(N,) whether each body's (keys (N,) (sensor, body_id), positions (N, J, 3) as
         reported, confidences (N, J)) segment began facing away from its sensor; away_now (N,):
         whether it faces away now."""
-        lat = pos_mm[:, self.lateral]
-        ok = (conf[:, self.lateral] >= _LOW) & (conf[:, self.lateral_m] >= _LOW)
-        torso = pos_mm[:, self.torso].mean(1)
-        out = np.zeros(len(keys), bool)
+        # Every body of the instant in a few array calls (per body they cost more than the
+        # arithmetic); the arithmetic of one body at a time, value for value.
+        N = len(keys)
+        lat = pos_mm.take(self.lateral, 1)
+        ok = conf.take(self.lateral, 1) >= _LOW
+        ok &= conf.take(self.lateral_m, 1) >= _LOW
+        torso = _sum(pos_mm.take(self.torso, 1), 1) / len(self.torso)  # what .mean(1) runs
+        out = away_now.astype(bool).tolist() if N else []
         state = self._state
-        new_state = {}
-        for n, key in enumerate(keys):
-            st = state.get(key)
-            if st is None:  # a new body: the tracker's fresh guess
-                away = bool(away_now[n])
+        sts = [state.get(key) for key in keys]
+        near = []  # bodies seen a frame ago or so: their own step and labels decide
+        for n, st in enumerate(sts):
+            if st is None:  # a new body: the tracker's fresh guess (away_now)
                 self.began += 1
             elif t - st[0] > self.gap_usec:  # unseen meanwhile: anything may have happened
-                away = False
+                out[n] = False
                 self.began += 1
             else:
-                away = st[4]
-                step = torso[n] - st[3]
-                if float(step @ step) > self.jump_mm * self.jump_mm:
-                    # The id went to someone else with the tracker's labelling of the one
-                    # before: whichever way it faces now, it was not born here.
-                    away = False
-                    self.began += 1
-                else:
-                    same = self._continues(lat[n], pos_mm[n, self.lateral_m], ok[n] & st[2],
-                                           st[1])
-                    if same is None:  # too few joints, or no clear fit: nothing carries over
-                        away = False
-                        self.began += 1
-                    elif not same:
-                        # The tracker's own labels swapped (a flip starting or ending): a fresh
-                        # guess.
-                        away = bool(away_now[n])
-                        self.began += 1
-                        self.swaps += 1
-            new_state[key] = (t, lat[n], ok[n], torso[n], away)
-            out[n] = away
+                near.append(n)
+        if near:
+            self._carry(near, sts, out, pos_mm, lat, ok, torso)
+        frame = (lat, ok, torso)
+        new_state = {key: (t, frame, n, out[n]) for n, key in enumerate(keys)}
         # bodies unseen this frame keep their state until the gap ends it
         for key, st in state.items():
             if key not in new_state and t - st[0] <= self.gap_usec:
                 new_state[key] = st
         self._state = new_state
-        return out
+        return np.array(out, bool) if N else np.zeros(0, bool)
 
-    def _continues(self, lat, lat_m, both, before) -> bool | None:
-        """Whether lateral joints lat (L, 3) (lat_m: mirrored) clearly fit the ones of the frame
-        before as reported (True) or mirrored (False), over the joints confident in both (both
-        (L,)); None when neither fits clearly (below `ratio` of the other and `min_gain_mm`
-        better) or no joint is confident in both."""
-        k = int(np.count_nonzero(both))
-        if not k:
-            return None
-        d = np.sqrt(np.square(lat - before).sum(1))[both].sum() / k
-        dm = np.sqrt(np.square(lat_m - before).sum(1))[both].sum() / k
+    def _carry(self, near, sts, out, pos_mm, lat, ok, torso):
+        """out[n] for bodies `near` (seen within the gap, sts[n] their state): what their segment
+        says, or a fresh guess (out[n] as given) after a swap of their own labels; False after
+        a jump or where neither labelling fits the frame before clearly."""
+        idx = np.array(near)
+        was = _before(near, sts)  # their state's frames (L, 3), (L,), (3,) stacked
+        step = torso.take(idx, 0)
+        step -= was[2]
+        # The id went to someone else with the tracker's labelling of the one before: whichever
+        # way it faces now, it was not born here.
+        far = ((step * step) @ _ONES3 > self.jump_mm * self.jump_mm).tolist()
+        if any(far):
+            for n, f in zip(near, far, strict=True):
+                if f:
+                    out[n] = False
+                    self.began += 1
+            keep = [j for j, f in enumerate(far) if not f]
+            if not keep:
+                return
+            near = [near[j] for j in keep]
+            idx = np.array(near)
+            was = [a.take(keep, 0) for a in was]
+        before = was[0]  # (M, L, 3)
+        both = ok.take(idx, 0)
+        both &= was[1]
+        diff = lat.take(idx, 0)
+        diff -= before
+        d = np.sqrt(np.square(diff).sum(2))  # (M, L)
+        diff = pos_mm.take(idx, 0).take(self.lateral_m, 1)
+        diff -= before
+        dm = np.sqrt(np.square(diff).sum(2))
+        k = _sum(both, 1)  # counts (np.count_nonzero without its Python wrapper)
+        full = k == both.shape[1]
+        # rows with every joint confident in both: the row's sum is the masked one's
+        kf = np.where(full, k, 1)
+        dd, ddm = (_sum(d, 1) / kf).tolist(), (_sum(dm, 1) / kf).tolist()
+        for j, (n, kj, fj) in enumerate(zip(near, k.tolist(), full.tolist(), strict=True)):
+            if not kj:
+                same = None
+            elif fj:
+                same = self._fits(dd[j], ddm[j])
+            else:
+                sel = both[j]
+                same = self._fits(_sum(d[j][sel]) / kj, _sum(dm[j][sel]) / kj)
+            if same is None:  # too few joints, or no clear fit: nothing carries over
+                out[n] = False
+                self.began += 1
+            elif not same:
+                # The tracker's own labels swapped (a flip starting or ending): a fresh guess
+                # (out[n] is away_now[n]).
+                self.began += 1
+                self.swaps += 1
+            else:
+                out[n] = sts[n][3]
+
+    def _fits(self, d, dm) -> bool | None:
+        """Mean distances to the frame before as reported d and mirrored dm -> True (reported
+        fits clearly), False (mirrored does) or None (neither)."""
         if dm < self.ratio * d and d - dm > self.min_gain_mm:
             return False
         if d < self.ratio * dm and dm - d > self.min_gain_mm:
             return True
         return None
+
+
+def _before(near: list, sts: list) -> list:
+    """The lateral joints, their confidences and the torso mean of bodies `near` in the frames
+    their states hold, stacked: one take where they all come from one frame (the common case,
+    seen a frame ago), else row by row."""
+    frame = sts[near[0]][1]
+    rows = [sts[n][2] for n in near]
+    if all(sts[n][1] is frame for n in near):
+        return [a.take(rows, 0) for a in frame]
+    return [np.array([sts[n][1][i][sts[n][2]] for n in near]) for i in range(3)]
