@@ -53,10 +53,14 @@ def filter_codes(pelvis, conf, min_d2, max_d2, min_joints) -> np.ndarray | None:
     if min_joints <= 0:
         weak = np.zeros(len(pelvis), bool)
     elif min_joints == 1:
-        weak = ~conf.any(1)
+        weak = ~np.logical_or.reduce(conf, 1)  # what .any(1) runs
     else:
         weak = np.count_nonzero(conf, axis=1) < min_joints
-    if d2.min() >= min_d2 and d2.max() <= max_d2 and not weak.any():
+    # one count, not three reductions (each costs more than the comparisons)
+    dropped = d2 < min_d2
+    dropped |= d2 > max_d2
+    dropped |= weak
+    if not np.count_nonzero(dropped):
         return None
     return np.where(d2 < min_d2, 1, np.where(d2 > max_d2, 2, np.where(weak, 4, 0)))
 

@@ -55,13 +55,17 @@ def _plan(chains: list[np.ndarray]):
     """Index arrays for hold_limb_lengths: every chain bone's parent and child joints, and per
     step down the chains (chains of one length side by side) the bones, their parents, children
     and the joints below. None when chains share joints (then they are done one after another)."""
+    if chains is _LAST[0]:  # the merger's own list, every instant
+        return _LAST[1]
     key = tuple(tuple(c.tolist()) for c in chains)
     plan = _PLANS.get(key)
+    _LAST[:] = [chains, plan]
     if plan is not None or key in _PLANS:
         return plan
     joints = [j for c in key for j in c]
     if len(set(joints)) != len(joints):
         _PLANS[key] = None
+        _LAST[:] = [chains, None]
         return None
     parents, children, steps = [], [], []
     for n in sorted({len(c) for c in key}):
@@ -73,11 +77,14 @@ def _plan(chains: list[np.ndarray]):
             steps.append((bones, group[:, k], group[:, k + 1], group[:, k + 2:]))
     plan = (np.array(parents, np.int64), np.array(children, np.int64), steps)
     _PLANS[key] = plan
+    _LAST[:] = [chains, plan]
     return plan
 
 
 _PLANS: dict[tuple, tuple | None] = {}
+_LAST: list = [None, None]  # the chains last asked for and their plan
 _sum = np.add.reduce  # what .sum() runs, without its Python wrapper (called every instant)
+_any = np.logical_or.reduce
 
 
 def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: list[np.ndarray],
@@ -96,23 +103,36 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
     if plan is None:
         return _hold_chain_by_chain(pos, Xm, w, chains, ref, has_ref, hold)
     # Every bone of every chain at once (the lengths need only the members), then one step down
-    # the chains at a time (a child moves with its parent). Members on the last axis, as in
-    # _hold_chain_by_chain, so that the sums add in the same order (the same bits out).
+    # the chains at a time (a child moves with its parent). The sums over members add them in
+    # the order _hold_chain_by_chain does (the same bits out).
     A, B, steps = plan
-    Xt = Xm.transpose(0, 2, 1, 3)  # (P, J, S, 3)
-    wt = w.transpose(0, 2, 1)
-    own = np.sqrt(np.square(Xt.take(B, 1) - Xt.take(A, 1)).sum(-1))  # (P, bones, S)
-    wl = np.minimum(wt.take(A, 1), wt.take(B, 1))
-    den = wl.sum(-1)  # (P, bones)
+    if Xm.shape[1] < 8:
+        # Few members: numpy adds them in order on either axis, so the lengths can be taken on
+        # the members' own layout (no transposed copies), the same bits.
+        D = Xm.take(B, 2)
+        D -= Xm.take(A, 2)  # (P, S, bones, 3)
+        own = np.sqrt(_sum(np.square(D), -1))  # (P, S, bones)
+        wl = np.minimum(w.take(A, 2), w.take(B, 2))
+        den = _sum(wl, 1)  # (P, bones)
+        wl *= own
+        num = _sum(wl, 1)
+    else:
+        Xt = Xm.transpose(0, 2, 1, 3)  # (P, J, S, 3)
+        wt = w.transpose(0, 2, 1)
+        own = np.sqrt(np.square(Xt.take(B, 1) - Xt.take(A, 1)).sum(-1))  # (P, bones, S)
+        wl = np.minimum(wt.take(A, 1), wt.take(B, 1))
+        den = wl.sum(-1)  # (P, bones)
+        num = (wl * own).sum(-1)
     ok = den > 0
-    some = ok.any(0)  # bones nobody weighs keep the merge
-    length = (wl * own).sum(-1) / np.where(ok, den, 1.0)
+    some = _any(ok, 0)  # bones nobody weighs keep the merge
+    length = num / np.where(ok, den, 1.0)
     if ref is not None and has_ref is not None and has_ref.any():
-        before = np.sqrt(np.square(ref.take(B, 1) - ref.take(A, 1)).sum(-1))
+        before = np.sqrt(_sum(np.square(ref.take(B, 1) - ref.take(A, 1)), -1))
         length = np.where(has_ref[:, None] & (before > 1.0),
                           hold * before + (1.0 - hold) * length, length)
+    every = some.all()
     for bones, a, b, below in steps:
-        if not some[bones].all():
+        if not every and not some[bones].all():
             keep = some[bones]
             if not keep.any():
                 continue
@@ -125,7 +145,9 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
         moved = d * scale[..., None]
         moved += pa
         pos[:, b] = moved
-        if below.shape[1]:  # the joints below follow (the next bone keeps its merged direction)
+        if below.shape[1] == 1:  # the joint below follows (the next bone keeps its direction)
+            pos[:, below[:, 0]] += moved - pb
+        elif below.shape[1]:  # the joints below follow
             pos[:, below] += (moved - pb)[:, :, None]
     return pos
 

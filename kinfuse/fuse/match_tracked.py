@@ -62,6 +62,7 @@ _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 _WALKING = 5e-4  # mm per usec (0.5 m/s): faster, the merge's reference moves with the person
 _LOW = int(Confidence.LOW)
 _ONES3 = np.ones(3)
+_sum = np.add.reduce  # what .sum() runs, without its Python wrapper
 
 
 class Track:
@@ -103,14 +104,14 @@ def body_costs(pred, rows, X, C, joints, mirrored, min_conf=_LOW):
     K, N = len(joints), len(X)
     P = pred.take(rows, 0).take(joints, 1)  # (N, K, 3)
     ok = C.take(joints, 1) >= min_conf
-    k = ok.sum(1)
+    k = _sum(ok, 1)
     # both labellings in one pass: (N, 2, K, 3) against the prediction
     diff = X.take(np.concatenate((joints, mirrored)), 1).reshape(N, 2, K, 3)
     diff -= P[:, None]
     diff *= diff
     dist = np.sqrt(diff @ _ONES3)  # (N, 2, K)
     dist *= ok[:, None]
-    d = dist.sum(2)
+    d = _sum(dist, 2)
     d *= np.where(k >= 2, 1.0 / np.maximum(k, 1), np.nan)[:, None]
     return d[:, 0], d[:, 1]
 
@@ -119,7 +120,7 @@ def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf,
     """Take fused skeletons P (G, J, 3), C (G, J) into tracks rows (G,) (-1: not a track yet),
     in place: velocity smoothed from the pelvis step (from rest after a hide longer than
     recent_usec, clipped to max_speed mm/usec), skeleton, confidences and time last seen."""
-    if rows.min() < 0:
+    if np.count_nonzero(rows < 0):  # (a count: no reduction's set-up, the same answer)
         g = np.nonzero(rows >= 0)[0]
         if not len(g):
             return
@@ -129,11 +130,12 @@ def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf,
     v *= (0.3 / np.maximum(dt, 1))[:, None]
     v += 0.7 * vel.take(rows, 0)
     s2 = np.square(v) @ _ONES3
-    if s2.max() > max_speed * max_speed:
-        fast = s2 > max_speed * max_speed
+    fast = s2 > max_speed * max_speed
+    if np.count_nonzero(fast):
         v[fast] *= (max_speed / np.sqrt(s2[fast]))[:, None]
-    if dt.max() > recent_usec:
-        v[dt > recent_usec] = 0.0
+    hidden = dt > recent_usec
+    if np.count_nonzero(hidden):
+        v[hidden] = 0.0
     vel[rows] = v
     pos[rows] = P
     conf[rows] = C
@@ -155,7 +157,7 @@ def track_flips(members, d, dm, has_ref, ratio, min_gain_mm):
     dm < d - min_gain_mm; NaN: not measured, not flipped). Returns the flipped members
     (P, S), agree (P,) (two or more members and none flipped) and how many groups have no
     reference and two or more members."""
-    if members.min() >= 0:  # no padding (the common frame): every group has S members
+    if not np.count_nonzero(members < 0):  # no padding (the common frame): S members each
         flipped = dm.take(members) < np.minimum(ratio * d.take(members),
                                                  d.take(members) - min_gain_mm)
         flipped &= has_ref[:, None]
@@ -303,7 +305,7 @@ class TrackedMatcher:
                 self._settle(t, members)
             if free:
                 clusters = self._cluster(obs, free)
-                if self.tracks and (t - self.t > self.recent_usec).any():
+                if self.tracks and np.count_nonzero(t - self.t > self.recent_usec):
                     clusters = self._revive(t, obs, keys, clusters, members)
                 for tr, m in self._births(keys, clusters):
                     members[tr] = m
@@ -328,17 +330,17 @@ class TrackedMatcher:
         if min(rows) < 0:
             return False
         rows = np.array(rows)
-        if dt[rows].max() > self.recent_usec:
+        if np.count_nonzero(dt.take(rows) > self.recent_usec):
             return False
         d, dm = body_costs(self._pred, rows, obs.positions_mm, obs.confidence, self.torso,
                            self.torso_m)
         c = np.fmin(d, dm)
         blind = np.isnan(c)
-        if blind.any():  # too few torso joints: all confident joints; none: trust the link
+        if np.count_nonzero(blind):  # too few torso joints: all confident joints; none: the link
             idx = np.nonzero(blind)[0]
             d[idx], dm[idx] = self._all_joint_pairs(obs, idx, rows[idx])
             c[idx] = np.nan_to_num(np.fmin(d[idx], dm[idx]), nan=0.0)
-        if not (c <= self.gate_mm).all():
+        if np.count_nonzero(c <= self.gate_mm) < len(c):
             return False
         self._d, self._dm = d, dm
         for n, a in enumerate(assoc):
@@ -625,7 +627,7 @@ class TrackedMatcher:
         has = rows >= 0
         if self._fresh:  # just revived: where and how they stood before says nothing now
             has &= ~np.isin(rows, self._fresh)
-        if not has.any():
+        if not np.count_nonzero(has):
             return np.zeros((len(groups), self.js.n_joints, 3)), has
         # The merge's consensus: where a walker is now (one step of their velocity), but where
         # anyone else was last seen, as the paper matcher does. People walk at 1-1.5 m/s and
@@ -637,7 +639,7 @@ class TrackedMatcher:
         # and 1 m/s did not remove the stepback difference. Kept.
         r = np.maximum(rows, 0)
         walking = np.square(self._floor(self.vel.take(r, 0))) @ _ONES3 > _WALKING * _WALKING
-        if not walking.any():
+        if not np.count_nonzero(walking):
             return self.pos.take(r, 0), has
         return np.where(walking[:, None, None], self._pred.take(r, 0), self.pos.take(r, 0)), has
 
@@ -828,10 +830,11 @@ class TrackedMatcher:
 
     def _end_tracks(self, t: int):
         unseen = self.t < t
-        if not unseen.any() and not self._killed:
+        n_unseen = np.count_nonzero(unseen)
+        if not n_unseen and not self._killed:
             return
         self._killed = False
-        if unseen.any():
+        if n_unseen:
             for i in np.nonzero(unseen)[0].tolist():
                 tr = self.tracks[i]
                 if not tr.confirmed or t - self.t[i] > self.lost_usec:

@@ -71,7 +71,7 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
     # Small arrays: every numpy call costs about a microsecond whatever its size, so the steps
     # below are written to make few calls (take, not fancy indexing; sums over the last axis
     # as products with ones, which numpy does faster than .sum(-1)).
-    if members.min() < 0:  # padding points at the group's first member, with no weight
+    if _min(members, None) < 0:  # padding points at the group's first member, with no weight
         valid = members >= 0
         idx = np.where(valid, members, members[:, :1])
         Cm = C.take(idx, 0)
@@ -86,9 +86,9 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
         rw = (ref_weight * has_ref)[:, None]  # (P, 1)
         rref = rw[..., None] * ref
         for _ in range(iterations):
-            den = w.sum(1)
+            den = _sum(w, 1)
             den += rw
-            m = (w[..., None] * Xm).sum(1)
+            m = _sum(w[..., None] * Xm, 1)
             m += rref
             m /= np.maximum(den, 1e-12)[..., None]
             r = Xm - m[:, None]
@@ -97,10 +97,10 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
             r2 *= inv_sigma2
             r2 += 1.0
             w = w0 / r2
-    wn = w.sum(1)  # (P, J)
-    pos = (w[..., None] * Xm).sum(1)
-    conf = Cm.max(1)  # padding repeats a member: the same highest
-    if wn.min() > 0.0:
+    wn = _sum(w, 1)  # (P, J)
+    pos = _sum(w[..., None] * Xm, 1)
+    conf = _max(Cm, 1)  # padding repeats a member: the same highest
+    if _min(wn, None) > 0.0:
         pos /= wn[..., None]
     else:  # nobody confident: the plain mean, and say so
         some = wn > 0.0
@@ -114,9 +114,9 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
     # sign-aligned to the first member's (q and -q are one rotation); -0.0 counts as aligned
     dot = (Qm * Qm[:, :1]) @ _ONES4
     dot += 0.0
-    a = (np.copysign(w, dot)[..., None] * Qm).sum(1)
+    a = _sum(np.copysign(w, dot)[..., None] * Qm, 1)
     norm = np.sqrt((a * a) @ _ONES4)
-    if norm.min() < 1e-12:
+    if _min(norm, None) < 1e-12:
         tiny = norm < 1e-12
         a[tiny] = Qm[:, 0][tiny]
         norm[tiny] = 1.0
@@ -125,3 +125,5 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
 
 
 _ONES3, _ONES4 = np.ones(3), np.ones(4)
+# .sum(), .max() and .min() without their Python wrappers (called every instant)
+_sum, _max, _min = np.add.reduce, np.maximum.reduce, np.minimum.reduce

@@ -113,10 +113,10 @@ class LabelSegments:
         both &= was[1]
         diff = lat.take(idx, 0)
         diff -= before
-        d = np.sqrt(np.square(diff).sum(2))  # (M, L)
+        d = np.sqrt(np.square(diff) @ _ONES3)  # (M, L); the sum over x, y, z
         diff = pos_mm.take(idx, 0).take(self.lateral_m, 1)
         diff -= before
-        dm = np.sqrt(np.square(diff).sum(2))
+        dm = np.sqrt(np.square(diff) @ _ONES3)
         k = _sum(both, 1)  # counts (np.count_nonzero without its Python wrapper)
         full = k == both.shape[1]
         # rows with every joint confident in both: the row's sum is the masked one's

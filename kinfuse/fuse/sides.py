@@ -59,14 +59,16 @@ def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
     """v (..., 3) with its component along up removed, normalised (zero where it vanishes)."""
     # Called for every body of every instant, several times: few numpy calls (np.add.reduce
     # is what .sum() runs, without its Python wrapper), the same arithmetic as the plain form.
+    # `@ ones(3)` adds x, y, z in order as the sum does, without a reduction's set-up.
     h = v - (v @ up)[..., None] * up
-    n = np.sqrt(_sum(h * h, -1, keepdims=True))
+    n = np.sqrt((h * h) @ _ONES3)[..., None]
     big = n > 1e-9
     h /= np.maximum(n, 1e-9)
-    return h if big.all() else np.where(big, h, 0.0)
+    return h if np.count_nonzero(big) == big.size else np.where(big, h, 0.0)
 
 
 _sum = np.add.reduce
+_ONES3 = np.ones(3)
 
 
 def torso_facing(pos_mm: np.ndarray, up: np.ndarray, joint_set: JointSet) -> np.ndarray:
@@ -112,7 +114,7 @@ def face_forward(pos_mm: np.ndarray, conf: np.ndarray, up: np.ndarray,
         back = pos_mm[:, j["head"][0]]
         ok &= conf[:, j["head"][0]] >= _LOW
     f = _horizontal(nose - back, up)
-    ok &= _sum(np.abs(f), 1) > 0
+    ok &= np.abs(f) @ _ONES3 > 0
     return f, ok
 
 
@@ -122,8 +124,8 @@ def face_torso_cos(pos_mm: np.ndarray, conf: np.ndarray, up: np.ndarray,
     without face evidence. Near -1: the lateral labels are swapped."""
     f, ok = face_forward(pos_mm, conf, up, joint_set)
     f *= torso_facing(pos_mm, up, joint_set)
-    c = _sum(f, 1)
-    return c if ok.all() else np.where(ok, c, np.nan)
+    c = f @ _ONES3  # the sum over x, y, z
+    return c if np.count_nonzero(ok) == len(ok) else np.where(ok, c, np.nan)
 
 
 def facing_sensor_cos(pos_mm: np.ndarray, sensor_mm: np.ndarray, up: np.ndarray,
@@ -134,4 +136,4 @@ def facing_sensor_cos(pos_mm: np.ndarray, sensor_mm: np.ndarray, up: np.ndarray,
     j = side_joints(joint_set)
     to_sensor = _horizontal(sensor_mm - pos_mm[:, j["pelvis"]], up)
     to_sensor *= torso_facing(pos_mm, up, joint_set)
-    return _sum(to_sensor, 1)
+    return to_sensor @ _ONES3  # the sum over x, y, z
