@@ -128,25 +128,38 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
     length = num / np.where(ok, den, 1.0)
     if ref is not None and has_ref is not None and has_ref.any():
         before = np.sqrt(_sum(np.square(ref.take(B, 1) - ref.take(A, 1)), -1))
-        length = np.where(has_ref[:, None] & (before > 1.0),
-                          hold * before + (1.0 - hold) * length, length)
+        held = has_ref[:, None] & (before > 1.0)
+        mixed = hold * before + (1.0 - hold) * length
+        length = mixed if np.count_nonzero(held) == held.size else np.where(held, mixed, length)
     every = some.all()
+    carry = None  # the next step's parents and children, moved already (a chain of three)
     for bones, a, b, below in steps:
         if not every and not some[bones].all():
             keep = some[bones]
             if not keep.any():
                 continue
             bones, a, b, below = bones[keep], a[keep], b[keep], below[keep]
-        pa, pb = pos.take(a, 1), pos.take(b, 1)  # (P, chains, 3)
+        if carry is None:
+            pa, pb = pos.take(a, 1), pos.take(b, 1)  # (P, chains, 3)
+        else:
+            pa, pb = carry
+            carry = None
         d = pb - pa
         n = np.sqrt(_sum(d * d, -1))
         okb = ok.take(bones, 1) & (n > 1e-6)
-        scale = np.where(okb, length.take(bones, 1) / np.where(okb, n, 1.0), 1.0)
+        if np.count_nonzero(okb) == okb.size:
+            scale = length.take(bones, 1) / n
+        else:
+            scale = np.where(okb, length.take(bones, 1) / np.where(okb, n, 1.0), 1.0)
         moved = d * scale[..., None]
         moved += pa
         pos[:, b] = moved
-        if below.shape[1] == 1:  # the joint below follows (the next bone keeps its direction)
-            pos[:, below[:, 0]] += moved - pb
+        if below.shape[1] == 1 and every:
+            # The joint below follows (the next bone keeps its merged direction); it is the next
+            # step's child (steps of one chain length follow each other), which sets it.
+            follow = pos.take(below[:, 0], 1)
+            follow += moved - pb
+            carry = moved, follow
         elif below.shape[1]:  # the joints below follow
             pos[:, below] += (moved - pb)[:, :, None]
     return pos
