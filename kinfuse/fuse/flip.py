@@ -177,7 +177,9 @@ def face_flips(obs: Observations, members: np.ndarray, up: np.ndarray, joint_set
     valid = members >= 0
     out = np.full(members.shape, -1, np.int8)
     idx = members[valid]
-    c = face_torso_cos(obs.positions_mm[idx], obs.confidence[idx], up, joint_set)
+    # every body of the instant (row by row the same numbers): the sensors' test asks
+    # kinfuse.fuse.sides for the same bodies' torsos next, and gets them without a second pass
+    c = face_torso_cos(obs.positions_mm, obs.confidence, up, joint_set).take(idx)
     out[valid] = np.where(c <= cos_max, 1, np.where(c >= cos_min, 0, -1))
     return out
 

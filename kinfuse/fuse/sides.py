@@ -73,12 +73,24 @@ _ONES3 = np.ones(3)
 
 def torso_facing(pos_mm: np.ndarray, up: np.ndarray, joint_set: JointSet) -> np.ndarray:
     """(N, 3) horizontal unit directions bodies (N, J, 3) face as labelled: the right-to-left
-    axis (hips and shoulders) crossed with up."""
+    axis (hips and shoulders) crossed with up (read-only: the answer may be shared)."""
+    # The flip tests of one instant ask this of the same bodies more than once (the face test
+    # and the sensors' test; the tracks' face and walking checks): the last answer is kept,
+    # keyed by the inputs' bytes (a copy and a compare cost far less than the ~20 array calls).
+    key = (joint_set.name, pos_mm.shape, pos_mm.dtype, pos_mm.tobytes(), up.tobytes())
+    if _FACING[0] == key:
+        return _FACING[1]
     j = side_joints(joint_set)
     lr = pos_mm.take(j["left"], 1)
     lr -= pos_mm.take(j["right"], 1)
     lr = lr[:, 0] + lr[:, 1] if lr.shape[1] == 2 else _sum(lr, 1)  # hip + shoulder
-    return _horizontal(_cross(lr, up), up)
+    f = _horizontal(_cross(lr, up), up)
+    f.flags.writeable = False
+    _FACING[:] = [key, f]
+    return f
+
+
+_FACING: list = [None, None]  # torso_facing's last inputs and answer
 
 
 def _cross(v: np.ndarray, up: np.ndarray) -> np.ndarray:
