@@ -69,17 +69,26 @@ def _reason(e: OSError) -> str:
 class _Guarded:
     """The open file, with every OSError turned into one OutputError line naming the output.
 
-    Only write/flush/tell/seek: what orjson lines, the mcap Writer and matplotlib use."""
+    Only write/flush/tell/seek: what orjson lines, the mcap Writer and matplotlib use. tell()
+    on a pipe, a FIFO or a terminal (no position to ask) is the bytes written so far: the mcap
+    Writer only asks it for the offsets its index records, and never seeks."""
 
     def __init__(self, output: Output, raw):
         self._output = output
         self._raw = raw
+        self._written = 0
+        try:
+            self._seekable = raw.seekable()
+        except (OSError, ValueError):
+            self._seekable = False
 
     def write(self, data):
         try:
-            return self._raw.write(data)
+            n = self._raw.write(data)
         except OSError as e:
             self._output._failed(e)
+        self._written += len(data) if n is None else n
+        return n
 
     def flush(self):
         try:
@@ -88,7 +97,7 @@ class _Guarded:
             self._output._failed(e)
 
     def tell(self):
-        return self._raw.tell()
+        return self._raw.tell() if self._seekable else self._written
 
     def seek(self, *args):
         return self._raw.seek(*args)
