@@ -113,3 +113,55 @@ def test_the_anchors_frames_keep_their_instants_when_its_offset_improves():
     g.follow(est.value)
     assert g.nearest(est.device_to_rig(8 * 33_333)) == 1
     assert abs(g.time(1) - g.time(0) - 33_333) <= 1  # timestamps keep their grid
+
+
+def _walker(t_usec: np.ndarray, lag_usec: float, body_id: int) -> list[BodyFrame]:
+    """One person walking an irregular path (no period to alias), seen at times t, as a sensor
+    whose frames are `lag_usec` late would report them (the position of t - lag at t)."""
+    J = K4ABT32.n_joints
+    frames = []
+    base = np.linspace(-200.0, 200.0, J)[:, None] * np.array([0.0, 1.0, 0.2])
+    for k, t in enumerate(t_usec.tolist()):
+        s = (t - lag_usec) / 1e6
+        centre = np.array([900 * np.sin(0.9 * s) + 300 * np.sin(2.3 * s + 1),
+                           150 * np.sin(3.1 * s), 3000 + 600 * np.cos(0.7 * s)])
+        pos = (centre + base)[None]
+        frames.append(BodyFrame(int(t), k, np.array([body_id]), pos,
+                                np.tile([1.0, 0.0, 0.0, 0.0], (1, J, 1)),
+                                np.full((1, J), 2, np.uint8)))
+    return frames
+
+
+def test_motion_refiner_finds_a_sensor_a_100_ms_late_off_the_thread():
+    from kinfuse.fuse.live_motion import MotionRefiner
+
+    t = np.arange(0, 12_000_000, 33_333)
+    m = MotionRefiner(K4ABT32, [np.eye(4), np.eye(4)], first_usec=0)
+    for i, lag in ((0, 0.0), (1, 100_000.0)):
+        for f in _walker(t, lag, body_id=i + 1):
+            m.add(i, int(f.timestamp_usec), int(f.timestamp_usec), f)
+    assert m.due(0)
+    m.start(0, {0: ("a", 1.0, 0.0), 1: ("b", 1.0, 0.0)}, 0, 33_333.0)
+    m._job.join(60)
+    est = m.poll()
+    assert est is not None and m.poll() is None  # taken once
+    assert abs(est[1].error_usec + 100_000) <= 4_000, est[1]
+    assert est[0].error_usec == 0  # the reference
+    assert not m.due(1_000_000)  # the next one waits EVERY_USEC
+
+
+def test_a_motion_estimate_is_applied_when_two_agree_and_it_moves_a_frame():
+    from kinfuse.fuse.live_motion import to_apply
+    from kinfuse.fuse.offsets import OffsetEstimate
+
+    def est(err, contrast=80.0, pairs=1):
+        return OffsetEstimate("b", 0, err, pairs, contrast)
+
+    frame = 33_333.0
+    assert to_apply(est(-98_000), est(-101_000), 0.0, frame)
+    assert not to_apply(est(-98_000), None, 0.0, frame)  # one alone is not enough
+    assert not to_apply(est(-98_000), est(-20_000), 0.0, frame)  # the two disagree
+    assert not to_apply(est(-15_000), est(-14_000), 0.0, frame)  # within a frame: arrivals win
+    assert not to_apply(est(-98_000), est(-99_000), -100_000.0, frame)  # already applied
+    assert not to_apply(est(-98_000, contrast=5.0), est(-99_000), 0.0, frame)  # flat cost
+    assert not to_apply(est(None), est(-99_000), 0.0, frame)

@@ -238,8 +238,9 @@ def _ms(v) -> str:
 def _live_table(summary) -> Table:
     """Per sensor of a live run: frames received, fused, late, missed (an instant fused while
     it was waited for and had not reported), dropped (warm-up after a (re)start, bad messages,
-    no header yet, a second publisher...), restarts, clock offset to the anchor sensor, and the
-    latency from its frames being sent to their fused line being written."""
+    no header yet, a second publisher...), restarts, clock offset to the anchor sensor from
+    arrival times and what the people's motion says it is (`*`: applied, more than a frame
+    off), and the latency from its frames being sent to their fused line being written."""
     lat = summary.latency_ms()
     table = Table(box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left",
                   title=f"fused {summary.frames} instants live from rig {escape(summary.rig)} "
@@ -251,7 +252,7 @@ def _live_table(summary) -> Table:
         table.add_column(name, justify="left" if name == "sensor" else "right",
                          style="bold cyan" if name == "sensor" else None)
     counted = {"received", "used", "late", "missed", "restarts", "vanished", "clock_jumps",
-               "bodies_used"}
+               "bodies_used", "motion_corrections"}
     for sensor, s in summary.sensors.items():
         dropped = sum(v for k, v in s.items() if isinstance(v, int) and k not in counted
                       and k != "offset_usec")
@@ -260,6 +261,16 @@ def _live_table(summary) -> Table:
                       str(s.get("late", 0)), str(s.get("missed", 0)), str(dropped),
                       str(s.get("restarts", 0)), "-" if off is None else f"{off / 1000:+.1f}",
                       _ms(s["latency_ms"]["p50"]), _ms(s["latency_ms"]["p99"]))
+    by_motion = []
+    for sensor, s in summary.sensors.items():
+        m = s.get("motion") or {}
+        if m.get("offset_usec") is not None:
+            applied = m.get("applied_usec") or 0
+            by_motion.append(f"{escape(sensor)} {m['offset_usec'] / 1000:+.1f} ms"
+                             + (f" (applied: {applied / 1000:+.1f})" if applied else ""))
+    if by_motion:  # off ms is from arrival times; the people's motion has no pipeline bias
+        table.caption = "off ms by the people's motion: " + ", ".join(by_motion)
+        table.caption_justify = "left"
     return table
 
 

@@ -30,6 +30,20 @@ def _table(summary) -> Table:
     return table
 
 
+def _parse_offsets(items: list[str]) -> dict[str, int]:
+    offsets = {}
+    for item in items:
+        sensor, _, value = item.partition("=")
+        try:
+            offsets[sensor] = int(value)
+        except ValueError:
+            raise UsageError(f"--time-offset {item!r}: expected SENSOR=USEC (like "
+                             "sensor1=100000)") from None
+        if not sensor or not abs(offsets[sensor]) <= 10**12:
+            raise UsageError(f"--time-offset {item!r}: expected SENSOR=USEC with |USEC| <= 1e12")
+    return offsets
+
+
 def register(app: typer.Typer) -> None:
     @app.command("publish", cls=KinfuseCommand)
     def publish(
@@ -43,6 +57,12 @@ def register(app: typer.Typer) -> None:
                                     "fast as possible)."),
         loop: bool = typer.Option(False, "--loop", help="Start again after the last frame, "
                                   "timestamps running on (until Ctrl-C)."),
+        time_offset: list[str] = typer.Option([], "--time-offset", metavar="SENSOR=USEC",
+                                              help="Pace SENSOR as if its clock were USEC off "
+                                              "the master's (default: its header's "
+                                              "time_offset_usec); repeatable. Another value "
+                                              "makes its frames come that much late (or "
+                                              "early), as from a PC whose tracking lags."),
         listen: list[str] = listen_option(),
         connect: list[str] = connect_option(),
     ):
@@ -62,7 +82,8 @@ def register(app: typer.Typer) -> None:
 
         with console.progress("publishing") as update, signals.cooperative() as stop:
             summary = publish_streams([str(s) for s in streams], rig, speed=speed, loop=loop,
-                                      listen=listen, connect=connect, stop=stop, progress=update)
+                                      listen=listen, connect=connect, stop=stop, progress=update,
+                                      time_offsets=_parse_offsets(time_offset))
         if not console.state["quiet"]:
             console.console.print(_table(summary))
         if summary.interrupted or signals.requested():

@@ -35,6 +35,7 @@ from kinfuse.fuse.live_clock import (
     OffsetEstimator,
     frame_period_usec,
 )
+from kinfuse.fuse.live_motion import MotionRefiner, confident, to_apply
 from kinfuse.fuse.pipeline import (
     FuseSummary,
     build_fusion,
@@ -149,6 +150,10 @@ class _Sensor:
         self.spans: list[list[int]] = []
         self.broken = True  # a frame was not fused since the last fused one
         self.period_usec: float | None = None  # device time between frames (from the warm-up)
+        # fuser usec added to the arrival-based mapping: what the people's motion says, applied
+        # where it is more than a frame away (kinfuse.fuse.live_motion); 0 after a restart
+        self.correction = 0.0
+        self.motion = None  # the last OffsetEstimate from motion, against the anchor
 
     def restart(self, publisher: str | None) -> None:
         """A new publisher or a new device clock: learn the offset again."""
@@ -160,6 +165,8 @@ class _Sensor:
         self.live = False
         self.last_device = self.last_k = None
         self.broken = True
+        self.correction = 0.0
+        self.motion = None
 
     def bad(self, kind: str, message: str) -> None:
         self.counts[kind] += 1
@@ -219,6 +226,7 @@ class LiveFuser:
         self.first_emit_wall: float | None = None
         self.started = False  # the start-up hold is over (START_HOLD_USEC)
         self.grid_made: int | None = None  # when the first sensor was admitted (fuser usec)
+        self.motion: MotionRefiner | None = None  # made with the fusion (joint set known)
         self._entities = []
         self._fused_pub = None
         self._fused_header = None
@@ -304,6 +312,7 @@ class LiveFuser:
             except queue.Empty:
                 event = None
         self._emit_ready(_now_usec())
+        self._refine(_now_usec())
 
     def _sensor(self, name: str) -> _Sensor:
         s = self.by_name.get(name)
@@ -372,7 +381,18 @@ class LiveFuser:
                                    o["weights"], o["area"], o["min_distance_mm"],
                                    o["max_range_mm"], paper_exact=o["paper_exact"])
         header = {**self.fusion.header, "rig": self.rig, "clock": "fuser"}
-        self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header)
+        self.motion = MotionRefiner(js, [self.extrinsics.sensor_to_world[s] for s in self.sensors])
+        if str(self.output).lower().endswith(".mcap"):
+            # its kinfuse.clock record says the clock instead: log times are the timestamps,
+            # the fuser's wall clock in UTC microseconds
+            from kinfuse.io.fused import WallClock
+
+            self.writer = open_writer(
+                self.output, js, self.sensors, self.extrinsics,
+                {k: v for k, v in header.items() if k != "clock"},
+                clock=WallClock(0, 0, "fuse --subscribe (timestamps: the fuser's UTC clock)"))
+        else:
+            self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header)
         if self.sink is not None and self.sink_js is not js:  # the rig's joint set differs
             self.sink.close()
             self.sink = None
@@ -463,7 +483,7 @@ class LiveFuser:
         """A live sensor's frame onto its instant (pending), or counted late / duplicate."""
         if s.clock is self.grid_clock:
             self.grid.follow(s.clock.value)
-        k = self.grid.nearest(s.clock.device_to_rig(d))
+        k = self.grid.nearest(s.clock.device_to_rig(d) + s.correction)
         if self.emitted_k is not None and k <= self.emitted_k:
             s.counts["warmup" if warm else "late"] += 1
             s.broken = True
@@ -478,6 +498,37 @@ class LiveFuser:
         if inst is None:
             inst = self.pending[k] = _Instant(arrival)
         inst.frames[s.index] = (frame, sent, s)
+        if frame.n_bodies and self.motion is not None:
+            self.motion.add(s.index, arrival, d, frame)
+
+    def _refine(self, now: int) -> None:
+        """Take a finished motion estimate (applying it where it moves a sensor by more than a
+        frame) and start the next when due: off this thread, so the fuser never waits."""
+        m = self.motion
+        if m is None or self.grid is None:
+            return
+        result = m.poll()
+        if result and "error" in result:
+            self.summary.warnings.append(f"the offsets from motion failed: {result['error']}")
+            self.motion = None
+            return
+        by_index = {s.index: s for s in self.by_name.values() if s.index is not None}
+        for i, est in (result or {}).items():
+            s = by_index.get(i)
+            if s is None or s.clock is None or s.name == self.summary.anchor:
+                continue
+            previous, s.motion = s.motion, est
+            if to_apply(est, previous, s.correction, self.grid.period_usec):
+                s.correction = float(est.error_usec)
+                s.counts["motion_corrections"] += 1
+        if not m.due(now):
+            return
+        anchor = self.by_name.get(self.summary.anchor)
+        mapping = {s.index: (s.name, s.clock.speed, s.clock.value)
+                   for s in by_index.values() if s.live and s.clock is not None
+                   and s.clock.value is not None and s.clock.fixed_usec is None}
+        if anchor is not None and anchor.index in mapping:
+            m.start(now, mapping, anchor.index, self.grid.period_usec)
 
     def _clock_for(self, header: dict, d: int, arrival: int) -> OffsetEstimator:
         speed = header.get("speed", 1.0)
@@ -505,6 +556,8 @@ class LiveFuser:
         s.live = True
         s.last_k = None
         s.offsets.append(s.clock.value)
+        if self.motion is not None:
+            self.motion.clear(s.index)  # frames of an earlier clock map no longer
 
     # --- output --------------------------------------------------------------------------------
 
@@ -551,6 +604,7 @@ class LiveFuser:
         frame, _ = fuse_observed(t, obs, frames, self.fusion, self.summary, self.ids_seen,
                                  self.used)
         self.writer.write(frame)
+        self.writer.flush()  # MCAP too: the frame's chunk out at once (JSONL flushes per line)
         line = None
         if self._fused_pub is not None:
             line = frame_line(frame).rstrip(b"\n")
@@ -590,8 +644,23 @@ class LiveFuser:
             if s.clock is not None and s.clock.value is not None and anchor is not None \
                     and anchor.clock is not None:
                 # relative to the anchor's clock: what a device clock offset means
-                info["offset_usec"] = int(round(
-                    (s.clock.value - anchor.clock.value) * (s.clock.speed or 1.0)))
+                speed = s.clock.speed or 1.0
+                info["offset_usec"] = int(round((s.clock.value - anchor.clock.value) * speed))
+                est = s.motion
+                if est is not None:  # device usec, as offset_usec
+                    info["motion"] = {
+                        "offset_usec": None if est.error_usec is None else
+                        int(round(info["offset_usec"] + est.error_usec * speed)),
+                        "applied_usec": int(round(s.correction * speed)),
+                        "pairs": est.pairs, "contrast_mm": round(est.contrast_mm, 1),
+                        "confident": confident(est), "reason": est.reason,
+                        "estimates": self.motion.runs if self.motion is not None else 0}
+                if -s.correction > self.max_wait_usec:  # its frames belong to earlier instants
+                    summary.warnings.append(
+                        f"sensor {name}: by the people's motion its frames come "
+                        f"{-s.correction / 1000:.0f} ms after the anchor's, more than "
+                        f"--max-wait-ms {self.max_wait_usec / 1000:g}: {c['late']} came late; "
+                        "raise --max-wait-ms to fuse them on time")
             summary.sensors[name] = info
             for kind, message in s.errors.items():
                 summary.warnings.append(f"{message} ({c[kind]} message(s))" if c[kind] > 1

@@ -200,6 +200,9 @@ class FusedJsonlWriter:
         self.file.flush()
         self.frames_written += 1
 
+    def flush(self) -> None:
+        """Nothing to do: every frame is flushed as it is written."""
+
     def commit(self):
         self.out.commit()
 
@@ -595,6 +598,12 @@ class FusedMcapWriter:
                     self._stamp_usec(t), f"{s}/", f.ids.tolist(), f.positions_mm, f.confidence, self.js, grey,
                     joint_size_m=0.03, thickness_m=0.008, alpha=0.6, labels=False)})
         self.frames_written += 1
+
+    def flush(self) -> None:
+        """Everything written so far out as complete chunks, the file flushed (a live run after
+        each frame: a reader of a FIFO or of the growing file sees the frame at once; each frame
+        is then a chunk of its own, compressed alone)."""
+        self.writer.flush()
 
     def commit(self):
         self.writer.finish()

@@ -1,8 +1,13 @@
 """`kinfuse publish`: recorded body streams replayed as a live rig, paced by their timestamps.
 
-Every stream (any readable format) becomes one sensor of the rig; frames go out in timestamp
-order across the streams, at `speed` times real time (0: as fast as possible), empty frames
-too (a fuser then knows the sensor saw nobody rather than waiting for it). With `loop` the
+Every stream (any readable format) becomes one sensor of the rig; frames go out in the order of
+their time on the recording's master clock (device time plus the stream's time offset: the
+header's, or `time_offsets`), at `speed` times real time (0: as fast as possible), as the
+sensors of a live rig would deliver them; the timestamps published stay device time. Empty
+frames go out too (a fuser then knows the sensor saw nobody rather than waiting for it). A
+time offset other than the recording's makes a stream come that much early or late against
+the others: a sensor PC whose body tracking lags (what the fuser's offsets from the people's
+motion correct, kinfuse.fuse.live_motion). With `loop` the
 streams start again after the last frame, their timestamps shifted on by the span played plus
 one frame period, as a device whose clock runs on would report them.
 """
@@ -68,18 +73,19 @@ def _frames(stream, shift_usec: int):
         yield frame.timestamp_usec, frame
 
 
-def _tagged(stream, k: int, shift_usec: int):
+def _tagged(stream, k: int, shift_usec: int, offset_usec: int):
     for t, frame in _frames(stream, shift_usec):
-        yield t, k, frame
+        yield t + offset_usec, k, frame
 
 
 def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, listen=(),
                     connect=(), stop: Callable[[], bool] | None = None,
                     progress: Callable | None = None, on_ready: Callable | None = None,
-                    ) -> PublishSummary:
+                    time_offsets: dict[str, int] | None = None) -> PublishSummary:
     """Publish body streams as rig `rig` until they end (or forever with `loop`, until
-    `stop()`). Returns a PublishSummary; bad names, streams or endpoints raise UsageError /
-    FormatError before anything is published."""
+    `stop()`). time_offsets: per sensor, usec on its device time that puts it on the master
+    clock the streams are paced by (default the header's). Returns a PublishSummary; bad
+    names, streams or endpoints raise UsageError / FormatError before anything is published."""
     keys.check_name(rig, "rig")
     if not 0 <= speed <= 1e6:  # NaN fails this too
         raise UsageError(f"--speed must be a number from 0 (as fast as possible) to 1e6, got {speed}")
@@ -94,6 +100,12 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
             keys.check_name(s.info.sensor, "sensor")
             if names.count(s.info.sensor) > 1:
                 raise UsageError(f"{s.info.path}: sensor {s.info.sensor!r} is given twice")
+        offsets = dict(time_offsets or {})
+        unknown = sorted(set(offsets) - set(names))
+        if unknown:
+            raise UsageError(f"--time-offset names unknown sensor(s) {', '.join(unknown)} "
+                             f"(streams have {', '.join(names)})")
+        offsets = [int(offsets.get(s.info.sensor, s.info.time_offset_usec or 0)) for s in streams]
         session = stack.enter_context(open_session(listen, connect))
         pubs = [stack.enter_context(SensorPublisher(session, rig, _header(s, speed))) for s in streams]
         for name in names:
@@ -106,7 +118,8 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
             summary.passes += 1
             if summary.passes > 1:
                 streams = [stack.enter_context(open_stream(p, sensor=s)) for p, s in entries]
-            span = _play(streams, pubs, names, shift, speed, summary, stop, progress, t_start)
+            span = _play(streams, pubs, names, shift, speed, summary, stop, progress, t_start,
+                         offsets)
             if summary.interrupted or not loop or span is None:
                 break
             shift = span  # the next pass starts one period after this one's last frame
@@ -114,9 +127,10 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
     return summary
 
 
-def _play(streams, pubs, names, shift, speed, summary, stop, progress, t_start):
-    """One pass over the streams; returns the shift for the next pass (None: nothing played)."""
-    merged = heapq.merge(*[_tagged(s, k, shift) for k, s in enumerate(streams)],
+def _play(streams, pubs, names, shift, speed, summary, stop, progress, t_start, offsets):
+    """One pass over the streams (t: master time, device time plus the stream's offset);
+    returns the shift for the next pass (None: nothing played)."""
+    merged = heapq.merge(*[_tagged(s, k, shift, offsets[k]) for k, s in enumerate(streams)],
                          key=lambda x: (x[0], x[1]))
     first = last = None
     count = 0
@@ -137,8 +151,9 @@ def _play(streams, pubs, names, shift, speed, summary, stop, progress, t_start):
         pubs[k].publish(frame)
         info = summary.sensors[names[k]]
         info["frames"] += 1
-        info["first_usec"] = t if info["first_usec"] is None else info["first_usec"]
-        info["last_usec"] = t
+        d = int(frame.timestamp_usec)
+        info["first_usec"] = d if info["first_usec"] is None else info["first_usec"]
+        info["last_usec"] = d
         last = t
         count += 1
         if progress is not None and count % 30 == 0:
