@@ -401,8 +401,8 @@ def fused_streams(run: dict, streams, extrinsics, tmp: Path, name: str, exact: b
         paths[-1].write_bytes(header + b"".join(keep))
     fused = out / "fused.jsonl"
     subprocess.run(_kinfuse("fuse", *paths, "-e", extrinsics, "-o", fused, "-q", "--rate",
-                            round(1e6 / FRAME_USEC, 6), "--lookahead", "0"), check=True,
-                   env=_env(), timeout=1800)  # --lookahead 0: as live, see file_fuse
+                            round(1e6 / FRAME_USEC, 6), "--lookahead", "0"),  # as file_fuse
+                   check=True, env=_env(), timeout=1800)
     return read_fused(fused.read_bytes().splitlines()), left_out
 
 
@@ -544,7 +544,7 @@ def _rows(label: str, run: dict, a: dict, steady: bool) -> list[dict]:
                  + ", ".join(f"{lid}->{fid}" for lid, fid in top[:12])},
         {"name": f"{label}: person-frames with the file fuse's id", "value":
          round(100 * same, 2), "unit": "%", "target": "100", "ok": same == 1.0,
-         "note": f"{label}: against `kinfuse fuse --rate 30` of exactly the frames the live "
+         "note": f"{label}: against `kinfuse fuse --rate 30 --lookahead 0` of exactly the frames the live "
                  f"fuser fused (its --stats' fused spans); {e['compared']} person-frames "
                  f"compared, {e['other_sources']} with other sources, {e['people_differ']} "
                  f"instants with another number of people, {e['unmatched']} lines without a "

@@ -85,7 +85,9 @@ def test_publish_as_fast_as_possible_is_fused_as_the_files(tmp_path):
     stats = tmp_path / "stats.json"
     live_out, files_out = tmp_path / "live.jsonl", tmp_path / "files.jsonl"
     with Procs() as procs:
-        files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q")
+        # live fusion writes each instant at once: so must the file fuse it is compared with
+        files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q",
+                            "--lookahead", "0")
         fuser = procs.start("fuse", "--subscribe", "lab", "-e", EXTRINSICS, "-o", live_out,
                             "--listen", endpoint(port), "--seconds", "4", "--stats", stats, "-q")
         assert wait_for(lambda: listening(port), 30)
