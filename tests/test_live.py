@@ -210,6 +210,9 @@ def test_bad_names_and_endpoints_are_one_line_and_exit_2():
         "in use": ["fuse", "--subscribe", "r", "-e", EXTRINSICS, "--listen", endpoint(busy)],
         "unreachable": ["publish", STREAMS[0], "--rig", "r", "--connect",
                         endpoint(free_port())],
+        "offset value": ["publish", STREAMS[0], "--rig", "r", "--time-offset", "sensor0=soon"],
+        "offset sensor": ["publish", STREAMS[0], "--rig", "r", "--time-offset", "nobody=5"],
+        "offset size": ["publish", STREAMS[0], "--rig", "r", "--time-offset", "sensor0=1e30"],
     }
     try:
         with Procs() as procs:

@@ -83,25 +83,29 @@ def test_publish_as_fast_as_possible_is_fused_as_the_files(tmp_path):
     instant for instant (same ids, positions within 2 mm), nothing late."""
     port = free_port()
     stats = tmp_path / "stats.json"
-    live_out, files_out = tmp_path / "live.jsonl", tmp_path / "files.jsonl"
+    files_out = tmp_path / "files.jsonl"
     with Procs() as procs:
         # live fusion writes each instant at once: so must the file fuse it is compared with
         files = procs.start("fuse", *STREAMS, "-e", EXTRINSICS, "-o", files_out, "-q",
                             "--lookahead", "0")
-        fuser = procs.start("fuse", "--subscribe", "lab", "-e", EXTRINSICS, "-o", live_out,
-                            "--listen", endpoint(port), "--seconds", "4", "--stats", stats, "-q")
+        fuser, lines = procs.start_reading("fuse", "--subscribe", "lab", "-e", EXTRINSICS,
+                                           "-o", "-", "--listen", endpoint(port), "--stats",
+                                           stats, "-q")
         assert wait_for(lambda: listening(port), 30)
         pub = procs.start("publish", *STREAMS, "--rig", "lab", "--speed", "0", "--connect",
                           endpoint(port), "-q")
-        assert procs.wait(pub, 60)[0] == 0
-        code, err = procs.wait(fuser, 60)
-        assert code == 0, err
+        assert procs.wait(pub, 120)[0] == 0
+        wait_for(lambda: len(lines) > 600, 60)  # the header and 600 instants, however loaded
+        code, err = procs.interrupt(fuser)
+        assert code == 130, err
         assert procs.wait(files, 120)[0] == 0
     figures = json.loads(stats.read_text())
     for s in ("sensor0", "sensor1"):
-        info = figures["sensors"][s]
+        info = {k: v for k, v in figures["sensors"][s].items()
+                if k != "fused_spans_device_usec"}
         assert info["received"] == 600 and info["used"] == 600, info
-    live, want = _fused(live_out), _fused(files_out)
+    live = [orjson.loads(x) for _, x in lines[1:]]
+    want = _fused(files_out)
     assert len(live) == len(want) == 600
     assert np.diff([f["timestamp_usec"] for f in live]).min() > 0
     steps = np.diff([f["timestamp_usec"] for f in live])  # device pace, not the burst's

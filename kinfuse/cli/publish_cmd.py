@@ -54,7 +54,8 @@ def register(app: typer.Typer) -> None:
         rig: str = typer.Option(..., "--rig", metavar="NAME", help="Rig name: the streams go "
                                 "out as kinfuse/NAME/<sensor>/bodies."),
         speed: float = typer.Option(1.0, "--speed", metavar="X", help="Times real time (0: as "
-                                    "fast as possible)."),
+                                    "fast as possible, once a subscriber of every sensor is "
+                                    "there, 10 s at most)."),
         loop: bool = typer.Option(False, "--loop", help="Start again after the last frame, "
                                   "timestamps running on (until Ctrl-C)."),
         time_offset: list[str] = typer.Option([], "--time-offset", metavar="SENSOR=USEC",

@@ -60,6 +60,11 @@ STALE_USEC = 200_000  # a live sensor silent this long is not waited for (6 fram
 # born from every view as a file fuse of the same streams would; a sensor that announced itself
 # but sends nothing holds the start this long at most
 START_HOLD_USEC = 1_000_000
+# Frames that come before their publisher's header (Zenoh delivers the header's put and the
+# frames through different subscribers, in no fixed order; a replay as fast as possible sends
+# its first frames right after the header, hundreds before the fuser's header callback runs
+# on a loaded machine) wait for it, this many per sensor (10 s at 30 Hz, a few MB)
+EARLY_FRAMES = 300
 MAX_SPANS = 1000  # fused spans listed per sensor in --stats (a long run with gaps keeps the first)
 HEADER_RETRY_USEC = 500_000  # ask a sensor without a header again this often
 _POLL_S = 0.02  # longest wait for a message when no instant is due
@@ -141,6 +146,7 @@ class _Sensor:
         self.last_k: int | None = None
         self.last_arrival: int | None = None
         self.header_asked = -10**18
+        self.early: list[tuple] = []  # (payload, attachment, arrival) before their header
         self.counts: Counter = Counter()
         self.errors: dict[str, str] = {}  # first message per kind of bad input
         self.latency = LatencyHistogram()
@@ -298,7 +304,7 @@ class LiveFuser:
         now = _now_usec()
         due = min((i.first_arrival + self.max_wait_usec for i in self.pending.values()),
                   default=now + int(_POLL_S * 1e6))
-        if self.pending and self._start_held(now):
+        if self.pending and (self._start_held(now) or self.speed0_anchor is not None):
             due = now + int(_POLL_S * 1e6)
         timeout = min(max((due - now) / 1e6, 0.0), _POLL_S)
         try:
@@ -372,6 +378,9 @@ class LiveFuser:
         if self.js is None and s.index is not None:
             self._start(info.joint_set)
         s.headers[pub] = (header, info, wire.FrameDecoder(info, keys.bodies_key(self.rig, s.name)))
+        early, s.early = s.early, []
+        for entry in early:  # in the order they came, with the times they came
+            self._decode(s, *entry)
 
     def _start(self, js) -> None:
         """The first header fixes the joint set: the fusion and the output open now."""
@@ -415,6 +424,9 @@ class LiveFuser:
 
     def _frame(self, s: _Sensor, payload: bytes, att, arrival: int) -> None:
         s.counts["received"] += 1
+        self._decode(s, payload, att, arrival)
+
+    def _decode(self, s: _Sensor, payload: bytes, att, arrival: int) -> None:
         if s.index is None:
             s.bad("not_in_extrinsics", f"sensor {s.name} is not in the extrinsics (it has "
                   f"{', '.join(self.sensors)}): its frames are dropped")
@@ -428,8 +440,11 @@ class LiveFuser:
             s.restart(pub)
         entry = s.headers.get(pub) or (s.headers.get(None) if pub is None else None)
         if entry is None:
-            s.counts["no_header"] += 1
-            s.broken = True
+            if len(s.early) < EARLY_FRAMES:
+                s.early.append((payload, att, arrival))
+            else:
+                s.counts["no_header"] += 1
+                s.broken = True
             self._ask_header(s.name, arrival)
             return
         header, info, decoder = entry
@@ -587,7 +602,10 @@ class LiveFuser:
             waited = [s for s in self.by_name.values() if self._waited(s, now)]
             complete = all(s.index in inst.frames or (s.last_k is not None and s.last_k > k)
                            for s in waited)
-            if not complete and now < inst.first_arrival + self.max_wait_usec:
+            # a replay as fast as possible (speed 0) has no real time to keep up with: its
+            # instants wait for every sensor still sending (STALE_USEC), not max_wait
+            if not complete and (self.speed0_anchor is not None
+                                 or now < inst.first_arrival + self.max_wait_usec):
                 return
             del self.pending[k]
             self._emit(k, inst, waited)
@@ -635,6 +653,9 @@ class LiveFuser:
             self.writer.commit()
         for name, s in sorted(self.by_name.items()):
             c = s.counts
+            if s.early:  # their header never came
+                c["no_header"] += len(s.early)
+                s.early = []
             info = {k: int(v) for k, v in c.items()}
             info.update(bodies_used=int(self.used[s.index]) if s.index is not None else 0,
                         hosts=sorted(s.hosts), fused_spans_device_usec=s.spans,

@@ -54,6 +54,19 @@ class SensorPublisher:
     def _answer(self, query) -> None:
         query.reply(self._header_key, self.header_bytes)
 
+    def heard(self) -> bool:
+        """Whether a subscriber of this sensor's frames is known (Zenoh's matching status):
+        frames put before are not sent anywhere."""
+        return bool(self._bodies.matching_status.matching)
+
+    def announce(self) -> None:
+        """Put the header again (a subscriber that came after the first put gets it before
+        the frames that follow)."""
+        import zenoh
+
+        self.session.put(self._header_key, self.header_bytes,
+                         encoding=zenoh.Encoding.APPLICATION_JSON)
+
     def publish(self, frame: BodyFrame) -> None:
         self.publish_line(wire.frame_payload(frame))
 

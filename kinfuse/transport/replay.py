@@ -28,6 +28,10 @@ from kinfuse.transport.publisher import SensorPublisher
 from kinfuse.transport.session import open_session
 
 _MAX_SLEEP_S = 0.1  # sleep in slices, so that a stop request is seen at once at any --speed
+# --speed 0 sends the whole recording in a moment: it first waits this long at most for a
+# subscriber of every sensor (a fuser's subscriptions reach a publisher some ms after it
+# connects; frames put before that go nowhere), so that a fuser started first gets every frame
+SUBSCRIBER_WAIT_S = 10.0
 
 
 @dataclass
@@ -112,6 +116,9 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
             summary.sensors[name] = {"frames": 0, "first_usec": None, "last_usec": None}
         if on_ready is not None:
             on_ready(pubs)
+        if speed == 0 and _wait_for_subscribers(pubs, stop):
+            for p in pubs:
+                p.announce()
         t_start = time.monotonic()
         shift = 0
         while True:
@@ -125,6 +132,16 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
             shift = span  # the next pass starts one period after this one's last frame
         summary.wall_s = time.monotonic() - t_start
     return summary
+
+
+def _wait_for_subscribers(pubs, stop) -> bool:
+    """Wait (SUBSCRIBER_WAIT_S at most) until every sensor has a subscriber; whether any has."""
+    end = time.monotonic() + SUBSCRIBER_WAIT_S
+    while not all(p.heard() for p in pubs):
+        if time.monotonic() > end or (stop is not None and stop()):
+            break
+        time.sleep(0.01)
+    return any(p.heard() for p in pubs)
 
 
 def _play(streams, pubs, names, shift, speed, summary, stop, progress, t_start, offsets):
