@@ -527,7 +527,10 @@ def _rows(label: str, run: dict, a: dict, steady: bool) -> list[dict]:
                  "note": f"{label}: per sensor " + ", ".join(
                      f"{s}: received {v.get('received', 0)}, fused {v.get('used', 0)}, late "
                      f"{v.get('late', 0)}, missed {v.get('missed', 0)}, warm-up "
-                     f"{v.get('warmup', 0)}, restarts {v.get('restarts', 0)}"
+                     f"{v.get('warmup', 0)}, restarts {v.get('restarts', 0)}, offset "
+                     f"{v.get('offset_usec')} us, by motion "
+                     f"{(v.get('motion') or {}).get('offset_usec')} us (applied "
+                     f"{(v.get('motion') or {}).get('applied_usec', 0)})"
                      for s, v in sorted(sensors.items()))})
     e, w = a["exact"], a["whole"]
     same = e["ids_same"] / e["compared"] if e["compared"] else 0.0

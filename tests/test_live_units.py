@@ -162,6 +162,7 @@ def test_a_motion_estimate_is_applied_when_two_agree_and_it_moves_a_frame():
     assert not to_apply(est(-98_000), None, 0.0, frame)  # one alone is not enough
     assert not to_apply(est(-98_000), est(-20_000), 0.0, frame)  # the two disagree
     assert not to_apply(est(-15_000), est(-14_000), 0.0, frame)  # within a frame: arrivals win
+    assert not to_apply(est(-45_000), est(-44_000), 0.0, frame)  # nor within 1.5 frames
     assert not to_apply(est(-98_000), est(-99_000), -100_000.0, frame)  # already applied
     assert not to_apply(est(-98_000, contrast=5.0), est(-99_000), 0.0, frame)  # flat cost
     assert not to_apply(est(None), est(-99_000), 0.0, frame)

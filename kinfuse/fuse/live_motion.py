@@ -15,7 +15,7 @@ An estimate is applied once two in a row are confident (the cost's minimum CONFI
 clear of the typical lag's) and agree within a frame (one person seen by two sensors is often
 all a rig has, so one track pair may suffice; two estimates 4 s apart guard against one
 coincidence), and only where it moves the sensor by more than a frame period from its current
-mapping: on a rig that delivers frames
+mapping (APPLY_FRAMES): on a rig that delivers frames
 promptly (and on a hardware-synchronised one, within a millisecond) the arrival offset is more
 precise than a lag read from motion (a few ms to half a frame), so sub-frame estimates are
 reported, not applied; an error of a frame or more is the pipeline bias this corrects.
@@ -38,6 +38,11 @@ WINDOW_USEC = 30_000_000  # the frames of the last 30 s (several movements per p
 EVERY_USEC = 4_000_000  # a new estimate at most this often (one costs ~0.1-0.3 s of CPU)
 FIRST_USEC = 4_000_000  # the first once the rig has run this long (2 s pair overlap + margin)
 MAX_LAG_USEC = 500_000
+# An estimate moves a sensor only when it is more than 1.5 frame periods from the applied
+# correction: trackers smooth each view differently, so the lag read from the skeletons' motion
+# strays from the sensors' true offset by up to half a frame or more where the timestamps agree
+# (measured: 22-24 ms for one sensor of bench_live's 4-sensor room, in each 20 s run)
+APPLY_FRAMES = 1.5
 
 
 class MotionRefiner:
@@ -123,4 +128,4 @@ def to_apply(est: OffsetEstimate, previous: OffsetEstimate | None, applied_usec:
     """Whether est (after `previous`) should replace the correction applied so far."""
     return (confident(est) and confident(previous)
             and abs(est.error_usec - previous.error_usec) <= period_usec
-            and abs(est.error_usec - applied_usec) > period_usec)
+            and abs(est.error_usec - applied_usec) > APPLY_FRAMES * period_usec)
