@@ -51,6 +51,9 @@ import orjson
 ROOT = Path(__file__).resolve().parents[1]
 RIG = "bench"
 FRAME_USEC = 33_333
+RATE_HZ = 30  # the simulated sensors' exact rate: frames at round(k * 1e6 / 30) us (a rate of
+# 1e6 / FRAME_USEC drifts 0.33 us a frame from them and, after 50 s, past the 1 ms within which a
+# file fuse takes a frame as it is: it interpolated there, 11 mm off the live output)
 MAX_WAIT_MS = 50.0  # the fuser's default --max-wait-ms
 SENSORS = 4
 PEOPLE = 6
@@ -401,7 +404,7 @@ def fused_streams(run: dict, streams, extrinsics, tmp: Path, name: str, exact: b
         paths[-1].write_bytes(header + b"".join(keep))
     fused = out / "fused.jsonl"
     subprocess.run(_kinfuse("fuse", *paths, "-e", extrinsics, "-o", fused, "-q", "--rate",
-                            round(1e6 / FRAME_USEC, 6), "--lookahead", "0"),  # as file_fuse
+                            RATE_HZ, "--lookahead", "0"),  # as file_fuse
                    check=True, env=_env(), timeout=1800)
     return read_fused(fused.read_bytes().splitlines()), left_out
 
