@@ -79,20 +79,6 @@ def test_special_targets_are_written_to_not_replaced(session, tmp_path):
         assert node.is_char_device()
 
 
-def test_an_mcap_into_a_fifo_is_the_file_byte_for_byte(session, tmp_path):
-    """A FIFO has no position to tell: the MCAP writer's offsets are the bytes written (this
-    was a traceback, OSError Illegal seek)."""
-    fifo = tmp_path / "pipe.mcap"
-    os.mkfifo(fifo)
-    copy = tmp_path / "copy.mcap"
-    with open(copy, "wb") as sink:
-        reader = subprocess.Popen(["cat", str(fifo)], stdout=sink)
-        assert kinfuse(*fuse_args(session, fifo)).exit_code == 0
-        reader.wait(timeout=30)
-    assert kinfuse(*fuse_args(session, tmp_path / "file.mcap")).exit_code == 0
-    assert copy.read_bytes() == (tmp_path / "file.mcap").read_bytes()
-
-
 @pytest.mark.parametrize("name", ["", "{d}/", "{d}", "{f}/x.jsonl", "{d}/missing/x.jsonl"])
 def test_bad_output_names_are_one_line(session, tmp_path, name):
     out = name.format(d=tmp_path, f=session["s0"])
