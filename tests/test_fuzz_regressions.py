@@ -544,13 +544,27 @@ def test_a_fifo_without_a_writer_does_not_block(session, tmp_path, follow):
     assert not (tmp_path / "f.jsonl").exists()
 
 
+def _holds_open(pid: int, path: Path) -> bool:
+    """Whether process `pid` has `path` open (Linux /proc)."""
+    fds = Path(f"/proc/{pid}/fd")
+    try:
+        return any(os.path.realpath(fd) == str(path.resolve()) for fd in fds.iterdir())
+    except OSError:  # the process is gone or an fd closed while listing
+        return False
+
+
 def test_a_signal_ends_a_wait_for_a_fifo_writer(session, tmp_path):
     fifo = tmp_path / "live.bodies.jsonl"
     os.mkfifo(fifo)
     proc = _cli("fuse", fifo, "-e", session["extrinsics"], "-o", tmp_path / "f.jsonl",
                 "--follow-timeout", "inf")
     try:
-        time.sleep(2.0)
+        # Signal only once the fuser holds the FIFO open (its handlers are installed before it
+        # opens inputs): a fixed sleep raced the start-up on a loaded machine (-15, not 143).
+        deadline = time.monotonic() + 60
+        while not _holds_open(proc.pid, fifo):
+            assert proc.poll() is None and time.monotonic() < deadline, "never opened the FIFO"
+            time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 143
         err = proc.stderr.read().decode()
