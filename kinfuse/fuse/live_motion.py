@@ -14,7 +14,7 @@ only: the arrival offset is right up to the PCs' pipeline latencies, well under 
 An estimate is applied once two in a row are confident (the cost's minimum CONFIDENT_CONTRAST_MM
 clear of the typical lag's) and agree within a frame (one person seen by two sensors is often
 all a rig has, so one track pair may suffice; two estimates 4 s apart guard against one
-coincidence), and only where it moves the sensor by more than a frame period from its current
+coincidence), and only where it moves the sensor by more than 1.5 frame periods from its current
 mapping (APPLY_FRAMES): on a rig that delivers frames
 promptly (and on a hardware-synchronised one, within a millisecond) the arrival offset is more
 precise than a lag read from motion (a few ms to half a frame), so sub-frame estimates are

@@ -78,19 +78,20 @@ def torso_facing(pos_mm: np.ndarray, up: np.ndarray, joint_set: JointSet) -> np.
     # and the sensors' test; the tracks' face and walking checks): the last answer is kept,
     # keyed by the inputs' bytes (a copy and a compare cost far less than the ~20 array calls).
     key = (joint_set.name, pos_mm.shape, pos_mm.dtype, pos_mm.tobytes(), up.tobytes())
-    if _FACING[0] == key:
-        return _FACING[1]
+    last_key, last = _FACING[0]  # one tuple read: a consistent pair even across threads
+    if last_key == key:
+        return last
     j = side_joints(joint_set)
     lr = pos_mm.take(j["left"], 1)
     lr -= pos_mm.take(j["right"], 1)
     lr = lr[:, 0] + lr[:, 1] if lr.shape[1] == 2 else _sum(lr, 1)  # hip + shoulder
     f = _horizontal(_cross(lr, up), up)
     f.flags.writeable = False
-    _FACING[:] = [key, f]
+    _FACING[0] = (key, f)
     return f
 
 
-_FACING: list = [None, None]  # torso_facing's last inputs and answer
+_FACING: list = [(None, None)]  # torso_facing's last (inputs, answer)
 
 
 def _cross(v: np.ndarray, up: np.ndarray) -> np.ndarray:
