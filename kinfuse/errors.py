@@ -25,6 +25,9 @@ class FormatError(KinfuseError):
         place = f"{self.path}:{where}" if where else self.path
         super().__init__(f"{place}: {expected}")
 
+    def __reduce__(self):  # pickled as its parts (the file pipeline's reading process sends it)
+        return type(self), (self.path, self.where, self.expected)
+
 
 class CalibrationError(KinfuseError):
     """Calibration could not produce trustworthy extrinsics; says what to record instead."""

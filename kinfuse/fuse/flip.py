@@ -115,6 +115,7 @@ class FlipDetector:
         obs.quat_wxyz[which] = obs.quat_wxyz[swap]
         obs.confidence[which] = obs.confidence[swap]
         obs.relabelled[which] = True
+        obs.face_cos = obs.right = None  # they were of the bodies as reported
 
 
 def lateral_costs(X, C, members, ref, lateral, lateral_m):
@@ -179,7 +180,10 @@ def face_flips(obs: Observations, members: np.ndarray, up: np.ndarray, joint_set
     idx = members[valid]
     # every body of the instant (row by row the same numbers): the sensors' test asks
     # kinfuse.fuse.sides for the same bodies' torsos next, and gets them without a second pass
-    c = face_torso_cos(obs.positions_mm, obs.confidence, up, joint_set).take(idx)
+    c = obs.face_cos
+    if c is None:
+        c = face_torso_cos(obs.positions_mm, obs.confidence, up, joint_set)
+    c = c.take(idx)
     out[valid] = np.where(c <= cos_max, 1, np.where(c >= cos_min, 0, -1))
     return out
 

@@ -293,6 +293,8 @@ class TrackedMatcher:
             self.up.update(obs.positions_mm, obs.confidence)
         if obs.n:
             keys = self._keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
+            if obs.right is None and self.up.vector is not None and self._sensor_mm is not None:
+                obs.face_cos, obs.right = self._sides(t, keys, obs)
             free: list[int] = []
             if self.tracks:
                 dt = t - self.t
@@ -667,6 +669,28 @@ class TrackedMatcher:
             flipped = self._mirror_model(obs, members, up, flipped)
         return flipped
 
+    def sides_ahead(self, t: int, obs: Observations):
+        """(face_cos, right) of one instant's bodies (every instant in turn), what flips()
+        needs of them, where that depends on nothing the fuse learns (the world's up is the
+        extrinsics'): the file pipeline's reading process works them out ahead. None
+        otherwise."""
+        if not (self.up.known and self._sensor_mm is not None and obs.n):
+            return None
+        return self._sides(t, list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True)),
+                           obs)
+
+    def _sides(self, t: int, keys: list, obs: Observations):
+        """(face_cos (N,) or None without the face check, right (N,)) of the bodies as reported:
+        the face against the torso (kinfuse.fuse.sides), and whether each body's label segment
+        began facing away from its sensor (kinfuse.fuse.segments; every instant with bodies
+        goes through it, so it follows each sensor's body tracks whatever the matching did)."""
+        up = self.up.vector
+        face = (face_torso_cos(obs.positions_mm, obs.confidence, up, self.js)
+                if self.face_check else None)
+        away = facing_sensor_cos(obs.positions_mm, self._sensor_mm[obs.sensor], up,
+                                 self.js) <= self.mirror_cos
+        return face, self.segments.update(t, keys, obs.positions_mm, obs.confidence, away)
+
     def _lasting_faces(self, obs, members, has_ref, up) -> np.ndarray:
         """face_flips (P, S) of the members, where a body of a known person counts as swapped
         only once its face has pointed against its labelled torso `face_frames` frames in a row:
@@ -694,9 +718,7 @@ class TrackedMatcher:
         other one is not, turn the group. Someone seen from behind and reported so settles
         their track's labelling. (Facing away now is not enough: a track mirrored from behind
         stays mirrored while the person turns to face the sensor, issue 10.)"""
-        away = facing_sensor_cos(obs.positions_mm, self._sensor_mm[obs.sensor], up,
-                                 self.js) <= self.mirror_cos
-        right = self.segments.update(self._t, self._keys, obs.positions_mm, obs.confidence, away)
+        right = obs.right  # set by step() or ahead of it
         turned, settled = mirror_model(obs.positions_mm, members, obs.sensor, self._sensor_mm,
                                        up, self.js, self.mirror_cos, flipped, right)
         if turned.any():

@@ -13,7 +13,13 @@ from kinfuse.geometry import matrix_to_quat
 class Observations:
     """N bodies of all sensors at one instant: sensor (N,) index, body_id (N,),
     positions_mm (N, J, 3) world, quat_wxyz (N, J, 4) world, confidence (N, J),
-    relabelled (N,) set when flip repair swapped a body's left and right."""
+    relabelled (N,) set when flip repair swapped a body's left and right.
+
+    face_cos, right (N,): the bodies' side evidence as reported (the tracked matcher's: the
+    face against the torso, kinfuse.fuse.sides; whether the label segment began facing away
+    from the sensor, kinfuse.fuse.segments), once the matcher (or the file pipeline's reading
+    process, ahead) has worked it out; None before that, and once flip repair relabels any
+    body."""
 
     sensor: np.ndarray
     body_id: np.ndarray
@@ -21,6 +27,8 @@ class Observations:
     quat_wxyz: np.ndarray
     confidence: np.ndarray
     relabelled: np.ndarray
+    face_cos: np.ndarray | None = None
+    right: np.ndarray | None = None
 
     @property
     def n(self) -> int:

@@ -186,18 +186,22 @@ def frame_line(frame: FusedFrame) -> bytes:
 
 
 class FusedJsonlWriter:
-    """Fused JSONL to a file (atomically, see kinfuse.io.output) or "-" for stdout; flushed per frame
-    so a consumer (jq, a follower) sees each frame as it is fused."""
+    """Fused JSONL to a file (atomically, see kinfuse.io.output) or "-" for stdout. Written
+    straight to a stream (stdout, a FIFO), every frame is flushed so that a consumer (jq, a
+    follower) sees it as it is fused; a file only appears under its name when complete, so its
+    frames are buffered."""
 
     def __init__(self, path, joint_set_: JointSet, sensors: list[str], **header_extra):
         self.out = Output(path)
         self.file = self.out.file
         self.frames_written = 0
+        self._flush_each = self.out.direct
         self.file.write(orjson.dumps(header_record(joint_set_, sensors, **header_extra)) + b"\n")
 
     def write(self, frame: FusedFrame, inputs=None) -> None:
         self.file.write(frame_line(frame))
-        self.file.flush()
+        if self._flush_each:
+            self.file.flush()
         self.frames_written += 1
 
     def flush(self) -> None:

@@ -152,7 +152,9 @@ class Output:
             base = os.path.basename(self.path)
             fd, self.tmp_path = tempfile.mkstemp(prefix=f".{base}.", suffix=PARTIAL, dir=parent)
             os.fchmod(fd, _umask_mode())  # mkstemp makes it 0600; outputs are for everyone
-        return os.fdopen(fd, "wb")
+        # a large buffer: a fused crowd's frame is about 10 kB, past the default 8 kB, and a
+        # write call per frame cost a few % of a fuse
+        return os.fdopen(fd, "wb", buffering=1 << 20)
 
     def __enter__(self):
         return self.file
