@@ -98,22 +98,46 @@ def test_association_holds_then_lets_go():
     assert out[-1][(1, 4)] != out[-1][(0, 1)]  # it became a person of its own
 
 
+def _reference_step(frames) -> float:
+    """How far (mm, along x) the merge reference of the one person in frames (lists of
+    bodies, one per frame) is moved from where they were last seen, at the next frame."""
+    m = TrackedMatcher(K4ABT32, 1)
+    _run(m, frames)
+    t = len(frames) * FRAME
+    groups = m.step(t, _obs(frames[-1]))
+    ref, has = m.references(t, groups)
+    assert has.tolist() == [True]
+    seen = m.pos[groups[0].person.row]
+    return float(ref[0, K4ABT32.pelvis_index, 0] - seen[K4ABT32.pelvis_index, 0])
+
+
 def test_the_merge_reference_moves_with_walkers_only():
     """A walker's reference for the merge is where they are now (one step of their velocity);
     someone swaying in place (the pelvis reversing) is compared with where they were seen."""
-    walker, swayer = TrackedMatcher(K4ABT32, 1), TrackedMatcher(K4ABT32, 1)
-    walk = [[(0, 1, (40.0 * k, 2000.0))] for k in range(30)]  # 1.2 m/s along x
+    walk = [[(0, 1, (40.0 * k, 2000.0))] for k in range(45)]  # 1.2 m/s along x for 1.5 s
+    assert 30.0 < _reference_step(walk) < 50.0  # about one frame at 1.2 m/s
     sway = [[(0, 1, (12.0 * (k % 4 < 2), 2000.0))] for k in range(30)]  # back and forth
-    _run(walker, walk)
-    _run(swayer, sway)
-    for m, frames in ((walker, walk), (swayer, sway)):
-        t = len(frames) * FRAME
-        groups = m.step(t, _obs(frames[-1]))
-        ref, has = m.references(t, groups)
-        assert has.tolist() == [True]
-        seen = m.pos[groups[0].person.row]
-        step = ref[0, K4ABT32.pelvis_index, 0] - seen[K4ABT32.pelvis_index, 0]
-        if m is walker:
-            assert 30.0 < step < 50.0  # about one frame at 1.2 m/s
-        else:
-            assert step == 0.0
+    assert _reference_step(sway) == 0.0
+
+
+def test_a_step_back_above_walking_speed_is_not_predicted():
+    """Stepping back or lunging, the pelvis passes 0.5 m/s and reverses within a second
+    (issue 10): not a walk, so the reference is where they were seen. The same speed kept up
+    for longer, whichever way they face or go, is a walk."""
+    back = [[(0, 1, (-25.0 * k, 2000.0))] for k in range(20)]  # 0.75 m/s for 0.67 s
+    assert _reference_step(back) == 0.0
+    turn = back + [[(0, 1, (-25.0 * 19 + 25.0 * k, 2000.0))] for k in range(1, 15)]
+    assert _reference_step(turn) == 0.0  # forwards again: a new movement, not yet a walk
+    kept = [[(0, 1, (-25.0 * k, 2000.0))] for k in range(50)]  # the same for 1.7 s
+    assert -30.0 < _reference_step(kept) < -15.0
+
+
+def test_a_walk_goes_on_while_it_keeps_its_speed_and_direction():
+    from kinfuse.fuse.match_tracked import walking_since
+
+    since = np.array([100, 100, 100, np.iinfo(np.int64).max])
+    v_old = np.array([[1e-3, 0, 0]] * 4)
+    v_new = np.array([[1e-3, 1e-4, 0], [-1e-3, 0, 0], [1e-4, 0, 0], [1e-3, 0, 0]])
+    got = walking_since(since, v_old, v_new, 500, 5e-4)
+    # on its way; turned back (a new movement from now); slowed down; just began
+    assert got.tolist() == [100, 500, np.iinfo(np.int64).max, 500]

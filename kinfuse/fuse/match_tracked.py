@@ -59,7 +59,15 @@ from kinfuse.skeleton import Confidence, JointSet
 _BIG = 1e9
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
-_WALKING = 5e-4  # mm per usec (0.5 m/s): faster, the merge's reference moves with the person
+_WALKING = 5e-4  # mm per usec (0.5 m/s): faster, and for long enough, someone is walking
+# Walking is sustained: people walk at 1-1.5 m/s over gait cycles of about 1 s, step after step
+# the same way; a step back or a lunge (0.4-0.6 m/s, issue 10) is over and reversed within a
+# second. Only someone faster than _WALKING this long, without turning back, is walking: about a
+# second, but not a whole number of frames at 30, 15 or 5 fps, so that microseconds of clock
+# jitter between two runs (a live fuse and the file fuse) cannot move the decision by a frame.
+_SUSTAINED_USEC = 950_000
+_SAME_WAY_COS = 0.7  # frame to frame, a walker's velocity turns less than 45 degrees
+_NOT_WALKING = np.iinfo(np.int64).max  # walking_since for someone who is not
 _LOW = int(Confidence.LOW)
 _ONES3 = np.ones(3)
 _sum = np.add.reduce  # what .sum() runs, without its Python wrapper
@@ -140,6 +148,19 @@ def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf,
     pos[rows] = P
     conf[rows] = C
     seen[rows] = t
+
+
+def walking_since(since, v_old, v_new, t, min_speed):
+    """When each track's current walk began (usec), _NOT_WALKING if it is not walking: since
+    (R,) as it was, updated with its floor velocities before (v_old) and after (v_new) the frame
+    at time t (R, 3, mm per usec). A walk goes on while the speed stays above min_speed and the
+    velocity keeps its direction from one frame to the next; it begins again otherwise."""
+    s_new = np.square(v_new) @ _ONES3
+    fast = s_new > min_speed * min_speed
+    same_way = (v_old * v_new) @ _ONES3 >= _SAME_WAY_COS * np.sqrt(
+        (np.square(v_old) @ _ONES3) * s_new)
+    going = fast & same_way & (since != _NOT_WALKING)
+    return np.where(going, since, np.where(fast, t, _NOT_WALKING))
 
 
 def any_close(P, joint, gate_mm) -> bool:
@@ -268,6 +289,7 @@ class TrackedMatcher:
         self.conf = np.zeros((0, J), np.uint8)
         self.vel = np.zeros((0, 3))  # mm per usec
         self.t = np.zeros(0, np.int64)  # when each track was last seen
+        self.walk_since = np.zeros(0, np.int64)  # when each track's walk began (walking_since)
         self.assoc: dict[tuple[int, int], list] = {}  # (sensor, body_id) -> [track, disagree]
         self.dup: dict = {}  # (older, younger) tracks -> consecutive frames seen as one person
         self.next_id = 1
@@ -632,15 +654,16 @@ class TrackedMatcher:
         if not np.count_nonzero(has):
             return np.zeros((len(groups), self.js.n_joints, 3)), has
         # The merge's consensus: where a walker is now (one step of their velocity), but where
-        # anyone else was last seen, as the paper matcher does. People walk at 1-1.5 m/s and
-        # keep their pace over a frame; exercising or stepping back (0.4-0.6 m/s, issue 10) the
-        # pelvis reverses within a second, so a smoothed velocity lags and overshoots. Measured
-        # (20 s, seed 1): without the prediction tracked ties paper exactly on exercise and
-        # stepback (with it: +0.001 mm), but loses 0.1-0.5 mm on facing and crowd, and on
-        # facing-realistic seed 2 falls behind paper (37.12 vs 37.08 mm); thresholds of 0.7
-        # and 1 m/s did not remove the stepback difference. Kept.
+        # anyone else was last seen, as the paper matcher does. Walking is sustained (1-1.5 m/s,
+        # step after step the same way over gait cycles of about 1 s); a step back or a lunge
+        # (0.4-0.6 m/s, issue 10) is over and reversed within a second, where a smoothed
+        # velocity lags and overshoots. So only a walk faster than _WALKING for _SUSTAINED_USEC
+        # (walking_since) is predicted. Measured (60 s, seed 1, floor world): stepback 32.899
+        # mm against paper's 32.897 (32.92 when everyone faster than _WALKING was predicted);
+        # it costs the walkers' scenes a little (facing 39.94 mm, was 39.80; paper 40.80).
         r = np.maximum(rows, 0)
-        walking = np.square(self._floor(self.vel.take(r, 0))) @ _ONES3 > _WALKING * _WALKING
+        since = self.walk_since.take(r)
+        walking = (since != _NOT_WALKING) & (t - since >= _SUSTAINED_USEC)
         if not np.count_nonzero(walking):
             return self.pos.take(r, 0), has
         return np.where(walking[:, None, None], self._pred.take(r, 0), self.pos.take(r, 0)), has
@@ -751,10 +774,14 @@ class TrackedMatcher:
         rows = self._rows if groups else np.zeros(0, np.int64)
         all_old = rows.min() >= 0 if len(rows) else True
         if len(rows):
+            r = rows[rows >= 0]
+            v_old = self._floor(self.vel.take(r, 0))
             # A long-hidden track starts again from rest: the mean velocity while hidden is not
             # how they walk now.
             update_tracks(rows, pos, conf, t, self.pelvis, self.recent_usec, _MAX_SPEED,
                           self.pos, self.vel, self.conf, self.t)
+            self.walk_since[r] = walking_since(self.walk_since.take(r), v_old,
+                                               self._floor(self.vel.take(r, 0)), t, _WALKING)
         if not all_old:
             old = rows >= 0
             new = np.nonzero(~old)[0]
@@ -766,6 +793,8 @@ class TrackedMatcher:
             self.conf = np.concatenate([self.conf, conf[new]])
             self.vel = np.concatenate([self.vel, np.zeros((len(new), 3))])
             self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
+            self.walk_since = np.concatenate(
+                [self.walk_since, np.full(len(new), _NOT_WALKING, np.int64)])
             self.bank.append(len(new))
             rows = np.array([g.person.row for g in groups], np.int64)
         if groups and (self._n_eager or self.frame % self.reid_every == 0 and (
@@ -874,6 +903,7 @@ class TrackedMatcher:
             tr.row = i
         self.pos, self.conf = self.pos[keep], self.conf[keep]
         self.vel, self.t = self.vel[keep], self.t[keep]
+        self.walk_since = self.walk_since[keep]
         self.bank.keep(keep)
 
     def _describe(self, groups: list[Group], rows: np.ndarray, obs: Observations,
