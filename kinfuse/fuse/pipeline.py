@@ -2,17 +2,16 @@
 
 time-align (sync) -> to world -> filter -> match (paper | tracked) -> flip repair -> merge ->
 write. Frames are written as they are fused; only the current and neighbouring frames of each
-stream are in memory.
+stream are in memory. With two CPUs and inputs of a few MB, the reading half runs in a second
+process (kinfuse.fuse.reading).
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
@@ -25,7 +24,8 @@ from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.offsets import Lookahead, measure_offsets
-from kinfuse.fuse.readahead import ReadAhead, worth_a_process
+from kinfuse.fuse.readahead import worth_a_process
+from kinfuse.fuse.reading import file_instants, input_bytes
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
@@ -282,9 +282,10 @@ def fuse_streams(
             ahead = RevisionBuffer(horizon, js.mirror)
             fusion.matcher.revisions = []
         parallel = (read_ahead if read_ahead is not None
-                    else not follow and worth_a_process(_input_bytes(opened)))
+                    else not follow and worth_a_process(input_bytes(opened)))
         try:
-            with _instants(timelines, clock, fusion, opened, parallel, with_inputs) as instants:
+            with file_instants(timelines, clock, fusion, opened, parallel, with_inputs,
+                               _gather) as instants:
                 _run(instants, fusion, writer, summary, progress, with_inputs, stop, ahead)
         except BaseException:
             writer.abandon()
@@ -336,72 +337,6 @@ def _time_offsets(opened, extrinsics, requested: dict, reference: str, follow: b
         given[sensor] = used
         summary.time_offsets[sensor] = dict(est.as_dict(), used_usec=used, auto=sensor in auto)
     return given, sources
-
-
-def _input_bytes(opened) -> int:
-    total = 0
-    for s in opened:
-        with contextlib.suppress(OSError, ValueError):
-            total += os.path.getsize(s.info.path) if s.info.path != "-" else 0
-    return total
-
-
-# What the reading process's objects learn while reading, copied back when it ends (_finish
-# reports them).
-_TIMELINE_COUNTS = ("frames", "out_of_order", "duplicates", "interpolated", "jumped",
-                    "first_usec", "last_usec")
-_CLOCK_COUNTS = ("skipped_gaps", "reference_ended_usec")
-
-
-class _FrameRef(NamedTuple):
-    """What the fuse needs of a frame read in the other process: its id."""
-
-    frame_id: int
-
-
-@contextlib.contextmanager
-def _instants(timelines, clock, fusion: Fusion, opened, parallel: bool, with_frames: bool):
-    """(t, observations, frames) of every instant of the clock, read here or, parallel, in a
-    second process (kinfuse.fuse.readahead) whose counts are copied back at the end (as of
-    the last batch received: after a stop, those of a few instants further)."""
-    J = fusion.joint_set.n_joints
-
-    def here():
-        for t in clock:
-            yield (t, *_gather(t, timelines, fusion.poses, fusion.filt, J))
-
-    if not parallel:
-        yield here()
-        return
-
-    # the side evidence flip repair asks of every body, where it can be known ahead
-    sides = (getattr(fusion.matcher, "sides_ahead", None) if fusion.flipper is not None
-             else None)
-
-    def packed():
-        for t, obs, frames in here():
-            refs = [(k, f.frame_id) for k, f in frames] if with_frames else []
-            face_cos, right = (sides and sides(t, obs)) or (None, None)
-            yield (t, obs.sensor, obs.body_id, obs.positions_mm, obs.quat_wxyz, obs.confidence,
-                   face_cos, right, refs)
-
-    def counts():
-        return ([{a: getattr(tl, a) for a in _TIMELINE_COUNTS} for tl in timelines],
-                {a: getattr(clock, a) for a in _CLOCK_COUNTS},
-                fusion.filt.dropped, [s.warnings for s in opened])
-
-    with ReadAhead(packed, counts) as child:
-        yield ((t, Observations(sensor, ids, pos, quat, conf, np.zeros(len(sensor), bool),
-                                face_cos, right), [(k, _FrameRef(i)) for k, i in refs])
-               for t, sensor, ids, pos, quat, conf, face_cos, right, refs in child)
-        # as of the last batch received: the end of the streams, or a little past a stop
-        tls, clk, dropped, warnings = child.final
-        for tl, c in zip(timelines, tls, strict=True):
-            vars(tl).update(c)
-        vars(clock).update(clk)
-        fusion.filt.dropped = dropped
-        for s, w in zip(opened, warnings, strict=True):
-            s.warnings[:] = w
 
 
 def _gather(t: int, timelines, poses: RigPoses, filt: BodyFilter, J: int):
