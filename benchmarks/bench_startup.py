@@ -237,23 +237,34 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
     wall(cmds["own"])  # the fused output the loop writes
     cmds["orjson loop"] = [sys.executable, str(LOOP), *map(str, dumps), str(fused),
                            str(tmp / "loop.jsonl")]
+    cpus = sorted(os.sched_getaffinity(0))
+    one_cpu = len(cpus) > 1 and shutil.which("taskset")
+    if one_cpu:  # where reading cannot run beside fusing (kinfuse.fuse.reading)
+        cmds["json.dumps, 1 CPU"] = ["taskset", "-c", str(cpus[-1]), *cmds["json.dumps"]]
     med = medians(cmds, repeats)
     frames = sum(1 for _ in open(fused, "rb")) - 1
     vs_loop = med["json.dumps"] / med["orjson loop"]
     vs_own = med["json.dumps"] / med["own"]
-    return [
+    rows = [
         {"name": f"{label}, json.dumps layout: kinfuse fuse (wall)",
          "value": round(med["json.dumps"], 2), "unit": "s",
          "note": f"{label}: 2 sensors x 6 people, {frames} fused frames; kinfuse fuse "
                  f"{frames / med['json.dumps']:.0f} frames/s wall on json.dumps files, "
-                 f"{frames / med['own']:.0f} on kinfuse's own layout; the orjson loop "
-                 f"(fresh interpreter: parse every input line, write every fused record) "
+                 f"{frames / med['own']:.0f} on kinfuse's own layout (with {len(cpus)} CPUs "
+                 f"it reads in a second process where the input has a few MB); the orjson "
+                 f"loop (fresh interpreter: parse every input line, write every fused record) "
                  f"{med['orjson loop']:.2f} s; medians of {repeats} interleaved runs"},
         {"name": f"{label}: fuse (json.dumps files) / orjson parse+write loop", "value":
          round(vs_loop, 2), "unit": "x", "target": "<= 2 (stretch 1.3)", "ok": vs_loop <= 2.0},
         {"name": f"{label}: fuse of json.dumps files / of kinfuse's own layout",
          "value": round(vs_own, 2), "unit": "x", "target": "<= 1.2", "ok": vs_own <= 1.2},
     ]
+    if one_cpu:
+        rows.append({"name": f"{label}: fuse (json.dumps files) on one CPU / orjson loop",
+                     "value": round(med["json.dumps, 1 CPU"] / med["orjson loop"], 2),
+                     "unit": "x", "note": f"taskset to one CPU: no second process; "
+                                          f"{med['json.dumps, 1 CPU']:.2f} s wall"})
+    return rows
 
 
 def memory_rows(session: Path, tmp: Path) -> list[dict]:
@@ -268,7 +279,8 @@ def memory_rows(session: Path, tmp: Path) -> list[dict]:
              "unit": "MB"} for k, v in peaks.items()] + [
         {"name": "fuse peak RSS, 5 min / 1 min", "value": round(ratio, 3), "unit": "x",
          "target": "<= 1.2", "ok": ratio <= 1.2,
-         "note": "peak RSS: ru_maxrss of the fuse process (os.wait4)"}]
+         "note": "peak RSS: ru_maxrss of the fuse command (os.wait4: the larger of the fuse "
+                 "process and the reading process it forks, each about the same size)"}]
 
 
 def run(quick: bool = True) -> list[dict]:

@@ -10,7 +10,7 @@ import signal
 import numpy as np
 import pytest
 
-from kinfuse.errors import FormatError, KinfuseError
+from kinfuse.errors import FormatError, KinfuseError, OutputError
 from kinfuse.fuse import fuse_streams
 from kinfuse.fuse.readahead import ReadAhead
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
@@ -137,3 +137,15 @@ def test_a_child_that_dies_is_an_error_not_a_hang():
     with ReadAhead(produce, lambda: None) as child, pytest.raises(KinfuseError,
                                                                   match="ended unexpectedly"):
         list(child)
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_full_disk_is_the_same_error_with_a_reading_process(session):
+    d, paths = session
+    messages = []
+    for parallel in (False, True):
+        with pytest.raises(OutputError) as e:
+            fuse_streams(paths, d / "floor.json", "/dev/full", read_ahead=parallel)
+        messages.append(str(e.value))
+    assert messages[0] == messages[1] and "/dev/full" in messages[0]
+

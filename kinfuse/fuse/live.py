@@ -622,7 +622,7 @@ class LiveFuser:
         frame, _ = fuse_observed(t, obs, frames, self.fusion, self.summary, self.ids_seen,
                                  self.used)
         self.writer.write(frame)
-        self.writer.flush()  # MCAP too: the frame's chunk out at once (JSONL flushes per line)
+        self.writer.flush()  # the frame out at once (MCAP: its own chunk)
         line = None
         if self._fused_pub is not None:
             line = frame_line(frame).rstrip(b"\n")

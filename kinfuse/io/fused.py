@@ -205,7 +205,8 @@ class FusedJsonlWriter:
         self.frames_written += 1
 
     def flush(self) -> None:
-        """Nothing to do: every frame is flushed as it is written."""
+        """Every frame so far out of the buffer (a live run does this after each frame)."""
+        self.file.flush()
 
     def commit(self):
         self.out.commit()
