@@ -1,10 +1,12 @@
-"""Reading in a second process (kinfuse.fuse.readahead): the same output byte for byte as reading
-in the fusing process, errors as they were raised, and no process left behind."""
+"""Reading and writing in other processes (kinfuse.fuse.readahead, writebehind): the same output
+byte for byte as in the fusing process alone, errors as they were raised, no process left
+behind."""
 
 from __future__ import annotations
 
 import dataclasses
 import os
+import pickle
 import signal
 
 import numpy as np
@@ -13,8 +15,10 @@ import pytest
 from kinfuse.errors import FormatError, KinfuseError, OutputError
 from kinfuse.fuse import fuse_streams
 from kinfuse.fuse.readahead import ReadAhead
+from kinfuse.fuse.writebehind import WriteBehind, _packed, _unpacked
 from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.io.extrinsics import Extrinsics, write_extrinsics
+from kinfuse.io.fused import FusedFrame
 from kinfuse.record.sim import simulate
 
 
@@ -149,3 +153,60 @@ def test_a_full_disk_is_the_same_error_with_a_reading_process(session):
         messages.append(str(e.value))
     assert messages[0] == messages[1] and "/dev/full" in messages[0]
 
+
+
+def test_writing_behind_commits_or_abandons_in_the_child(tmp_path):
+    done = tmp_path / "done"
+
+    def sink(name):
+        out = tmp_path / name
+
+        def write(item):
+            with out.open("a") as f:
+                f.write(f"{item}\n")
+
+        return WriteBehind(write, lambda: done.write_text(name),
+                           lambda: out.unlink(missing_ok=True))
+
+    before = _children()
+    w = sink("kept")
+    for i in range(100):
+        w.put(i)
+    w.finish()
+    assert (tmp_path / "kept").read_text().split() == [str(i) for i in range(100)]
+    assert done.read_text() == "kept"
+    w = sink("dropped")
+    for i in range(40):
+        w.put(i)
+    w.abort()
+    assert not (tmp_path / "dropped").exists() and done.read_text() == "kept"
+    assert _children() == before
+
+
+def test_an_error_in_the_writing_process_comes_back_and_nothing_is_kept(tmp_path):
+    abandoned = tmp_path / "abandoned"
+
+    def write(item):
+        if item == 50:
+            raise OSError(28, "No space left on device")
+
+    w = WriteBehind(write, lambda: None, lambda: abandoned.touch())
+    with pytest.raises(OSError, match="No space"):
+        for i in range(200):
+            w.put(i)
+        w.finish()
+    assert abandoned.exists()
+
+
+
+def test_fused_frames_cross_to_the_writing_process_unchanged():
+    rng = np.random.default_rng(0)
+    f = FusedFrame(123, np.array([4, 9]), rng.normal(size=(2, 32, 3)),
+                   rng.normal(size=(2, 32, 4)), rng.integers(0, 4, (2, 32)).astype(np.uint8),
+                   [[("a", 1, False)], [("a", 2, True), ("b", 7, False)]],
+                   np.array([True, False]), np.array([False, True]))
+    g = _unpacked(pickle.loads(pickle.dumps(_packed(f))))
+    assert g.timestamp_usec == 123 and g.sources == f.sources
+    for name in ("ids", "positions_mm", "quat_wxyz", "confidence", "isolated", "relabelled"):
+        a, b = getattr(f, name), getattr(g, name)
+        assert a.dtype == b.dtype and a.shape == b.shape and (a == b).all()

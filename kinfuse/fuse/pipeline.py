@@ -29,6 +29,7 @@ from kinfuse.fuse.reading import file_instants, input_bytes
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
+from kinfuse.fuse.writebehind import FusedWriterBehind
 from kinfuse.io import detect_kind, followed_as_jsonl, open_stream, stream_sensors
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
@@ -283,6 +284,8 @@ def fuse_streams(
             fusion.matcher.revisions = []
         parallel = (read_ahead if read_ahead is not None
                     else not follow and worth_a_process(input_bytes(opened)))
+        if parallel:  # formatting and writing in a third process too
+            writer = FusedWriterBehind(writer)
         try:
             with file_instants(timelines, clock, fusion, opened, parallel, with_inputs,
                                _gather) as instants:

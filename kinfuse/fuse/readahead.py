@@ -42,9 +42,11 @@ class ReadAhead:
     order; `final` holds what `final()` returned in the child after the batch last received
     (after the last item: at the end). Raises the
     child's error (a KinfuseError as it was raised; anything else with the child's traceback
-    as a note). Use as a context manager: leaving it stops the child."""
+    as a note). `batch` items go in one message. Use as a context manager: leaving it stops
+    the child."""
 
-    def __init__(self, produce: Callable[[], Iterator], final: Callable[[], object]):
+    def __init__(self, produce: Callable[[], Iterator], final: Callable[[], object],
+                 batch: int = BATCH):
         from multiprocessing import Pipe  # only runs that read ahead pay its import
 
         self.final = None
@@ -52,7 +54,7 @@ class ReadAhead:
         self._pid = os.fork()
         if self._pid == 0:  # the child
             self._recv.close()
-            _child(send, produce, final)
+            _child(send, produce, final, batch)
         send.close()
 
     def __iter__(self):
@@ -91,7 +93,7 @@ class ReadAhead:
         self.close()
 
 
-def _child(send, produce, final) -> None:
+def _child(send, produce, final, size: int) -> None:
     code = 0
     try:
         for s in (signal.SIGINT, signal.SIGTERM):
@@ -99,7 +101,7 @@ def _child(send, produce, final) -> None:
         batch = []
         for item in produce():
             batch.append(item)
-            if len(batch) == BATCH:
+            if len(batch) == size:
                 send.send_bytes(pickle.dumps(("items", (batch, final())), protocol=5))
                 batch = []
         if batch:

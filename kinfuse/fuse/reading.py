@@ -63,21 +63,23 @@ def file_instants(timelines, clock, fusion, opened, parallel: bool, with_frames:
              else None)
 
     def packed():
+        batch = []
         for t, obs, frames in here():
             refs = [(k, f.frame_id) for k, f in frames] if with_frames else []
-            face_cos, right = (sides and sides(t, obs)) or (None, None)
-            yield (t, obs.sensor, obs.body_id, obs.positions_mm, obs.quat_wxyz, obs.confidence,
-                   face_cos, right, refs)
+            batch.append((t, obs, *((sides and sides(t, obs)) or (None, None)), refs))
+            if len(batch) == BATCH:
+                yield _stacked(batch)
+                batch = []
+        if batch:
+            yield _stacked(batch)
 
     def counts():
         return ([{a: getattr(tl, a) for a in _TIMELINE_COUNTS} for tl in timelines],
                 {a: getattr(clock, a) for a in _CLOCK_COUNTS},
                 fusion.filt.dropped, [s.warnings for s in opened])
 
-    with ReadAhead(packed, counts) as child:
-        yield ((t, Observations(sensor, ids, pos, quat, conf, np.zeros(len(sensor), bool),
-                                face_cos, right), [(k, _FrameRef(i)) for k, i in refs])
-               for t, sensor, ids, pos, quat, conf, face_cos, right, refs in child)
+    with ReadAhead(packed, counts, batch=1) as child:
+        yield (instant for stacked in child for instant in _unstacked(*stacked))
         # as of the last batch received: the end of the streams, or a little past a stop
         tls, clk, dropped, warnings = child.final
         for tl, c in zip(timelines, tls, strict=True):
@@ -86,3 +88,31 @@ def file_instants(timelines, clock, fusion, opened, parallel: bool, with_frames:
         fusion.filt.dropped = dropped
         for s, w in zip(opened, warnings, strict=True):
             s.warnings[:] = w
+
+
+BATCH = 32  # instants per message: a few arrays to pickle per batch, not per instant
+_FIELDS = ("sensor", "body_id", "positions_mm", "quat_wxyz", "confidence")
+
+
+def _stacked(batch: list) -> tuple:
+    """Instants (t, observations, face_cos, right, frame refs) as one array per field."""
+    obs = [b[1] for b in batch]
+    fields = [np.concatenate([getattr(o, f) for o in obs]) for f in _FIELDS]
+    for k, dtype in ((2, float), (3, bool)):  # None where an instant has no bodies
+        given = [b[k] for b in batch]
+        fields.append(None if all(g is None for g in given) else np.concatenate(
+            [np.zeros(0, dtype) if g is None else g for g in given]))
+    return [b[0] for b in batch], [o.n for o in obs], fields, [b[4] for b in batch]
+
+
+def _unstacked(ts: list, counts: list, fields: list, refs: list):
+    """_stacked's instants back: (t, observations (views into the batch's arrays), frames)."""
+    sensor, ids, pos, quat, conf, face_cos, right = fields
+    start = 0
+    for t, n, r in zip(ts, counts, refs, strict=True):
+        s = slice(start, start + n)
+        start += n
+        obs = Observations(sensor[s], ids[s], pos[s], quat[s], conf[s], np.zeros(n, bool),
+                           None if face_cos is None else face_cos[s],
+                           None if right is None else right[s])
+        yield t, obs, [(k, _FrameRef(i)) for k, i in r]
