@@ -75,7 +75,10 @@ def _plan(chains: list[np.ndarray]):
             parents += group[:, k].tolist()
             children += group[:, k + 1].tolist()
             steps.append((bones, group[:, k], group[:, k + 1], group[:, k + 2:]))
-    plan = (np.array(parents, np.int64), np.array(children, np.int64), steps)
+    # every chain of one length: all bones at once (hold_limb_lengths' closed form)
+    same = len({len(c) for c in key}) == 1
+    roots = np.array([c[0] for c in key], np.int64) if same else None
+    plan = (np.array(parents, np.int64), np.array(children, np.int64), steps, roots)
     _PLANS[key] = plan
     _LAST[:] = [chains, plan]
     return plan
@@ -105,7 +108,7 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
     # Every bone of every chain at once (the lengths need only the members), then one step down
     # the chains at a time (a child moves with its parent). The sums over members add them in
     # the order _hold_chain_by_chain does (the same bits out).
-    A, B, steps = plan
+    A, B, steps, roots = plan
     if Xm.shape[1] < 8:
         # Few members: numpy adds them in order on either axis, so the lengths can be taken on
         # the members' own layout (no transposed copies), the same bits.
@@ -132,6 +135,24 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
         mixed = hold * before + (1.0 - hold) * length
         length = mixed if np.count_nonzero(held) == held.size else np.where(held, mixed, length)
     every = some.all()
+    if every and roots is not None:
+        # Each joint down a chain is its parent (moved) plus its bone along the merged
+        # direction: the bones' vectors at once, then summed down the chains from the root.
+        # (The same as stepping down one bone at a time, where the joints below follow their
+        # parent, to rounding: a joint's bone direction is taken before its parent moved.)
+        D = pos.take(B, 1)
+        D -= pos.take(A, 1)  # (P, bones, 3), bones step by step down the chains
+        n = np.sqrt(_sum(D * D, -1))
+        okb = ok & (n > 1e-6)
+        if np.count_nonzero(okb) == okb.size:
+            D *= (length / n)[..., None]
+        else:
+            D *= np.where(okb, length / np.where(okb, n, 1.0), 1.0)[..., None]
+        P, C = len(pos), len(roots)
+        D = D.reshape(P, -1, C, 3)  # (P, steps, chains, 3)
+        D[:, 0] += pos.take(roots, 1)
+        pos[:, B] = np.cumsum(D, 1).reshape(P, -1, 3)
+        return pos
     carry = None  # the next step's parents and children, moved already (a chain of three)
     for bones, a, b, below in steps:
         if not every and not some[bones].all():
