@@ -99,3 +99,24 @@ def test_held_limbs_are_steadier_than_the_sensors():
     assert per_joint.std() > 1.2 * steadier  # the defect, reproduced
     assert held.std() <= 1.1 * steadier
     assert 389.0 - 5 < held.mean() < 407.0 + 5  # between the sensors' lengths
+
+
+@pytest.mark.parametrize("unweighed", [False, True])
+def test_all_chains_at_once_are_the_chain_by_chain_hold(unweighed):
+    """The batched forms (every bone at once where the chains have one length, else step by
+    step) give the bone-by-bone reference's skeletons, to rounding."""
+    from kinfuse.fuse.limbs import _hold_chain_by_chain
+
+    rng = np.random.default_rng(5)
+    chains = limb_chains(K4ABT32)
+    P, S, J = 5, 2, K4ABT32.n_joints
+    Xm = rng.normal(size=(P, S, J, 3)) * 300
+    w = rng.uniform(0.1, 1.0, size=(P, S, J))
+    if unweighed:  # a bone nobody weighs keeps the merge
+        w[:, :, chains[1][1]] = 0.0
+    pos = (w[..., None] * Xm).sum(1) / np.maximum(w.sum(1), 1e-9)[..., None]
+    ref = pos + rng.normal(size=pos.shape) * 20
+    has = np.array([True, False, True, True, False])
+    got = hold_limb_lengths(pos.copy(), Xm, w, chains, ref, has)
+    want = _hold_chain_by_chain(pos.copy(), Xm, w, chains, ref, has, 0.8)
+    assert np.allclose(got, want, rtol=0, atol=1e-9) and not np.allclose(got, pos)

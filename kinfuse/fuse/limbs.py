@@ -105,9 +105,10 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
     plan = _plan(chains)
     if plan is None:
         return _hold_chain_by_chain(pos, Xm, w, chains, ref, has_ref, hold)
-    # Every bone of every chain at once (the lengths need only the members), then one step down
-    # the chains at a time (a child moves with its parent). The sums over members add them in
-    # the order _hold_chain_by_chain does (the same bits out).
+    # Every bone of every chain at once (the lengths need only the members), then the joints:
+    # all at once for chains of one length, else one step down the chains at a time (a child
+    # moves with its parent). The lengths' sums over members add them in the order
+    # _hold_chain_by_chain does (the same bits); the joints agree with it to rounding.
     A, B, steps, roots = plan
     if Xm.shape[1] < 8:
         # Few members: numpy adds them in order on either axis, so the lengths can be taken on
