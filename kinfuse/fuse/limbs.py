@@ -152,7 +152,7 @@ def hold_limb_lengths(pos: np.ndarray, Xm: np.ndarray, w: np.ndarray, chains: li
         P, C = len(pos), len(roots)
         D = D.reshape(P, -1, C, 3)  # (P, steps, chains, 3)
         D[:, 0] += pos.take(roots, 1)
-        pos[:, B] = np.cumsum(D, 1).reshape(P, -1, 3)
+        pos[:, B] = np.add.accumulate(D, 1).reshape(P, -1, 3)  # cumsum, without its wrapper
         return pos
     carry = None  # the next step's parents and children, moved already (a chain of three)
     for bones, a, b, below in steps:
