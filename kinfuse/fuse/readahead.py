@@ -71,10 +71,7 @@ class ReadAhead:
                 self.final = payload
                 return
             else:
-                error, child_traceback = payload
-                if not isinstance(error, KinfuseError):
-                    error.add_note(f"in the reading process:\n{child_traceback}")
-                raise error
+                raise child_error(payload, "reading")
 
     def close(self) -> None:
         if self._pid:
@@ -112,13 +109,28 @@ def _child(send, produce, final, size: int) -> None:
     except BaseException as e:  # noqa: BLE001 - everything goes to the parent
         code = 1
         try:
-            message = pickle.dumps(("error", (e, traceback.format_exc())), protocol=5)
-        except Exception:  # an unpicklable error: its text
-            message = pickle.dumps(("error", (KinfuseError(f"{type(e).__name__}: {e}"),
-                                              traceback.format_exc())), protocol=5)
-        try:
-            send.send_bytes(message)
+            send.send_bytes(error_message(e))
         except OSError:
             pass
     finally:
         os._exit(code)
+
+
+def error_message(e: BaseException) -> bytes:
+    """The message a child sends its parent about its error: the error and its traceback (its
+    text as a KinfuseError where the error cannot be pickled)."""
+    try:
+        return pickle.dumps(("error", (e, traceback.format_exc())), protocol=5)
+    except Exception:
+        return pickle.dumps(("error", (KinfuseError(f"{type(e).__name__}: {e}"),
+                                       traceback.format_exc())), protocol=5)
+
+
+def child_error(payload, what: str) -> BaseException:
+    """The error of an error_message to raise in the parent: a KinfuseError or OSError as it
+    was raised (its one line is the user's message), anything else (a bug) with the child's
+    traceback as a note."""
+    error, child_traceback = payload
+    if not isinstance(error, (KinfuseError, OSError)):
+        error.add_note(f"in the {what} process:\n{child_traceback}")
+    return error

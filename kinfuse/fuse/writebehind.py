@@ -18,12 +18,12 @@ from __future__ import annotations
 import os
 import pickle
 import signal
-import traceback
 from collections.abc import Callable
 
 import numpy as np
 
 from kinfuse.errors import KinfuseError
+from kinfuse.fuse.readahead import child_error, error_message
 from kinfuse.io.fused import FusedFrame
 
 BATCH = 32  # items per message
@@ -87,10 +87,7 @@ class WriteBehind:
                                "of memory?); nothing was kept") from None
         self._reap()
         if kind == "error":
-            error, child_traceback = payload
-            if not isinstance(error, (KinfuseError, OSError)):
-                error.add_note(f"in the writing process:\n{child_traceback}")
-            raise error
+            raise child_error(payload, "writing")
 
     def _reap(self) -> None:
         if self._pid:
@@ -127,12 +124,7 @@ def _child(conn, write, commit, abandon) -> None:
         except BaseException:  # noqa: BLE001 - the first error is the one to report
             pass
         try:
-            message = pickle.dumps(("error", (e, traceback.format_exc())), protocol=5)
-        except Exception:
-            message = pickle.dumps(("error", (KinfuseError(f"{type(e).__name__}: {e}"),
-                                              traceback.format_exc())), protocol=5)
-        try:
-            conn.send_bytes(message)
+            conn.send_bytes(error_message(e))
         except OSError:
             pass
     finally:
