@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import sys
 import traceback
 from collections.abc import Callable, Iterator
 
@@ -95,6 +96,9 @@ def _child(send, produce, final, size: int) -> None:
     try:
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, signal.SIG_IGN)
+        # A thread of the parent (the progress display) may hold sys.stderr's lock at the fork
+        # and did not come along: warnings go to a stderr of our own.
+        sys.stderr = open(2, "w", closefd=False)
         batch = []
         for item in produce():
             batch.append(item)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import sys
 from collections.abc import Callable
 
 import numpy as np
@@ -101,6 +102,7 @@ def _child(conn, write, commit, abandon) -> None:
     try:
         for s in (signal.SIGINT, signal.SIGTERM):
             signal.signal(s, signal.SIG_IGN)
+        sys.stderr = open(2, "w", closefd=False)  # as the reading child does
         while True:
             try:
                 kind, payload = pickle.loads(conn.recv_bytes())
