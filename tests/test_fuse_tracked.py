@@ -123,21 +123,22 @@ def test_the_merge_reference_moves_with_walkers_only():
 def test_a_step_back_above_walking_speed_is_not_predicted():
     """Stepping back or lunging, the pelvis passes 0.5 m/s and reverses within a second
     (issue 10): not a walk, so the reference is where they were seen. The same speed kept up
-    for longer, whichever way they face or go, is a walk."""
+    for more than a stride, whichever way they face or go, is a walk."""
     back = [[(0, 1, (-25.0 * k, 2000.0))] for k in range(20)]  # 0.75 m/s for 0.67 s
     assert _reference_step(back) == 0.0
     turn = back + [[(0, 1, (-25.0 * 19 + 25.0 * k, 2000.0))] for k in range(1, 15)]
     assert _reference_step(turn) == 0.0  # forwards again: a new movement, not yet a walk
-    kept = [[(0, 1, (-25.0 * k, 2000.0))] for k in range(50)]  # the same for 1.7 s
+    kept = [[(0, 1, (-25.0 * k, 2000.0))] for k in range(70)]  # the same for 2.3 s, 1.75 m
     assert -30.0 < _reference_step(kept) < -15.0
 
 
 def test_a_walk_goes_on_while_it_keeps_its_speed_and_direction():
-    from kinfuse.fuse.match_tracked import walking_since
+    from kinfuse.fuse.match_tracked import walk_starts
 
-    since = np.array([100, 100, 100, np.iinfo(np.int64).max])
+    start = np.array([[100.0, 0, 0]] * 3 + [[np.nan] * 3])
     v_old = np.array([[1e-3, 0, 0]] * 4)
     v_new = np.array([[1e-3, 1e-4, 0], [-1e-3, 0, 0], [1e-4, 0, 0], [1e-3, 0, 0]])
-    got = walking_since(since, v_old, v_new, 500, 5e-4)
-    # on its way; turned back (a new movement from now); slowed down; just began
-    assert got.tolist() == [100, 500, np.iinfo(np.int64).max, 500]
+    here = np.array([[900.0, 0, 0]] * 4)
+    got = walk_starts(start, v_old, v_new, here, 5e-4)[:, 0]
+    # on its way; turned back (a new movement from here); slowed down; just began
+    assert got[0] == 100.0 and got[1] == 900.0 and np.isnan(got[2]) and got[3] == 900.0

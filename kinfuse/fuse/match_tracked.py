@@ -60,14 +60,12 @@ _BIG = 1e9
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
 _WALKING = 5e-4  # mm per usec (0.5 m/s): faster, and for long enough, someone is walking
-# Walking is sustained: people walk at 1-1.5 m/s over gait cycles of about 1 s, step after step
-# the same way; a step back or a lunge (0.4-0.6 m/s, issue 10) is over and reversed within a
-# second. Only someone faster than _WALKING this long, without turning back, is walking: about a
-# second, but not a whole number of frames at 30, 15 or 5 fps, so that microseconds of clock
-# jitter between two runs (a live fuse and the file fuse) cannot move the decision by a frame.
-_SUSTAINED_USEC = 950_000
+# Walking covers ground: at 1-1.5 m/s a gait cycle (two steps, about 1 s) is a stride of about
+# 1.2-1.5 m, and a walk goes on stride after stride the same way; a step back or a lunge
+# (0.4-0.6 m/s, issue 10) is one step of well under a metre, out and back within a second or
+# two. Only someone who has kept going one way faster than _WALKING for a stride is walking.
+_STRIDE_MM = 1200.0
 _SAME_WAY_COS = 0.7  # frame to frame, a walker's velocity turns less than 45 degrees
-_NOT_WALKING = np.iinfo(np.int64).max  # walking_since for someone who is not
 _LOW = int(Confidence.LOW)
 _ONES3 = np.ones(3)
 _sum = np.add.reduce  # what .sum() runs, without its Python wrapper
@@ -150,17 +148,18 @@ def update_tracks(rows, P, C, t, pelvis, recent_usec, max_speed, pos, vel, conf,
     seen[rows] = t
 
 
-def walking_since(since, v_old, v_new, t, min_speed):
-    """When each track's current walk began (usec), _NOT_WALKING if it is not walking: since
-    (R,) as it was, updated with its floor velocities before (v_old) and after (v_new) the frame
-    at time t (R, 3, mm per usec). A walk goes on while the speed stays above min_speed and the
-    velocity keeps its direction from one frame to the next; it begins again otherwise."""
+def walk_starts(start, v_old, v_new, here, min_speed):
+    """Where each track's current walk began (R, 3; NaN if it is not walking): start as it
+    was, updated with its floor velocities before (v_old) and after (v_new) this frame (R, 3,
+    mm per usec) and where each is now (here (R, 3)). A walk goes on while the speed stays
+    above min_speed and the velocity keeps its direction from one frame to the next; it
+    begins again (here) otherwise."""
     s_new = np.square(v_new) @ _ONES3
     fast = s_new > min_speed * min_speed
     same_way = (v_old * v_new) @ _ONES3 >= _SAME_WAY_COS * np.sqrt(
         (np.square(v_old) @ _ONES3) * s_new)
-    going = fast & same_way & (since != _NOT_WALKING)
-    return np.where(going, since, np.where(fast, t, _NOT_WALKING))
+    going = fast & same_way & ~np.isnan(start[:, 0])
+    return np.where(going[:, None], start, np.where(fast[:, None], here, np.nan))
 
 
 def any_close(P, joint, gate_mm) -> bool:
@@ -289,7 +288,7 @@ class TrackedMatcher:
         self.conf = np.zeros((0, J), np.uint8)
         self.vel = np.zeros((0, 3))  # mm per usec
         self.t = np.zeros(0, np.int64)  # when each track was last seen
-        self.walk_since = np.zeros(0, np.int64)  # when each track's walk began (walking_since)
+        self.walk_from = np.zeros((0, 3))  # where each track's walk began (walk_starts)
         self.assoc: dict[tuple[int, int], list] = {}  # (sensor, body_id) -> [track, disagree]
         self.dup: dict = {}  # (older, younger) tracks -> consecutive frames seen as one person
         self.next_id = 1
@@ -654,16 +653,16 @@ class TrackedMatcher:
         if not np.count_nonzero(has):
             return np.zeros((len(groups), self.js.n_joints, 3)), has
         # The merge's consensus: where a walker is now (one step of their velocity), but where
-        # anyone else was last seen, as the paper matcher does. Walking is sustained (1-1.5 m/s,
-        # step after step the same way over gait cycles of about 1 s); a step back or a lunge
-        # (0.4-0.6 m/s, issue 10) is over and reversed within a second, where a smoothed
-        # velocity lags and overshoots. So only a walk faster than _WALKING for _SUSTAINED_USEC
-        # (walking_since) is predicted. Measured (60 s, seed 1, floor world): stepback 32.899
-        # mm against paper's 32.897 (32.92 when everyone faster than _WALKING was predicted);
-        # it costs the walkers' scenes a little (facing 39.94 mm, was 39.80; paper 40.80).
+        # anyone else was last seen, as the paper matcher does. Walking goes on stride after
+        # stride the same way; a step back or a lunge (0.4-0.6 m/s, issue 10) is over and
+        # reversed within a second, where a smoothed velocity lags and overshoots. So only
+        # someone who has gone a stride (_STRIDE_MM) one way faster than _WALKING is predicted.
+        # Measured (floor world): tracked and paper now give the same output on stepback (60 s,
+        # seed 1: 32.897 mm; 32.920 when everyone faster than _WALKING was predicted); it costs
+        # the walkers a little (facing 60 s seed 1: 39.98 mm, was 39.80; paper 40.80).
         r = np.maximum(rows, 0)
-        since = self.walk_since.take(r)
-        walking = (since != _NOT_WALKING) & (t - since >= _SUSTAINED_USEC)
+        gone = self._floor(self.pos[r, self.pelvis]) - self.walk_from.take(r, 0)
+        walking = np.square(gone) @ _ONES3 >= _STRIDE_MM * _STRIDE_MM  # NaN: not walking
         if not np.count_nonzero(walking):
             return self.pos.take(r, 0), has
         return np.where(walking[:, None, None], self._pred.take(r, 0), self.pos.take(r, 0)), has
@@ -780,8 +779,9 @@ class TrackedMatcher:
             # how they walk now.
             update_tracks(rows, pos, conf, t, self.pelvis, self.recent_usec, _MAX_SPEED,
                           self.pos, self.vel, self.conf, self.t)
-            self.walk_since[r] = walking_since(self.walk_since.take(r), v_old,
-                                               self._floor(self.vel.take(r, 0)), t, _WALKING)
+            self.walk_from[r] = walk_starts(self.walk_from.take(r, 0), v_old,
+                                            self._floor(self.vel.take(r, 0)),
+                                            self._floor(self.pos[r, self.pelvis]), _WALKING)
         if not all_old:
             old = rows >= 0
             new = np.nonzero(~old)[0]
@@ -793,8 +793,7 @@ class TrackedMatcher:
             self.conf = np.concatenate([self.conf, conf[new]])
             self.vel = np.concatenate([self.vel, np.zeros((len(new), 3))])
             self.t = np.concatenate([self.t, np.full(len(new), t, np.int64)])
-            self.walk_since = np.concatenate(
-                [self.walk_since, np.full(len(new), _NOT_WALKING, np.int64)])
+            self.walk_from = np.concatenate([self.walk_from, np.full((len(new), 3), np.nan)])
             self.bank.append(len(new))
             rows = np.array([g.person.row for g in groups], np.int64)
         if groups and (self._n_eager or self.frame % self.reid_every == 0 and (
@@ -903,7 +902,7 @@ class TrackedMatcher:
             tr.row = i
         self.pos, self.conf = self.pos[keep], self.conf[keep]
         self.vel, self.t = self.vel[keep], self.t[keep]
-        self.walk_since = self.walk_since[keep]
+        self.walk_from = self.walk_from[keep]
         self.bank.keep(keep)
 
     def _describe(self, groups: list[Group], rows: np.ndarray, obs: Observations,
