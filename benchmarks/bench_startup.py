@@ -250,8 +250,8 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
          "value": round(med["json.dumps"], 2), "unit": "s",
          "note": f"{label}: 2 sensors x 6 people, {frames} fused frames; kinfuse fuse "
                  f"{frames / med['json.dumps']:.0f} frames/s wall on json.dumps files, "
-                 f"{frames / med['own']:.0f} on kinfuse's own layout (with {len(cpus)} CPUs "
-                 f"it reads in a second process where the input has a few MB); the orjson "
+                 f"{frames / med['own']:.0f} on kinfuse's own layout (with {len(cpus)} CPUs it "
+                 f"reads and writes in two more processes where the input has a few MB); the orjson "
                  f"loop (fresh interpreter: parse every input line, write every fused record) "
                  f"{med['orjson loop']:.2f} s; medians of {repeats} interleaved runs"},
         {"name": f"{label}: fuse (json.dumps files) / orjson parse+write loop", "value":
@@ -267,20 +267,54 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
     return rows
 
 
+def _hwm_kb(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def peak_memory_mb(cmd: list[str]) -> tuple[float, float]:
+    """(peak RSS of the command's largest process, sum of its processes' peaks) in MB, from
+    /proc VmHWM polled every 20 ms while it runs (not ru_maxrss: that survives fork and exec,
+    so a child of this process would report this benchmark's own size)."""
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    peaks: dict[int, int] = {}
+    while proc.poll() is None:
+        pids = [proc.pid]
+        try:
+            with open(f"/proc/{proc.pid}/task/{proc.pid}/children") as f:
+                pids += [int(p) for p in f.read().split()]
+        except OSError:
+            pass
+        for pid in pids:
+            peaks[pid] = max(peaks.get(pid, 0), _hwm_kb(pid))
+        time.sleep(0.02)
+    if proc.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}")
+    return max(peaks.values()) / 1024.0, sum(peaks.values()) / 1024.0
+
+
 def memory_rows(session: Path, tmp: Path) -> list[dict]:
     extrinsics = session / "truth" / "extrinsics.json"
     one = cut(session, tmp / "one_minute", 0, 60 * 30)
     peaks = {}
     for label, paths in (("1 min", one), ("5 min", sorted(session.glob("*.bodies.jsonl")))):
-        peaks[label] = wall(kinfuse("--quiet", "fuse", *paths, "-e", extrinsics, "-o",
-                                    tmp / "mem.fused.jsonl"))[1]
-    ratio = peaks["5 min"] / peaks["1 min"]
-    return [{"name": f"fuse peak RSS, {k} (2 sensors x 6 people)", "value": round(v, 1),
-             "unit": "MB"} for k, v in peaks.items()] + [
+        peaks[label] = peak_memory_mb(kinfuse("--quiet", "fuse", *paths, "-e", extrinsics,
+                                              "-o", tmp / "mem.fused.jsonl"))
+    ratio = peaks["5 min"][1] / peaks["1 min"][1]
+    return [{"name": f"fuse peak RSS, {k} (2 sensors x 6 people), all processes",
+             "value": round(v[1], 1), "unit": "MB",
+             "note": f"{k}: largest process {v[0]:.1f} MB"} for k, v in peaks.items()] + [
         {"name": "fuse peak RSS, 5 min / 1 min", "value": round(ratio, 3), "unit": "x",
          "target": "<= 1.2", "ok": ratio <= 1.2,
-         "note": "peak RSS: ru_maxrss of the fuse command (os.wait4: the larger of the fuse "
-                 "process and the reading process it forks, each about the same size)"}]
+         "note": "peak RSS: the sum of VmHWM of the fuse process and the reading and writing "
+                 "processes it forks (polled in /proc every 20 ms)"}]
 
 
 def run(quick: bool = True) -> list[dict]:
