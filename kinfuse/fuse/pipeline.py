@@ -2,8 +2,8 @@
 
 time-align (sync) -> to world -> filter -> match (paper | tracked) -> flip repair -> merge ->
 write. Frames are written as they are fused; only the current and neighbouring frames of each
-stream are in memory. With two CPUs and inputs of a few MB, the reading half runs in a second
-process (kinfuse.fuse.reading).
+stream are in memory. With two CPUs and inputs of a few MB, reading runs in a second process
+and formatting and writing in a third (kinfuse.fuse.reading, kinfuse.fuse.writebehind).
 """
 
 from __future__ import annotations
@@ -214,8 +214,9 @@ def fuse_streams(
     included, the merge a plain confidence-weighted mean. lookahead_s (tracked): how long output
     frames wait for later evidence about a person's left/right labelling (kinfuse.fuse.lookahead;
     default LOOKAHEAD_USEC, 0 with follow: frames go out at once). read_ahead: read the streams
-    in a second process while this one fuses (kinfuse.fuse.readahead; the same output); None:
-    where it pays (two CPUs, files of a few MB, not follow)."""
+    in a second process and write in a third while this one fuses (kinfuse.fuse.reading,
+    writebehind; the same output); None: where it pays (two CPUs, files of a few MB, not
+    follow)."""
     isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
                              min_distance_mm, max_range_mm)
     if lookahead_s is not None and not 0 <= lookahead_s <= MAX_LOOKAHEAD_S:
@@ -284,9 +285,9 @@ def fuse_streams(
             fusion.matcher.revisions = []
         parallel = (read_ahead if read_ahead is not None
                     else not follow and worth_a_process(input_bytes(opened)))
-        if parallel:  # formatting and writing in a third process too
-            writer = FusedWriterBehind(writer)
         try:
+            if parallel:  # formatting and writing in a third process too
+                writer = FusedWriterBehind(writer)
             with file_instants(timelines, clock, fusion, opened, parallel, with_inputs,
                                _gather) as instants:
                 _run(instants, fusion, writer, summary, progress, with_inputs, stop, ahead)

@@ -1,9 +1,9 @@
 """A generator run in a forked child process: its items come through a pipe, a batch at a time.
 
-A fuse of files is two halves that need not share a core: reading (parsing, time alignment,
-the world transform, the body filter; about a third of the work) and fusing (matching, flip
-repair, merging, writing). On two cores, the child reads while this process fuses
-(benchmarks/bench_startup: the 5-minute crowd's wall clock). The output is the same byte for
+A fuse of files is parts that need not share a core: reading (parsing, time alignment, the
+world transform, the body filter; about a third of the work), fusing (matching, flip repair,
+merging) and writing (kinfuse.fuse.writebehind). On two cores, the child reads while this
+process fuses (benchmarks/bench_startup: the 5-minute crowd's wall clock). The output is the same byte for
 byte: the child runs the very code the sequential path runs, on the same inputs, and pickling
 numpy arrays is lossless.
 

@@ -3,8 +3,8 @@
 Reading (parsing, time alignment, the world transform, the body filter) and, for the tracked
 matcher with a known up, the bodies' side evidence (TrackedMatcher.sides_ahead: what flip
 repair needs of each body as reported, which depends on nothing the matching learns) can run
-in a forked child (kinfuse.fuse.readahead) while this process matches, merges and writes: on
-two cores a fuse's two halves overlap (benchmarks/RESULTS.md). The child runs the code the
+in a forked child (kinfuse.fuse.readahead) while this process matches and merges (and a third
+writes, kinfuse.fuse.writebehind): on two cores the halves overlap (benchmarks/DECISIONS.md). The child runs the code the
 sequential path runs, in the same order, so the output is the same byte for byte.
 """
 
