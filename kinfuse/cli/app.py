@@ -103,9 +103,9 @@ def _global(
 
 
 def _register():
-    from kinfuse.cli import calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, record_cmd
+    from kinfuse.cli import batch_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, record_cmd
 
-    for module in (record_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd):
+    for module in (record_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, batch_cmd):
         module.register(app)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich import box
 from rich.markup import escape
 from rich.table import Table
 
@@ -57,6 +58,33 @@ def _table(summary: dict) -> Table:
     return table
 
 
+_STUDY = (("session", "session"), ("status", "status"), ("frames", "frames"),
+          ("people", "people"), ("method", "calib"), ("rms_mm", "rms"), ("sigma_mm", "sigma"),
+          ("loop_deg", "loop"), ("flip_repairs", "flips"), ("warnings", "warn"),
+          ("error", "error"))
+
+
+def _study_table(summary: dict) -> Table:
+    """A batch directory: one row per session."""
+    table = Table(title=escape(f"{summary['path']}: {summary['sessions']} sessions, "
+                               f"{summary['ok']} ok, {summary['failed']} failed, "
+                               f"{summary['skipped']} skipped (done before)"),
+                  title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
+                  collapse_padding=True, caption_justify="left",
+                  caption="calib: method; rms: calibration residual, mm; sigma: its stated "
+                  "1-sigma, mm; loop: loop-closure error, deg (the worst sensor each); flips: "
+                  "bodies whose left/right fusion repaired; warn: warnings")
+    for key, head in _STUDY:
+        table.add_column(head, justify="left" if key in ("session", "status", "method", "error")
+                         else "right", style="bold cyan" if key == "session" else None,
+                         no_wrap=key != "error", overflow="fold",
+                         min_width=5 if key == "error" else None)
+    for row in summary["rows"]:
+        table.add_row(*(escape(_fmt(round(v, 1) if isinstance(v, float) else v))
+                        for v in (row[k] for k, _ in _STUDY)))
+    return table
+
+
 def _score_table(path: str, figures: dict) -> Table:
     table = Table(title=escape(f"{path} against ground truth"), title_justify="left")
     table.add_column("figure", style="bold cyan")
@@ -104,6 +132,8 @@ def register(app: typer.Typer) -> None:
                 console.warn(w)
             if as_json:
                 console.write_json_line(s)
+            elif s["kind"] == "batch":
+                console.out.print(_study_table(s))
             else:
                 console.out.print(_table(s))
                 console.out.print()

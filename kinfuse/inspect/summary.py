@@ -15,6 +15,8 @@ def inspect_path(path, progress=None) -> list[dict]:
     """Summaries of one input: a file gives one (several for a multi-sensor MCAP), a session
     directory gives one per file it holds."""
     p = Path(path)
+    if p.is_dir() and (p / "batch.json").is_file():
+        return [summarize_batch(p)]
     if p.is_dir():
         from kinfuse.io.session_doc import read_session
 
@@ -39,6 +41,33 @@ def inspect_path(path, progress=None) -> list[dict]:
             {"path": str(p), "kind": "mcap", "sensors": []}
         ]
     return [summarize_stream(p, progress=progress)]
+
+
+def summarize_batch(folder: Path) -> dict:
+    """The study table of a `kinfuse batch` output directory: one row per session."""
+    from kinfuse.io.batch_doc import read_batch
+
+    sessions = read_batch(folder)
+    rows = []
+    for name, s in sessions.items():
+        calib = s.get("calibration") or {}
+        fuse = s.get("fuse") or {}
+        sensors = [d for d in (calib.get("sensors") or {}).values() if isinstance(d, dict)]
+
+        def worst(key, sensors=sensors):
+            values = [d[key] for d in sensors if isinstance(d.get(key), int | float)]
+            return max(values) if values else None
+
+        rows.append({"session": name, "status": s.get("status"), "frames": fuse.get("frames"),
+                     "people": fuse.get("people"), "method": calib.get("method"),
+                     "rms_mm": worst("residual_rms_mm"), "sigma_mm": worst("sigma_trans_mm"),
+                     "sigma_deg": worst("sigma_rot_deg"),
+                     "loop_deg": calib.get("loop_closure_worst_deg"),
+                     "flip_repairs": fuse.get("flip_repaired_bodies"),
+                     "warnings": len(calib.get("warnings") or []) + len(fuse.get("warnings") or []),
+                     "error": s.get("error")})
+    count = {k: sum(r["status"] == k for r in rows) for k in ("ok", "failed", "skipped")}
+    return {"path": str(folder), "kind": "batch", "sessions": len(rows), **count, "rows": rows}
 
 
 def _is_fused_mcap(p: Path) -> bool:
