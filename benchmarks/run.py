@@ -46,6 +46,7 @@ RUNS = {  # results subfolder -> how the run is started and what it is for
 QUICK_TOTAL_S = 600  # `make bench`: 10 minutes on a 2-core machine like CI's
 DEFAULT_BUDGET_S = 30
 QUICK_BUDGET_S = {  # CPU seconds per section in the quick run; they sum to under QUICK_TOTAL_S
+    "bench_batch": 40,
     # (measured 2026-12-17 at load average 10: calibrate 112, fuse 113, icp 66, sim 28, io 12)
     "bench_calibrate": 120,
     "bench_camera": 5,
