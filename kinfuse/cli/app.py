@@ -8,7 +8,7 @@ import typer
 from typer.core import TyperGroup
 
 from kinfuse import __version__
-from kinfuse.cli import console, signals
+from kinfuse.cli import console, logsetup, signals
 from kinfuse.cli.helptext import HelpMixin, add_global_options
 from kinfuse.errors import KinfuseError
 
@@ -27,6 +27,13 @@ class KinfuseGroup(HelpMixin, TyperGroup):
         self._fix_help()
         for command in self.commands.values():
             add_global_options(self.params, command)
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent, **extra)
+        except _UsageError as e:  # the group's own options (`kinfuse -X`): one line, no panel
+            console.error(one_line(f"{e.format_message()} (see {info_name or 'kinfuse'} --help)"))
+            sys.exit(2)
 
     def invoke(self, ctx: typer.Context):
         try:
@@ -79,7 +86,7 @@ app = typer.Typer(
     "  kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.mcap\n"
     "  kinfuse inspect sample_data",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish)
     rich_markup_mode="rich",
     context_settings={"help_option_names": ["-h", "--help"]},
 )
@@ -95,11 +102,12 @@ def _version(value: bool):
 def _global(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Only errors and warnings on stderr."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="More detail on stderr."),
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+    version: bool = typer.Option(False, "--version", "-V", callback=_version, is_eager=True,
                                  help="Print the version and exit."),
 ):
     console.state["quiet"] = quiet
     console.state["verbose"] = verbose
+    logsetup.configure()
 
 
 def _register():
@@ -115,7 +123,7 @@ _register()
 def main() -> None:
     signals.install()
     try:
-        app()
+        app(prog_name="kinfuse")  # also under `python -m kinfuse`: completion keys on the name
     except KeyboardInterrupt as e:  # a signal before or after a command ran
         signum = getattr(e, "signum", None)
         console.error(f"interrupted ({signals.name(signum)})")

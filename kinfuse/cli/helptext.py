@@ -98,9 +98,10 @@ class KinfuseCommand(HelpMixin, TyperCommand):
 def _set_state(name: str):
     def callback(ctx, param, value):
         if value:  # a flag given after the subcommand adds to one given before it, never clears it
-            from kinfuse.cli import console
+            from kinfuse.cli import console, logsetup
 
             console.state[name] = True
+            logsetup.configure()
         return value
 
     return callback
