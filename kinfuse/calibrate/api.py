@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import time
 
 import numpy as np
@@ -35,6 +36,8 @@ from kinfuse.errors import CalibrationError, UsageError
 from kinfuse.geometry import invert_transform
 from kinfuse.io.extrinsics import Extrinsics
 from kinfuse.skeleton import Confidence
+
+_log = logging.getLogger(__name__)  # -v: each stage and its figures
 
 METHODS = ("auto", "skeleton", "skeleton-average", "icp", "planes", "checkerboard", "manual")
 WORLDS = ("floor", "sensor")
@@ -146,6 +149,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
     if not edges and len(names) == 2:
         raise errors[0]
     warnings += [f"pair left out of the pose graph: {e}" for e in errors]
+    _log_skeleton_stage(method, edges, errors)
     reason_text = {n: "; ".join(dict.fromkeys(r)) for n, r in reasons.items() if r}
     sol = graph.solve(order, reference, edges, reason_text)
     warnings += [w for e in edges for w in e.warnings] + check_loops(sol.loop_closure)
@@ -159,18 +163,23 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
                                                                  clouds, corrs, progress)
         sol = graph.solve(order, reference, final_edges, reason_text)
         warnings += notes
+        _log_refined("icp", icp_results)
     elif method == "planes":  # kinfuse's: floors, matched planar faces, people seen at once
         clouds = _load_clouds(sensors_in, corrs, progress)
         sol, icp_results, floor_obs, notes = _refine_planes(
             sensors_in, clouds, edges, corrs, sol, order, reference, reason_text, warnings,
             progress)
         warnings += notes
+        _log_refined("planes", icp_results)
 
     # 2. world frame
     world_from_ref, world_doc, floor_info, floor_warnings = world_transform(
         sensors_in[reference], world)
     warnings += floor_warnings
     poses = {s: world_from_ref @ sol.sensor_to_ref[s] for s in order}
+    _log.info("world %s%s", world_doc.get("frame"), f": floor from {floor_info['source']}, "
+              f"{reference} {floor_info['height_of_reference_mm']:.0f} mm above it"
+              if floor_info else "")
 
     # 3. diagnostics per sensor, from the pair that places it in the tree (its parent)
     rows = pair_rows(edges, icp_results, method, {f.sensor for f in floor_obs}, sol)
@@ -184,6 +193,26 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
         skeletons=_skeleton_samples(bodies, corrs, reference) if want_report else {},
     )
     return result
+
+
+def _log_skeleton_stage(method: str, edges, errors) -> None:
+    """-v: the skeleton stage's pairs (every method starts from them) and those left out."""
+    _log.info("method %s; skeleton stage: %d pair(s)", method, len(edges))
+    for e in edges:
+        _log.info("skeleton %s->%s: %d instants, rms %.1f mm, 1 sigma %.2f deg / %.1f mm",
+                  e.src, e.dst, e.frames_used, e.residual_rms_mm, e.rot_sigma_deg,
+                  e.trans_sigma_mm)
+    for e in errors:
+        _log.info("skeleton pair left out: %s", e)
+
+
+def _log_refined(method: str, results: dict) -> None:
+    """-v: what the depth refinement (icp or planes) did to each pair."""
+    for (src, dst), r in results.items():
+        _log.info("%s %s->%s: %s, fitness %.2f, rmse %.1f mm, moved %.2f deg / %.0f mm%s",
+                  method, src, dst, "accepted" if r.accepted else "rejected", r.fitness,
+                  r.inlier_rmse_mm, r.moved_deg, r.moved_mm,
+                  f" ({r.reason or r.note})" if (r.reason or r.note) else "")
 
 
 def _refine_planes(sensors_in, clouds, edges, corrs, sol, order, reference, reason_text,

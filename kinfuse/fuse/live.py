@@ -20,6 +20,7 @@ not in the extrinsics, another publisher of the sensor, time going backwards) an
 
 from __future__ import annotations
 
+import logging
 import queue
 import time
 from collections import Counter
@@ -50,6 +51,8 @@ from kinfuse.io.fused import header_record as fused_header_record
 from kinfuse.io.output import check_target
 from kinfuse.skeleton import K4ABT32
 from kinfuse.transport import keys, wire
+
+_log = logging.getLogger(__name__)  # -v: sensors joining, leaving, (re)learning clocks
 
 # A device clock steps by a frame period, a few after dropped frames; a step up to this is the
 # same clock even when the frame came late
@@ -343,6 +346,7 @@ class LiveFuser:
 
     def _token_up(self, s: _Sensor, pub: str, now: int) -> None:
         s.tokens[pub] = now
+        _log.info("sensor %s: publisher %s joined", s.name, pub)
         s.ever_tokened.add(pub)
         if s.publisher is not None and s.publisher != pub and s.publisher in s.tokens:
             s.bad("other_publisher", f"sensor {s.name}: a second publisher ({pub}) while "
@@ -355,6 +359,7 @@ class LiveFuser:
 
     def _token_down(self, s: _Sensor, pub: str) -> None:
         s.tokens.pop(pub, None)
+        _log.info("sensor %s: publisher %s left", s.name, pub)
         if pub == s.publisher:
             s.live = False  # no longer waited for; its frames already in instants stay
             s.counts["vanished"] += 1
@@ -470,6 +475,8 @@ class LiveFuser:
                 s.bad("backwards", f"sensor {s.name}: time went back from {s.last_device} to "
                       f"{d} usec (a looping replay or a reset clock): offset learnt again")
             s.counts["clock_jumps"] += 1
+            _log.info("sensor %s: its clock jumped (%s -> %d usec): learning its offset again",
+                      s.name, s.last_device, d)
             s.restart(s.publisher)  # a new device clock: learn it again
         elif s.last_device is not None and d <= s.last_device:
             s.bad("backwards", f"sensor {s.name}: timestamp {d} after {s.last_device} (time "
@@ -571,6 +578,8 @@ class LiveFuser:
         s.live = True
         s.last_k = None
         s.offsets.append(s.clock.value)
+        _log.info("sensor %s: live (offset learnt from %d frames%s)", s.name, len(devices),
+                  f", {1e6 / s.period_usec:.1f} fps" if s.period_usec else "")
         if self.motion is not None:
             self.motion.clear(s.index)  # frames of an earlier clock map no longer
 

@@ -56,12 +56,16 @@ Differences from the paper, all of them:
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from kinfuse.fuse.assign import linear_sum_assignment
 from kinfuse.fuse.flip import FacingCheck
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import JointSet
+
+_log = logging.getLogger(__name__)  # -v: ids born and carried to new bodies
 
 _BIG = 1e9
 
@@ -278,10 +282,14 @@ class PaperMatcher:
                     labels[gi] = label
                     claimed.add(label)
                     self.carried += 1
+                    _log.debug("%.2f s: person %d carried to new bodies (a new body id, or "
+                               "re-found)", t / 1e6, label)
         for gi in range(len(groups)):
             if gi not in labels:
                 labels[gi] = self.next_label
                 self.next_label += 1
+                _log.debug("%.2f s: person %d born (%d bodies)", t / 1e6, labels[gi],
+                           len(groups[gi]))
         evidence = {}
         out = []
         self.prev_label = {}

@@ -44,6 +44,8 @@ the bookkeeping.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from kinfuse.fuse.assign import linear_sum_assignment
@@ -56,6 +58,7 @@ from kinfuse.fuse.up import UpDirection
 from kinfuse.fuse.world import Group, Observations
 from kinfuse.skeleton import Confidence, JointSet
 
+_log = logging.getLogger(__name__)  # -v: tracks born, ended, re-identified, turned
 _BIG = 1e9
 _MAX_EXTRAPOLATION_USEC = 500_000  # do not carry a stopped walker across the room
 _MAX_SPEED = 3e-3  # mm per usec (3 m/s): velocities beyond are noise
@@ -211,6 +214,12 @@ def torso_costs(pred: np.ndarray, torso: np.ndarray, torso_m: np.ndarray, okf: n
 
 class TrackedMatcher:
     name = "tracked"
+    sensor_names: list[str] | None = None  # for the log lines only (build_fusion sets them)
+
+    def _who(self, keys) -> str:
+        """Bodies (sensor index, body id) as `sensor0 body 3, ...`, for a log line."""
+        names = self.sensor_names or []
+        return ", ".join(f"{names[k] if k < len(names) else k} body {b}" for k, b in sorted(keys))
 
     def __init__(self, joint_set: JointSet, n_sensors: int, isolated: str = "confirm",
                  gate_mm: float = 300.0, keep_gate_mm: float = 500.0, bonus_mm: float = 150.0,
@@ -531,6 +540,10 @@ class TrackedMatcher:
     def _take(self, tr: Track, bodies: list[int], keys, members):
         """A lost track is back with these bodies."""
         self.revived += 1
+        if tr.id is not None:
+            _log.debug("%.2f s: person %d re-identified after %.1f s unseen (%s)", self._t / 1e6,
+                       tr.id, (self._t - self.t[tr.row]) / 1e6,
+                       self._who(keys[b] for b in bodies))
         self._fresh.append(tr.row)
         tr.unsure = True
         tr.guess_since = self._t  # labelled afresh: how they stood before says nothing now
@@ -569,6 +582,9 @@ class TrackedMatcher:
                 lost.unsure = True
                 lost.guess_since = tr.guess_since
                 self.revived += 1
+                if lost.id is not None:
+                    _log.debug("%.2f s: person %d re-identified after a wait (%s)", t / 1e6,
+                               lost.id, self._who(lost.keys))
                 self._fresh.append(lost.row)
                 members[lost] = bodies
 
@@ -635,6 +651,7 @@ class TrackedMatcher:
                 tr.confirmed = True
                 tr.id = self.next_id
                 self.next_id += 1
+                _log.debug("%.2f s: person %d born (%s)", self._t / 1e6, tr.id, self._who(tr.keys))
             output = tr.confirmed and not (self.isolated == "drop" and len(m) == 1)
             groups.append(Group(tr, m, tr.id, output))
         self._rows = np.array([tr.row for tr in persons], np.int64)
@@ -845,6 +862,9 @@ class TrackedMatcher:
             self.pos[r] = self.pos[r][self.js.mirror]
             self.conf[r] = self.conf[r][self.js.mirror]
             self.turned_by_face += 1
+            _log.debug("%.2f s: person %s left/right turned: the face pointed against the "
+                       "labelled torso %d checks in a row", self._t / 1e6, tr.id,
+                       self.unsure_checks)
             self._revise(tr, self._t)  # merged before the turn: this frame too
             tr.votes = 0
             tr.unsure = False
@@ -876,6 +896,8 @@ class TrackedMatcher:
             self.pos[r] = self.pos[r][self.js.mirror]
             self.conf[r] = self.conf[r][self.js.mirror]
             self.turned_by_walking += 1
+            _log.debug("%.2f s: person %s left/right turned: facing against the way they walk, "
+                       "face agreeing", self._t / 1e6, groups[i].person.id)
             self._revise(groups[i].person, self._t)
 
     def _end_tracks(self, t: int):
@@ -889,6 +911,9 @@ class TrackedMatcher:
                 tr = self.tracks[i]
                 if not tr.confirmed or t - self.t[i] > self.lost_usec:
                     tr.alive = False
+                    if tr.confirmed:
+                        _log.debug("%.2f s: person %d ended: unseen for %.0f s", t / 1e6, tr.id,
+                                   (t - self.t[i]) / 1e6)
         keep = np.array([tr.alive for tr in self.tracks], bool)
         if keep.all():
             return
@@ -965,4 +990,7 @@ class TrackedMatcher:
                 young.alive = False
                 self._killed = True
                 old.evidence += young.evidence
+                if young.id is not None:
+                    _log.debug("%.2f s: person %d merged into person %s (one person, tracked "
+                               "twice)", self._t / 1e6, young.id, old.id)
         self.dup = counts

@@ -9,6 +9,7 @@ and formatting and writing in a third (kinfuse.fuse.reading, kinfuse.fuse.writeb
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,8 @@ from kinfuse.io import detect_kind, followed_as_jsonl, open_stream, stream_senso
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
 from kinfuse.skeleton import BodyFrame
+
+_log = logging.getLogger(__name__)  # -v: offsets chosen, flips repaired
 
 MATCHERS = {"tracked": TrackedMatcher, "paper": PaperMatcher}
 ISOLATED = ("include", "confirm", "drop")
@@ -140,6 +143,7 @@ class Fusion:
     flipper: FlipDetector | None
     merger: Merger
     header: dict
+    swapped: set = field(default_factory=set)  # (sensor, body id) relabelled now (-v lines)
 
 
 def build_fusion(extrinsics: Extrinsics, sensors: list[str], js, matcher: str, isolated: str,
@@ -157,6 +161,7 @@ def build_fusion(extrinsics: Extrinsics, sensors: list[str], js, matcher: str, i
     if paper_exact:
         options.setdefault("facing_check", False)
     m = MATCHERS[matcher](js, len(sensors), isolated=isolated, **options)
+    m.sensor_names = list(sensors)  # log lines name the sensors
     # paper-exact: no flip repair; the paper's weighted mean (no consensus down-weighting,
     # no limb lengths held)
     flipper = None if paper_exact else FlipDetector(js, up=up_from_world(extrinsics.world))
@@ -320,6 +325,9 @@ def _time_offsets(opened, extrinsics, requested: dict, reference: str, follow: b
         raise UsageError("--time-offset auto needs the streams' first seconds ahead of fusing "
                          "(not --follow): pass the offsets instead")
     if not (check or auto) or follow or len(given) < 2:
+        for sensor, used in given.items():
+            _log.info("%s: time offset %+.1f ms (%s; not checked against the people's motion)",
+                      sensor, used / 1000, "--time-offset" if sensor in requested else "header")
         return given, opened
     sources = [Lookahead(s) for s in opened]
     estimates = measure_offsets(sources, extrinsics.sensor_to_world, given, reference)
@@ -340,6 +348,13 @@ def _time_offsets(opened, extrinsics, requested: dict, reference: str, follow: b
                 f"offset, or pass --time-offset {sensor}={est.estimated_usec} or auto")
         given[sensor] = used
         summary.time_offsets[sensor] = dict(est.as_dict(), used_usec=used, auto=sensor in auto)
+        _log.info("%s: time offset %+.1f ms (%s); the people's motion says %s", sensor,
+                  used / 1000, "estimated" if sensor in auto and est.error_usec is not None
+                  else "--time-offset" if sensor in requested else "header",
+                  "nothing: it is the reference" if sensor == reference else
+                  f"nothing ({est.reason})" if est.error_usec is None else
+                  f"{est.estimated_usec / 1000:+.1f} ms ({est.pairs} track pairs, contrast "
+                  f"{est.contrast_mm:.0f} mm)")
     return given, sources
 
 
@@ -448,6 +463,8 @@ def fuse_observed(t: int, obs: Observations, frames, fusion: Fusion, summary: Fu
     groups, pos, quat, conf = fuse_instant(t, obs, fusion.matcher, fusion.flipper, fusion.merger)
     if obs.n:
         used += np.bincount(obs.sensor, minlength=len(used))
+    if _log.isEnabledFor(logging.DEBUG):
+        _log_flips(t, obs, fusion)
     out = [i for i, g in enumerate(groups) if g.output]
     if out:
         frame = _fused_frame(t, groups, out, obs, pos, quat, conf, fusion.sensors)
@@ -462,6 +479,20 @@ def fuse_observed(t: int, obs: Observations, frames, fusion: Fusion, summary: Fu
         summary.first_usec = t
     summary.last_usec = t
     return frame, inputs
+
+
+def _log_flips(t: int, obs: Observations, fusion: Fusion) -> None:
+    """-v: one line when the flip repair starts swapping a body's left and right, and one when
+    that body's labels are taken as reported again (not a line per frame)."""
+    keys = list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True))
+    now = {k for k, r in zip(keys, obs.relabelled.tolist(), strict=True) if r}
+    for k, b in sorted(now - fusion.swapped):
+        _log.debug("%.2f s: %s body %d: left and right swapped (flip repaired)", t / 1e6,
+                   fusion.sensors[k], b)
+    for k, b in sorted((fusion.swapped - now) & set(keys)):
+        _log.debug("%.2f s: %s body %d: left and right as reported again", t / 1e6,
+                   fusion.sensors[k], b)
+    fusion.swapped = now | (fusion.swapped - set(keys))
 
 
 def empty_frame(t: int, J: int) -> FusedFrame:
