@@ -152,7 +152,10 @@ def register(app: typer.Typer) -> None:
                     console.out.print(_score_table(path, figures))
                 failed += [f"{path}: {g}" for g in check_gates(figures, fail_if)]
         if plot is not None:
-            written = plot_top_view(paths, plot)
+            notes: list[str] = []
+            written = plot_top_view(paths, plot, notes=notes)
+            for note in notes:
+                console.info(note)
             console.info(f"wrote {written}")
         for f in failed:
             console.error(f"quality gate failed: {f}")

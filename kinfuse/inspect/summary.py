@@ -133,9 +133,11 @@ def summarize_stream(path, sensor: str | None = None, progress=None, keep_trajec
     times, counts, ids = [], [], set()
     conf_hist = np.zeros(4, np.int64)
     pelvis_xyz, pelvis_ids = [], []
+    spine = np.zeros(3)  # sum of confident pelvis-to-neck directions: which way is up
     with open_stream(path, sensor=sensor) as stream:
         info = stream.info
         pelvis = info.joint_set.pelvis_index
+        neck = neck_index(info.joint_set)
         for i, frame in enumerate(stream):
             times.append(frame.timestamp_usec)
             counts.append(frame.n_bodies)
@@ -145,6 +147,7 @@ def summarize_stream(path, sensor: str | None = None, progress=None, keep_trajec
                 if keep_trajectories:
                     pelvis_xyz.append(frame.positions_mm[:, pelvis])
                     pelvis_ids.append(frame.ids)
+                    spine += spine_sum(frame.positions_mm, frame.confidence, pelvis, neck)
             if progress and i % 500 == 0:
                 progress(i)
         warnings = list(stream.warnings)
@@ -172,7 +175,24 @@ def summarize_stream(path, sensor: str | None = None, progress=None, keep_trajec
     if keep_trajectories:
         summary["_pelvis"] = (np.concatenate(pelvis_xyz) if pelvis_xyz else np.zeros((0, 3)),
                               np.concatenate(pelvis_ids) if pelvis_ids else np.zeros(0, int))
+        summary["_spine"] = spine
     return summary
+
+
+def neck_index(joint_set) -> int:
+    names = joint_set.joint_names
+    return joint_set.index("NECK" if "NECK" in names else "Neck")
+
+
+def spine_sum(positions_mm: np.ndarray, confidence: np.ndarray, pelvis: int, neck: int):
+    """The sum of the unit pelvis-to-neck directions of bodies confident at both: people's
+    spines point up on average, whatever they do (kinfuse/fuse/up.py says why)."""
+    ok = (confidence[:, pelvis] >= Confidence.MEDIUM) & (confidence[:, neck] >= Confidence.MEDIUM)
+    if not ok.any():
+        return np.zeros(3)
+    v = positions_mm[ok, neck] - positions_mm[ok, pelvis]
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    return (v / np.where(n > 0, n, 1.0)).sum(0)
 
 
 def summarize_mkv(path) -> dict:
