@@ -44,14 +44,22 @@ def _stats_table(stats: dict, roles: dict, title: str | None = None, final: bool
         mkv = get("mkv_bytes") or 0
         body = get("bodies_bytes") or 0
         duration = get("duration_s")
-        # frames over the time they span, as `kinfuse inspect` counts it: 6 frames 1 s apart are 1 fps
-        fps = ((get("frames") - 1) / duration if duration > 0 else 0.0) if final else get("fps")
+        fps = capture_fps(get("frames"), get("body_frames"), duration)
         table.add_row(
-            sid, roles.get(sid, ""), f"{fps:.1f}", str(get("frames")),
+            sid, roles.get(sid, ""), "-" if fps is None else f"{fps:.1f}", str(get("frames")),
             str(get("dropped")), str(seen) if tracked else "off",
             str(get("body_frames")) if tracked else "-",
             f"{duration:.1f}", f"{(mkv + body) / 1e6:.1f}")
     return table
+
+
+def capture_fps(frames: int, body_frames: int, duration_s: float) -> float | None:
+    """The sensor's capture rate in device time, the same while recording and at the end: the
+    frames of its busier stream (depth captures or body frames: depth may be kept once a second,
+    or not at all) over the time they span, as `kinfuse inspect` counts it (6 frames 1 s apart
+    are 1 fps). None before two frames."""
+    n = max(frames, body_frames)
+    return (n - 1) / duration_s if n >= 2 and duration_s > 0 else None
 
 
 def _role(mode: str, delay_usec: int) -> str:
@@ -269,6 +277,16 @@ def register(app: typer.Typer) -> None:
             raise UsageError(f"--device {device!r}: one of {', '.join(DEVICES)}")
         if recordings and device != "playback":
             raise UsageError("recordings to replay need --device playback")
+        if device != "k4a":  # a simulated or replayed rig has its own modes: never ignore these
+            for flag, value in (("--devices", devices), ("--fps", fps),
+                                ("--depth-mode", depth_mode), ("--color", color != "OFF" or None),
+                                ("--color-format", color_format != "MJPG" or None),
+                                ("--no-sync", no_sync or None), ("--master", master),
+                                ("--sync-delay", sync_delay != 160 or None)):
+                if value is not None:
+                    rig = ("--device sim records its --sensors at 30 fps" if device == "sim"
+                           else "--device playback replays each recording as it was made")
+                    raise UsageError(f"{flag} is for live devices (--device k4a): {rig}")
         if clock_offset and device != "sim":
             raise UsageError("--clock-offset is for the simulated rig (--device sim)")
         if realism is not None and (device != "sim" or realism not in ("basic", "realistic")):

@@ -279,20 +279,28 @@ def _check_sensors(sensors: list[SensorSpec]) -> None:
         seen.add(s.id)
 
 
-def _utc(ts: float) -> str:
+def _utc(ts: float, pinned_after_s: float = 0.0) -> str:
     # SOURCE_DATE_EPOCH (the reproducible-builds convention) pins the clock, so that a simulated
-    # session is regenerated bit for bit (`make sample-data`)
+    # session is regenerated bit for bit (`make sample-data`); a time later in the session is
+    # then the pinned start plus `pinned_after_s` (its device time), not the start again
     pinned = os.environ.get("SOURCE_DATE_EPOCH")
     if pinned:
-        ts = float(pinned)
+        ts = float(pinned) + pinned_after_s
     return datetime.fromtimestamp(ts, timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _device_span_s(outputs: dict) -> float:
+    """Device time from the session's first capture to its last (any sensor)."""
+    firsts = [o.stats.first_usec for o in outputs.values() if o.stats.first_usec is not None]
+    lasts = [o.stats.last_usec for o in outputs.values() if o.stats.last_usec is not None]
+    return (max(lasts) - min(firsts)) / 1e6 if firsts and lasts else 0.0
 
 
 def _session_doc(backend: Backend, outputs: dict[str, _SensorOutput], started: float, status: str,
                  truth: dict, notes: list[str], error: str | None, mcap: bool = False) -> dict:
     doc = {"kinfuse": "session", "version": SESSION_VERSION, "kinfuse_version": __version__,
            "device_backend": backend.name, "status": status, "start_time_utc": _utc(started),
-           "end_time_utc": _utc(time.time())}
+           "end_time_utc": _utc(time.time(), _device_span_s(outputs))}
     sensors = []
     for o in outputs.values():
         s = o.spec
