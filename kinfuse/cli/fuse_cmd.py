@@ -68,8 +68,10 @@ def _summary_table(summary) -> Table:
     (near / far / outside the area / weak), frames dropped for bad timestamps, the time offset
     used and the one the people's motion gives (when they differ)."""
     table = Table(box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left",
-                  title=f"fused {summary.frames} frames ({summary.duration_s:.1f} s), "
-                        f"{summary.people} people, matcher {summary.matcher}")
+                  title=f"fused {console.plural(summary.frames, 'frame')} "
+                        f"({summary.duration_s:.1f} s), "
+                        f"{console.plural(summary.people, 'person', 'people')}, "
+                        f"matcher {summary.matcher}")
     for name in ("sensor", "frames", "bodies", "interp", "dropped n/f/a/w", "bad ts",
                  "offset ms", "est ms"):
         table.add_column(name, justify="left" if name == "sensor" else "right",
@@ -205,7 +207,7 @@ def register(app: typer.Typer) -> None:
 
         if with_inputs and not output.lower().endswith(".mcap"):
             raise UsageError("--with-inputs needs an .mcap output")
-        with console.progress("fusing") as update, signals.cooperative() as stop:
+        with console.progress("fusing", unit="bytes") as update, signals.cooperative() as stop:
             summary = fuse_streams(
                 [str(s) for s in streams], extrinsics, output,
                 matcher=matcher or ("paper" if paper_exact else "tracked"), rate_hz=rate,
@@ -244,7 +246,8 @@ def _live_table(summary) -> Table:
     lat = summary.latency_ms()
     table = Table(box=box.SIMPLE_HEAD, padding=(0, 1), title_justify="left",
                   title=f"fused {summary.frames} instants live from rig {escape(summary.rig)} "
-                        f"({summary.wall_s:.1f} s), {summary.people} people; latency p50 "
+                        f"({summary.wall_s:.1f} s), "
+                        f"{console.plural(summary.people, 'person', 'people')}; latency p50 "
                         f"{_ms(lat['p50'])} ms, p99 {_ms(lat['p99'])} ms (p50, p99: per sensor, "
                         "ms from sent to written)")
     for name in ("sensor", "recv", "fused", "late", "miss", "drop", "rst", "off ms", "p50",

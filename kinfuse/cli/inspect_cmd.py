@@ -124,9 +124,10 @@ def register(app: typer.Typer) -> None:
         if plot is not None:
             plot_inputs(paths)  # nothing to draw: say so before printing any table
         summaries = []
-        with console.progress("reading") as update:
+        with console.progress("reading", unit="bytes") as update:
             for p in paths:
-                summaries += inspect_path(p, progress=lambda i, *a, p=p, **k: update(i, note=str(p)))
+                summaries += inspect_path(p, progress=lambda done, total=None, p=p: update(
+                    done, total=total, note=str(p)))
         for s in summaries:
             for w in s.get("warnings", []):
                 console.warn(w)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 from pathlib import Path
 
 import typer
@@ -60,6 +61,18 @@ def capture_fps(frames: int, body_frames: int, duration_s: float) -> float | Non
     are 1 fps). None before two frames."""
     n = max(frames, body_frames)
     return (n - 1) / duration_s if n >= 2 and duration_s > 0 else None
+
+
+def time_left(done_s: float, total_s: float, elapsed_s: float) -> str:
+    """`5.0/20.0 s, 0:12 left` (device time recorded of all there is, the wall-clock time the
+    rest takes at the pace so far); `5.0 s` when there is no end but Ctrl-C."""
+    if total_s == float("inf"):
+        return f"{done_s:.1f} s"
+    text = f"{done_s:.1f}/{total_s:.1f} s"
+    if done_s > 0 and elapsed_s > 0:
+        left = max(0.0, (total_s - done_s) * elapsed_s / done_s)
+        text += f", {int(left // 60)}:{int(left % 60):02d} left"
+    return text
 
 
 def _role(mode: str, delay_usec: int) -> str:
@@ -299,12 +312,19 @@ def register(app: typer.Typer) -> None:
         roles: dict[str, str] = {}
         live = Live(console=console.console, refresh_per_second=4, transient=True) if show else None
 
+        started = time.monotonic()
+
         def monitor(stats):
             if live is not None:
                 if not roles:
                     roles.update({s.id: _role(s.wired_sync_mode, s.subordinate_delay_usec)
                                   for s in backend.sensors})
-                live.update(_stats_table(stats, roles, f"recording {out}  (Ctrl-C to stop)"))
+                where = f"recording {out}" if out is not None else f"publishing rig {publish}"
+                done = max((s.duration_s for s in stats.values()), default=0.0)
+                total = min(t for t in (seconds, backend.length_s, float("inf")) if t)
+                live.update(_stats_table(stats, roles, f"{where}  "
+                                         f"{time_left(done, total, time.monotonic() - started)}"
+                                         "  (Ctrl-C to stop)"))
 
         with _Signals() as signals, contextlib.ExitStack() as stack:
             rig = None

@@ -653,7 +653,8 @@ class LiveFuser:
                 s.counts["missed"] += 1
                 s.broken = True
         if self.progress is not None and self.summary.frames % 30 == 0:
-            self.progress(self.summary.frames, None, f"{frame.n_people} people")
+            n = frame.n_people
+            self.progress(self.summary.frames, None, f"{n} {'person' if n == 1 else 'people'}")
 
     def _finish(self) -> LiveSummary:
         summary = self.summary

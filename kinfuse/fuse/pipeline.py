@@ -26,7 +26,7 @@ from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.offsets import Lookahead, measure_offsets
 from kinfuse.fuse.readahead import worth_a_process
-from kinfuse.fuse.reading import file_instants, input_bytes
+from kinfuse.fuse.reading import file_instants, input_bytes, read_position
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
@@ -290,6 +290,12 @@ def fuse_streams(
             fusion.matcher.revisions = []
         parallel = (read_ahead if read_ahead is not None
                     else not follow and worth_a_process(input_bytes(opened)))
+        position = None if follow or progress is None else read_position(opened)
+        if position is not None:  # bytes of the inputs read / in all: done, total, time left
+            report = progress
+
+            def progress(_frames, _total, note, report=report):
+                report(*position(), note)
         try:
             if parallel:  # formatting and writing in a third process too
                 writer = FusedWriterBehind(writer)
@@ -441,7 +447,9 @@ def _run(instants, fusion: Fusion, writer, summary, progress, with_inputs, stop=
             for f, i in ahead.push(frame, inputs):
                 writer.write(f, i)
         if progress is not None and summary.frames % 30 == 0:
-            progress(summary.frames, None, f"{frame.n_people} people")
+            n = frame.n_people
+            progress(summary.frames, None,
+                     f"{summary.frames} frames, {n} {'person' if n == 1 else 'people'}")
         if stop is not None and stop():
             summary.interrupted = True
             break

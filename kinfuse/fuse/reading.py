@@ -29,6 +29,30 @@ def input_bytes(opened) -> int:
     return total
 
 
+def read_position(opened):
+    """A callable giving (bytes read, bytes in all) of the streams' files, or None when no
+    stream has a file of known size (stdin). The offset of a file is the kernel's, shared with
+    a forked reading process (kinfuse.fuse.readahead): it counts what that process has read."""
+    files = []
+    for s in opened:
+        f = getattr(s, "file", None)
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            if s.info.path != "-" and os.path.isfile(s.info.path):
+                files.append((f.fileno(), os.path.getsize(s.info.path)))
+    total = sum(size for _, size in files)
+    if not total:
+        return None
+
+    def position() -> tuple[int, int]:
+        done = 0
+        for fd, size in files:
+            with contextlib.suppress(OSError):
+                done += min(os.lseek(fd, 0, os.SEEK_CUR), size)
+        return done, total
+
+    return position
+
+
 # What the reading process's objects learn while reading, copied back when it ends (_finish
 # reports them).
 _TIMELINE_COUNTS = ("frames", "out_of_order", "duplicates", "interpolated", "jumped",

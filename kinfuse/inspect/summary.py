@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +34,9 @@ def inspect_path(path, progress=None) -> list[dict]:
     if kind == "truth":
         return [summarize_truth(p)]
     if kind == "fused_jsonl":
-        return [summarize_fused(p)]
+        return [summarize_fused(p, progress)]
     if kind == "mcap" and _is_fused_mcap(p):
-        return [summarize_fused(p)]
+        return [summarize_fused(p, progress)]
     if kind == "mcap":
         return [summarize_stream(p, sensor=s, progress=progress) for s in stream_sensors(p)] or [
             {"path": str(p), "kind": "mcap", "sensors": []}
@@ -149,7 +150,7 @@ def summarize_stream(path, sensor: str | None = None, progress=None, keep_trajec
                     pelvis_ids.append(frame.ids)
                     spine += spine_sum(frame.positions_mm, frame.confidence, pelvis, neck)
             if progress and i % 500 == 0:
-                progress(i)
+                progress(*read_so_far(stream, path, i))
         warnings = list(stream.warnings)
         dropped_joints = stream.dropped_joints
     counts = np.asarray(counts, dtype=np.int64)
@@ -268,14 +269,24 @@ def summarize_truth(path) -> dict:
             "people": sorted(int(p) for p in people), **timing_stats(np.asarray(times))}
 
 
-def summarize_fused(path) -> dict:
+def read_so_far(reader, path, frames: int) -> tuple[int, int | None]:
+    """(bytes read, file size) of a reader with a file, else (frames, None): for progress."""
+    try:
+        return min(reader.file.tell(), os.path.getsize(path)), os.path.getsize(path)
+    except (AttributeError, OSError, ValueError):
+        return frames, None
+
+
+def summarize_fused(path, progress=None) -> dict:
     """A fused JSONL or fused MCAP (its /fused/bodies): timing, people, sources per person."""
     from kinfuse.io.fused import FusedReader
 
     times, ids, isolated, relabelled, bodies, sources = [], set(), 0, 0, 0, {}
     path = str(path)
     with FusedReader(path) as reader:
-        for frame in reader:
+        for i, frame in enumerate(reader):
+            if progress and i % 500 == 0:
+                progress(*read_so_far(reader, path, i))
             times.append(frame.timestamp_usec)
             bodies += frame.n_people
             ids.update(frame.ids.tolist())

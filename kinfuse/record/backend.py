@@ -52,6 +52,7 @@ class Backend:
 
     name = "backend"
     sensors: list[SensorSpec]
+    length_s: float | None = None  # device time it will deliver, when known (after open)
 
     def __enter__(self):
         try:

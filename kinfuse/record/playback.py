@@ -69,6 +69,7 @@ class PlaybackBackend(Backend):
                 body_tracking=tracking))
             if r.color_mode != "OFF":
                 self.notes.append(f"{sid}: colour track ({r.color_mode}) not copied")
+        self.length_s = max((r.duration_usec for r in readers), default=0) / 1e6 or None
 
     def _tracking_sdk(self):
         if not self.want_tracking:

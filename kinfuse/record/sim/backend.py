@@ -96,6 +96,7 @@ class SimBackend(Backend):
         self.sensors = [s.spec() for s in self.rig]
         self.person_ids = list(range(1, len(self.setup.people) + 1))
         self.n_frames = int(round(self.setup.seconds * FPS))
+        self.length_s = self.n_frames / FPS
         self.depth_every = max(1, int(round(FPS / self.depth_fps)))
         self._truth_tmp = None
         self._truth_frames = 0
