@@ -46,7 +46,8 @@ bench: $(STAMP)
 bench-full: $(STAMP)
 	KINFUSE_BENCH_FULL=1 $(PY) -m benchmarks.run --full
 
-# The paper's set-up, simulated: 2 sensors ~90 degrees apart, calibration boxes, 2 people, 20 s of
+# The paper's set-up, simulated: 2 sensors ~90 degrees apart, calibration boxes, 2 people (the
+# scene has 1 unless --people), 20 s of
 # body streams, depth once a second for the last 6 s (for ICP). Bit for bit the same every time.
 sample-data: $(STAMP)
 	SOURCE_DATE_EPOCH=1765497600 $(KINFUSE) --quiet record --device sim --scene paper --seed 0 \

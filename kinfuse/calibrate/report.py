@@ -75,8 +75,12 @@ def _pose_change(a, b) -> tuple[float, float]:
             float(np.linalg.norm(a[:3, 3] - b[:3, 3])))
 
 
+LABEL_CLEARANCE_M = 0.6  # sensor labels closer than this in a view are stacked
+
+
 def _draw_rig(ax, result, poses, view, colours, bones, window=None, skeletons=True) -> None:
     a, b = (0, 1) if view == "top" else (0, 2)
+    placed: list[np.ndarray] = []  # label anchors so far: a label near another goes below it
     for k, s in enumerate(result.sensors):
         colour = colours[s]
         T = np.asarray(poses[s], float)
@@ -106,13 +110,24 @@ def _draw_rig(ax, result, poses, view, colours, bones, window=None, skeletons=Tr
             ax.annotate("", xy=(c[a] + 0.6 * view_dir[a], c[b] + 0.6 * view_dir[b]),
                         xytext=(c[a], c[b]),
                         arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.5})
-            ax.text(c[a], c[b], f"  {s}", color=colour, fontsize=8, va="bottom")
+            here = np.array([c[a], c[b]])
+            near = sum(np.linalg.norm(here - p) < LABEL_CLEARANCE_M for p in placed)
+            placed.append(here)
+            # beside the marker, away from where it looks (the arrow); the k-th of sensors
+            # within LABEL_CLEARANCE_M of each other a line lower, so that no label covers one
+            side = -1.0 if view_dir[a] > 0 else 1.0
+            ax.annotate(s, (c[a], c[b]), textcoords="offset points", color=colour, fontsize=8,
+                        xytext=(8 * side, 4 - 11 * near), ha="left" if side > 0 else "right",
+                        va="bottom")
     style.style_axes(ax, "x", "y" if view == "top" else "z")
     if window is not None:
         ax.set_xlim(*window[0])
         ax.set_ylim(*window[1])
         ax.set_aspect("equal", adjustable="box")
-    style.legend(ax)
+    else:
+        ax.margins(0.15)  # the sensors' markers and their labels (outwards) inside the frame
+    # below the axes, never over a sensor or the points (a rig fills its picture's corners)
+    style.legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=3)
 
 
 def _shared_skeletons(result, poses, sensor) -> np.ndarray | None:

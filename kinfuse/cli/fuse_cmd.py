@@ -83,7 +83,18 @@ def _summary_table(summary) -> Table:
                       f"{d.get('near', 0)}/{d.get('far', 0)}/{d.get('area', 0)}/{d.get('weak', 0)}",
                       str(s.get("out_of_order", 0) + s.get("duplicates", 0)),
                       *_offset_cells(summary.time_offsets.get(sensor)))
+    table.caption = FUSE_TABLE_NOTE
+    table.caption_justify = "left"
     return table
+
+
+# what the columns are, under the table (a user's first question about `n/f/a/w` and `est ms`)
+FUSE_TABLE_NOTE = (
+    "bodies: bodies fused; interp: frames interpolated to the output instants; dropped n/f/a/w: "
+    "bodies dropped as nearer than --min-distance / farther than --max-range / outside "
+    "--area / with every joint NONE; bad ts: frames dropped, their timestamp going back or "
+    "repeated; offset ms: the time offset used; est ms: the offset the people's motion gives "
+    "(- the reference, ? cannot tell)")
 
 
 def register(app: typer.Typer) -> None:
@@ -91,7 +102,8 @@ def register(app: typer.Typer) -> None:
     def fuse(
         streams: list[Path] = typer.Argument(
             None, metavar="STREAM", show_default=False, help="Body streams (.bodies.jsonl, offline_processor .json, NTU .skeleton, capture "
-                      ".mcap with all its sensors); '-' reads a body stream JSONL from stdin."),
+                      ".mcap with all its sensors), or a session directory (its body streams); "
+                      "'-' reads a body stream JSONL from stdin."),
         extrinsics: Path = typer.Option(..., "--extrinsics", "-e", metavar="FILE",
                                         help="Sensor poses (from `kinfuse calibrate`)."),
         output: str = typer.Option("-", "--output", "-o", metavar="FILE",

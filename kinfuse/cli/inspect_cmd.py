@@ -85,13 +85,29 @@ def _study_table(summary: dict) -> Table:
     return table
 
 
-def _score_table(path: str, figures: dict) -> Table:
+def _score_table(path: str, figures: dict, fused_bodies: int | None = None) -> Table:
     table = Table(title=escape(f"{path} against ground truth"), title_justify="left")
     table.add_column("figure", style="bold cyan")
     table.add_column("value", justify="right")
     for k, v in figures.items():
         table.add_row(escape(k), f"{v:.4g}" if isinstance(v, float) else escape(_fmt(v)))
+    table.caption = escape(person_frames_note(figures, fused_bodies))
+    table.caption_justify = "left"
     return table
+
+
+def person_frames_note(figures: dict, fused_bodies: int | None) -> str:
+    """Why this person_frames is not the file's: here the truth's people seen by a sensor,
+    there the fused bodies; the difference is the missed, duplicated and unmatched ones."""
+    seen = int(figures.get("person_frames", 0))
+    note = "person_frames: the truth's people seen by at least one sensor, frame by frame"
+    if fused_bodies is None or fused_bodies == seen:
+        return note
+    missed = round(figures.get("missed_rate", 0.0) * seen)
+    extra = fused_bodies - (seen - missed)
+    return (f"{note}; the file's person_frames ({fused_bodies}) counts its fused bodies: "
+            f"{seen} - {missed} missed" + (f" + {extra} more (duplicates, ghosts)" if extra
+                                            else ""))
 
 
 def register(app: typer.Typer) -> None:
@@ -143,6 +159,7 @@ def register(app: typer.Typer) -> None:
             from kinfuse.score import check_gates, score_fused
 
             fused = [s["path"] for s in summaries if s["kind"] == "fused"]
+            bodies = {s["path"]: s.get("person_frames") for s in summaries if s["kind"] == "fused"}
             if not fused:
                 raise UsageError("--truth needs a fused .jsonl among the inputs")
             for path in fused:
@@ -150,7 +167,7 @@ def register(app: typer.Typer) -> None:
                 if as_json:
                     console.write_json_line({"path": path, "kind": "score", **figures})
                 else:
-                    console.out.print(_score_table(path, figures))
+                    console.out.print(_score_table(path, figures, bodies.get(path)))
                 failed += [f"{path}: {g}" for g in check_gates(figures, fail_if)]
         if plot is not None:
             notes: list[str] = []

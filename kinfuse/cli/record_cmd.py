@@ -207,7 +207,8 @@ def register(app: typer.Typer) -> None:
                                        help="Subordinate delay step (a multiple of 160).",
                                        rich_help_panel=LIVE_PANEL),
         scene: str = typer.Option(None, "--scene", metavar="NAME",
-                                  help="paper (2 sensors, 1 person, calibration objects), crowd, "
+                                  help="paper (2 sensors, calibration objects, 1 person; "
+                                  "sample_data is --people 2), crowd, "
                                   "facing, room4, walk, exercise (1 person exercising in place), "
                                   "standing, exercise2 (+ a bystander seen by sensor0 only), "
                                   "stepback.", rich_help_panel=SIM_PANEL),

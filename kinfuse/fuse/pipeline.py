@@ -77,9 +77,34 @@ class FuseSummary:
         return (self.last_usec - self.first_usec) / 1e6
 
 
+def session_streams(folder) -> list[str]:
+    """The body streams of a session directory written by `kinfuse record` (as its session.json
+    lists them), as calibrate and inspect take a session directory."""
+    from kinfuse.io.session_doc import read_session
+
+    session = read_session(folder)  # its shape checked, every path inside the folder
+    if session is None:
+        raise FormatError(str(folder), None, "is a directory without session.json; give a "
+                          "session directory written by kinfuse record, or the body streams")
+    found = [str(s.bodies) for s in session.sensors if s.bodies is not None and s.bodies.is_file()]
+    if not found:
+        raise FormatError(str(Path(folder) / "session.json"), "sensors",
+                          "lists no body stream that exists (recorded without body tracking?)")
+    return found
+
+
 def _open_streams(paths, stack: contextlib.ExitStack, options: dict):
     streams = []
+    expanded = []
     for entry in paths:
+        if not isinstance(entry, tuple) and str(entry) != "-" and Path(entry).is_dir():
+            if options["follow"]:
+                raise UsageError(f"{entry}: --follow reads body stream files as they are "
+                                 "written: give them, not the session directory")
+            expanded += session_streams(entry)
+        else:
+            expanded.append(entry)
+    for entry in expanded:
         path, sensor = (entry if isinstance(entry, tuple) else (entry, None))
         path = str(path)
         if sensor is None and path != "-" and not (
