@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 KINFUSE := $(VENV)/bin/kinfuse
 STAMP := $(VENV)/.installed
-DEMO_OUT := demo_output
+DEMO_OUT := out/demo
 
 .PHONY: demo test bench bench-full lint sample-data system-deps clean
 

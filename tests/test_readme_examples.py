@@ -3,8 +3,9 @@
 Examples are the lines starting with `kinfuse ` in the README's ```sh blocks and in the
 "Examples" block of `kinfuse <command> --help` (rendered at 80 columns, as a user sees it). They
 run in order (README first, then `kinfuse --help`, then record, calibrate, fuse, inspect help) in one scratch directory
-holding sample_data/ and examples/, through bash with pipefail, so that the outputs of one
-(extrinsics.json, fused.jsonl) feed the next as they would for a user pasting them. An example
+holding sample_data/, examples/ and an empty out/ (as a clone has them), through bash with
+pipefail, so that the outputs of one (out/extrinsics.json, out/fused.jsonl) feed the next as they
+would for a user pasting them; they write nothing outside out/. An example
 marked "# needs a Kinect", "# needs a running publisher" / "router" or "# runs until Ctrl-C" is
 skipped; the test says which.
 """
@@ -67,6 +68,7 @@ def scratch(tmp_path_factory):
     work = tmp_path_factory.mktemp("examples")
     for name in ("sample_data", "examples"):
         (work / name).symlink_to(ROOT / name, target_is_directory=True)
+    (work / "out").mkdir()  # in the repository, kept empty by its .gitignore
     bin_dir = work / ".bin"
     bin_dir.mkdir()
     wrapper = bin_dir / "kinfuse"
@@ -81,6 +83,22 @@ def scratch(tmp_path_factory):
 def run_example(command: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", "-o", "pipefail", "-c", command], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=600)
+
+
+def test_the_repository_has_out_and_ignores_what_is_in_it():
+    assert (ROOT / "out" / ".gitignore").read_text().split() == ["*", "!.gitignore"]
+
+
+@pytest.mark.parametrize("command", (None, *COMMANDS))
+def test_help_examples_are_not_wrapped(command):
+    """An example the help wraps at 80 columns cannot be pasted: every one is a line of the
+    command's own help text, whole."""
+    import typer.main
+
+    group = typer.main.get_command(app)
+    source = (group if command is None else group.commands[command]).help
+    for example in help_examples(help_text(command)):
+        assert any(line.strip() == example for line in source.splitlines()), example
 
 
 def test_every_command_has_runnable_examples():
@@ -117,6 +135,9 @@ def test_readme_and_help_examples_run(scratch):
             tail = "\n".join(result.stderr.strip().splitlines()[-5:])
             failures.append(f"{source}: {example}\n  exit {result.returncode}: {tail}")
     assert not failures, "examples that fail when pasted:\n" + "\n".join(failures)
+    stray = sorted(str(p.relative_to(work)) for p in work.iterdir()
+                   if p.name not in ("sample_data", "examples", "out", ".bin"))
+    assert not stray, f"examples wrote outside out/: {stray}"
     assert len(done) >= 10
     assert all(re.search(r"needs a (Kinect|running publisher|running router)|runs until Ctrl-C",
                          s) for s in skipped)

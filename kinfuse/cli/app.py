@@ -81,9 +81,10 @@ app = typer.Typer(
     help="Room-scale body tracking with several Azure Kinect sensors: record sessions, calibrate "
     "the sensors into one world frame, fuse their skeletons into one list of people, and inspect "
     "any of the files involved.\n\n"
-    "\b\nExamples (from the repository root; `kinfuse COMMAND --help` has more):\n"
-    "  kinfuse calibrate sample_data -o extrinsics.json --report calibration.png\n"
-    "  kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.mcap\n"
+    "\b\nExamples (from the repository root, writing under out/; `kinfuse COMMAND --help` has "
+    "more):\n"
+    "  kinfuse calibrate sample_data -o out/extrinsics.json --report out/calib.png\n"
+    "  kinfuse fuse sample_data -e out/extrinsics.json -o out/fused.mcap\n"
     "  kinfuse inspect sample_data",
     no_args_is_help=True,
     add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish)

@@ -153,10 +153,10 @@ def register(app: typer.Typer) -> None:
         any failed.
 
         \b
-        Examples (extrinsics.json from the first example of `kinfuse calibrate`):
-          kinfuse batch sample_data -o study --calibrate skeleton
-          kinfuse batch sample_data -e extrinsics.json -o b2 --fuse-options=--rate=15
-          kinfuse inspect study
+        Examples (from the repository root, writing under out/):
+          kinfuse batch sample_data -o out/study --calibrate skeleton
+          kinfuse batch sample_data -o out/b2 --fuse-options=--rate=15
+          kinfuse inspect out/study
         """
         from kinfuse.batch import plan_batch, run_batch
 

@@ -150,9 +150,9 @@ def register(app: typer.Typer) -> None:
 
         \b
         Examples:
-          kinfuse calibrate sample_data -o extrinsics.json --report calibration.png
-          kinfuse calibrate sample_data/*.bodies.jsonl -o skel.json --method skeleton
-          kinfuse calibrate examples/poses.yaml -o measured.json --method manual
+          kinfuse calibrate sample_data -o out/extrinsics.json --report out/calib.png
+          kinfuse calibrate sample_data/*.bodies.jsonl -o out/skel.json -m skeleton
+          kinfuse calibrate examples/poses.yaml -o out/measured.json --method manual
         """
         from kinfuse.calibrate import calibrate
 

@@ -191,10 +191,10 @@ def register(app: typer.Typer) -> None:
         .mcap output opens in Foxglove: people in 3D, sensor poses, optionally the inputs.
 
         \b
-        Examples (extrinsics.json from the first example of `kinfuse calibrate`):
-          kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json | jq -c .bodies
-          kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.jsonl
-          kinfuse fuse sample_data/*.bodies.jsonl -e extrinsics.json -o fused.mcap
+        Examples (out/extrinsics.json from the first example of `kinfuse calibrate`):
+          kinfuse fuse sample_data/*.jsonl -e out/extrinsics.json | jq -c .bodies
+          kinfuse fuse sample_data -e out/extrinsics.json -o out/fused.jsonl
+          kinfuse fuse sample_data -e out/extrinsics.json -o out/fused.mcap
           kinfuse fuse --subscribe lab -e extrinsics.json # needs a running publisher
         """
         from kinfuse.cli import signals

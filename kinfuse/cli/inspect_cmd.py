@@ -130,8 +130,8 @@ def register(app: typer.Typer) -> None:
         Examples:
           kinfuse inspect sample_data
           kinfuse inspect sample_data/sensor0.mkv --json | jq .serial
-          kinfuse inspect sample_data --plot top_view.png
-          kinfuse inspect fused.jsonl --truth sample_data --fail-if 'id_switches>5'
+          kinfuse inspect sample_data --plot out/top_view.png
+          kinfuse inspect out/fused.jsonl --truth sample_data  # scored
         """
         from kinfuse.inspect import inspect_path, plot_inputs, plot_top_view
 

@@ -257,11 +257,11 @@ def register(app: typer.Typer) -> None:
 
         \b
         Examples:
-          kinfuse record --device sim --scene paper -s 5 --no-depth -o sim_session
-          kinfuse record --device sim --scene crowd -s 3 --no-depth --mcap -o crowd
-          kinfuse record -o replay sample_data/sensor0.mkv sample_data/sensor1.mkv
-          kinfuse record -o session --seconds 60    # needs a Kinect (all connected)
-          kinfuse record -o session --publish lab   # needs a Kinect (all connected)
+          kinfuse record --scene paper -s 5 --no-depth -o out/sim_session # simulated
+          kinfuse record --scene crowd -s 3 --no-depth --mcap -o out/crowd
+          kinfuse record -o out/replay sample_data/sensor*.mkv  # replayed
+          kinfuse record -o out/session -s 60       # needs a Kinect (all connected)
+          kinfuse record -o out/live --publish lab  # needs a Kinect (all connected)
         """
         from kinfuse.record.session import record_session
 
