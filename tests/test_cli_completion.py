@@ -94,3 +94,16 @@ def test_usage_errors_are_one_or_two_lines(env, args):
     assert 1 <= len(lines) <= 2, r.stderr
     assert "╭" not in r.stderr and "Traceback" not in r.stderr
     assert lines[0].startswith("error: ")
+
+
+@pytest.mark.parametrize("shell, installed", [("bash", ".bash_completions/kinfuse.sh"),
+                                              ("zsh", ".zfunc/_kinfuse"),
+                                              ("fish", ".config/fish/completions/kinfuse.fish")])
+def test_install_completion_writes_the_script_for_each_shell(env, tmp_path, shell, installed):
+    """Into a home of its own: the script --show-completion prints, where the shell finds it."""
+    r = kinfuse(["--install-completion", shell], env, HOME=str(tmp_path),
+                _TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION="1")
+    assert r.returncode == 0, r.stderr
+    shown = kinfuse(["--show-completion", shell], env,
+                    _TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION="1").stdout
+    assert (tmp_path / installed).read_text().strip() == shown.strip()
