@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import re
+import signal
 from pathlib import Path
 
 import pytest
@@ -78,19 +79,36 @@ def test_the_library_logs_and_does_not_print(tmp_path, caplog, capsys):
 
 
 @pytest.mark.live
-def test_live_verbose_shows_sensors_joining_and_leaving():
+def test_live_verbose_shows_sensors_joining_and_leaving(tmp_path):
+    """A replay joins, goes live and leaves: the fuser says so as it happens (its stderr read
+    while it runs, then Ctrl-C ends it)."""
+    import subprocess
+    import sys
+
+    from tests.live_procs import env
+
     port = free_port()
-    with Procs() as procs:
-        fuser = procs.start("fuse", "-v", "--subscribe", "lab", "-e", EXTRINSICS, "-o", "-",
-                            "--listen", endpoint(port), "--seconds", "3")
+    log = tmp_path / "stderr.txt"
+
+    def said(pattern) -> bool:
+        return re.search(pattern, log.read_text(errors="replace"), re.M) is not None
+
+    with Procs() as procs, open(log, "wb") as err:
+        fuser = subprocess.Popen([sys.executable, "-m", "kinfuse", "fuse", "-v", "--subscribe",
+                                  "lab", "-e", str(EXTRINSICS), "-o", "-", "--listen",
+                                  endpoint(port)], env=env(), stdout=subprocess.DEVNULL,
+                                 stderr=err, cwd=ROOT)
+        procs.procs.append(fuser)
         assert wait_for(lambda: listening(port), 30)
         pub = procs.start("publish", *STREAMS, "--rig", "lab", "--speed", "0", "--connect",
                           endpoint(port))
-        assert procs.wait(pub, 60)[0] == 0  # as fast as possible: gone before the fuser ends
-        code, err = procs.wait(fuser, 60)
-    assert code == 0, err
+        assert procs.wait(pub, 60)[0] == 0
+        left = [rf"^fuse\.live: sensor {s}: publisher \S+ left" for s in ("sensor0", "sensor1")]
+        assert wait_for(lambda: all(said(p) for p in left), 60), log.read_text()
+        fuser.send_signal(signal.SIGINT)
+        fuser.wait(60)
+    text = log.read_text(errors="replace")
     for sensor in ("sensor0", "sensor1"):
-        assert re.search(rf"^fuse\.live: sensor {sensor}: publisher \S+ joined", err, re.M), err
+        assert re.search(rf"^fuse\.live: sensor {sensor}: publisher \S+ joined", text, re.M), text
         assert re.search(rf"^fuse\.live: sensor {sensor}: live \(offset learnt from \d+ frames",
-                         err, re.M), err
-        assert re.search(rf"^fuse\.live: sensor {sensor}: publisher \S+ left", err, re.M), err
+                         text, re.M), text
