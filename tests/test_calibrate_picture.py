@@ -57,8 +57,8 @@ def test_no_sensor_or_label_is_hidden():
                 x, y = ax.transData.transform(ln.get_xydata()[0])
                 assert not legend.contains(x, y), f"{ax.get_title()}: a sensor under the legend"
                 assert frame.contains(x, y)
-            labels = [t for t in ax.texts if t.get_text().strip().startswith("sensor")]
-            assert sorted(t.get_text().strip() for t in labels) == ["sensor0", "sensor1", "sensor2"]
+            labels = [t for t in ax.texts if t.get_text().strip().startswith("sensor")]  # name, maybe figures
+            assert sorted(t.get_text().split()[0] for t in labels) == ["sensor0", "sensor1", "sensor2"]
             boxes = [t.get_window_extent(renderer) for t in labels]
             for i in range(len(boxes)):
                 assert frame.contains(boxes[i].x0, boxes[i].y0) and frame.contains(
