@@ -29,6 +29,13 @@ Figures:
   instant the rig is at then (its device clock runs on): instants lost (0: fusion goes on with
   the others) and the time from its first frame back to the first fused person it is a source
   of (<= 1 s).
+- the full run adds issue 20's independent rigs (rig_rows; `python -m benchmarks.bench_live
+  --rigs` runs them alone): a publisher the project did not write (tests/indie_rig.py), 2
+  sensors x 6 people walking, hardware-synchronised, sensor1 silent 10-13 s; and the same with
+  sensor1 handed over 200 ms late (--max-wait-ms 300). Per rig, 3 seeds: instants from 10 s
+  missing or with other ids than the file fuse of the streams as published, instants within
+  2 mm on every joint, and latency p99 from 10 s (frame handed over -> fused line on stdout),
+  with the whole run's beside it.
 """
 
 from __future__ import annotations
@@ -49,6 +56,8 @@ import numpy as np
 import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # tests.indie_rig: the independent publisher the rigs use
+    sys.path.insert(0, str(ROOT))
 RIG = "bench"
 FRAME_USEC = 33_333
 RATE_HZ = 30  # the simulated sensors' exact rate: frames at round(k * 1e6 / 30) us (a rate of
@@ -590,6 +599,132 @@ def _rows(label: str, run: dict, a: dict, steady: bool) -> list[dict]:
     return rows
 
 
+# --- the independent rigs (issue 20 item 1) --------------------------------------------------
+# A publisher the project did not write (tests/indie_rig.py: the documented wire format over
+# zenoh alone) plays a hardware-synchronised 2-sensor rig of 6 people walking, 30 Hz, timestamps
+# 160 us apart, paced exactly, sensor1 silent for 3 s after 10 s; and the same with sensor1's
+# frames handed over 200 ms late (--max-wait-ms 300). The live output (-o -, each line timed as
+# it comes out) is compared frame by frame with `kinfuse fuse --lookahead 0` of the streams as
+# published, from 10 s after the first frame: every instant, ids, joints within 2 mm.
+RIGS = (("synchronised rig", 0, 50.0, 50.0), ("sensor1 handed over 200 ms late", 200_000, 300.0,
+                                               250.0))
+RIG_SECONDS = 20.0
+COMPARE_FROM_S = 10.0
+
+
+def rig_run(streams: dict[str, str], extrinsics: Path, late_usec: int, max_wait_ms: float,
+            tmp: Path) -> dict:
+    """One independent rig fused live: its lines with their times, frames handed over, stats."""
+    from tests.indie_rig import compare_live_with_files, published_streams
+
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    stats_path = tmp / "stats.json"
+    fuser = Proc("fuse --subscribe", _kinfuse(
+        "fuse", "--subscribe", "indie", "-e", extrinsics, "-o", "-", "--listen", endpoint,
+        "--seconds", RIG_SECONDS + 2, "--max-wait-ms", max_wait_ms, "--stats", stats_path, "-q"),
+        stdout=subprocess.PIPE)
+    try:
+        reader = LineReader(fuser.p.stdout)
+        _wait_until(lambda: _listening(port), START_TIMEOUT_S, "the fuser to listen")
+        args = [sys.executable, "-m", "tests.indie_rig", "--connect", endpoint, "--rig", "indie",
+                "--silent", "sensor1=10:3", "--seconds", RIG_SECONDS]
+        for sensor, path in streams.items():
+            args += ["--stream", f"{sensor}={path}"]
+        if late_usec:
+            args += ["--late", f"sensor1={late_usec}"]
+        pub = subprocess.run([str(a) for a in args], env=_env(), cwd=ROOT, capture_output=True,
+                             timeout=RIG_SECONDS + 120, check=True)
+        _wait_until(lambda: not fuser.alive(), 60, "the fuser's --seconds")
+        fuser.stop()
+        reader.thread.join(10)
+    finally:
+        fuser.stop(signal.SIGKILL, timeout=5)
+    handed = {s: dict(map(tuple, v)) for s, v in json.loads(pub.stdout)["handed"].items()}
+    files = tmp / "files.jsonl"
+    subprocess.run(_kinfuse("fuse", *published_streams(streams, {s: list(v.items()) for s, v in
+                                                                 handed.items()},
+                                                        tmp / "published"),
+                            "-e", extrinsics, "-o", files, "-q", "--lookahead", "0"),
+                   check=True, env=_env(), timeout=1800)
+    lines = [line for _, line in reader.lines]
+    result = compare_live_with_files(lines, files.read_bytes().splitlines(), "sensor0",
+                                     from_s=COMPARE_FROM_S)
+    t0 = min(min(v) for v in handed.values())
+    lat_all, lat_window = [], []
+    for t_ns, line in reader.lines[1:]:
+        rec = orjson.loads(line)
+        got = [handed[s][d] for s, d in rec.get("device_usec", {}).items()
+               if d in handed.get(s, {})]
+        if not got:
+            continue
+        ms = (t_ns - max(got)) / 1e6
+        lat_all.append(ms)
+        if min(rec["device_usec"].values()) >= t0 + COMPARE_FROM_S * 1e6:
+            lat_window.append(ms)
+    return {"compare": result, "latency_all": np.array(lat_all),
+            "latency_window": np.array(lat_window),
+            "stats": json.loads(stats_path.read_text()) if stats_path.exists() else {},
+            "cpu_s": fuser.cpu_s, "wall_s": fuser.wall_s}
+
+
+def rig_rows(seeds=(0, 1, 2)) -> list[dict]:
+    rows = []
+    for label, late, max_wait, target in RIGS:
+        results = []
+        for seed in seeds:
+            tmp = Path(tempfile.mkdtemp(prefix="bench_live_rig_"))
+            try:
+                d = tmp / "session"
+                subprocess.run(_kinfuse("record", "--device", "sim", "--scene", "walk",
+                                        "--sensors", 2, "--people", 6, "--seconds", RIG_SECONDS,
+                                        "--seed", seed, "--no-depth", "-q", "-o", d),
+                               check=True, env=_env(), timeout=1800)
+                streams = {s: str(d / f"{s}.bodies.jsonl") for s in ("sensor0", "sensor1")}
+                load = os.getloadavg()[0]
+                r = rig_run(streams, d / "truth" / "extrinsics.json", late, max_wait, tmp)
+                r["load"] = load
+                results.append(r)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+        c = [r["compare"] for r in results]
+        missing = sum(len(x["missing"]) for x in c)
+        ids = sum(len(x["ids_differ"]) for x in c)
+        worst_within = min(x["within_2mm"] for x in c)
+        p99_window = [_pct(r["latency_window"], 99) for r in results]
+        p99_all = [_pct(r["latency_all"], 99) for r in results]
+        fuser_p99 = [r["stats"].get("latency_ms", {}).get("p99") for r in results]
+        s1 = [r["stats"].get("sensors", {}).get("sensor1", {}) for r in results]
+        per_seed = "; ".join(
+            f"seed {seed}: {x['instants']} instants, {100 * x['within_2mm']:.1f}% within 2 mm, "
+            f"max {x['max_mm']:.1f} mm, sensor1 by {(m.get('motion') or {}).get('mapping', '-')}"
+            f" (applied {(m.get('motion') or {}).get('applied_usec', 0)} us, arrivals "
+            f"{m.get('offset_usec')} us), rebuilds {r['stats'].get('rebuilds')} "
+            f"({r['stats'].get('rebuild_s')} s), load "
+            f"{r['load']:.1f}"
+            for seed, x, m, r in zip(seeds, c, s1, results, strict=True))
+        rows += [
+            {"name": f"{label}: instants from {COMPARE_FROM_S:.0f} s missing / with other ids "
+                     "than the file fuse", "value": f"{missing} / {ids}", "unit": "instants",
+             "target": "0 / 0", "ok": missing == 0 and ids == 0,
+             "note": f"{label}: {len(seeds)} seeds of `record --scene walk --sensors 2 --people 6 "
+                     f"-s {RIG_SECONDS:.0f}`, --max-wait-ms {max_wait:g}; {per_seed}"},
+            {"name": f"{label}: instants from {COMPARE_FROM_S:.0f} s within 2 mm of the file "
+                     "fuse (every joint), worst seed", "value": round(100 * worst_within, 2),
+             "unit": "%", "target": ">= 95", "ok": worst_within >= 0.95},
+            {"name": f"{label}: latency p99 from {COMPARE_FROM_S:.0f} s (frame handed to the "
+                     "publisher -> fused line on stdout), per seed",
+             "value": " / ".join(str(x) for x in p99_window), "unit": "ms",
+             "target": f"<= {target:g}", "ok": max(p99_window) <= target,
+             "note": f"{label}: the whole run (start-up and the first correction included): "
+                     f"p99 {' / '.join(str(x) for x in p99_all)} ms from outside, the fuser's "
+                     f"own (last input published -> written) {fuser_p99} ms; p50 from "
+                     f"{COMPARE_FROM_S:.0f} s "
+                     f"{' / '.join(str(_pct(r['latency_window'], 50)) for r in results)} ms"},
+        ]
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
     seconds = 12.0 if quick else 60.0
     tmp = Path(tempfile.mkdtemp(prefix="bench_live_"))
@@ -610,11 +745,17 @@ def run(quick: bool = False) -> list[dict]:
         rows += _rows("one publisher killed and restarted", killed,
                       analyse(killed, ref, streams, ext, tmp),
                       steady=False)
+        if not quick:  # 6 runs of 20 s: the full run's (the quick run's budget has no room)
+            rows += rig_rows()
         return rows
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":
-    for row in run("--quick" in sys.argv):
-        print(row)
+    if "--rigs" in sys.argv:  # the independent rigs alone
+        for row in rig_rows():
+            print(row)
+    else:
+        for row in run("--quick" in sys.argv):
+            print(row)

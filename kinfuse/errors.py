@@ -48,5 +48,9 @@ class OutputError(KinfuseError):
     """An output could not be written (disk full, I/O error); names the file and the reason."""
 
 
+class ScoreError(KinfuseError):
+    """A comparison with ground truth that compared nothing (no frame on the truth's clock)."""
+
+
 class DependencyError(KinfuseError):
     """An optional dependency (pyk4a, the body tracking SDK, ...) is missing."""

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kinfuse.errors import FormatError, UsageError
+from kinfuse.errors import FormatError, ScoreError, UsageError
 from kinfuse.geometry import apply_transform, invert_transform
 from kinfuse.io import open_stream
 from kinfuse.io.extrinsics import read_extrinsics
@@ -205,7 +205,8 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
                               f"differs from the truth's {truth.joint_set.name}")
         align = world_alignment(fused.info.header, read_extrinsics(files["extrinsics"]))
         prev_t = None
-        for frame, tf in _nearest(truth, fused, lambda f: f.timestamp_usec, tolerance_usec):
+        frames = _on_truth_clock(fused, fused.info, files["streams"], c)
+        for frame, tf in _nearest(truth, frames, lambda f: f.timestamp_usec, tolerance_usec):
             c["frames"] += 1
             if align is not None:
                 frame.positions_mm = apply_transform(align, frame.positions_mm)
@@ -218,6 +219,15 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
             t_first = tf.timestamp_usec if t_first is None else t_first
             t_last = tf.timestamp_usec
             _score_frame(frame, tf, mirror, c, err_fused, last_id, limbs)
+    compared = c["frames"] - c["frames_without_truth"]
+    if not compared:
+        why = (f"{c['frames_without_device_time']} live frames carry no device time "
+               "(written before kinfuse recorded it)" if c["frames_without_device_time"] else
+               "no fused frame within "
+               f"{tolerance_usec / 1000:g} ms of a truth instant (of {c['frames']} frames)"
+               if c["frames"] else "the fused file holds no frames")
+        raise ScoreError(f"{fused_path}: nothing to compare with the truth of {session_dir}: "
+                         f"{why}")
     frame_s = (float(np.median(period)) if period else 33_333) / 1e6
     mirrored_single: Counter = Counter()
     single = _single_sensor_errors(files, t_first, t_last, tolerance_usec, limbs, mirror,
@@ -266,6 +276,35 @@ def score_fused(fused_path, session_dir, streams: dict | None = None,
         "jitter_ratio": _ratio_to_best(stability["jitter_mm"]),
         "unknown_sources": c["unknown_sources"],
     }
+
+
+def _on_truth_clock(fused, info, streams: dict, c: Counter):
+    """The fused frames with timestamp_usec on the truth's clock (the session's master clock:
+    device time plus each stream's time_offset_usec). A file fuse's timestamps are that clock
+    already; a live output's are the fuser's, and each frame names the device timestamps of
+    the sensors fused into it (device_usec): the first of those in the header's order, plus
+    its stream's offset, dates the frame. Live frames without device_usec are skipped."""
+    live = info.header.get("clock") == "fuser"
+    order = list(info.sensors)
+    offsets: dict[str, int] = {}
+    if live:
+        for sensor, path in streams.items():
+            try:
+                with open_stream(path, sensor=sensor) as stream:
+                    offsets[sensor] = int(stream.info.time_offset_usec or 0)
+            except (OSError, FormatError):
+                offsets[sensor] = 0  # scored against its device time as it is
+    for frame in fused:
+        if frame.device_usec:
+            sensor = next((s for s in order if s in frame.device_usec), None) or min(
+                frame.device_usec)
+            frame.timestamp_usec = frame.device_usec[sensor] + offsets.get(sensor, 0)
+        elif live:
+            c["frames"] += 1
+            c["frames_without_truth"] += 1
+            c["frames_without_device_time"] += 1
+            continue
+        yield frame
 
 
 def _worst_ratio(ratios: dict, bone: str) -> float:

@@ -187,7 +187,8 @@ def test_a_late_subscriber_learns_the_header_by_query(tmp_path):
         code, err = procs.wait(fuser, 40)
         assert code == 0, err
         code, err = procs.interrupt(pub)
-        assert code == 130 and err.strip().splitlines()[-1] == "error: interrupted (SIGINT)", err
+        # Ctrl-C is how a --loop ends: its summary, not an error
+        assert code == 130 and "error" not in err and "stopped by SIGINT" in err, err
     assert len(out) > 20  # header line + ~45 instants
     s0 = json.loads((tmp_path / "stats.json").read_text())["sensors"]["sensor0"]
     assert s0["used"] > 20

@@ -78,3 +78,20 @@ def test_a_live_mcap_interrupted_is_a_valid_file(tmp_path):
     assert "fused" in text
     frames = int(next(x.split()[-1] for x in text.splitlines() if x.split()[:1] == ["frames"]))
     assert frames > 30
+    # its clock record says what the payloads hold: the fuser's UTC clock, as the log times
+    import orjson
+    from mcap.reader import make_reader
+
+    from kinfuse.score import score_fused
+    from tests.live_procs import SAMPLE
+
+    with open(out, "rb") as f:
+        r = make_reader(f)
+        clock = next(m.metadata for m in r.iter_metadata() if m.name == "kinfuse.clock")
+        msgs = [(m.log_time, orjson.loads(m.data)) for _, _, m in
+                r.iter_messages(topics=["/fused/bodies"])]
+    assert clock["log_time"] == "utc" and clock["payload_time"] == "utc", clock
+    for log_ns, rec in msgs:
+        assert rec["timestamp_usec"] * 1000 == log_ns
+        assert set(rec["device_usec"]) <= {"sensor0", "sensor1"} and rec["device_usec"]
+    assert score_fused(out, SAMPLE)["person_frames"] > 0  # lined up by its device times

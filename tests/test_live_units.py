@@ -151,18 +151,26 @@ def test_motion_refiner_finds_a_sensor_a_100_ms_late_off_the_thread():
 
 
 def test_a_motion_estimate_is_applied_when_two_agree_and_it_moves_a_frame():
-    from kinfuse.fuse.live_motion import to_apply
+    """Where the device clocks say nothing (None: PCs' clocks unrelated), motion moves a
+    sensor only on two confident estimates in a row, more than 1.5 frames from its arrivals."""
+    from kinfuse.fuse.live_motion import ARRIVALS, Mapping, decide
     from kinfuse.fuse.offsets import OffsetEstimate
 
     def est(err, contrast=80.0, pairs=1):
         return OffsetEstimate("b", 0, err, pairs, contrast)
 
     frame = 33_333.0
-    assert to_apply(est(-98_000), est(-101_000), 0.0, frame)
-    assert not to_apply(est(-98_000), None, 0.0, frame)  # one alone is not enough
-    assert not to_apply(est(-98_000), est(-20_000), 0.0, frame)  # the two disagree
-    assert not to_apply(est(-15_000), est(-14_000), 0.0, frame)  # within a frame: arrivals win
-    assert not to_apply(est(-45_000), est(-44_000), 0.0, frame)  # nor within 1.5 frames
-    assert not to_apply(est(-98_000), est(-99_000), -100_000.0, frame)  # already applied
-    assert not to_apply(est(-98_000, contrast=5.0), est(-99_000), 0.0, frame)  # flat cost
-    assert not to_apply(est(None), est(-99_000), 0.0, frame)
+
+    def applied(e, prev, current=ARRIVALS):
+        return decide(e, prev, current, None, frame).mode == "motion"
+
+    assert decide(est(-98_000), est(-101_000), ARRIVALS, None, frame) == Mapping("motion",
+                                                                                 -98_000.0)
+    assert not applied(est(-98_000), None)  # one alone is not enough
+    assert not applied(est(-98_000), est(-20_000))  # the two disagree
+    assert not applied(est(-15_000), est(-14_000))  # within a frame: arrivals win
+    assert not applied(est(-45_000), est(-44_000))  # nor within 1.5 frames
+    kept = Mapping("motion", -100_000.0)
+    assert decide(est(-98_000), est(-99_000), kept, None, frame) == kept  # already applied
+    assert not applied(est(-98_000, contrast=5.0), est(-99_000))  # flat cost
+    assert not applied(est(None), est(-99_000))

@@ -141,3 +141,92 @@ def test_readme_and_help_examples_run(scratch):
     assert len(done) >= 10
     assert all(re.search(r"needs a (Kinect|running publisher|running router)|runs until Ctrl-C",
                          s) for s in skipped)
+
+
+# --- the README's live rig, as pasted -----------------------------------------------------------
+
+LIVE_LOCK = Path("/tmp/kinfuse-readme-live.lock")
+
+
+def _live_block(examples: list[str]) -> tuple[str, list[str]]:
+    """The README's publisher (`kinfuse publish ... --listen ...`, runs until Ctrl-C) and the
+    lines after it that need it."""
+    i = next(i for i, e in enumerate(examples)
+             if e.startswith("kinfuse publish ") and "--listen" in e and "Ctrl-C" in e)
+    after = [e for e in examples[i + 1:i + 4] if "needs a running publisher" in e]
+    return examples[i], after
+
+
+def _port_of(example: str) -> int:
+    return int(re.search(r"tcp/127\.0\.0\.1:(\d+)", example).group(1))
+
+
+def _listening(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _wait(predicate, timeout: float) -> bool:
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.mark.live
+def test_readme_live_examples_run_as_pasted(scratch):
+    """The live rig of the README, as written (its endpoints included, 127.0.0.1 only): the
+    publisher first, the fuser connects to it and stops by --seconds, the live output is scored
+    against the truth, then Ctrl-C ends the publisher with a summary (exit 130, no `error:`).
+    The README's endpoints are fixed ports: a lock serialises concurrent runs of this test and
+    it waits for the port to be free (another program holding it is a failure to report)."""
+    import fcntl
+    import signal
+
+    work, env = scratch
+    publisher, after = _live_block(readme_examples((ROOT / "README.md").read_text()))
+    assert len(after) == 2 and "--connect" in after[0] and "--truth" in after[1], after
+    port = _port_of(publisher)
+    assert port == _port_of(after[0])  # they meet: the fuser connects where the publisher listens
+    made = work / "out" / "extrinsics.json"
+    if not made.exists():  # the README's calibrate example makes it
+        made.write_bytes((ROOT / "sample_data" / "truth" / "extrinsics.json").read_bytes())
+    with open(LIVE_LOCK, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        assert _wait(lambda: not _listening(port), 120), f"port {port} is held by another program"
+        pub = subprocess.Popen(["bash", "-c", f"exec {publisher}"], cwd=work, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert _wait(lambda: _listening(port) or pub.poll() is not None, 60), publisher
+            assert pub.poll() is None, pub.stderr.read()
+            fused = run_example(after[0], work, env)
+            assert fused.returncode == 0, fused.stderr
+            assert "error" not in fused.stderr.lower(), fused.stderr
+            pasted = run_example(after[1], work, env)
+            assert pasted.returncode == 0, pasted.stderr
+            scored = run_example(re.sub(r"\s+#[^'\"]*$", "", after[1]) + " --json", work, env)
+            assert scored.returncode == 0, scored.stderr
+            import json
+
+            score = json.loads(scored.stdout.strip().splitlines()[-1])
+            assert score["kind"] == "score" and score["person_frames"] > 0, score
+            assert score["mpjpe_fused_mm"] == score["mpjpe_fused_mm"]  # a number, not NaN
+        finally:
+            if pub.poll() is None:
+                pub.send_signal(signal.SIGINT)
+            try:
+                out, err = pub.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                pub.kill()
+                out, err = pub.communicate()
+    assert pub.returncode == 130, err
+    assert "error:" not in err and "Traceback" not in err, err
+    assert "stopped by SIGINT" in err and "published rig lab" in err, err
+    assert "nobody subscribed" not in err, err  # the fuser took its frames

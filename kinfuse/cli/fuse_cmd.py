@@ -267,7 +267,7 @@ def _live_table(summary) -> Table:
         table.add_column(name, justify="left" if name == "sensor" else "right",
                          style="bold cyan" if name == "sensor" else None)
     counted = {"received", "used", "late", "missed", "restarts", "vanished", "clock_jumps",
-               "bodies_used", "motion_corrections"}
+               "bodies_used", "motion_corrections", "corrections_undone"}
     for sensor, s in summary.sensors.items():
         dropped = sum(v for k, v in s.items() if isinstance(v, int) and k not in counted
                       and k != "offset_usec")
@@ -282,7 +282,9 @@ def _live_table(summary) -> Table:
         if m.get("offset_usec") is not None:
             applied = m.get("applied_usec") or 0
             by_motion.append(f"{escape(sensor)} {m['offset_usec'] / 1000:+.1f} ms"
-                             + (f" (applied: {applied / 1000:+.1f})" if applied else ""))
+                             + (f" (applied: {applied / 1000:+.1f}"
+                                + (", its device clock" if m.get("mapping") == "device" else "")
+                                + ")" if applied else ""))
     if by_motion:  # off ms is from arrival times; the people's motion has no pipeline bias
         table.caption = "off ms by the people's motion: " + ", ".join(by_motion)
         table.caption_justify = "left"
@@ -324,10 +326,14 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
         console.warn(w)
     if not console.state["quiet"]:
         console.console.print(_live_table(summary))
-    if output != "-" and summary.frames:
+    if output != "-" and summary.written:
         console.info(f"wrote {output}")
     if summary.interrupted or signals.requested():
+        # Ctrl-C is how a live fuse without --seconds ends: a summary, not an error (exit 130
+        # says how it ended); only a file that was written is named
         signum = signals.state.signum
-        console.error(f"interrupted ({signals.name(signum)}) after {summary.frames} instants; "
-                      f"{'stdout' if output == '-' else output} holds them, complete")
+        where = ("on stdout" if output == "-" else f"in {output}, complete" if summary.written
+                 else f"{output} not written: no sensor's header came")
+        console.info(f"stopped by {signals.name(signum)} after {summary.frames} instants "
+                     f"({where})")
         raise typer.Exit(signals.exit_code(signum))

@@ -74,7 +74,7 @@ def register(app: typer.Typer) -> None:
         the network fuses them. Ctrl-C stops (exit 130).
 
         \b
-        Examples (`kinfuse fuse --subscribe lab ...` on any machine of the LAN fuses them):
+        Examples (the first meets `fuse --subscribe a ... -c tcp/127.0.0.1:7448`, the second a `fuse --subscribe lab ...` on the LAN):
           kinfuse publish sample_data/*.jsonl --rig a --speed 0 -l tcp/127.0.0.1:7448
           kinfuse publish sample_data/*.jsonl --rig lab --loop   # runs until Ctrl-C
         """
@@ -87,9 +87,13 @@ def register(app: typer.Typer) -> None:
                                       time_offsets=_parse_offsets(time_offset))
         if not console.state["quiet"]:
             console.console.print(_table(summary))
+        for w in summary.warnings:
+            console.warn(w)
         if summary.interrupted or signals.requested():
+            # the way a --loop ends: a summary, not an error (exit 130 says how it ended)
             signum = signals.state.signum
-            console.error(f"interrupted ({signals.name(signum)})")
+            console.info(f"stopped by {signals.name(signum)} after "
+                         f"{sum(s['frames'] for s in summary.sensors.values())} frames")
             raise typer.Exit(signals.exit_code(signum))
 
     @app.command("router", cls=KinfuseCommand)

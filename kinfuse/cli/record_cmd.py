@@ -357,6 +357,8 @@ def register(app: typer.Typer) -> None:
             console.out.print(_stats_table(summary.sensors, roles, title, final=True))
         for note in summary.notes:
             console.warn(note)
+        if rig is not None and rig.unheard_note():
+            console.warn(rig.unheard_note())
         if summary.truth:
             console.info(f"ground truth: {', '.join(str(v) for v in summary.truth.values())}")
         if summary.interrupted:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -36,7 +36,7 @@ from kinfuse.fuse.live_clock import (
     OffsetEstimator,
     frame_period_usec,
 )
-from kinfuse.fuse.live_motion import MotionRefiner, confident, to_apply
+from kinfuse.fuse.live_motion import ARRIVALS, Mapping, MotionRefiner, confident, decide
 from kinfuse.fuse.pipeline import (
     FuseSummary,
     build_fusion,
@@ -69,6 +69,22 @@ START_HOLD_USEC = 1_000_000
 # on a loaded machine) wait for it, this many per sensor (10 s at 30 Hz, a few MB)
 EARLY_FRAMES = 300
 MAX_SPANS = 1000  # fused spans listed per sensor in --stats (a long run with gaps keeps the first)
+# Every sensor's frames of the last HISTORY_USEC (device time) are kept: when a sensor's
+# mapping changes (the people's motion, live_motion.decide), the fusion is rebuilt from them on
+# the new instants, so that the tracks (ids, smoothing) from then on are those of a file fuse of
+# the same streams, not of the frames placed wrongly so far (30 s at 30 Hz: a few MB)
+HISTORY_USEC = 30_000_000
+# A sensor that missed this many instants in a row has stalled (a tracker dropping one frame
+# misses one; two in a row is a stall, or a PC gone): not waited for until its next frame, so
+# the others do not wait --max-wait-ms on every instant until STALE_USEC says it is gone
+MISSED_IN_A_ROW = 2
+# An instant that every waited sensor has reported is still held for a live sensor that is not
+# waited for (stalled, or just back) until its usual lag after the instant plus this: on a
+# synchronised rig its frames come within a millisecond of the others', and the first frame
+# after a stall would otherwise come late, the instant already written. 10 ms: a publisher on
+# a busy PC is scheduled in slices of a few ms, so two frames taken together may leave that
+# far apart (seen at load 12 on 2 cores with 3 ms: the first frame after a stall came late)
+HOLD_MARGIN_USEC = 10_000
 HEADER_RETRY_USEC = 500_000  # ask a sensor without a header again this often
 _POLL_S = 0.02  # longest wait for a message when no instant is due
 
@@ -105,6 +121,9 @@ class LiveSummary(FuseSummary):
     anchor: str | None = None  # the sensor whose first frames set the instants
     latency: LatencyHistogram = field(default_factory=LatencyHistogram)  # per instant
     wall_s: float = 0.0
+    written: bool = False  # the output exists (opened at the first header; no header, no file)
+    rebuilds: int = 0  # fusions rebuilt after a sensor's mapping changed (LiveFuser._rebuild)
+    rebuild_s: float = 0.0  # the time they took (the fuser's thread waits meanwhile)
 
     def latency_ms(self) -> dict:
         return {"p50": self.latency.percentile_ms(50), "p99": self.latency.percentile_ms(99),
@@ -115,7 +134,9 @@ class LiveSummary(FuseSummary):
         return {"kinfuse": "live_fuse_stats", "rig": self.rig, "instants": self.frames,
                 "people": self.people, "wall_s": round(self.wall_s, 3),
                 "period_usec": self.period_usec, "anchor": self.anchor,
-                "latency_ms": self.latency_ms(), "sensors": self.sensors,
+                "latency_ms": self.latency_ms(), "rebuilds": self.rebuilds,
+                "rebuild_s": round(self.rebuild_s, 3),
+                "sensors": self.sensors,
                 "warnings": self.warnings, "interrupted": self.interrupted}
 
 
@@ -159,10 +180,14 @@ class _Sensor:
         self.spans: list[list[int]] = []
         self.broken = True  # a frame was not fused since the last fused one
         self.period_usec: float | None = None  # device time between frames (from the warm-up)
-        # fuser usec added to the arrival-based mapping: what the people's motion says, applied
-        # where it is more than a frame away (kinfuse.fuse.live_motion); 0 after a restart
-        self.correction = 0.0
+        # how its device time maps to the fuser's clock: by arrivals, or corrected by what the
+        # people's motion says (kinfuse.fuse.live_motion.decide); arrivals after a restart
+        self.mapping: Mapping = ARRIVALS
         self.motion = None  # the last OffsetEstimate from motion, against the anchor
+        self.time_offset_usec = 0  # its header's: device time + this is the rig's master clock
+        self.history: deque = deque()  # [device usec, frame, sent, arrival] of the last frames
+        self.lags: deque = deque(maxlen=30)  # arrival - its instant's time, the last frames
+        self.missed_run = 0  # instants missed in a row (MISSED_IN_A_ROW)
 
     def restart(self, publisher: str | None) -> None:
         """A new publisher or a new device clock: learn the offset again."""
@@ -174,8 +199,11 @@ class _Sensor:
         self.live = False
         self.last_device = self.last_k = None
         self.broken = True
-        self.correction = 0.0
+        self.mapping = ARRIVALS
         self.motion = None
+        self.history.clear()
+        self.lags.clear()
+        self.missed_run = 0
 
     def bad(self, kind: str, message: str) -> None:
         self.counts[kind] += 1
@@ -228,6 +256,7 @@ class LiveFuser:
         self.grid_clock: OffsetEstimator | None = None  # the anchor's, while it keeps its clock
         self.pending: dict[int, _Instant] = {}
         self.emitted_k: int | None = None
+        self.first_k: int | None = None  # the first instant written
         self.speed0_anchor: float | None = None
         self.summary = LiveSummary(output=str(output), matcher=fusion_options["matcher"], rig=rig)
         self.ids_seen: set[int] = set()
@@ -236,6 +265,7 @@ class LiveFuser:
         self.started = False  # the start-up hold is over (START_HOLD_USEC)
         self.grid_made: int | None = None  # when the first sensor was admitted (fuser usec)
         self.motion: MotionRefiner | None = None  # made with the fusion (joint set known)
+        self._holding = False  # the next instant waits only for a HOLD_MARGIN_USEC (_held)
         self._entities = []
         self._fused_pub = None
         self._fused_header = None
@@ -309,6 +339,8 @@ class LiveFuser:
                   default=now + int(_POLL_S * 1e6))
         if self.pending and (self._start_held(now) or self.speed0_anchor is not None):
             due = now + int(_POLL_S * 1e6)
+        if self.pending and self._holding:  # held for a sensor just back: a short HOLD_MARGIN
+            due = min(due, now + HOLD_MARGIN_USEC // 3)
         timeout = min(max((due - now) / 1e6, 0.0), _POLL_S)
         try:
             event = self.queue.get(timeout=timeout) if timeout > 0 else self.queue.get_nowait()
@@ -404,7 +436,8 @@ class LiveFuser:
             self.writer = open_writer(
                 self.output, js, self.sensors, self.extrinsics,
                 {k: v for k, v in header.items() if k != "clock"},
-                clock=WallClock(0, 0, "fuse --subscribe (timestamps: the fuser's UTC clock)"))
+                clock=WallClock(0, 0, "fuse --subscribe (timestamps: the fuser's UTC clock)",
+                                payload_time="utc"))
         else:
             self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header)
         if self.sink is not None and self.sink_js is not js:  # the rig's joint set differs
@@ -437,13 +470,21 @@ class LiveFuser:
                   f"{', '.join(self.sensors)}): its frames are dropped")
             return
         pub, sent = wire.parse_attachment(att)
-        if pub != s.publisher:
+        if pub is None:
+            # the attachment is optional (docs/live.md): a frame that names no publisher is
+            # the sensor's, from whoever publishes it (its token, or its first frames)
+            pub = s.publisher
+        elif pub != s.publisher:
             if s.publisher is not None and s.alive():
                 s.bad("other_publisher", f"sensor {s.name}: frames from a second publisher "
-                      f"({pub}) while {s.publisher} publishes it: dropped")
+                      f"({pub}, by their attachment) while {s.publisher} publishes it: dropped")
                 return
             s.restart(pub)
-        entry = s.headers.get(pub) or (s.headers.get(None) if pub is None else None)
+        entry = s.headers.get(pub)
+        if entry is None:  # a header without "publisher" (optional too) is anyone's; frames
+            # naming nobody (no attachment, no token) take the sensor's one header
+            entry = s.headers.get(None) or (next(iter(s.headers.values()))
+                                            if pub is None and len(s.headers) == 1 else None)
         if entry is None:
             if len(s.early) < EARLY_FRAMES:
                 s.early.append((payload, att, arrival))
@@ -484,6 +525,8 @@ class LiveFuser:
             return
         if s.clock is None:
             s.clock = self._clock_for(header, d, arrival)
+            offset = header.get("time_offset_usec", 0)
+            s.time_offset_usec = offset if type(offset) is int and abs(offset) < 10**16 else 0
         s.clock.add(d, arrival)
         s.last_arrival = arrival
         s.last_device = d
@@ -505,7 +548,12 @@ class LiveFuser:
         """A live sensor's frame onto its instant (pending), or counted late / duplicate."""
         if s.clock is self.grid_clock:
             self.grid.follow(s.clock.value)
-        k = self.grid.nearest(s.clock.device_to_rig(d) + s.correction)
+        k = self.grid.nearest(self._rig_usec(s, d))
+        s.history.append([d, frame, sent, arrival])
+        while d - s.history[0][0] > HISTORY_USEC:
+            s.history.popleft()
+        s.lags.append(arrival - self.grid.snap_usec(k))
+        s.missed_run = 0
         if self.emitted_k is not None and k <= self.emitted_k:
             s.counts["warmup" if warm else "late"] += 1
             s.broken = True
@@ -540,9 +588,19 @@ class LiveFuser:
             if s is None or s.clock is None or s.name == self.summary.anchor:
                 continue
             previous, s.motion = s.motion, est
-            if to_apply(est, previous, s.correction, self.grid.period_usec):
-                s.correction = float(est.error_usec)
-                s.counts["motion_corrections"] += 1
+            new = decide(est, previous, s.mapping, self._device_gap(s), self.grid.period_usec)
+            if new.mode != s.mapping.mode or new.mode == "motion" and new != s.mapping:
+                before = s.mapping
+                s.mapping = new
+                s.counts["motion_corrections" if new.mode != "arrivals"
+                         else "corrections_undone"] += 1
+                moved = self._moved(s, before)
+                _log.info("sensor %s: mapped by %s (%+.1f ms on its arrivals; motion says "
+                          "%+.1f)%s", s.name, "its device clock" if new.mode == "device" else
+                          new.mode, self._applied(s) / 1000, est.error_usec / 1000,
+                          ": fusion rebuilt on its new instants" if moved else "")
+                if moved:
+                    self._rebuild()
         if not m.due(now):
             return
         anchor = self.by_name.get(self.summary.anchor)
@@ -551,6 +609,90 @@ class LiveFuser:
                    and s.clock.value is not None and s.clock.fixed_usec is None}
         if anchor is not None and anchor.index in mapping:
             m.start(now, mapping, anchor.index, self.grid.period_usec)
+
+    def _rig_usec(self, s: _Sensor, d: int) -> float:
+        """Device time d of sensor s on the fuser's clock, by its mapping."""
+        if s.mapping.mode == "device":
+            gap = self._device_gap(s)
+            if gap is not None:
+                return s.clock.device_to_rig(d) + gap
+        return s.clock.device_to_rig(d) + (s.mapping.correction_usec
+                                           if s.mapping.mode == "motion" else 0.0)
+
+    def _device_gap(self, s: _Sensor) -> float | None:
+        """What the headers' device clocks add to s's arrival mapping: its device time plus its
+        header's time_offset_usec taken as the anchor's (as a file fuse takes them), through
+        the anchor's arrival offset. None when it cannot be said (no anchor clock, a replay at
+        another speed, speed 0)."""
+        anchor = self.by_name.get(self.summary.anchor)
+        a, c = (anchor.clock if anchor is not None else None), s.clock
+        if (a is None or c is None or a is not self.grid_clock or a.value is None
+                or c.value is None or a.speed != c.speed or not c.speed):
+            return None
+        return (a.value - c.value) + (s.time_offset_usec - anchor.time_offset_usec) / c.speed
+
+    def _applied(self, s: _Sensor) -> float:
+        """The fuser usec that s's mapping adds to its arrivals (0 by arrivals)."""
+        if s.mapping.mode == "arrivals" or s.clock is None or s.last_device is None:
+            return 0.0
+        return self._rig_usec(s, s.last_device) - s.clock.device_to_rig(s.last_device)
+
+    def _moved(self, s: _Sensor, before: Mapping) -> bool:
+        """Whether s's kept frames land on other instants than under mapping `before`."""
+        now = s.mapping
+        for entry in s.history:
+            s.mapping = before
+            k0 = self.grid.nearest(self._rig_usec(s, entry[0]))
+            s.mapping = now
+            if self.grid.nearest(self._rig_usec(s, entry[0])) != k0:
+                return True
+        return False
+
+    def _rebuild(self) -> None:
+        """A sensor's mapping changed: a new fusion (matcher, tracks, ids) fed every kept frame
+        on its instant under the mappings now, the instants already written fused again (not
+        written), the others pending again: from here on the output is what a file fuse of the
+        same streams gives (the kept window permitting; ids may change once, here)."""
+        started = time.perf_counter()
+        o = self.options
+        self.fusion = build_fusion(self.extrinsics, self.sensors, self.js, o["matcher"],
+                                   o["isolated"], o["weights"], o["area"], o["min_distance_mm"],
+                                   o["max_range_mm"], paper_exact=o["paper_exact"])
+        by_k: dict[int, dict[int, tuple]] = {}
+        first: dict[int, int] = {}
+        for s in self.by_name.values():
+            if s.index is None or not s.live or s.clock is None:
+                continue
+            s.last_k = None
+            for d, frame, sent, arrival in s.history:
+                k = self.grid.nearest(self._rig_usec(s, d))
+                slot = by_k.setdefault(k, {})
+                if s.index not in slot:  # two frames on one instant: the first
+                    slot[s.index] = (frame, sent, s)
+                    first[k] = min(first.get(k, arrival), arrival)
+                s.last_k = k if s.last_k is None else max(s.last_k, k)
+        if by_k and self.first_k is not None and min(by_k) > self.first_k and self.ids_seen:
+            # the kept frames start after the run did: a file fuse of them is not the run's,
+            # and its ids would reuse ones already written for other people: new ids go on
+            # from the highest written
+            for name in ("next_id", "next_label"):
+                if hasattr(self.fusion.matcher, name):
+                    setattr(self.fusion.matcher, name, max(self.ids_seen) + 1)
+        scratch = FuseSummary(output="", matcher=o["matcher"])
+        used = np.zeros(len(self.sensors), np.int64)
+        self.pending = {}
+        for k in sorted(by_k):
+            if self.emitted_k is not None and k <= self.emitted_k:
+                slot = by_k[k]
+                frames = [(i, slot[i][0]) for i in sorted(slot) if slot[i][0].n_bodies]
+                obs, frames = observe(frames, self.fusion.poses, self.fusion.filt,
+                                      self.js.n_joints)
+                fuse_observed(self.grid.time(k), obs, frames, self.fusion, scratch, set(), used)
+            else:
+                inst = self.pending[k] = _Instant(first[k])
+                inst.frames = dict(by_k[k])
+        self.summary.rebuilds += 1
+        self.summary.rebuild_s += time.perf_counter() - started
 
     def _clock_for(self, header: dict, d: int, arrival: int) -> OffsetEstimator:
         speed = header.get("speed", 1.0)
@@ -587,7 +729,15 @@ class LiveFuser:
 
     def _waited(self, s: _Sensor, now: int) -> bool:
         return (s.live and s.alive() and s.last_arrival is not None
-                and now - s.last_arrival <= STALE_USEC)
+                and now - s.last_arrival <= STALE_USEC and s.missed_run < MISSED_IN_A_ROW)
+
+    def _held(self, s: _Sensor, k: int, now: int) -> bool:
+        """Whether instant k still waits for live sensor s that is not waited for (stalled or
+        just back): until its usual lag after the instant, plus HOLD_MARGIN_USEC."""
+        if not (s.live and s.alive() and s.lags and s.index is not None):
+            return False
+        lag = float(np.median(s.lags))
+        return now < self.grid.snap_usec(k) + lag + HOLD_MARGIN_USEC
 
     def _start_held(self, now: int) -> bool:
         """Whether the first instant still waits for a sensor that is warming up."""
@@ -610,12 +760,19 @@ class LiveFuser:
             inst = self.pending[k]
             waited = [s for s in self.by_name.values() if self._waited(s, now)]
             complete = all(s.index in inst.frames or (s.last_k is not None and s.last_k > k)
-                           for s in waited)
+                           for s in waited) and not any(
+                s.index not in inst.frames and (s.last_k is None or s.last_k <= k)
+                and self._held(s, k, now)
+                for s in self.by_name.values() if s not in waited)
             # a replay as fast as possible (speed 0) has no real time to keep up with: its
             # instants wait for every sensor still sending (STALE_USEC), not max_wait
             if not complete and (self.speed0_anchor is not None
                                  or now < inst.first_arrival + self.max_wait_usec):
+                self._holding = bool(waited) and all(
+                    s.index in inst.frames or (s.last_k is not None and s.last_k > k)
+                    for s in waited)
                 return
+            self._holding = False
             del self.pending[k]
             self._emit(k, inst, waited)
 
@@ -630,6 +787,9 @@ class LiveFuser:
         obs, frames = observe(frames, self.fusion.poses, self.fusion.filt, self.js.n_joints)
         frame, _ = fuse_observed(t, obs, frames, self.fusion, self.summary, self.ids_seen,
                                  self.used)
+        # what maps the instant back to device time (docs/live.md): each sensor's own timestamp
+        frame.device_usec = {self.sensors[i]: int(inst.frames[i][0].timestamp_usec)
+                             for i in order}
         self.writer.write(frame)
         self.writer.flush()  # the frame out at once (MCAP: its own chunk)
         line = None
@@ -640,6 +800,8 @@ class LiveFuser:
             self.sink.send(frame)
         written = _now_usec()
         self.emitted_k = k
+        if self.first_k is None:
+            self.first_k = k
         if self.first_emit_wall is None:
             self.first_emit_wall = time.monotonic()
         self.summary.latency.add(written - max(inst.frames[i][1] for i in order))
@@ -651,6 +813,7 @@ class LiveFuser:
         for s in waited:
             if s.index not in inst.frames:
                 s.counts["missed"] += 1
+                s.missed_run += 1
                 s.broken = True
         if self.progress is not None and self.summary.frames % 30 == 0:
             n = frame.n_people
@@ -661,6 +824,7 @@ class LiveFuser:
         summary.people = len(self.ids_seen)
         if self.writer is not None:
             self.writer.commit()
+            summary.written = True
         for name, s in sorted(self.by_name.items()):
             c = s.counts
             if s.early:  # their header never came
@@ -682,14 +846,15 @@ class LiveFuser:
                     info["motion"] = {
                         "offset_usec": None if est.error_usec is None else
                         int(round(info["offset_usec"] + est.error_usec * speed)),
-                        "applied_usec": int(round(s.correction * speed)),
+                        "applied_usec": int(round(self._applied(s) * speed)),
+                        "mapping": s.mapping.mode,
                         "pairs": est.pairs, "contrast_mm": round(est.contrast_mm, 1),
                         "confident": confident(est), "reason": est.reason,
                         "estimates": self.motion.runs if self.motion is not None else 0}
-                if -s.correction > self.max_wait_usec:  # its frames belong to earlier instants
+                if -self._applied(s) > self.max_wait_usec:  # frames of earlier instants
                     summary.warnings.append(
                         f"sensor {name}: by the people's motion its frames come "
-                        f"{-s.correction / 1000:.0f} ms after the anchor's, more than "
+                        f"{-self._applied(s) / 1000:.0f} ms after the anchor's, more than "
                         f"--max-wait-ms {self.max_wait_usec / 1000:g}: {c['late']} came late; "
                         "raise --max-wait-ms to fuse them on time")
             summary.sensors[name] = info

@@ -88,6 +88,10 @@ class InstantGrid:
     def time(self, k: int) -> int:
         return int(round(self.origin_usec + k * self.step_usec))
 
+    def snap_usec(self, k: int) -> float:
+        """Where instant k lies now on the fuser's clock."""
+        return self.snap_origin_usec + k * self.period_usec
+
     def nearest(self, rig_usec: float) -> int:
         return int(np.floor((rig_usec - self.snap_origin_usec) / self.period_usec + 0.5))
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from dataclasses import dataclass
 
 from kinfuse.fuse.offsets import (
     CONFIDENT_CONTRAST_MM,
@@ -123,9 +124,55 @@ def confident(est: OffsetEstimate | None) -> bool:
             and est.contrast_mm >= CONFIDENT_CONTRAST_MM and est.pairs >= 1)
 
 
-def to_apply(est: OffsetEstimate, previous: OffsetEstimate | None, applied_usec: float,
-             period_usec: float) -> bool:
-    """Whether est (after `previous`) should replace the correction applied so far."""
-    return (confident(est) and confident(previous)
-            and abs(est.error_usec - previous.error_usec) <= period_usec
-            and abs(est.error_usec - applied_usec) > APPLY_FRAMES * period_usec)
+# The arrivals and the headers' device clocks agreeing this closely are two independent sources
+# saying the same: a LAN delivers in well under a millisecond, and a pipeline lag that happened
+# to equal the device clocks' offset to a millisecond would be a coincidence
+AGREE_USEC = 1_000
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """How a sensor's device time goes to the fuser's clock: "arrivals" (the lower envelope,
+    live_clock), "device" (the headers' device clocks: its time plus its header's
+    time_offset_usec is the anchor's, as a file fuse takes it) or "motion" (the arrivals plus
+    `correction_usec`, what the people's motion says)."""
+
+    mode: str = "arrivals"
+    correction_usec: float = 0.0
+
+
+ARRIVALS = Mapping()
+
+
+def decide(est: OffsetEstimate, previous: OffsetEstimate | None, current: Mapping,
+           device_gap_usec: float | None, period_usec: float) -> Mapping:
+    """The mapping after estimate `est` (the one before: `previous`). device_gap_usec: what
+    the headers' device clocks add to the arrival mapping (None when unknown, e.g. the anchor
+    itself restarted). The motion's error is a frame or so (see the module doc), so:
+    - arrivals and device clocks agreeing within AGREE_USEC: the arrivals, whatever the motion;
+    - motion that confirms the device clocks within a frame: the device clocks, exactly (an
+      externally given value; one estimate suffices: noise landing within a frame of it by
+      chance is unlikely, and the mapping it gives is the file fuse's);
+    - arrivals and motion agreeing within a frame: the arrivals (the sensor keeps its instants);
+    - two confident estimates in a row agreeing within a frame, more than APPLY_FRAMES from
+      the arrivals and from the correction applied: that correction (a pipeline lag);
+    - a correction that the latest estimate contradicts (more than a frame away) goes: a
+      sensor is never kept against both its arrivals and its own latest estimate.
+    An estimate that is not confident changes nothing."""
+    if not confident(est):
+        return current
+    err = float(est.error_usec)
+    if device_gap_usec is not None and abs(device_gap_usec) <= AGREE_USEC:
+        return ARRIVALS
+    if device_gap_usec is not None and abs(err - device_gap_usec) <= period_usec:
+        return Mapping("device", device_gap_usec)
+    if abs(err) <= period_usec:
+        return ARRIVALS
+    if (confident(previous) and abs(err - previous.error_usec) <= period_usec
+            and abs(err) > APPLY_FRAMES * period_usec
+            and (current.mode != "motion"
+                 or abs(err - current.correction_usec) > APPLY_FRAMES * period_usec)):
+        return Mapping("motion", err)
+    if current.mode != "arrivals" and abs(current.correction_usec - err) > period_usec:
+        return ARRIVALS
+    return current

@@ -56,6 +56,10 @@ class WallClock:
     utc_ns: int
     device_usec: int
     source: str  # the file it comes from
+    # what timestamp_usec in the payloads is: "device" (a file fuse: the reference sensor's
+    # device time) or "utc" (a live fuse: the fuser's wall clock, UTC microseconds; device_usec
+    # per frame then names each sensor's device timestamp)
+    payload_time: str = "device"
 
     def log_ns(self, t_usec: int) -> int:
         return self.utc_ns + (int(t_usec) - self.device_usec) * 1000
@@ -140,6 +144,10 @@ class FusedFrame:
     sources: list[list[tuple[str, int, bool]]]  # per person: (sensor, body_id, relabelled)
     isolated: np.ndarray  # (P,) bool
     relabelled: np.ndarray  # (P,) bool
+    # a live output's instants are on the fuser's clock: per sensor fused into the instant,
+    # the device timestamp of its frame (what maps the instant back to device time); None in
+    # a file fuse, whose timestamp_usec is device time already
+    device_usec: dict[str, int] | None = None
 
     @property
     def n_people(self) -> int:
@@ -169,7 +177,7 @@ def frame_record(frame: FusedFrame) -> dict:
     conf = frame.confidence  # orjson writes integer arrays of any width alike
     if conf.dtype.kind not in "iu" or not conf.flags.c_contiguous:
         conf = conf.astype(np.int64)
-    return {"timestamp_usec": int(frame.timestamp_usec), "bodies": [
+    rec = {"timestamp_usec": int(frame.timestamp_usec), "bodies": [
         {"id": pid, "joint_positions": p, "joint_orientations": q, "joint_confidences": c,
          "sources": [{"sensor": s, "body_id": b, "relabelled": True} if r
                      else {"sensor": s, "body_id": b} for s, b, r in sources],
@@ -177,6 +185,9 @@ def frame_record(frame: FusedFrame) -> dict:
         for pid, p, q, c, sources, isolated, relabelled in zip(
             frame.ids.tolist(), pos, quat, conf, frame.sources, frame.isolated.tolist(),
             frame.relabelled.tolist(), strict=True)]}
+    if frame.device_usec is not None:
+        rec["device_usec"] = frame.device_usec
+    return rec
 
 
 def frame_line(frame: FusedFrame) -> bytes:
@@ -260,9 +271,15 @@ def _frame_from_record(rec, J: int, path: str, where: str) -> FusedFrame:
         sources.append(person)
         isolated.append(b.get("isolated", False) is True)
         relabelled.append(b.get("relabelled", False) is True)
+    device = None
+    if "device_usec" in rec:  # live outputs only (older files and file fuses have none)
+        raw = as_dict(rec["device_usec"], path, where, "device_usec")
+        device = {}
+        for sensor, d in raw.items():
+            device[sensor] = as_timestamp(d, path, where, f"device_usec of {sensor}")
     return FusedFrame(ts, np.array(ids, np.int64), np.array(pos).reshape(P, J, 3),
                       np.array(quat).reshape(P, J, 4), np.array(conf, np.uint8).reshape(P, J),
-                      sources, np.array(isolated, bool), np.array(relabelled, bool))
+                      sources, np.array(isolated, bool), np.array(relabelled, bool), device)
 
 
 def _check_header(path: str, header, where: str) -> FusedInfo:
@@ -422,7 +439,8 @@ _SOURCE = _obj({"sensor": _STR, "body_id": _INT, "relabelled": _BOOL}, required=
 FUSED_FRAME_SCHEMA = _obj({"timestamp_usec": _INT, "bodies": _arr(_obj({
     "id": _INT, "joint_positions": _arr(_arr(_NUM)), "joint_orientations": _arr(_arr(_NUM)),
     "joint_confidences": _arr(_INT), "sources": _arr(_SOURCE), "isolated": _BOOL,
-    "relabelled": _BOOL}))}, "kinfuse.FusedFrame")
+    "relabelled": _BOOL})), "device_usec": {"type": "object", "additionalProperties": _INT}},
+    "kinfuse.FusedFrame", required=["timestamp_usec", "bodies"])
 WORLD_BODIES_SCHEMA = _obj({"timestamp_usec": _INT, "frame_id": _INT, "bodies": _arr(_obj({
     "body_id": _INT, "joint_positions": _arr(_arr(_NUM)), "joint_orientations": _arr(_arr(_NUM)),
     "joint_confidences": _arr(_INT)}))}, "kinfuse.BodyFrame")
@@ -437,6 +455,11 @@ def _clock_metadata(clock: WallClock | None) -> dict[str, str]:
                         "sensors' device time (since the device started), not a date"}
     from datetime import datetime, timezone
 
+    if clock.payload_time == "utc":
+        return {"log_time": "utc", "payload_time": "utc", "source": clock.source,
+                "note": "log time = timestamp_usec in /fused/bodies: the fuser's wall clock "
+                        "(UTC microseconds) at each instant; device_usec in each frame holds "
+                        "the device timestamp of every sensor's frame fused into it"}
     utc = datetime.fromtimestamp(clock.utc_ns / 1e9, tz=timezone.utc)
     return {"log_time": "utc", "payload_time": "device", "source": clock.source,
             "utc_at_device_time": utc.isoformat(timespec="microseconds").replace("+00:00", "Z"),

@@ -59,6 +59,15 @@ class RigPublisher:
                 time.sleep(min(wait, 1.0))  # a frame far ahead (a clock jump) waits 1 s at most
         pub.publish(frame)
 
+    def unheard_note(self) -> str | None:
+        """A warning when frames were published and no subscriber ever took one."""
+        published = sum(p.frames_published for p in self.publishers.values())
+        if not published or any(p.frames_heard for p in self.publishers.values()):
+            return None
+        return (f"nobody subscribed to rig {self.rig!r} "
+                f"({keys.rig_pattern(self.rig, 'bodies')}): the {published} frames published "
+                "reached no one")
+
     def close(self) -> None:
         self._stack.close()
 
@@ -120,9 +129,12 @@ def stream_rig(backend: Backend, rig: str, seconds: float | None = None, listen=
             if monitor is not None and now - last >= monitor_interval_s:
                 last = now
                 monitor(stats)
+    notes = list(getattr(backend, "notes", []))
+    if publish.unheard_note():
+        notes.append(publish.unheard_note())
     return SessionSummary(session_dir=None, interrupted=interrupted,
                           sensors={sid: {**st.as_dict(), "mkv": None, "bodies": None,
                                          "wired_sync_mode": s.wired_sync_mode,
                                          "subordinate_delay_usec": s.subordinate_delay_usec}
                                    for s in sensors for sid, st in [(s.id, stats[s.id])]},
-                          notes=list(getattr(backend, "notes", [])))
+                          notes=notes)

@@ -30,7 +30,9 @@ class SensorPublisher:
                                                 utc_now())
         self._header_key = keys.header_key(self.rig, self.sensor)
         self.frames_published = 0
+        self.frames_heard = 0  # of them, put while a subscriber of the frames was known
         self._entities = []
+        self._listened = False
         try:
             self._queryable = session.declare_queryable(self._header_key, self._answer)
             self._entities.append(self._queryable)
@@ -75,6 +77,11 @@ class SensorPublisher:
         self._bodies.put(line, attachment=wire.attachment(self.publisher_id,
                                                           time.time_ns() // 1000))
         self.frames_published += 1
+        # asked of Zenoh until the first subscriber shows (then every 30th frame): whether the
+        # frames reach anyone, for the summary's "nobody subscribed" warning
+        if not self.frames_heard or self.frames_published % 30 == 0:
+            self._listened = self.heard()
+        self.frames_heard += self._listened
 
     def close(self) -> None:
         for entity in reversed(self._entities):

@@ -42,6 +42,7 @@ class PublishSummary:
     first_device_usec: int | None = None
     wall_s: float = 0.0
     interrupted: bool = False
+    warnings: list[str] = field(default_factory=list)
 
 
 def _entries(paths) -> list[tuple[str, str | None]]:
@@ -113,7 +114,8 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
         session = stack.enter_context(open_session(listen, connect))
         pubs = [stack.enter_context(SensorPublisher(session, rig, _header(s, speed))) for s in streams]
         for name in names:
-            summary.sensors[name] = {"frames": 0, "first_usec": None, "last_usec": None}
+            summary.sensors[name] = {"frames": 0, "first_usec": None, "last_usec": None,
+                                     "heard": 0}
         if on_ready is not None:
             on_ready(pubs)
         if speed == 0 and _wait_for_subscribers(pubs, stop):
@@ -131,6 +133,15 @@ def publish_streams(paths, rig: str, speed: float = 1.0, loop: bool = False, lis
                 break
             shift = span  # the next pass starts one period after this one's last frame
         summary.wall_s = time.monotonic() - t_start
+        for name, p in zip(names, pubs, strict=True):
+            summary.sensors[name]["heard"] = p.frames_heard
+        if not any(p.frames_heard for p in pubs) and any(p.frames_published for p in pubs):
+            how = (f"a fuser must --connect to {', '.join(listen)}" if listen else
+                   f"is a fuser or router listening at {', '.join(connect)}?" if connect else
+                   "without endpoints, a fuser on this LAN finds it by multicast: is one running?")
+            summary.warnings.append(
+                f"nobody subscribed to rig {rig!r} ({keys.rig_pattern(rig, 'bodies')}): the "
+                f"{sum(p.frames_published for p in pubs)} frames published reached no one ({how})")
     return summary
 
 
