@@ -112,9 +112,18 @@ def _global(
 
 
 def _register():
-    from kinfuse.cli import batch_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, record_cmd
+    from kinfuse.cli import (
+        batch_cmd,
+        calibrate_cmd,
+        export_cmd,
+        fuse_cmd,
+        inspect_cmd,
+        publish_cmd,
+        record_cmd,
+    )
 
-    for module in (record_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, batch_cmd):
+    for module in (record_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, batch_cmd,
+                   export_cmd):
         module.register(app)
 
 
