@@ -17,6 +17,7 @@ from kinfuse.errors import UsageError
 PIPELINE_PANEL = "Pipeline"
 LIVE_PANEL = "Live rig (--subscribe)"
 FILTER_PANEL = "Filters"
+BRIDGE_PANEL = "Bridges (OSC, LSL; docs/bridges.md)"
 
 
 def _parse_offsets(items: list[str]) -> dict[str, int | str]:
@@ -184,6 +185,21 @@ def register(app: typer.Typer) -> None:
                                    "FILE as JSON.", rich_help_panel=LIVE_PANEL),
         listen: list[str] = listen_option(),
         connect: list[str] = connect_option(),
+        osc: str = typer.Option(None, "--osc", metavar="HOST:PORT", help="Also send every "
+                                "fused frame as an OSC bundle over UDP (TouchDesigner, Max, "
+                                "Unity, Unreal).", rich_help_panel=BRIDGE_PANEL),
+        osc_units: str = typer.Option(None, "--osc-units", metavar="UNIT", help="mm (default) "
+                                      "or m.", rich_help_panel=BRIDGE_PANEL),
+        lsl: str = typer.Option(None, "--lsl", metavar="NAME", help="Also stream the fused "
+                                "people on the lab streaming layer (a Mocap stream NAME and "
+                                "markers NAME-events, for LabRecorder).",
+                                rich_help_panel=BRIDGE_PANEL),
+        lsl_slots: int = typer.Option(None, "--lsl-slots", metavar="N", help="People the LSL "
+                                      "stream has room for (default 4).",
+                                      rich_help_panel=BRIDGE_PANEL),
+        speed: float = typer.Option(None, "--speed", metavar="X", help="Files with a bridge: "
+                                    "send frames at their timestamps, X times as fast (default "
+                                    "1; 0: as fast as possible).", rich_help_panel=BRIDGE_PANEL),
     ):
         """Match and merge the skeletons of every sensor into one list of people per instant.
 
@@ -199,6 +215,7 @@ def register(app: typer.Typer) -> None:
         """
         from kinfuse.cli import signals
 
+        bridge_options = _bridge_options(osc, osc_units, lsl, lsl_slots, speed, extrinsics)
         if subscribe is not None:
             return _fuse_live(subscribe, streams, extrinsics, output, matcher, paper_exact, area,
                               min_distance, max_range, isolated, weights, seconds, max_wait_ms,
@@ -207,7 +224,9 @@ def register(app: typer.Typer) -> None:
                                      "--time-offset": time_offset or None,
                                      "--follow": follow or None,
                                      "--lookahead": lookahead,
-                                     "--with-inputs": with_inputs or None})
+                                     "--with-inputs": with_inputs or None,
+                                     "--speed": speed},
+                              bridge_options=bridge_options)
         for flag, value in (("--seconds", seconds), ("--publish-fused", publish_fused or None),
                             ("--stats", stats), ("--foxglove", foxglove),
                             ("--listen", listen or None), ("--connect", connect or None)):
@@ -220,6 +239,7 @@ def register(app: typer.Typer) -> None:
         if with_inputs and not output.lower().endswith(".mcap"):
             raise UsageError("--with-inputs needs an .mcap output")
         with console.progress("fusing", unit="bytes") as update, signals.cooperative() as stop:
+            bridges = _open_bridges(bridge_options, rate=rate, stop=stop, live=False)
             summary = fuse_streams(
                 [str(s) for s in streams], extrinsics, output,
                 matcher=matcher or ("paper" if paper_exact else "tracked"), rate_hz=rate,
@@ -228,11 +248,13 @@ def register(app: typer.Typer) -> None:
                 follow_timeout_s=follow_timeout,
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
                 reference=reference, max_gap_ms=max_gap, max_jump_s=max_jump, stop=stop,
-                paper_exact=paper_exact, lookahead_s=lookahead)
+                paper_exact=paper_exact, lookahead_s=lookahead,
+                sink_factory=None if bridges is None else bridges.open)
         for w in summary.warnings:
             console.warn(w)
         if not console.state["quiet"]:
             console.console.print(_summary_table(summary))
+        _report_bridges(bridges)
         if output != "-":
             console.info(f"wrote {output}")
             if output.lower().endswith(".mcap"):
@@ -291,9 +313,51 @@ def _live_table(summary) -> Table:
     return table
 
 
+def _bridge_options(osc, osc_units, lsl, lsl_slots, speed, extrinsics) -> dict | None:
+    """The bridge options checked against each other (UsageError); None without a bridge."""
+    if osc is None and lsl is None:
+        for flag, value in (("--speed", speed), ("--osc-units", osc_units),
+                            ("--lsl-slots", lsl_slots)):
+            if value is not None:
+                raise UsageError(f"{flag} is for the bridges: give --osc HOST:PORT or --lsl NAME")
+        return None
+    if osc_units is not None and osc is None:
+        raise UsageError("--osc-units is for --osc")
+    if lsl_slots is not None and lsl is None:
+        raise UsageError("--lsl-slots is for --lsl")
+    return {"osc": osc, "osc_units": osc_units or "mm", "lsl": lsl, "lsl_slots": lsl_slots or 4,
+            "speed": speed, "extrinsics": extrinsics}
+
+
+def _open_bridges(options: dict | None, rate, stop, live: bool):
+    """The Bridges (kinfuse.bridges.sinks) for these options, checked at once; None without."""
+    if options is None:
+        return None
+    from kinfuse.bridges.sinks import Bridges
+
+    up = None
+    if options["osc"] is not None:  # the facing direction needs the world's up, when it has one
+        from kinfuse.fuse.up import up_from_world
+        from kinfuse.io.extrinsics import read_extrinsics
+
+        up = up_from_world(read_extrinsics(options["extrinsics"]).world)
+    speed = options["speed"]
+    return Bridges(osc=options["osc"], osc_units=options["osc_units"], lsl=options["lsl"],
+                   lsl_slots=options["lsl_slots"], rate_hz=rate, up=up,
+                   speed=None if live else (1.0 if speed is None else speed),
+                   wall_clock=live, stop=stop, warn=console.warn)
+
+
+def _report_bridges(bridges) -> None:
+    if bridges is None:
+        return
+    for line in bridges.report():
+        console.info(line)
+
+
 def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min_distance,
                max_range, isolated, weights, seconds, max_wait_ms, publish_fused, listen,
-               connect, stats, foxglove, given):
+               connect, stats, foxglove, given, bridge_options=None):
     from kinfuse.cli import signals
     from kinfuse.fuse.live import fuse_live
 
@@ -302,17 +366,30 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
     for flag, value in given.items():
         if value is not None:
             raise UsageError(f"{flag} is for body stream files, not a live rig (--subscribe)")
-    sink_factory = None
+    factories = []
     if foxglove is not None:
         from kinfuse.live.foxglove_live import FoxgloveLive, parse_address
 
         host, port = parse_address(foxglove)
 
-        def sink_factory(sensor_to_world, joint_set):
+        def foxglove_factory(sensor_to_world, joint_set):
             server = FoxgloveLive(host, port, sensor_to_world, joint_set)
             console.info(f"Foxglove: open connection {server.url} (3D panel: /fused/scene)")
             return server
+
+        factories.append(foxglove_factory)
     with console.progress("fusing live") as update, signals.cooperative() as stop:
+        bridges = _open_bridges(bridge_options, rate=None, stop=stop, live=True)
+        if bridges is not None:
+            factories.append(bridges.open)
+        sink_factory = None
+        if len(factories) == 1:
+            sink_factory = factories[0]
+        elif factories:
+            from kinfuse.io.sink import FanOut
+
+            def sink_factory(sensor_to_world, joint_set):
+                return FanOut([f(sensor_to_world, joint_set) for f in factories])
         summary = fuse_live(rig, extrinsics, output,
                             matcher=matcher or ("paper" if paper_exact else "tracked"),
                             listen=listen, connect=connect, max_wait_ms=max_wait_ms,
@@ -326,6 +403,7 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
         console.warn(w)
     if not console.state["quiet"]:
         console.console.print(_live_table(summary))
+    _report_bridges(bridges)
     if output != "-" and summary.written:
         console.info(f"wrote {output}")
     if summary.interrupted or signals.requested():

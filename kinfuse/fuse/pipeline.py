@@ -34,6 +34,7 @@ from kinfuse.fuse.writebehind import FusedWriterBehind
 from kinfuse.io import detect_kind, followed_as_jsonl, open_stream, stream_sensors
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
+from kinfuse.io.sink import SinkTee
 from kinfuse.skeleton import BodyFrame
 
 _log = logging.getLogger(__name__)  # -v: offsets chosen, flips repaired
@@ -226,6 +227,7 @@ def fuse_streams(
     paper_exact: bool = False,
     lookahead_s: float | None = None,
     read_ahead: bool | None = None,
+    sink_factory: Callable | None = None,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
@@ -246,7 +248,8 @@ def fuse_streams(
     default LOOKAHEAD_USEC, 0 with follow: frames go out at once). read_ahead: read the streams
     in a second process and write in a third while this one fuses (kinfuse.fuse.reading,
     writebehind; the same output); None: where it pays (two CPUs, files of a few MB, not
-    follow)."""
+    follow). sink_factory(sensor_to_world, joint_set), when given, makes a sink
+    (kinfuse.io.sink: the bridges) that gets every frame written, after the writer."""
     isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
                              min_distance_mm, max_range_mm)
     if lookahead_s is not None and not 0 <= lookahead_s <= MAX_LOOKAHEAD_S:
@@ -324,6 +327,9 @@ def fuse_streams(
         try:
             if parallel:  # formatting and writing in a third process too
                 writer = FusedWriterBehind(writer)
+            if sink_factory is not None:  # made at the first frame, in this process
+                writer = SinkTee(writer, lambda: sink_factory(
+                    {s: extrinsics.sensor_to_world[s] for s in sensors}, js))
             with file_instants(timelines, clock, fusion, opened, parallel, with_inputs,
                                _gather) as instants:
                 _run(instants, fusion, writer, summary, progress, with_inputs, stop, ahead)
