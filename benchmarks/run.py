@@ -47,10 +47,13 @@ QUICK_TOTAL_S = 600  # `make bench`: 10 minutes on a 2-core machine like CI's
 DEFAULT_BUDGET_S = 30
 QUICK_BUDGET_S = {  # CPU seconds per section in the quick run; they sum to under QUICK_TOTAL_S
     "bench_batch": 40,
+    # 8 fuses of sample_data (~1 s CPU each), a paced replay, a BVH export read back (~20 s
+    # CPU at load 12); its 20 s came from bench_fuse (150 -> 130: it measured 113)
+    "bench_bridges": 20,
     # (measured 2026-12-17 at load average 10: calibrate 112, fuse 113, icp 66, sim 28, io 12)
     "bench_calibrate": 120,
     "bench_camera": 5,
-    "bench_fuse": 150,
+    "bench_fuse": 130,
     "bench_icp": 70,
     "bench_io": 30,
     "bench_live": 30,

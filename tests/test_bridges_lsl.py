@@ -40,7 +40,7 @@ def _streams(tmp_path: Path, frames: int = 60) -> list[str]:
     return out
 
 
-def _resolve(prop: str, value: str, proc) -> "pylsl.StreamInfo":
+def _resolve(prop: str, value: str, proc) -> pylsl.StreamInfo:
     while True:  # until the fuse has made its outlet (at its first frame) or ended
         found = pylsl.resolve_byprop(prop, value, timeout=1.0)
         if found:

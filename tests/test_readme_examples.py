@@ -24,7 +24,8 @@ from typer.testing import CliRunner
 from kinfuse.cli.app import app
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ("record", "calibrate", "fuse", "inspect", "publish", "router", "batch")
+COMMANDS = ("record", "calibrate", "fuse", "inspect", "publish", "router", "batch",
+            "export")
 # examples that need what CI lacks, or that run until stopped
 MARKERS = ("needs a Kinect", "needs a running publisher", "needs a running router",
            "runs until Ctrl-C")

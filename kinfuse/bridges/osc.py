@@ -14,7 +14,7 @@ then per person (ids ascending)
   /kinfuse/person/<id>/pelvis     f x y z
   /kinfuse/person/<id>/facing     f x y z: horizontal unit vector the torso faces
 Positions in mm (default) or m (units="m"). A frame whose bundle would not fit one UDP datagram
-(65,507 bytes: about 80 people) goes as one bundle with the frame messages and one bundle per
+(65,507 bytes: about 75 people) goes as one bundle with the frame messages and one bundle per
 person. Plain float32 / int32 arguments and literal addresses.
 
 The messages are encoded here, vectorised (numpy's big-endian float32 for the joints), not with
@@ -35,6 +35,8 @@ from collections.abc import Callable
 import numpy as np
 
 from kinfuse.errors import UsageError
+from kinfuse.fuse.sides import side_joints
+from kinfuse.fuse.up import UpDirection
 from kinfuse.io.fused import FusedFrame
 from kinfuse.skeleton import JointSet
 
@@ -124,11 +126,20 @@ class OscBridge:
         if self.up is not None:
             return self.up
         if self._up_est is None:
-            from kinfuse.fuse.up import UpDirection
-
             self._up_est = UpDirection(self.js)
         self._up_est.update(frame.positions_mm, frame.confidence)
         return self._up_est.vector if self._up_est.vector is not None else np.array([0, 0, 1.0])
+
+    def _facing(self, pos: np.ndarray, up: np.ndarray) -> np.ndarray:
+        """(P, 3) horizontal unit vectors the torsos face: hips and shoulders right to left,
+        crossed with up (kinfuse.fuse.sides.torso_facing's rule, without its cache: one frame
+        is asked once here)."""
+        j = side_joints(self.js)
+        lr = (pos[:, j["left"]] - pos[:, j["right"]]).sum(1)
+        f = np.cross(lr, up)
+        f -= (f @ up)[:, None] * up
+        n = np.linalg.norm(f, axis=1, keepdims=True)
+        return np.divide(f, n, out=np.zeros_like(f), where=n > 1e-9)
 
     def frame_messages(self, frame: FusedFrame) -> tuple[list[bytes], list[list[bytes]]]:
         """The frame's own messages and, per person, theirs (ids ascending)."""
@@ -159,9 +170,7 @@ class OscBridge:
             order = np.argsort(frame.ids, kind="stable")
             pos = (frame.positions_mm[order] * self.scale).astype(">f4")
             conf = frame.confidence[order].astype(">i4")
-            from kinfuse.fuse.sides import torso_facing
-
-            facing = torso_facing(frame.positions_mm[order], self._up(frame), self.js).astype(">f4")
+            facing = self._facing(frame.positions_mm[order], self._up(frame)).astype(">f4")
             pelvis = pos[:, self.js.pelvis_index]
             for k, i in enumerate(order.tolist()):
                 a_joints, a_conf, a_pelvis, a_facing = self._person_addresses(ids[i])
