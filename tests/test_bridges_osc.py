@@ -340,3 +340,47 @@ def test_frames_counter_and_time_are_int32():
         bridge.sock.close()
     sec, usec = struct.unpack(">ii", head[1][-8:])
     assert (sec, usec) == (1_766_000_123, 456_789)
+
+
+@pytest.mark.live
+def test_a_live_rig_goes_out_as_osc_beside_foxglove(tmp_path):
+    """`fuse --subscribe RIG --osc ... --foxglove ...`: both sinks get the live frames; every
+    OSC bundle is a frame of the live output (processes on 127.0.0.1 only, bounded, killed)."""
+    pytest.importorskip("foxglove")
+    from tests.live_procs import (
+        EXTRINSICS,
+        STREAMS,
+        Procs,
+        endpoint,
+        free_port,
+        listening,
+        wait_for,
+    )
+
+    rx = Receiver()
+    zport, fport = free_port(), free_port()
+    out = tmp_path / "live.jsonl"
+    with Procs() as procs:
+        fuser = procs.start("fuse", "--subscribe", "oscrig", "-e", EXTRINSICS, "-o", out,
+                            "--listen", endpoint(zport), "--foxglove", f"127.0.0.1:{fport}",
+                            "--osc", f"127.0.0.1:{rx.port}", "--seconds", "4")
+        assert wait_for(lambda: listening(zport) and listening(fport), 30)
+        pub = procs.start("publish", *STREAMS, "--rig", "oscrig", "--speed", "2", "--connect",
+                          endpoint(zport))
+        code, err = procs.wait(fuser, 60)
+        assert code == 0, err
+        procs.interrupt(pub)
+    assert "OSC to 127.0.0.1" in err
+    fused = _fused_frames(out)
+    bundles = _bundles(rx.drain())
+    frames = [dict(b) for b in bundles if b[0][0] == "/kinfuse/frame"]
+    assert len(frames) == len(fused) > 0
+    with_people = 0
+    for msgs in frames:
+        sec, usec = msgs["/kinfuse/time"]
+        f = fused[sec * 1_000_000 + usec]
+        for i, pid in enumerate(f.ids.tolist()):
+            joints = np.array(msgs[f"/kinfuse/person/{pid}/joints"]).reshape(J, 3)
+            assert np.abs(joints - f.positions_mm[i]).max() <= 0.06
+            with_people += 1
+    assert with_people > 0

@@ -102,6 +102,7 @@ class OscBridge:
         self.units = units
         self.up = None if up is None else np.asarray(up, float)
         self._up_est = None
+        self._sides = None
         self.warn = warn
         J = joint_set.n_joints
         self._joint_tags = osc_string("," + "f" * (3 * J))
@@ -132,13 +133,19 @@ class OscBridge:
 
     def _facing(self, pos: np.ndarray, up: np.ndarray) -> np.ndarray:
         """(P, 3) horizontal unit vectors the torsos face: hips and shoulders right to left,
-        crossed with up (kinfuse.fuse.sides.torso_facing's rule, without its cache: one frame
-        is asked once here)."""
-        j = side_joints(self.js)
-        lr = (pos[:, j["left"]] - pos[:, j["right"]]).sum(1)
-        f = np.cross(lr, up)
-        f -= (f @ up)[:, None] * up
-        n = np.linalg.norm(f, axis=1, keepdims=True)
+        crossed with up (kinfuse.fuse.sides.torso_facing's rule, written out: np.cross and that
+        function's cache cost ~80 us a frame, more than all the rest of a bundle)."""
+        if self._sides is None:
+            j = side_joints(self.js)
+            self._sides = (j["left"], j["right"])
+        left, right = self._sides
+        lr = pos[:, left].sum(1) - pos[:, right].sum(1)
+        ux, uy, uz = up.tolist()
+        f = np.empty_like(lr)
+        f[:, 0] = lr[:, 1] * uz - lr[:, 2] * uy
+        f[:, 1] = lr[:, 2] * ux - lr[:, 0] * uz
+        f[:, 2] = lr[:, 0] * uy - lr[:, 1] * ux
+        n = np.sqrt((f * f).sum(1))[:, None]
         return np.divide(f, n, out=np.zeros_like(f), where=n > 1e-9)
 
     def frame_messages(self, frame: FusedFrame) -> tuple[list[bytes], list[list[bytes]]]:
@@ -168,8 +175,9 @@ class OscBridge:
         people = []
         if ids:
             order = np.argsort(frame.ids, kind="stable")
-            pos = (frame.positions_mm[order] * self.scale).astype(">f4")
-            conf = frame.confidence[order].astype(">i4")
+            pos = frame.positions_mm[order]
+            pos = (pos if self.scale == 1.0 else pos * self.scale).astype(">f4")
+            conf = frame.confidence[order].astype(np.int32).byteswap()  # big-endian bytes
             facing = self._facing(frame.positions_mm[order], self._up(frame)).astype(">f4")
             pelvis = pos[:, self.js.pelvis_index]
             for k, i in enumerate(order.tolist()):
