@@ -56,8 +56,11 @@ def atomic_path(path: str, suffix: str = ""):
     """Yield a temporary file name beside `path` (ending in `suffix`: ezc3d adds ".c3d" to a
     name without it); on a clean exit it becomes `path`."""
     parent = check_file_target(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=PARTIAL + suffix,
-                               dir=parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=PARTIAL + suffix,
+                                   dir=parent)
+    except OSError as e:  # a name too long, a read-only file system: nothing was made
+        raise UsageError(f"{path}: cannot create ({e.strerror or type(e).__name__})") from None
     os.close(fd)
     try:
         yield tmp
@@ -89,8 +92,11 @@ def atomic_dir(path: str):
         yield path
         return
     parent = os.path.dirname(os.path.normpath(path)) or "."
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.normpath(path))}.",
-                           suffix=PARTIAL, dir=parent)
+    try:
+        tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.normpath(path))}.",
+                               suffix=PARTIAL, dir=parent)
+    except OSError as e:
+        raise UsageError(f"{path}: cannot create ({e.strerror or type(e).__name__})") from None
     try:
         yield tmp
         mask = os.umask(0)

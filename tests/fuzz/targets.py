@@ -241,7 +241,22 @@ def record_args(rng, base, work):
     return argv, []
 
 
+def export_args(rng, base, work):
+    src = (_mutated(rng, base, rng.choice(["fused_jsonl", "fused_mcap"]), work)
+           if rng.random() < 0.5 else base[rng.choice(["fused_jsonl", "fused_mcap"])])
+    fmt = rng.choice(["csv", "trc", "c3d", "bvh", "xls", ""])
+    out = odd_path(rng, work) if rng.random() < 0.3 else str(work / f"out.{fmt or 'x'}")
+    argv = ["export", str(src), "--to", fmt, "-o", out]
+    for opt in rng.sample(["--person", "--rate", "--wide"], rng.randint(0, 2)):
+        if opt == "--wide":
+            argv.append(opt)
+        else:
+            argv += [opt, rng.choice([odd_option_value(rng), "1", "2", "7", "15", "0.5"])]
+    return argv, ([Path(out)] if out not in ("", "/dev/null") and not out.endswith("/") else [])
+
+
 READERS = {f.__name__: f for f in (bodies_jsonl, k4abt_json, ntu, capture_mcap, mkv, extrinsics,
                                    fused_jsonl, fused_mcap, session_json, manual_poses, truth)}
-SUBCOMMANDS = {f.__name__: f for f in (fuse_args, inspect_args, calibrate_args, record_args)}
+SUBCOMMANDS = {f.__name__: f for f in (fuse_args, inspect_args, calibrate_args, record_args,
+                                        export_args)}
 TARGETS = {**READERS, **SUBCOMMANDS}
