@@ -123,10 +123,10 @@ def _costs(streams, work: Path, rounds: int, what: str) -> list[dict]:
         rows.append({"name": f"{what}: fuse {name} / plain fuse, CPU",
                      "value": round(cpu_ratio, 3),
                      "unit": "x", "target": "<= 1.10", "ok": cpu_ratio <= 1.10})
-    return rows + _per_frame(work, what)
+    return rows + _per_frame(work, what, Path(streams[0]).parent)
 
 
-def _per_frame(work: Path, what: str) -> list[dict]:
+def _per_frame(work: Path, what: str, source: Path) -> list[dict]:
     """CPU per fused frame of each bridge's send(), in this process, on the frames of the plain
     fuse (what the fusing process spends on it)."""
     from kinfuse.bridges.lsl import LslBridge
@@ -137,8 +137,18 @@ def _per_frame(work: Path, what: str) -> list[dict]:
     os.environ.setdefault("LSLAPICFG", _env()["LSLAPICFG"])
     with FusedReader(work / "f.jsonl") as r:
         frames = list(r)
+    # what fusing costs a frame, in one process (no start-up, no reading or writing process)
+    from kinfuse.fuse import fuse_streams
+
+    streams = sorted(str(p) for p in source.glob("*.bodies.jsonl"))
+    t0 = time.process_time()
+    fuse_streams(streams, Path(streams[0]).parent / "truth" / "extrinsics.json",
+                 work / "inproc.jsonl", read_ahead=False)
+    fuse_us = (time.process_time() - t0) / len(frames) * 1e6
     rx = _Receiver()
-    rows = []
+    rows = [{"name": f"{what}: fuse CPU per frame, in one process", "value": round(fuse_us),
+             "unit": "us CPU", "note": "fuse_streams in this process, read_ahead=False: the "
+             "time check, reading, fusing and writing, no start-up"}]
     try:
         for name, make in (("OSC", lambda: OscBridge("127.0.0.1", rx.port, K4ABT32,
                                                        up=np.array([0, 0, 1.0]))),
@@ -153,6 +163,10 @@ def _per_frame(work: Path, what: str) -> list[dict]:
             rows.append({"name": f"{what}: {name} send() per fused frame", "value": round(us),
                          "unit": "us CPU", "note": f"{len(frames)} frames, {people:.1f} people "
                          "a frame on average"})
+            rows.append({"name": f"{what}: {name} send() / fuse, per frame",
+                         "value": round(us / fuse_us, 4), "unit": "x", "target": "<= 0.10",
+                         "ok": us / fuse_us <= 0.10, "note": "the bridge's steady cost on the "
+                         "fusing process, start-up and the library's import aside"})
     finally:
         rx.close()
     return rows

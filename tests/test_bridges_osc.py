@@ -384,3 +384,19 @@ def test_a_live_rig_goes_out_as_osc_beside_foxglove(tmp_path):
             assert np.abs(joints - f.positions_mm[i]).max() <= 0.06
             with_people += 1
     assert with_people > 0
+
+
+def test_facing_is_the_fusers_torso_facing():
+    """/facing is kinfuse.fuse.sides.torso_facing's direction (written out for speed)."""
+    from kinfuse.fuse.sides import torso_facing
+
+    rng = np.random.default_rng(5)
+    bridge = OscBridge("127.0.0.1", 9, K4ABT32)
+    try:
+        for _ in range(20):
+            pos = rng.normal(0, 500, (3, J, 3))
+            up = rng.normal(size=3)
+            up /= np.linalg.norm(up)
+            assert np.allclose(bridge._facing(pos, up), torso_facing(pos, up, K4ABT32))
+    finally:
+        bridge.sock.close()

@@ -133,19 +133,17 @@ class OscBridge:
 
     def _facing(self, pos: np.ndarray, up: np.ndarray) -> np.ndarray:
         """(P, 3) horizontal unit vectors the torsos face: hips and shoulders right to left,
-        crossed with up (kinfuse.fuse.sides.torso_facing's rule, written out: np.cross and that
-        function's cache cost ~80 us a frame, more than all the rest of a bundle)."""
-        if self._sides is None:
+        crossed with up (kinfuse.fuse.sides.torso_facing's rule, as two matrix products: np.cross
+        and that function's cache cost ~80 us a frame, more than the rest of a bundle)."""
+        if self._sides is None:  # +1 at the left hip and shoulder, -1 at the right ones
             j = side_joints(self.js)
-            self._sides = (j["left"], j["right"])
-        left, right = self._sides
-        lr = pos[:, left].sum(1) - pos[:, right].sum(1)
-        ux, uy, uz = up.tolist()
-        f = np.empty_like(lr)
-        f[:, 0] = lr[:, 1] * uz - lr[:, 2] * uy
-        f[:, 1] = lr[:, 2] * ux - lr[:, 0] * uz
-        f[:, 2] = lr[:, 0] * uy - lr[:, 1] * ux
-        n = np.sqrt((f * f).sum(1))[:, None]
+            w = np.zeros(self.js.n_joints)
+            w[j["left"]], w[j["right"]] = 1.0, -1.0
+            self._sides = w
+        x, y, z = up.tolist()
+        cross_up = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])  # a @ it = a x up
+        f = (self._sides @ pos) @ cross_up
+        n = np.sqrt(np.einsum("ij,ij->i", f, f))[:, None]
         return np.divide(f, n, out=np.zeros_like(f), where=n > 1e-9)
 
     def frame_messages(self, frame: FusedFrame) -> tuple[list[bytes], list[list[bytes]]]:
