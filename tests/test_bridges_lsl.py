@@ -51,9 +51,9 @@ def _resolve(prop: str, value: str, proc) -> pylsl.StreamInfo:
 def test_an_inlet_gets_the_mocap_stream_its_layout_and_the_events(tmp_path):
     name = f"kinfuse-test-{uuid.uuid4().hex[:8]}"
     out = tmp_path / "fused.jsonl"
-    # paced at half speed: 4 s for 2 s of recording, while this test connects its inlets
+    # paced at half speed: 6 s for 3 s of recording, while this test connects its inlets
     proc = subprocess.Popen(
-        [sys.executable, "-m", "kinfuse", "fuse", *_streams(tmp_path), "-e",
+        [sys.executable, "-m", "kinfuse", "fuse", *_streams(tmp_path, 90), "-e",
          str(ROOT / "sample_data" / "truth" / "extrinsics.json"), "-o", str(out), "--lsl", name,
          "--lsl-slots", "3", "--speed", "0.5", "--lookahead", "0"],
         stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))

@@ -97,6 +97,8 @@ class OscBridge:
         self.target = f"{host}:{port}"
         self.sock = socket.socket(family, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
+        if family == socket.AF_INET:  # a subnet's broadcast address is a common OSC target
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
         self.js = joint_set
         self.scale = UNITS[units]
         self.units = units
