@@ -35,11 +35,12 @@ def register(app: typer.Typer) -> None:
         leaving, and ids.
 
         \b
-        Examples (fused.jsonl from `kinfuse fuse ... -o fused.jsonl`):
-          kinfuse export fused.jsonl --to csv -o people.csv
-          kinfuse export fused.jsonl --to c3d -o people.c3d
-          kinfuse export fused.jsonl --to trc -o markers
-          kinfuse export fused.jsonl --to bvh -o animation --person 1
+        Examples (out/fused.jsonl from `kinfuse fuse ... -o out/fused.jsonl`):
+          kinfuse export out/fused.jsonl --to csv -o out/people.csv
+          kinfuse export out/fused.jsonl --to csv --wide --rate 10 -o out/wide.csv
+          kinfuse export out/fused.jsonl --to c3d -o out/people.c3d
+          kinfuse export out/fused.jsonl --to trc -o out/markers
+          kinfuse export out/fused.jsonl --to bvh -o out/animation --person 1
         """
         from kinfuse.bridges.export import export as run
 
