@@ -142,3 +142,51 @@ def test_a_reversed_edge_carries_its_information():
     T2 = se3_exp(xi) @ T
     xi_r = se3_log(invert_transform(T2) @ invert_transform(Tr))
     assert xi_r @ info_r @ xi_r == pytest.approx(xi @ info @ xi, rel=1e-2)  # to first order
+
+
+def test_the_joint_solve_reaches_the_least_squares_optimum_from_any_start():
+    # three sensors, inconsistent edges (a loop that does not close) and floor factors: the
+    # solve (scipy's least_squares) must end where no small move of any pose lowers the cost,
+    # and at the same poses from a tree solution several degrees and 200 mm off
+    rng = np.random.default_rng(11)
+    poses = {"a": look_at((0, 0, 1800), (3000, 0, 0)), "b": look_at((0, 3000, 1500), (3000, 0, 0)),
+             "c": look_at((4500, 2500, 2000), (1500, 500, 0))}
+    floors = []
+    for s, T in poses.items():
+        world = np.c_[rng.uniform(1000, 4000, 2000), rng.uniform(-1500, 1500, 2000),
+                      rng.normal(0, 2.0, 2000)]
+        pts = world @ invert_transform(T)[:3, :3].T + invert_transform(T)[:3, 3]
+        floors.append(Plane.from_points(pts, T[:3, :3].T @ np.array([0, 0, 1.0]), s))
+    edges = []
+    for src, dst, rot, trans in [("b", "a", (0.4, -0.2, 0.1), (20, -15, 30)),
+                                 ("c", "a", (-0.3, 0.2, 0.3), (-25, 10, 5)),
+                                 ("c", "b", (0.2, 0.3, -0.4), (15, 30, -20))]:
+        edges.append(PairEstimate(src, dst, _moved(_rel(poses, src, dst), rot, trans), "skeleton",
+                                  information=_info((0.3, 0.2, 0.4), (20, 30, 15))))
+    sol = graph.solve(["a", "b", "c"], "a", edges, floors=floors)
+
+    def cost(P):
+        out = 0.0
+        for e in edges:
+            r = se3_log(invert_transform(P[e.dst]) @ P[e.src] @ invert_transform(e.T))
+            out += r @ e.information @ r
+        return out
+
+    # the edges' part of the cost: stationary in the directions the floors leave free (yaw
+    # and horizontal position of b and c, about the reference's up)
+    P = sol.sensor_to_ref
+    up = P["a"][:3, :3] @ floors[0].normal
+    h1 = np.cross(up, [0, 0, 1.0])
+    h1 /= np.linalg.norm(h1)
+    for s in ("b", "c"):
+        for xi in (np.r_[np.radians(0.01) * up, 0, 0, 0], np.r_[0, 0, 0, 0.5 * h1],
+                   np.r_[0, 0, 0, 0.5 * np.cross(up, h1)]):
+            up_c, down_c = (cost({**P, s: se3_exp(k * xi) @ P[s]}) for k in (1, -1))
+            assert (up_c - down_c) / 2 == pytest.approx(0, abs=1e-3 * cost(P) + 1e-6)
+    tree = graph.spanning_tree(["a", "b", "c"], "a", edges)
+    tree.sensor_to_ref = {s: (se3_exp(np.r_[np.radians([3, -2, 4]), 200, -150, 100]) @ T
+                              if s != "a" else T) for s, T in tree.sensor_to_ref.items()}
+    far = graph.refine(tree, edges, floors)
+    for s in ("b", "c"):
+        rot, trans = transform_error(far.sensor_to_ref[s], P[s])
+        assert rot < 1e-4 and trans < 1e-2

@@ -10,15 +10,10 @@ landmark solved with the poses), which fixes roll, pitch and height between them
 
 1. The edges of each sensor pair are fused into one full-rank pair estimate; the spanning tree
    takes the most certain chain of those from the reference (Dijkstra) to start.
-2. Gauss-Newton (Levenberg-Marquardt damped) on SE(3), every pose perturbed on the left in the
-   reference frame, minimises sum_e r_e' Omega_e r_e over all edges and floor factors jointly,
-   so that different edges fix different directions.
-   The Levenberg-Marquardt loop is our own, measured against scipy.optimize.least_squares on
-   the same whitened residuals (issue 12; room4, 4 sensors, 5 skeleton edges, 20 s, seed 1, on
-   the shared 2-core machine at load ~14, median of 5): identical solution (chi2 1.2716, worst
-   pose 0.192 deg / 48.5 mm both), own LM 422 ms, least_squares "lm" 303 ms, "trf" 392 ms.
-   least_squares saves ~0.1 s there but importing scipy.optimize costs ~0.5 s that calibrate
-   otherwise never pays, and the floor factors would need porting: the own loop stays.
+2. scipy.optimize.least_squares (MINPACK's Levenberg-Marquardt) on SE(3), every pose perturbed
+   on the left in the reference frame, minimises sum_e r_e' Omega_e r_e over all edges and
+   floor factors jointly, so that different edges fix different directions. It replaced a
+   hand-written loop with the same solution (benchmarks/DECISIONS.md has the comparison).
 3. Reported: the loop-closure disagreement (how far the tree's chain of pair estimates is from
    each redundant pair's own estimate: an honest, ground-truth-free measure), every edge's
    residual after the joint solve with its chi2 = r' Omega r, and each pose's 1-sigma
@@ -47,7 +42,6 @@ from kinfuse.geometry import (
 
 INFORMATION_CONVENTION = "left perturbation in the dst frame: xi = (omega rad, v mm)"
 LEVER_MM = 3000.0  # a rotation error of 1 rad moves a point at room distance by this much
-MAX_ITERATIONS = 30
 
 
 # one sensor's floor plane in its own frame, with its covariance (planes.Plane, `sensor` set)
@@ -292,33 +286,28 @@ def refine(sol: GraphSolution, edges: list[PairEstimate],
             J[:, k] = (whitened(*perturbed(P, n_w, d_w, dx)) - r0) / steps[k]
         return J
 
-    lam = 1e-6
-    r = whitened(P, n_w, d_w)
-    cost = float(r @ r)
-    iterations = 0
-    H = np.eye(n_x)
-    while n_x and iterations < MAX_ITERATIONS:
-        iterations += 1
-        J = jacobian(P, n_w, d_w, r)
+    if n_x:
+        from scipy.optimize import least_squares  # imported by the solve only (~0.5 s)
+
+        # the variables perturb the tree solution on the left; rad and mm: scaled by the
+        # Jacobian's columns. "lm" (MINPACK) needs as many residuals as variables, which a
+        # connected graph has (6 per edge); "trf" otherwise.
+        def res(dx):
+            return whitened(*perturbed(P, n_w, d_w, dx))
+
+        def jac(dx):  # perturbations about the current poses: the optimum is the same
+            Q = perturbed(P, n_w, d_w, dx)
+            return jacobian(*Q, whitened(*Q))
+
+        m = len(whitened(P, n_w, d_w))
+        fit = least_squares(res, np.zeros(n_x), jac=jac, method="lm" if m >= n_x else "trf",
+                            x_scale="jac", ftol=1e-10, xtol=1e-10, gtol=1e-10)
+        P, n_w, d_w = perturbed(P, n_w, d_w, fit.x)
+        iterations = int(fit.nfev)
+        J = jacobian(P, n_w, d_w, whitened(P, n_w, d_w))  # about the solution, for the sigmas
         H = J.T @ J
-        g = J.T @ r
-        while True:
-            D = np.diag(np.maximum(np.diag(H), 1e-12))
-            dx = -np.linalg.solve(H + lam * D, g)
-            Q, n2, d2 = perturbed(P, n_w, d_w, dx)
-            r2 = whitened(Q, n2, d2)
-            c2 = float(r2 @ r2)
-            if c2 <= cost or lam > 1e6:
-                break
-            lam *= 10
-        if c2 > cost:
-            break
-        P, n_w, d_w, r = Q, n2, d2, r2
-        done = cost - c2 < 1e-10 * max(cost, 1.0) and np.abs(dx).max() < 1e-7
-        cost = c2
-        lam = max(lam / 10, 1e-9)
-        if done:
-            break
+    else:
+        iterations, H = 0, np.eye(0)
     out = GraphSolution(sol.reference, P, sol.tree_edges, loop_closure=sol.loop_closure,
                         iterations=iterations)
     for e in edges:
