@@ -86,3 +86,19 @@ def test_cli_calibrates_a_recorded_session_directory(tmp_path):
     res = CliRunner().invoke(app, ["calibrate", str(empty), "-o", str(tmp_path / "x.json")])
     assert res.exit_code == 2 and "without session.json" in res.output
     assert "Traceback" not in res.output
+
+
+def test_a_session_recorded_without_depth_calibrates_with_the_default_method(tmp_path):
+    # the README's order: `kinfuse record --device sim --scene paper -s 5 --no-depth -o
+    # sim_session`, then calibrate it as recorded; its MKVs keep the depth mode's tag and an
+    # empty DEPTH track, so auto must see that there are no depth frames and use the skeletons
+    session, out = tmp_path / "sim_session", tmp_path / "extrinsics.json"
+    res = CliRunner().invoke(app, ["record", "--device", "sim", "--scene", "paper", "-s", "5",
+                                   "--no-depth", "-o", str(session)])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(app, ["calibrate", str(session), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert read_extrinsics(out).diagnostics["sensor1"]["method"] == "skeleton"
+    # asked for by name, a depth method says before the work that there is no depth
+    res = CliRunner().invoke(app, ["calibrate", str(session), "-o", str(out), "-m", "planes"])
+    assert res.exit_code == 2 and "no depth frames" in res.output

@@ -95,8 +95,9 @@ def require_depth(sensors_in: dict) -> None:
                              "recording or use --method skeleton")
         if not s.depth.has_depth():
             raise FormatError(s.depth.path, "K4A_DEPTH_MODE",
-                              f"sensor {name} was recorded without depth; --method icp needs "
-                              "depth (record with a depth mode) or use --method skeleton")
+                              f"sensor {name} was recorded without depth (no depth frames); "
+                              "--method icp and planes need depth (record with a depth mode) "
+                              "or use --method skeleton")
 
 
 def instant_points(cloud: SensorCloud, k: int, radius_mm: float = CROP_RADIUS_MM) -> np.ndarray:

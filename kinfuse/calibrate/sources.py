@@ -73,8 +73,14 @@ class MkvDepthSource(DepthSource):
                 yield t + self.time_offset_usec, d
 
     def has_depth(self) -> bool:
+        """A depth mode and at least one DEPTH block: `record --no-depth` keeps the mode's tag
+        and an empty DEPTH track. The block count comes from the EBML walk the reader does on
+        opening (headers only), so this costs no decoding."""
         with self._reader() as r:
-            return r.depth_mode not in ("OFF", "PASSIVE_IR")
+            if r.depth_mode in ("OFF", "PASSIVE_IR"):
+                return False
+            depth = [t for t in r.structure.tracks.values() if t.name == "DEPTH"]
+            return any(t.blocks > 0 for t in depth)
 
     def ir_frames(self):
         with self._reader() as r:
