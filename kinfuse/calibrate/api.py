@@ -31,6 +31,7 @@ from kinfuse.calibrate.planes import (
 from kinfuse.calibrate.result import CalibrationResult
 from kinfuse.calibrate.selfcheck import check_loops
 from kinfuse.calibrate.sources import SensorInput, apply_time_offsets, sensor_inputs
+from kinfuse.calibrate.uncertainty import methods_apart
 from kinfuse.calibrate.world import spine_up, world_transform
 from kinfuse.errors import CalibrationError, UsageError
 from kinfuse.geometry import invert_transform
@@ -154,6 +155,7 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
     sol = graph.solve(order, reference, edges, reason_text)
     warnings += [w for e in edges for w in e.warnings] + check_loops(sol.loop_closure)
     start_poses = dict(sol.sensor_to_ref)
+    skeleton_sol = sol
     icp_results = {}
     clouds = {}
     floor_obs = []
@@ -172,6 +174,11 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
         warnings += notes
         _log_refined("planes", icp_results)
 
+    apart = {}
+    if sol is not skeleton_sol:  # the skeletons, then a depth refinement: do they agree?
+        apart, notes = methods_apart(skeleton_sol, sol, method)
+        warnings += notes
+
     # 2. world frame
     world_from_ref, world_doc, floor_info, floor_warnings = world_transform(
         sensors_in[reference], world)
@@ -184,6 +191,8 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
     # 3. diagnostics per sensor, from the pair that places it in the tree (its parent)
     rows = pair_rows(edges, icp_results, method, {f.sensor for f in floor_obs}, sol)
     diagnostics = sensor_diagnostics(order, reference, bodies, edges, rows, sol, warnings)
+    for name, a in apart.items():
+        diagnostics[name].update(a)
     used = method
     result = CalibrationResult(
         Extrinsics(poses, world_doc, diagnostics), reference, used, rows,
@@ -301,7 +310,8 @@ def _planes_edge(e: PairEstimate, res) -> PairEstimate:
     return PairEstimate(e.src, e.dst, T, "planes", frames_used=res.frames,
                         points_used=res.src_points, residual_rms_mm=rmse,
                         rot_sigma_deg=rot_sigma, trans_sigma_mm=trans_sigma, info=dict(e.info),
-                        information=res.information)
+                        information=res.information,
+                        stated_information=getattr(res, "faces_information", None))
 
 
 def _consistent_floors(floors, start_poses, reference, warnings) -> list:

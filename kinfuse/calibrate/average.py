@@ -113,6 +113,8 @@ def estimate_skeleton_average(corr, joint_set: JointSet, min_conf: int = Confide
     rot_sigma = float(np.sqrt(np.mean(ang**2)) / np.sqrt(n_eff))
     per_frame = np.array([d[f][inl[f]].mean(axis=0) for f in np.nonzero(inl.any(axis=1))[0]])
     trans_sigma = float(np.linalg.norm(per_frame.std(axis=0)) / np.sqrt(n_eff))
+    information, pivot = _information(corr, R, Rj[keep], np.nonzero(rot_use)[0][keep], d, t,
+                                      inl, src @ R.T + t)
     return PairEstimate(
         corr.src, corr.dst, T, "skeleton-average", frames_used=frames,
         points_used=int(inl.sum()), residual_rms_mm=rms, rot_sigma_deg=rot_sigma,
@@ -120,5 +122,39 @@ def estimate_skeleton_average(corr, joint_set: JointSet, min_conf: int = Confide
         info={"frames_paired": corr.n_frames, "body_pairs": [list(p) for p in corr.track_pairs],
               "flipped_frames": int(flipped.sum()),
               "rotations_kept": round(kept, 4), "rotations_used": int(len(Rj)),
-              "median_residual_mm": float(np.median(res[use]))},
+              "median_residual_mm": float(np.median(res[use])),
+              "pivot_mm": [float(v) for v in pivot]},
+        information=information,
     )
+
+
+def _information(corr, R, Rj, frame_of, d, t, inl, moved) -> tuple[np.ndarray, np.ndarray]:
+    """6x6 information (graph.INFORMATION_CONVENTION) of the averaged rotation and the
+    translation solved for it, and its pivot (the mean joint position in dst).
+
+    Rotation: the kept per-joint rotations' residuals summed per frame, with the long-run
+    covariance over frames that skeleton.py uses (a joint's orientation error drifts over a
+    second or so); translation: the per-frame mean offsets, as the skeleton fit's (the
+    tracker's per-body offset, skeleton._bias_mean_cov). Uncorrelated about the pivot."""
+    from scipy.spatial.transform import Rotation
+
+    from kinfuse.calibrate.skeleton import _bias_mean_cov, _long_run_cov, _track_segments
+    from kinfuse.geometry import move_information
+
+    rv = Rotation.from_matrix(Rj @ R.T).as_rotvec()
+    g = np.zeros((corr.n_frames, 3))
+    np.add.at(g, frame_of, rv)
+    segments = _track_segments(corr, corr.n_frames)
+    frames = np.unique(frame_of)
+    cov_rot = _long_run_cov(corr.t_usec[frames], g[frames],
+                            segments[frames] if segments is not None else None) / len(rv) ** 2
+    has = inl.any(axis=1)
+    cnt = inl.sum(axis=1)[has].astype(float)
+    off = np.where(inl[..., None], d - t, 0.0).sum(axis=1)[has] / cnt[:, None]
+    cov_t = _bias_mean_cov(corr.t_usec[has], off, cnt,
+                           segments[has] if segments is not None else None)
+    pivot = moved[inl].mean(axis=0)
+    info_c = np.zeros((6, 6))
+    info_c[:3, :3] = np.linalg.inv(cov_rot + np.eye(3) * 1e-14)
+    info_c[3:, 3:] = np.linalg.inv(cov_t + np.eye(3) * 1e-6)
+    return move_information(info_c, pivot), pivot

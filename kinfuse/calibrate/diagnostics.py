@@ -11,7 +11,7 @@ import numpy as np
 from kinfuse.calibrate.estimate import PairEstimate
 
 COPIED_INFO = ("flipped_frames", "median_residual_mm", "joint_spread_mm", "halves_rot_deg",
-               "halves_trans_mm")
+               "halves_trans_mm", "held_out_inflation", "joints_trimmed", "orientations_used")
 
 
 def pair_rows(edges: list[PairEstimate], icp_results: dict, method: str, floor_sensors: set,

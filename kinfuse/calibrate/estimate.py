@@ -25,3 +25,6 @@ class PairEstimate:
     # 6x6 information of T (graph.INFORMATION_CONVENTION: left perturbation in the dst frame);
     # None: the pose graph builds an isotropic one from the two sigmas
     information: np.ndarray | None = None
+    # what the stated uncertainty uses instead of `information` (None: the same): the part of
+    # the measurement that vouches for its accuracy (planes: the faces without the people)
+    stated_information: np.ndarray | None = None

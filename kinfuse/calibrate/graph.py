@@ -23,7 +23,7 @@ landmark solved with the poses), which fixes roll, pitch and height between them
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -102,6 +102,14 @@ def _position_sigma(cov6: np.ndarray, t_mm: np.ndarray) -> tuple[float, float]:
     pos = _position_cov(cov6, t_mm)
     rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov6[:3, :3])[-1], 0.0))))
     return rot, float(np.sqrt(max(np.linalg.eigvalsh(pos)[-1], 0.0)))
+
+
+def rms_sigma(cov6: np.ndarray, t_mm: np.ndarray) -> tuple[float, float]:
+    """(rotation deg, position mm): the RMS of the rotation angle error and of the norm of the
+    position error of the sensor's origin at t_mm (sqrt of the covariance's trace), the meaning
+    of extrinsics.json's sigma_rot_deg / sigma_trans_mm (docs/extrinsics.md)."""
+    rot = float(np.degrees(np.sqrt(max(np.trace(cov6[:3, :3]), 0.0))))
+    return rot, float(np.sqrt(max(np.trace(_position_cov(cov6, t_mm)), 0.0)))
 
 
 # --- fusing the edges of one pair ----------------------------------------------------------------
@@ -326,7 +334,7 @@ def refine(sol: GraphSolution, edges: list[PairEstimate],
         cov = np.linalg.pinv(H)
         for s, c in col.items():
             c6 = cov[c:c + 6, c:c + 6]
-            rot, pos = _position_sigma(c6, P[s][:3, 3])
+            rot, pos = rms_sigma(c6, P[s][:3, 3])
             out.sigmas[s] = {
                 "rot_deg": rot, "trans_mm": pos,
                 "rot_deg_xyz": np.degrees(np.sqrt(np.clip(np.diag(c6[:3, :3]), 0, None))),
@@ -343,4 +351,35 @@ def _edge_error(e: PairEstimate, poses: dict[str, np.ndarray]) -> dict:
 def solve(sensors: list[str], reference: str, edges: list[PairEstimate],
           reasons: dict[str, str] | None = None,
           floors: list[FloorObservation] | None = None) -> GraphSolution:
-    return refine(spanning_tree(sensors, reference, edges, reasons), edges, floors)
+    """The joint solve. Each pose's sigmas are the larger of the joint solve's and those of the
+    tree's pairs alone (see tree_sigmas), both with each edge's stated_information where it
+    has one (the part of its measurement that vouches for its accuracy)."""
+    sol = refine(spanning_tree(sensors, reference, edges, reasons), edges, floors)
+    stated = [replace(e, information=e.stated_information)
+              if e.stated_information is not None else e for e in edges]
+    candidates = [tree_sigmas(sol, stated, floors)]
+    if any(e.stated_information is not None for e in edges):
+        start = GraphSolution(sol.reference, dict(sol.sensor_to_ref), sol.tree_edges)
+        candidates.append(refine(start, stated, floors).sigmas)
+    for cand in candidates:
+        for s, sig in cand.items():
+            if s in sol.sigmas and sig["trans_mm"] > sol.sigmas[s]["trans_mm"]:
+                sol.sigmas[s] = sig
+    return sol
+
+
+def tree_sigmas(sol: GraphSolution, edges: list[PairEstimate],
+                floors: list[FloorObservation] | None = None) -> dict[str, dict]:
+    """Each pose's sigmas from the spanning tree's pairs only (with the floors).
+
+    The redundant pairs of a rig are not independent measurements: every pair that involves a
+    sensor rests on the same body tracks of that sensor (the same person seen at once), so the
+    tracker's per-body offset in them is one error, not several. The joint solve's covariance
+    treats them as independent and shrinks with every redundant pair; the chain of pairs from
+    the reference does not."""
+    tree = {frozenset(t) for t in sol.tree_edges}
+    kept = [e for e in edges if frozenset((e.src, e.dst)) in tree]
+    if len(kept) == len(edges):
+        return {}
+    start = GraphSolution(sol.reference, dict(sol.sensor_to_ref), sol.tree_edges)
+    return refine(start, kept, floors).sigmas

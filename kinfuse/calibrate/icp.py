@@ -226,16 +226,21 @@ def refine_icp(src: SensorCloud, dst: SensorCloud, T_start: np.ndarray,
 
 def icp_edge(e, res: IcpResult):
     """The pose-graph edge of an accepted ICP result, in place of the pair's skeleton edge
-    (the paper refines the skeleton result; it does not average with it). Its sigmas follow
-    the inlier RMSE over the number of independent patches (~50 points each) it rests on."""
+    (the paper refines the skeleton result; it does not average with it).
+
+    Its uncertainty is the skeleton edge's: nothing in the ICP's own figures bounds its error.
+    Its residuals are of nearest-point pairs, whose errors are shared by neighbouring points
+    and biased on a round body seen from two sides, and on real-like depth its objective is
+    lower at its own result than at the true pose (api.AUTO_DEPTH_METHOD); floor and faces in
+    line leave it a direction to slide along, where it keeps the skeleton's error (sample_data:
+    31.8 mm off where the skeleton was 32.7). The inlier-RMSE formula this replaced said 0.9 mm
+    there."""
     from kinfuse.calibrate.estimate import PairEstimate
 
-    n = max(res.src_points, 1)
-    rmse = res.inlier_rmse_mm
     return PairEstimate(e.src, e.dst, res.T, "icp", frames_used=res.frames,
-                        points_used=res.src_points, residual_rms_mm=rmse,
-                        rot_sigma_deg=float(np.degrees(rmse / 1000.0 / np.sqrt(n / 50))),
-                        trans_sigma_mm=float(rmse / np.sqrt(n / 50)), info=dict(e.info))
+                        points_used=res.src_points, residual_rms_mm=res.inlier_rmse_mm,
+                        rot_sigma_deg=e.rot_sigma_deg, trans_sigma_mm=e.trans_sigma_mm,
+                        info=dict(e.info), information=e.information)
 
 
 def refine_pairs(edges, poses: dict, clouds: dict, corrs: dict, progress=None):

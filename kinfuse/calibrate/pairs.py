@@ -6,12 +6,15 @@ with its reason; with two sensors the reason is the error):
 - conditioning (conditioning.py): every direction constrained;
 - the residual of every confident joint after the fit: a median above PLAUSIBLE_MM is not a
   calibration, and diagnose.py says what it looks like (time offset, mirrored, two people);
-- held-out agreement (selfcheck.py): the fits on the first and the second half of the time.
+- held-out agreement (selfcheck.py): the fits on the first and the second half of the time;
+  where they disagree more than the fit's own uncertainty says, that uncertainty is scaled up
+  to match (uncertainty.py).
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
 
 from kinfuse.calibrate.associate import associate
 from kinfuse.calibrate.average import estimate_skeleton_average
@@ -19,7 +22,10 @@ from kinfuse.calibrate.diagnose import PLAUSIBLE_MM, diagnose, explain
 from kinfuse.calibrate.estimate import PairEstimate
 from kinfuse.calibrate.selfcheck import check_halves
 from kinfuse.calibrate.skeleton import estimate_skeleton
+from kinfuse.calibrate.uncertainty import held_out_inflation
 from kinfuse.errors import CalibrationError, CalibrationInputError
+
+log = logging.getLogger(__name__)
 
 
 def estimate_pair(src, dst, method: str, wanted: dict[str, int]):
@@ -38,6 +44,12 @@ def estimate_pair(src, dst, method: str, wanted: dict[str, int]):
         m = diagnose(src, src.track(a), dst, dst.track(b), med)
         raise CalibrationInputError(explain(m, f"sensors {src.sensor} and {dst.sensor}", src))
     est.warnings += check_halves(corr, est, estimator, dst.joint_set)
+    f_rot, f_trans = held_out_inflation(est)
+    if max(f_rot, f_trans) > 1.0:
+        est.info["held_out_inflation"] = [round(f_rot, 2), round(f_trans, 2)]
+        log.info("%s->%s: the halves of the time disagree more than the fit says: its "
+                 "uncertainty scaled up (variance x%.1f rotation, x%.1f translation)",
+                 src.sensor, dst.sensor, f_rot, f_trans)
     return est, corr
 
 

@@ -259,6 +259,10 @@ class PlaneFit:
     rmse_mm: float = float("nan")  # of those points from the matched destination planes
     spread: float = 0.0  # weaker / stronger horizontal direction the faces fix
     src_points: int = 0
+    # the faces without the people seen at once: what the stated uncertainty rests on (their
+    # nearest-point pairs on round bodies, silhouettes and clothing have errors their residuals
+    # do not show; they weigh the estimate, they do not vouch for it)
+    faces_information: np.ndarray | None = None
 
 
 def _truncated_solve(H: np.ndarray, g: np.ndarray, rel: float = 1e-6) -> np.ndarray:
@@ -421,12 +425,14 @@ def align_planes(src: list[Plane], dst: list[Plane], T_start: np.ndarray, src_fl
             it = max(it, iterations - FROZEN_ITERATIONS)  # settled: hold the pairs, finish
     matches = match_planes(src, dst, T)
     H, g = plane_information(src, dst, matches, T)
+    H_faces = H.copy()
     if surfaces is not None:
         Hs, gs = surfaces.terms(T)
         H, g = H + Hs, g + gs
     T_faces = se3_exp(_truncated_solve(H, g)) @ T if H.any() else T.copy()
     fit = PlaneFit(T, T_faces, H, matches, it,
                    (float(np.degrees(np.linalg.norm(step[:3]))), float(np.linalg.norm(step[3:]))))
+    fit.faces_information = H_faces
     total = sum(p.n_points for p in src)
     used = [m for m in matches if src[m.src].points_mm is not None]
     if used:
@@ -478,6 +484,7 @@ class PlanesResult:
     information: np.ndarray | None = None
     T_faces: np.ndarray | None = None
     faces: int = 0  # vertical faces matched
+    faces_information: np.ndarray | None = None  # PlaneFit.faces_information
     person_points: int = 0  # points of people seen by both at once that were used
 
 
@@ -576,6 +583,7 @@ def refine_planes(src_pts: np.ndarray, dst_pts: np.ndarray, T_start: np.ndarray,
                        information=fit.information, spread=fit.spread)
     res.T_faces = fit.T_faces
     res.faces = len(fit.matches)
+    res.faces_information = fit.faces_information
     last_deg, last_mm = fit.last_step
     converged = last_deg <= CONVERGED_DEG and last_mm <= CONVERGED_MM
     reason = None

@@ -2,7 +2,10 @@
 
 Rows, in the house style (kinfuse/plotstyle.py: metres, one colour per sensor, legends):
 1. the rig after calibration, top and side views: every sensor's points, a few of the reference
-   person's skeletons (few, so that the strokes stay readable), the sensors and where they look;
+   person's skeletons (few, so that the strokes stay readable), the sensors and where they look,
+   each with the bound its position error is stated to stay within (a dashed circle to scale,
+   2 sigma + 2 mm, and the figures), so that a method that claims less does not look as good
+   as one that claims more;
 2. with a refinement (ICP): a zoom on the overlap, before (the skeleton start) and after, in the
    same window, so that the shift is visible at the scale it happened;
 3. the residual: per sensor, the distance from its overlap points to the nearest point any other
@@ -78,7 +81,20 @@ def _pose_change(a, b) -> tuple[float, float]:
 LABEL_CLEARANCE_M = 0.6  # sensor labels closer than this in a view are stacked
 
 
+def _stated_bound(result, sensor) -> tuple[float, float] | None:
+    """(deg, mm): the bound a sensor's pose error is stated to stay within (2 sigma + 0.05 deg,
+    2 sigma + 2 mm; calibrate/uncertainty.py), or None for the reference."""
+    from kinfuse.calibrate.uncertainty import BOUND_DEG, BOUND_MM, bound
+
+    d = result.extrinsics.diagnostics.get(sensor, {})
+    if "sigma_trans_mm" not in d:
+        return None
+    return bound(d["sigma_rot_deg"], BOUND_DEG), bound(d["sigma_trans_mm"], BOUND_MM)
+
+
 def _draw_rig(ax, result, poses, view, colours, bones, window=None, skeletons=True) -> None:
+    from matplotlib.patches import Circle
+
     a, b = (0, 1) if view == "top" else (0, 2)
     placed: list[np.ndarray] = []  # label anchors so far: a label near another goes below it
     for k, s in enumerate(result.sensors):
@@ -113,12 +129,18 @@ def _draw_rig(ax, result, poses, view, colours, bones, window=None, skeletons=Tr
             here = np.array([c[a], c[b]])
             near = sum(np.linalg.norm(here - p) < LABEL_CLEARANCE_M for p in placed)
             placed.append(here)
+            label = s
+            bnd = _stated_bound(result, s)
+            if bnd is not None:  # the stated bound of its position, drawn to scale
+                ax.add_patch(Circle((c[a], c[b]), style.to_m(bnd[1]), fill=False, ls="--",
+                                    lw=1.0, ec=colour))
+                label += f" \u00b1{bnd[1]:.0f} mm / {bnd[0]:.2f} deg"
             # beside the marker, away from where it looks (the arrow); the k-th of sensors
             # within LABEL_CLEARANCE_M of each other a line lower, so that no label covers one
             side = -1.0 if view_dir[a] > 0 else 1.0
-            ax.annotate(s, (c[a], c[b]), textcoords="offset points", color=colour, fontsize=8,
-                        xytext=(8 * side, 4 - 11 * near), ha="left" if side > 0 else "right",
-                        va="bottom")
+            ax.annotate(label, (c[a], c[b]), textcoords="offset points", color=colour,
+                        fontsize=8, xytext=(8 * side, 4 - 11 * near),
+                        ha="left" if side > 0 else "right", va="bottom")
     style.style_axes(ax, "x", "y" if view == "top" else "z")
     if window is not None:
         ax.set_xlim(*window[0])
@@ -253,6 +275,9 @@ def report_figure(result):
         lines = [f"what {result.method} changed (start: the skeleton calibration)", ""]
         for s, f in figures.items():
             lines.append(f"{s}: moved {f['moved_deg']:.2f} deg / {f['moved_mm']:.1f} mm")
+            bnd = _stated_bound(result, s)
+            if bnd is not None:
+                lines.append(f"   stated error within {bnd[1]:.0f} mm / {bnd[0]:.2f} deg")
             if f["median_before_mm"] is not None:
                 lines.append(f"   overlap residual median {f['median_before_mm']:.1f} -> "
                              f"{f['median_after_mm']:.1f} mm over {f['overlap_points']} points")
@@ -260,8 +285,12 @@ def report_figure(result):
                 transform=ax.transAxes)
     worst = max((d.get("residual_rms_mm") or 0 for d in result.extrinsics.diagnostics.values()),
                 default=0)
+    bounds = [b for b in (_stated_bound(result, s) for s in result.sensors) if b is not None]
+    claim = (f"; error stated within {max(b[1] for b in bounds):.0f} mm / "
+             f"{max(b[0] for b in bounds):.2f} deg (dashed circles: 2 sigma + 2 mm)"
+             if bounds else "")
     fig.suptitle(f"kinfuse calibrate: {len(result.sensors)} sensors, reference "
                  f"{result.reference}, method {result.method}, worst skeleton residual "
-                 f"{worst:.0f} mm", fontsize=11)
+                 f"{worst:.0f} mm{claim}", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.98))
     return fig

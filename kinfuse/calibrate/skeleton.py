@@ -11,6 +11,8 @@ joints and frames.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from kinfuse.calibrate.conditioning import axis_sigmas, check_sigmas, check_spread, joint_spread_mm
@@ -19,8 +21,8 @@ from kinfuse.calibrate.fit import centre_joints, fit_rigid, residuals_mm, resolv
 from kinfuse.geometry import make_transform, move_information, quat_to_matrix
 from kinfuse.skeleton import Confidence, JointSet
 
+log = logging.getLogger(__name__)
 HAC_BIN_USEC = 200_000  # frames are summed in bins this long for the long-run covariances
-BIAS_TAU_S = 4.0  # assumed time constant of a body tracker's per-body offset (seconds)
 
 def _sigmas(src_mm: np.ndarray, inl: np.ndarray, rms: float) -> tuple[float, float]:
     """Rough 1-sigma rotation (deg) and translation (mm) of a Kabsch fit on the inliers.
@@ -71,30 +73,26 @@ def _ou_mean_factor(duration_s: np.ndarray, tau_s: float) -> np.ndarray:
 
 
 def _bias_mean_cov(t_usec: np.ndarray, off: np.ndarray, w: np.ndarray,
-                   segments: np.ndarray | None, tau_s: float = BIAS_TAU_S) -> np.ndarray:
-    """Covariance of the weighted mean of per-frame centroid offsets (F, 3) whose error is a
-    per-body bias drifting as an Ornstein-Uhlenbeck process of time constant `tau_s`, fresh for
-    every body track: independent between segments that share no track, correlated within.
+                   segments: np.ndarray | None) -> np.ndarray:
+    """Covariance of the weighted mean of per-frame centroid offsets (F, 3) whose error is the
+    body tracker's per-body offset, credited no averaging over time or over body tracks.
 
-    The stationary covariance comes from the offsets' spread about each segment's mean,
-    corrected for the part a short record's own mean absorbs; a segment of duration D then
-    contributes its OU variance factor (~2 tau / D for D >> tau) of it.
+    Why none: the offset is where the tracker puts the skeleton inside a body it sees from one
+    side (its depth behind the surface, its lean), so it persists while the person faces the
+    sensors the way they do, and a person lost and found again under a new id is seen from the
+    same side; one recording cannot say how long it lasts (a long-run variance from 20-40 s of
+    one track is too optimistic, and different sets of one real rig disagreed by 0.61 deg /
+    22.7 mm rms, selfcheck.py). Its size is the offsets' weighted spread about each segment's
+    (group of linked body tracks') mean: a lower bound of the offset's own spread.
     """
     seg = np.zeros(len(t_usec), np.int64) if segments is None else segments
-    labels = np.unique(seg)
-    spread, norm, var_sum = np.zeros((3, 3)), 0.0, 0.0
-    for g in labels:
+    spread = np.zeros((3, 3))
+    for g in np.unique(seg):
         m = seg == g
         wg, og = w[m], off[m]
-        mean = (wg[:, None] * og).sum(0) / wg.sum()
-        d = og - mean
-        dur = (t_usec[m].max() - t_usec[m].min()) / 1e6 + 1 / 30
-        f = float(_ou_mean_factor(np.array(dur), tau_s))
+        d = og - (wg[:, None] * og).sum(0) / wg.sum()
         spread += (wg[:, None] * d).T @ d
-        norm += wg.sum() * max(1.0 - f, 0.2)  # E[spread] = (1 - f) x stationary variance
-        var_sum += wg.sum() ** 2 * f
-    sigma = spread / max(norm, 1e-12)
-    return sigma * var_sum / w.sum() ** 2
+    return spread / max(w.sum(), 1e-12)
 
 
 def _track_segments(corr, n_frames: int) -> np.ndarray | None:
@@ -257,10 +255,18 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
               "median_residual_mm": float(np.median(r[w > 0])),
               "joint_spread_mm": [round(float(v), 1) for v in spread],
               "sigma_rot_deg_xyz": [round(float(v), 4) for v in rot_xyz],
-              "sigma_pos_mm_xyz": [round(float(v), 2) for v in pos_xyz]},
+              "sigma_pos_mm_xyz": [round(float(v), 2) for v in pos_xyz],
+              "pivot_mm": [float(v) for v in pivot]},
         information=move_information(info_c, pivot), warnings=notes,
     )
     est.info["orientations_used"] = oriented is not None
+    if oriented is None:  # a fallback worth knowing: the rotation rests on body shapes alone
+        log.info("%s->%s: joint orientations not used (%s): rotation from the body shapes alone",
+                 corr.src, corr.dst, "the streams carry none" if np.allclose(
+                     corr.src_quat[..., 0], 1.0) else "too few confident joints or too scattered")
+    log.info("%s->%s: skeleton fit on %d frames, %d flipped, %d of %d joints trimmed",
+             corr.src, corr.dst, frames, int(flipped.sum()), est.info["joints_trimmed"],
+             int((w > 0).sum()))
     if frames < 0.5 * corr.n_frames:
         est.warnings.append(f"{corr.src}->{corr.dst}: only {frames} of {corr.n_frames} paired "
                             "frames survived trimming")

@@ -88,8 +88,10 @@ def render(result) -> None:
             axes = (f" (x/y/z of {result.reference}: "
                     f"{'/'.join(f'{v:.2f}' for v in d['sigma_rot_deg_xyz'])} deg, "
                     f"{'/'.join(f'{v:.1f}' for v in d['sigma_trans_mm_xyz'])} mm)")
-        console.info(f"uncertainty (1 sigma, from the pose graph): worst {worst} "
-                     f"{d['sigma_rot_deg']:.2f} deg / {d['sigma_trans_mm']:.1f} mm{axes}")
+        console.info(f"uncertainty (RMS error, docs/extrinsics.md): worst {worst} "
+                     f"{d['sigma_rot_deg']:.2f} deg / {d['sigma_trans_mm']:.1f} mm, stated "
+                     f"within {2 * d['sigma_rot_deg'] + 0.05:.2f} deg / "
+                     f"{2 * d['sigma_trans_mm'] + 2:.0f} mm{axes}")
     if result.loop_closure:
         worst = max(result.loop_closure, key=lambda e: e["rot_deg"])
         console.info(f"loop closure: worst {worst['rot_deg']:.2f} deg / "
