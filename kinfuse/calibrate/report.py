@@ -3,9 +3,9 @@
 Rows, in the house style (kinfuse/plotstyle.py: metres, one colour per sensor, legends):
 1. the rig after calibration, top and side views: every sensor's points, a few of the reference
    person's skeletons (few, so that the strokes stay readable), the sensors and where they look,
-   each with the bound its position error is stated to stay within (a dashed circle to scale,
-   2 sigma + 2 mm, and the figures), so that a method that claims less does not look as good
-   as one that claims more;
+   each with the bound its position error is stated to stay within (a dashed circle, 2 sigma
+   + 2 mm magnified BOUND_SCALE times, and the figures), so that methods that claim different
+   accuracies do not look equally good;
 2. with a refinement (ICP): a zoom on the overlap, before (the skeleton start) and after, in the
    same window, so that the shift is visible at the scale it happened;
 3. the residual: per sensor, the distance from its overlap points to the nearest point any other
@@ -30,6 +30,7 @@ ZOOM_HALF_M = 0.6  # half the side of the overlap zoom
 SKELETONS_DRAWN = 3  # instants of the reference person drawn in row 1
 PAIR_MM = 300.0  # two sensors' skeleton samples this close (pelvis) show the same instant
 FLOOR_CLEARANCE_MM = 150.0  # above the floor: objects and people, what the zoom is about
+BOUND_SCALE = 10.0  # the stated bound's circle, magnified: 50 mm is a dot at room scale
 
 
 def _subsample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
@@ -132,8 +133,8 @@ def _draw_rig(ax, result, poses, view, colours, bones, window=None, skeletons=Tr
             label = s
             bnd = _stated_bound(result, s)
             if bnd is not None:  # the stated bound of its position, drawn to scale
-                ax.add_patch(Circle((c[a], c[b]), style.to_m(bnd[1]), fill=False, ls="--",
-                                    lw=1.0, ec=colour))
+                ax.add_patch(Circle((c[a], c[b]), style.to_m(bnd[1]) * BOUND_SCALE, fill=False,
+                                    ls="--", lw=1.0, ec=colour))
                 label += f" \u00b1{bnd[1]:.0f} mm / {bnd[0]:.2f} deg"
             # beside the marker, away from where it looks (the arrow); the k-th of sensors
             # within LABEL_CLEARANCE_M of each other a line lower, so that no label covers one
@@ -286,11 +287,11 @@ def report_figure(result):
     worst = max((d.get("residual_rms_mm") or 0 for d in result.extrinsics.diagnostics.values()),
                 default=0)
     bounds = [b for b in (_stated_bound(result, s) for s in result.sensors) if b is not None]
-    claim = (f"; error stated within {max(b[1] for b in bounds):.0f} mm / "
-             f"{max(b[0] for b in bounds):.2f} deg (dashed circles: 2 sigma + 2 mm)"
-             if bounds else "")
+    claim = (f"\nposition error stated within {max(b[1] for b in bounds):.0f} mm, rotation "
+             f"{max(b[0] for b in bounds):.2f} deg (2 sigma + 2 mm / 0.05 deg; dashed circles: "
+             f"that bound x{BOUND_SCALE:g})" if bounds else "")
     fig.suptitle(f"kinfuse calibrate: {len(result.sensors)} sensors, reference "
                  f"{result.reference}, method {result.method}, worst skeleton residual "
                  f"{worst:.0f} mm{claim}", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1, 0.98))
+    fig.tight_layout(rect=(0, 0, 1, 0.97 if bounds else 0.98))
     return fig
