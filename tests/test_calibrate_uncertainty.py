@@ -92,3 +92,22 @@ def test_methods_that_disagree_beyond_their_uncertainties_are_warned_about():
                         sigmas={"b": {"rot_deg": 0.05, "trans_mm": 5.0}})
     _, notes = methods_apart(skel, far, "planes")
     assert len(notes) == 1 and "disagree" in notes[0] and "\n" not in notes[0]
+
+
+def test_a_fit_without_joint_orientations_says_so(tmp_path, caplog):
+    # a fallback that used to be silent: streams that carry no orientations (identity
+    # quaternions) leave the rotation to the body shapes; the log and extrinsics.json say it
+    import logging
+
+    from test_calibrate_synth import make_session, write_streams
+
+    session, _ = make_session(seconds=10, seed=5)
+    session = {k: (t, pos, np.tile([1.0, 0, 0, 0], q.shape[:-1] + (1,)), conf)
+               for k, (t, pos, q, conf) in session.items()}
+    out = tmp_path / "e.json"
+    with caplog.at_level(logging.INFO, logger="kinfuse.calibrate"):
+        calibrate(write_streams(tmp_path, session), method="skeleton", output=out)
+    assert "joint orientations not used (the streams carry none)" in caplog.text
+    d = read_extrinsics(out).diagnostics
+    sensor = next(s for s, v in d.items() if v.get("method") == "skeleton")
+    assert d[sensor]["orientations_used"] is False

@@ -191,6 +191,9 @@ def _calibrate_bodies(inputs, method, reference, world, body, progress, want_rep
     # 3. diagnostics per sensor, from the pair that places it in the tree (its parent)
     rows = pair_rows(edges, icp_results, method, {f.sensor for f in floor_obs}, sol)
     diagnostics = sensor_diagnostics(order, reference, bodies, edges, rows, sol, warnings)
+    for name, sig in sol.sigmas.items():
+        _log.info("%s: stated RMS error %.2f deg / %.1f mm relative to %s", name,
+                  sig["rot_deg"], sig["trans_mm"], reference)
     for name, a in apart.items():
         diagnostics[name].update(a)
     used = method
@@ -208,9 +211,8 @@ def _log_skeleton_stage(method: str, edges, errors) -> None:
     """-v: the skeleton stage's pairs (every method starts from them) and those left out."""
     _log.info("method %s; skeleton stage: %d pair(s)", method, len(edges))
     for e in edges:
-        _log.info("skeleton %s->%s: %d instants, rms %.1f mm, 1 sigma %.2f deg / %.1f mm",
-                  e.src, e.dst, e.frames_used, e.residual_rms_mm, e.rot_sigma_deg,
-                  e.trans_sigma_mm)
+        _log.info("skeleton %s->%s: %d instants, rms %.1f mm", e.src, e.dst, e.frames_used,
+                  e.residual_rms_mm)
     for e in errors:
         _log.info("skeleton pair left out: %s", e)
 

@@ -25,7 +25,7 @@ from kinfuse.calibrate.skeleton import estimate_skeleton
 from kinfuse.calibrate.uncertainty import held_out_inflation
 from kinfuse.errors import CalibrationError, CalibrationInputError
 
-log = logging.getLogger(__name__)
+_log = logging.getLogger(__name__)
 
 
 def estimate_pair(src, dst, method: str, wanted: dict[str, int]):
@@ -44,10 +44,19 @@ def estimate_pair(src, dst, method: str, wanted: dict[str, int]):
         m = diagnose(src, src.track(a), dst, dst.track(b), med)
         raise CalibrationInputError(explain(m, f"sensors {src.sensor} and {dst.sensor}", src))
     est.warnings += check_halves(corr, est, estimator, dst.joint_set)
+    info = est.info
+    _log.info("%s->%s: %s fit on %d frames, %d flipped, %s joints trimmed", src.sensor,
+              dst.sensor, est.method, est.frames_used, info.get("flipped_frames", 0),
+              info.get("joints_trimmed", "-"))
+    if info.get("orientations_used") is False:  # a fallback worth knowing
+        _log.info("%s->%s: joint orientations not used (%s): the rotation rests on the body "
+                  "shapes alone", src.sensor, dst.sensor,
+                  "too few confident or too scattered" if info.get("orientations_in_streams")
+                  else "the streams carry none")
     f_rot, f_trans = held_out_inflation(est)
     if max(f_rot, f_trans) > 1.0:
         est.info["held_out_inflation"] = [round(f_rot, 2), round(f_trans, 2)]
-        log.info("%s->%s: the halves of the time disagree more than the fit says: its "
+        _log.info("%s->%s: the halves of the time disagree more than the fit says: its "
                  "uncertainty scaled up (variance x%.1f rotation, x%.1f translation)",
                  src.sensor, dst.sensor, f_rot, f_trans)
     return est, corr

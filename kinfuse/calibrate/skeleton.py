@@ -11,8 +11,6 @@ joints and frames.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from kinfuse.calibrate.conditioning import axis_sigmas, check_sigmas, check_spread, joint_spread_mm
@@ -21,7 +19,6 @@ from kinfuse.calibrate.fit import centre_joints, fit_rigid, residuals_mm, resolv
 from kinfuse.geometry import make_transform, move_information, quat_to_matrix
 from kinfuse.skeleton import Confidence, JointSet
 
-log = logging.getLogger(__name__)
 HAC_BIN_USEC = 200_000  # frames are summed in bins this long for the long-run covariances
 
 def _sigmas(src_mm: np.ndarray, inl: np.ndarray, rms: float) -> tuple[float, float]:
@@ -260,13 +257,7 @@ def estimate_skeleton(corr, joint_set: JointSet, min_conf: int = Confidence.MEDI
         information=move_information(info_c, pivot), warnings=notes,
     )
     est.info["orientations_used"] = oriented is not None
-    if oriented is None:  # a fallback worth knowing: the rotation rests on body shapes alone
-        log.info("%s->%s: joint orientations not used (%s): rotation from the body shapes alone",
-                 corr.src, corr.dst, "the streams carry none" if np.allclose(
-                     corr.src_quat[..., 0], 1.0) else "too few confident joints or too scattered")
-    log.info("%s->%s: skeleton fit on %d frames, %d flipped, %d of %d joints trimmed",
-             corr.src, corr.dst, frames, int(flipped.sum()), est.info["joints_trimmed"],
-             int((w > 0).sum()))
+    est.info["orientations_in_streams"] = not np.allclose(corr.src_quat[..., 0], 1.0)
     if frames < 0.5 * corr.n_frames:
         est.warnings.append(f"{corr.src}->{corr.dst}: only {frames} of {corr.n_frames} paired "
                             "frames survived trimming")
