@@ -363,8 +363,8 @@ def solve(sensors: list[str], reference: str, edges: list[PairEstimate],
         candidates.append(refine(start, stated, floors).sigmas)
     for cand in candidates:
         for s, sig in cand.items():
-            if s in sol.sigmas and sig["trans_mm"] > sol.sigmas[s]["trans_mm"]:
-                sol.sigmas[s] = sig
+            if s in sol.sigmas:  # each figure the larger
+                sol.sigmas[s] = {k: np.maximum(v, sig[k]) for k, v in sol.sigmas[s].items()}
     return sol
 
 
