@@ -6,7 +6,7 @@ KINFUSE := $(VENV)/bin/kinfuse
 STAMP := $(VENV)/.installed
 DEMO_OUT := out/demo
 
-.PHONY: demo test bench bench-full lint sample-data system-deps clean
+.PHONY: demo test bench bench-full lint sample-data sample-room system-deps clean
 
 # open3d's wheel links against libusb-1.0; install it when we can, else say what to install.
 system-deps:
@@ -53,6 +53,15 @@ sample-data: $(STAMP)
 	SOURCE_DATE_EPOCH=1765497600 $(KINFUSE) --quiet record --device sim --scene paper --seed 0 \
 	  --people 2 --seconds 20 --depth-fps 1 --depth-from 14 --no-ir --out sample_data --force
 	@du -sh sample_data
+
+# A display in a room (issue 23, docs/surfaces.md): 3 sensors, one person who walks, looks,
+# points with either hand, waves, scratches the head, puts the hands on the hips and touches the
+# display; body streams only. truth/surfaces.json is the display, copied to surfaces.json.
+sample-room: $(STAMP)
+	SOURCE_DATE_EPOCH=1765497600 $(KINFUSE) --quiet record --device sim --scene display --seed 0 \
+	  --no-depth --out sample_data/room --force
+	cp sample_data/room/truth/surfaces.json sample_data/room/surfaces.json
+	@du -sh sample_data/room
 
 # The main job on sample_data/: calibrate (ICP on depth, from the skeletons), fuse to JSONL and
 # MCAP, then score against the simulator's ground truth and draw a top view.

@@ -62,6 +62,7 @@ QUICK_BUDGET_S = {  # CPU seconds per section in the quick run; they sum to unde
     "bench_sim": 35,
     "bench_startup": 100,
     "bench_uncertainty": 60,  # measured 2026-12-25 at load 12: 52 s (5 scenes, 10 calibrations)
+    "bench_surfaces": 20,  # one display scene seed, fused 4 times (~19 s CPU at load 10)
 }
 QUICK: dict[str, dict[str, float]] = {  # the quick run's sizes (the full run's are the sections')
     # depth scenes at 1 frame/s for 20 s (rendering depth is ~0.17 s CPU a sensor-frame); the

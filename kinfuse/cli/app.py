@@ -120,10 +120,11 @@ def _register():
         inspect_cmd,
         publish_cmd,
         record_cmd,
+        surfaces_cmd,
     )
 
     for module in (record_cmd, calibrate_cmd, fuse_cmd, inspect_cmd, publish_cmd, batch_cmd,
-                   export_cmd):
+                   export_cmd, surfaces_cmd):
         module.register(app)
 
 

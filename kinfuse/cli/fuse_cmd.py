@@ -18,6 +18,7 @@ PIPELINE_PANEL = "Pipeline"
 LIVE_PANEL = "Live rig (--subscribe)"
 FILTER_PANEL = "Filters"
 BRIDGE_PANEL = "Bridges (OSC, LSL; docs/bridges.md)"
+SURFACES_PANEL = "Interactive surfaces (docs/surfaces.md)"
 
 
 def _parse_offsets(items: list[str]) -> dict[str, int | str]:
@@ -200,6 +201,15 @@ def register(app: typer.Typer) -> None:
         speed: float = typer.Option(None, "--speed", metavar="X", help="Files with a bridge: "
                                     "send frames at their timestamps, X times as fast (default "
                                     "1; 0: as fast as possible).", rich_help_panel=BRIDGE_PANEL),
+        surfaces: Path = typer.Option(None, "--surfaces", metavar="FILE", help="surfaces.json: "
+                                      "add pointing, looking, touching, distance_mm and zone "
+                                      "to every fused body.", rich_help_panel=SURFACES_PANEL),
+        events: str = typer.Option(None, "--events", metavar="FILE", help="With --surfaces: "
+                                   "the events (pointing_start, touch, dwell, zone_entered...) "
+                                   "as JSONL.", rich_help_panel=SURFACES_PANEL),
+        zones: str = typer.Option(None, "--zones", metavar="MM,MM,MM", help="With --surfaces: "
+                                  "the intimate/personal/social borders (default Hall's "
+                                  "450,1200,3600).", rich_help_panel=SURFACES_PANEL),
     ):
         """Match and merge the skeletons of every sensor into one list of people per instant.
 
@@ -216,10 +226,11 @@ def register(app: typer.Typer) -> None:
         from kinfuse.cli import signals
 
         bridge_options = _bridge_options(osc, osc_units, lsl, lsl_slots, speed, extrinsics)
+        annotate = _surfaces_hook(surfaces, events, zones, output)
         if subscribe is not None:
             return _fuse_live(subscribe, streams, extrinsics, output, matcher, paper_exact, area,
                               min_distance, max_range, isolated, weights, seconds, max_wait_ms,
-                              publish_fused, listen, connect, stats, foxglove,
+                              publish_fused, listen, connect, stats, foxglove, annotate,
                               given={"--rate": rate, "--reference": reference,
                                      "--time-offset": time_offset or None,
                                      "--follow": follow or None,
@@ -249,7 +260,7 @@ def register(app: typer.Typer) -> None:
                 with_inputs=with_inputs, weights=_parse_weights(weights), progress=update,
                 reference=reference, max_gap_ms=max_gap, max_jump_s=max_jump, stop=stop,
                 paper_exact=paper_exact, lookahead_s=lookahead,
-                sink_factory=None if bridges is None else bridges.open)
+                sink_factory=None if bridges is None else bridges.open, annotate=annotate)
         for w in summary.warnings:
             console.warn(w)
         if not console.state["quiet"]:
@@ -265,6 +276,32 @@ def register(app: typer.Typer) -> None:
             console.error(f"interrupted ({signals.name(signum)}) after {summary.frames} frames; "
                           f"{'stdout' if output == '-' else output} holds them, complete")
             raise typer.Exit(signals.exit_code(signum))
+
+
+def _surfaces_hook(surfaces, events, zones, output):
+    """--surfaces/--events/--zones as the hook fuse hands its writer to (None without)."""
+    if surfaces is None:
+        for flag, value in (("--events", events), ("--zones", zones)):
+            if value is not None:
+                raise UsageError(f"{flag} needs --surfaces FILE")
+        return None
+    from kinfuse.surfaces.annotate import SurfacesHook
+    from kinfuse.surfaces.fields import FieldOptions
+
+    if events == "-" and output == "-":
+        raise UsageError("--events - and the fused output both on stdout: give one a file")
+    options = FieldOptions()
+    if zones is not None:
+        try:
+            z = tuple(float(x) for x in zones.split(","))
+        except ValueError:
+            z = ()
+        options = FieldOptions(zones_mm=z)
+    if events is not None and events != "-":
+        from kinfuse.io.output import check_target
+
+        check_target(events)  # a path that cannot be written fails before any fusing
+    return SurfacesHook(str(surfaces), events, options)
 
 
 def _ms(v) -> str:
@@ -357,7 +394,7 @@ def _report_bridges(bridges) -> None:
 
 def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min_distance,
                max_range, isolated, weights, seconds, max_wait_ms, publish_fused, listen,
-               connect, stats, foxglove, given, bridge_options=None):
+               connect, stats, foxglove, annotate, given, bridge_options=None):
     from kinfuse.cli import signals
     from kinfuse.fuse.live import fuse_live
 
@@ -398,7 +435,7 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
                             isolated=isolated, weights=_parse_weights(weights),
                             paper_exact=paper_exact, stop=stop, progress=update,
                             stats=None if stats is None else str(stats),
-                            sink_factory=sink_factory)
+                            sink_factory=sink_factory, annotate=annotate)
     for w in summary.warnings:
         console.warn(w)
     if not console.state["quiet"]:

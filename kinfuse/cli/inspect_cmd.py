@@ -123,6 +123,11 @@ def register(app: typer.Typer) -> None:
                                    "fused file(s) against its ground truth."),
         fail_if: list[str] = typer.Option([], "--fail-if", metavar="RULE", help="With --truth: exit 1 when a figure "
                                           "crosses a bound, e.g. 'duplicate_rate>0.005'. Repeatable."),
+        surfaces: Path = typer.Option(None, "--surfaces", metavar="FILE", help="surfaces.json: "
+                                      "per person pointing episodes, dwell and time per zone of "
+                                      "the fused input(s); --plot: heatmaps per surface."),
+        extrinsics: Path = typer.Option(None, "--extrinsics", "-e", metavar="FILE",
+                                        help="With a surfaces.json input: the sensors too."),
     ):
         """Summarise files before trusting them: timing, gaps, bodies, confidences, modes, poses.
 
@@ -134,7 +139,12 @@ def register(app: typer.Typer) -> None:
           kinfuse inspect out/fused.jsonl --truth sample_data  # scored
         """
         from kinfuse.inspect import inspect_path, plot_inputs, plot_top_view
+        from kinfuse.surfaces.report import is_surfaces_file
 
+        if any(is_surfaces_file(p) for p in paths) or surfaces is not None:
+            return _inspect_surfaces(paths, surfaces, extrinsics, plot, as_json)
+        if extrinsics is not None:
+            raise UsageError("-e/--extrinsics goes with a surfaces.json input")
         if fail_if and truth is None:
             raise UsageError("--fail-if needs --truth SESSION_DIR")
         if plot is not None:
@@ -179,3 +189,72 @@ def register(app: typer.Typer) -> None:
             console.error(f"quality gate failed: {f}")
         if failed:
             raise typer.Exit(1)
+
+
+def _inspect_surfaces(paths, surfaces, extrinsics, plot, as_json) -> None:
+    """`inspect surfaces.json [-e E] [--plot P]` and `inspect FUSED --surfaces S [--plot P]`."""
+    from kinfuse.surfaces import report
+    from kinfuse.surfaces.model import read_surfaces
+
+    ext = None
+    if extrinsics is not None:
+        from kinfuse.io.extrinsics import read_extrinsics
+
+        ext = read_extrinsics(extrinsics)
+    files = [p for p in paths if report.is_surfaces_file(p)]
+    others = [p for p in paths if p not in files]
+    if surfaces is None:
+        if others:
+            raise UsageError(f"{others[0]}: inspect a surfaces.json alone, or fused files with "
+                             "--surfaces")
+        for p in files:
+            summary = report.summarize_surfaces(p, ext)
+            if as_json:
+                console.write_json_line(summary)
+                continue
+            table = Table(title=escape(str(p)), title_justify="left")
+            for name in ("surface", "size mm", "pixels", "centre mm", "facing"):
+                table.add_column(name)
+            if ext is not None:
+                table.add_column("sensors: distance mm, in front of it")
+            for sid, s in summary["surfaces"].items():
+                row = [escape(sid), "x".join(f"{v:.0f}" for v in s["size_mm"]),
+                       "x".join(f"{v:g}" for v in s["pixels"]),
+                       ", ".join(f"{v:.0f}" for v in s["centre_mm"]),
+                       ", ".join(f"{v:.2f}" for v in s["facing"])]
+                if ext is not None:
+                    row.append(escape("; ".join(
+                        f"{n} {d['distance_mm']:.0f}, {'yes' if d['in_front'] else 'NO'}"
+                        for n, d in s["sensors"].items())))
+                table.add_row(*row)
+            console.out.print(table)
+            if plot is not None:
+                console.info(f"wrote {report.plot_surfaces(summary, read_surfaces(p), ext, plot)}")
+        return
+    if files:
+        raise UsageError(f"{files[0]}: give the surfaces file with --surfaces, not as an input")
+    surf = read_surfaces(surfaces)
+    for p in others:
+        rep = report.person_report(p, surf)
+        if as_json:
+            console.write_json_line({k: v for k, v in rep.items() if k != "hits"} | {"people": {
+                pid: {k: v for k, v in person.items() if k != "zones"}
+                for pid, person in rep["people"].items()}})
+        else:
+            for pid, person in rep["people"].items():
+                table = Table(title=escape(f"{p}: person {pid}, {person['frames']} frames, "
+                                           f"{person['first_s']:.1f}-{person['last_s']:.1f} s"),
+                              title_justify="left")
+                for name in ("pointing ends s", "held s", "surface", "hand", "median px"):
+                    table.add_column(name, justify="right")
+                for e in person["pointing"]:
+                    table.add_row(f"{e['end_s']:.1f}", f"{e['seconds']:.1f}",
+                                  escape(str(e["surface"])), e["hand"],
+                                  "-" if e["px"] is None else ", ".join(f"{v:.0f}" for v in e["px"]))
+                looking = ", ".join(f"{k} {v:.1f} s" for k, v in person["looking_s"].items())
+                zones = ", ".join(f"{k} {v:.1f} s" for k, v in person["zone_s"].items())
+                table.caption = escape(f"looking: {looking or '-'}; zones: {zones or '-'}")
+                table.caption_justify = "left"
+                console.out.print(table)
+        if plot is not None:
+            console.info(f"wrote {report.plot_report(rep, plot)}")

@@ -437,9 +437,11 @@ class LiveFuser:
                 self.output, js, self.sensors, self.extrinsics,
                 {k: v for k, v in header.items() if k != "clock"},
                 clock=WallClock(0, 0, "fuse --subscribe (timestamps: the fuser's UTC clock)",
-                                payload_time="utc"))
+                                payload_time="utc"),
+                annotate=o.get("annotate"))
         else:
-            self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header)
+            self.writer = open_writer(self.output, js, self.sensors, self.extrinsics, header,
+                                      annotate=o.get("annotate"))
         if self.sink is not None and self.sink_js is not js:  # the rig's joint set differs
             self.sink.close()
             self.sink = None
@@ -792,6 +794,7 @@ class LiveFuser:
                              for i in order}
         self.writer.write(frame)
         self.writer.flush()  # the frame out at once (MCAP: its own chunk)
+        frame = getattr(self.writer, "annotated", None) or frame  # with --surfaces' fields
         line = None
         if self._fused_pub is not None:
             line = frame_line(frame).rstrip(b"\n")
@@ -823,7 +826,7 @@ class LiveFuser:
         summary = self.summary
         summary.people = len(self.ids_seen)
         if self.writer is not None:
-            self.writer.commit()
+            summary.warnings.extend(self.writer.commit() or ())  # an annotating writer's
             summary.written = True
         for name, s in sorted(self.by_name.items()):
             c = s.counts
@@ -898,12 +901,13 @@ def fuse_live(rig: str, extrinsics, output="-", matcher: str = "tracked", listen
               max_range_mm: float | None = 6000.0, isolated: str | None = None, weights=None,
               paper_exact: bool = False, stop: Callable[[], bool] | None = None,
               progress: Callable | None = None, sink_factory: Callable | None = None,
-              stats=None) -> LiveSummary:
+              stats=None, annotate=None) -> LiveSummary:
     """Fuse rig `rig` live into `output` (fused JSONL file, "-", or .mcap) until stop() or
     `seconds` after the first fused instant; `stats`: a JSON file for the figures of the run
     (LiveSummary.as_dict). sink_factory(sensor_to_world, joint_set), when given, makes a second
     consumer of every fused frame (.send(frame), .close(); `fuse --foxglove`'s server): at start
-    for k4abt32, again should the rig's first header say another joint set."""
+    for k4abt32, again should the rig's first header say another joint set. annotate: a hook
+    adding per-body fields (kinfuse.fuse.pipeline.open_writer)."""
     from kinfuse.fuse.filters import as_polygon, read_area
     from kinfuse.transport.session import open_session
 
@@ -923,7 +927,7 @@ def fuse_live(rig: str, extrinsics, output="-", matcher: str = "tracked", listen
             check_target(str(path))
     options = dict(matcher=matcher, isolated=isolated, weights=weights, area=area,
                    min_distance_mm=min_distance_mm, max_range_mm=max_range_mm,
-                   paper_exact=paper_exact)
+                   paper_exact=paper_exact, annotate=annotate)
     with open_session(listen, connect) as session:
         fuser = None
         try:

@@ -147,13 +147,28 @@ def check_options(matcher: str, paper_exact: bool, isolated: str | None, rate_hz
 
 
 def open_writer(output, js, sensors: list[str], extrinsics: Extrinsics, header: dict,
-                with_inputs: bool = False, clock=None):
-    """The fused output for `output`: MCAP by its suffix, else JSONL (a file or "-")."""
+                with_inputs: bool = False, clock=None, annotate=None):
+    """The fused output for `output`: MCAP by its suffix, else JSONL (a file or "-").
+
+    annotate: None, or a hook adding per-body fields (kinfuse.surfaces.annotate.SurfacesHook,
+    handed in by the CLI): its `header` goes into the fused header and `wrap(writer, js,
+    sensor_to_world, output)` wraps the writer (same interface; commit() returns warnings)."""
+    if annotate is not None:
+        header = {**header, **annotate.header}
     if str(output).lower().endswith(".mcap"):
-        return FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
-                                                     for s in sensors}, with_inputs,
-                               clock=clock, **header)
-    return FusedJsonlWriter(output, js, sensors, **header)
+        writer = FusedMcapWriter(output, js, sensors, {s: extrinsics.sensor_to_world[s]
+                                                       for s in sensors}, with_inputs,
+                                 clock=clock, **header)
+    else:
+        writer = FusedJsonlWriter(output, js, sensors, **header)
+    if annotate is None:
+        return writer
+    try:
+        return annotate.wrap(writer, js, {s: extrinsics.sensor_to_world[s] for s in sensors},
+                             output)
+    except BaseException:
+        writer.abandon()
+        raise
 
 
 @dataclass
@@ -228,6 +243,7 @@ def fuse_streams(
     lookahead_s: float | None = None,
     read_ahead: bool | None = None,
     sink_factory: Callable | None = None,
+    annotate=None,
 ) -> FuseSummary:
     """Fuse body streams (paths, or (path, sensor) pairs; a capture MCAP gives all its sensors)
     with `extrinsics` (an Extrinsics or its file) into `output` (fused JSONL file, "-" for
@@ -249,7 +265,8 @@ def fuse_streams(
     in a second process and write in a third while this one fuses (kinfuse.fuse.reading,
     writebehind; the same output); None: where it pays (two CPUs, files of a few MB, not
     follow). sink_factory(sensor_to_world, joint_set), when given, makes a sink
-    (kinfuse.io.sink: the bridges) that gets every frame written, after the writer."""
+    (kinfuse.io.sink: the bridges) that gets every frame written, after the writer. annotate:
+    a hook adding per-body fields to the output (see open_writer)."""
     isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
                              min_distance_mm, max_range_mm)
     if lookahead_s is not None and not 0 <= lookahead_s <= MAX_LOOKAHEAD_S:
@@ -307,7 +324,8 @@ def fuse_streams(
                               matcher_options, paper_exact)
         wall = (find_wall_clock([s.info.path for s in opened], reference or sensors[0])
                 if str(output).lower().endswith(".mcap") else None)
-        writer = open_writer(output, js, sensors, extrinsics, fusion.header, with_inputs, wall)
+        writer = open_writer(output, js, sensors, extrinsics, fusion.header, with_inputs, wall,
+                             annotate)
         clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
         ahead = None
         # A followed file is read as it grows: by default its frames go out at once.
@@ -325,7 +343,8 @@ def fuse_streams(
             def progress(_frames, _total, note, report=report):
                 report(*position(), note)
         try:
-            if parallel:  # formatting and writing in a third process too
+            if parallel:  # formatting and writing in a third process too (--surfaces' fields
+                # with them: the annotating writer runs where the writer runs)
                 writer = FusedWriterBehind(writer)
             if sink_factory is not None:  # made at the first frame, in this process
                 writer = SinkTee(writer, lambda: sink_factory(
@@ -337,7 +356,7 @@ def fuse_streams(
             writer.abandon()
             raise
         _finish(summary, timelines, opened, fusion.filt, sensors, fusion.matcher, clock)
-        writer.commit()
+        summary.warnings.extend(writer.commit() or ())  # an annotating writer's warnings
     return summary
 
 

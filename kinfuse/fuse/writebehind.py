@@ -52,13 +52,14 @@ class WriteBehind:
             self._send(("items", self._batch))
             self._batch = []
 
-    def finish(self) -> None:
-        """Everything put written and committed, or the child's error raised."""
+    def finish(self):
+        """Everything put written and committed, or the child's error raised; returns what the
+        child's commit() returned."""
         if self._batch:
             self._send(("items", self._batch))
             self._batch = []
         self._send(("commit", None))
-        self._answer()
+        return self._answer()
 
     def abort(self) -> None:
         """The output abandoned (the child removes what it wrote); waits for that."""
@@ -79,7 +80,7 @@ class WriteBehind:
         except OSError:  # the child is gone: its answer says why, if it could send one
             self._answer()
 
-    def _answer(self) -> None:
+    def _answer(self):
         try:
             kind, payload = pickle.loads(self._conn.recv_bytes())
         except (EOFError, OSError):
@@ -89,6 +90,7 @@ class WriteBehind:
         self._reap()
         if kind == "error":
             raise child_error(payload, "writing")
+        return payload
 
     def _reap(self) -> None:
         if self._pid:
@@ -113,12 +115,13 @@ def _child(conn, write, commit, abandon) -> None:
                 for item in payload:
                     write(item)
                 continue
+            result = None
             if kind == "commit":
-                commit()
+                result = commit()  # a writer's warnings (kinfuse.surfaces), or None
                 code = 0
             else:
                 abandon()
-            conn.send_bytes(pickle.dumps(("ok", None)))
+            conn.send_bytes(pickle.dumps(("ok", result)))
             break
     except BaseException as e:  # noqa: BLE001 - everything goes to the parent
         try:
@@ -145,8 +148,8 @@ class FusedWriterBehind:
     def write(self, frame: FusedFrame, inputs=None) -> None:
         self._behind.put((_packed(frame), inputs))
 
-    def commit(self) -> None:
-        self._behind.finish()
+    def commit(self):
+        return self._behind.finish()
 
     def abandon(self) -> None:
         self._behind.abort()

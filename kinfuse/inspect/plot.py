@@ -98,7 +98,7 @@ def plot_inputs(paths) -> dict[Path, str]:
     """The inputs --plot can draw (file -> kind: a stream kind, "fused" or "extrinsics"),
     session directories expanded like `inspect` does; raises UsageError, before anything is
     read, when there is nothing to draw."""
-    from kinfuse.inspect.summary import inspectable
+    from kinfuse.inspect.summary import session_tree_files
 
     kinds: dict[Path, str] = {}
     for p in map(Path, paths):
@@ -107,7 +107,7 @@ def plot_inputs(paths) -> dict[Path, str]:
             if kind in PLOTTABLE:
                 kinds[p] = kind
             continue
-        for f in sorted(f for f in p.rglob("*") if f.is_file() and inspectable(f)):
+        for f in session_tree_files(p):
             try:
                 kind = _plot_kind(f)
             except FormatError:

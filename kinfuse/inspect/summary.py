@@ -22,7 +22,7 @@ def inspect_path(path, progress=None) -> list[dict]:
         from kinfuse.io.session_doc import read_session
 
         read_session(p)  # a session.json of the wrong shape, or naming files outside, is bad input
-        files = sorted(f for f in p.rglob("*") if f.is_file() and inspectable(f))
+        files = session_tree_files(p)
         if not files:
             raise FormatError(p, None, "directory holds no kinfuse, MKV or MCAP files")
         return [s for f in files for s in inspect_path(f, progress)]
@@ -79,6 +79,16 @@ def _is_fused_mcap(p: Path) -> bool:
         return "/fused/bodies" in mcap.topics()
     finally:
         mcap.close()
+
+
+def session_tree_files(p: Path) -> list[Path]:
+    """The inspectable files of a directory and its subdirectories, except those of a nested
+    session (a subdirectory with its own session.json, such as sample_data/room): that is a
+    session of its own, inspected by naming it."""
+    nested = {d for d in p.rglob("session.json") if d.parent != p}
+    roots = [d.parent for d in nested]
+    return sorted(f for f in p.rglob("*") if f.is_file() and inspectable(f)
+                  and not any(r in f.parents for r in roots))
 
 
 def inspectable(f: Path) -> bool:

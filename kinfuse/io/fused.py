@@ -8,7 +8,8 @@ clock), "bodies": [{"id": int, "joint_positions": [[x, y, z] x J] (world mm),
 "relabelled": bool}]}`.
 
 MCAP: /fused/bodies (json, the same frame objects), /fused/scene (foxglove.SceneUpdate: a sphere
-per joint and a line list of bones per person, metres, one colour per id), /world/sensors
+per joint and a line list of bones per person, metres, one colour per id; with --surfaces the
+surfaces' outlines, once, and each pointing ray with its hit), /world/sensors
 (foxglove.FrameTransforms, the sensor poses) and, optionally, /inputs/<sensor>/bodies and
 /inputs/<sensor>/scene: each sensor's own bodies in the world frame, for comparison.
 
@@ -148,6 +149,9 @@ class FusedFrame:
     # the device timestamp of its frame (what maps the instant back to device time); None in
     # a file fuse, whose timestamp_usec is device time already
     device_usec: dict[str, int] | None = None
+    # per person, fields added to its body object (kinfuse.surfaces: pointing, looking...);
+    # None for the plain output
+    extra: list[dict] | None = None
 
     @property
     def n_people(self) -> int:
@@ -187,6 +191,9 @@ def frame_record(frame: FusedFrame) -> dict:
             frame.relabelled.tolist(), strict=True)]}
     if frame.device_usec is not None:
         rec["device_usec"] = frame.device_usec
+    if frame.extra is not None:
+        for body, extra in zip(rec["bodies"], frame.extra, strict=True):
+            body.update(extra)
     return rec
 
 
@@ -514,13 +521,71 @@ def scene_entities(t_usec: int, prefix: str, ids, positions_mm: np.ndarray,
     return entities
 
 
-def fused_scene(frame: FusedFrame, joint_set_: JointSet, t_usec: int) -> dict:
+def _entity(t_usec: int, eid: str, life: dict, lines=(), spheres=()) -> dict:
+    return {"timestamp": _time(t_usec), "frame_id": "world", "id": eid, "lifetime": life,
+            "frame_locked": False, "metadata": [], "arrows": [], "cubes": [],
+            "spheres": list(spheres), "cylinders": [], "lines": list(lines), "triangles": [],
+            "texts": [], "models": []}
+
+
+def _line(points_mm, color, thickness_m=0.01) -> dict:
+    pts = [{"x": p[0] / 1000.0, "y": p[1] / 1000.0, "z": p[2] / 1000.0} for p in points_mm]
+    return {"type": 0, "pose": _IDENTITY_POSE, "thickness": thickness_m,
+            "scale_invariant": False, "points": pts, "color": color, "colors": [],
+            "indices": []}
+
+
+def surface_entities(t_usec: int, surfaces: dict) -> list[dict]:
+    """The surfaces of a fused header ({ID: {"corners": [TL, TR, BR, BL] mm}}) as outlines
+    that stay (lifetime 0)."""
+    white = _color((0.9, 0.9, 0.9))
+    forever = {"sec": 0, "nsec": 0}
+    return [_entity(t_usec, f"surface/{sid}", forever, [_line(
+        [*s["corners"], s["corners"][0]], white, 0.02)]) for sid, s in surfaces.items()]
+
+
+def pointing_entities(frame: FusedFrame, t_usec: int, surfaces: dict | None = None
+                      ) -> list[dict]:
+    """Per person pointing (kinfuse.surfaces fields in frame.extra): the ray from its origin to
+    its hit on a surface of `surfaces` (a fused header's), drawn as a sphere, or 2 m long."""
+    if not frame.extra:
+        return []
+    out = []
+    life = {"sec": 0, "nsec": 200_000_000}
+    for pid, extra in zip(frame.ids.tolist(), frame.extra, strict=True):
+        p = extra.get("pointing")
+        if not p:
+            continue
+        color = _color(_PALETTE[pid % len(_PALETTE)])
+        o = np.array(p["ray"]["origin"], float)
+        end = o + 2000.0 * np.array(p["ray"]["direction"], float)
+        spheres = []
+        s = (surfaces or {}).get(p.get("surface"))
+        if s is not None and p.get("mm") is not None:
+            tl, tr, _, bl = (np.array(c, float) for c in s["corners"])
+            u, v = tr - tl, bl - tl
+            end = tl + u / np.linalg.norm(u) * p["mm"][0] + v / np.linalg.norm(v) * p["mm"][1]
+            spheres = [{"pose": {"position": {"x": end[0] / 1000, "y": end[1] / 1000,
+                                              "z": end[2] / 1000},
+                                 "orientation": _IDENTITY_POSE["orientation"]},
+                        "size": {"x": 0.06, "y": 0.06, "z": 0.06}, "color": color}]
+        out.append(_entity(t_usec, f"pointing/{pid}", life, [_line([o, end], color, 0.008)],
+                           spheres))
+    return out
+
+
+def fused_scene(frame: FusedFrame, joint_set_: JointSet, t_usec: int,
+                surfaces: dict | None = None, outline: bool = True) -> dict:
     """The fused people of a frame as a foxglove.SceneUpdate dict stamped t_usec (one colour per
-    id): what the MCAP's /fused/scene and `fuse --foxglove` both show."""
+    id): what the MCAP's /fused/scene and `fuse --foxglove` both show; with --surfaces, the
+    pointing rays and hits, and `surfaces` (a fused header's) as outlines."""
     colors = _PALETTE[frame.ids % len(_PALETTE)]
-    return {"deletions": [], "entities": scene_entities(
-        t_usec, "person/", frame.ids.tolist(), frame.positions_mm, frame.confidence, joint_set_,
-        colors)}
+    entities = scene_entities(t_usec, "person/", frame.ids.tolist(), frame.positions_mm,
+                              frame.confidence, joint_set_, colors)
+    entities += pointing_entities(frame, t_usec, surfaces)
+    if surfaces and outline:
+        entities += surface_entities(t_usec, surfaces)
+    return {"deletions": [], "entities": entities}
 
 
 def frame_transforms(poses: dict[str, np.ndarray], sensors, t_usec: int) -> dict:
@@ -587,6 +652,8 @@ class FusedMcapWriter:
                     channel(f"/inputs/{s}/scene", SCENE_UPDATE_SCHEMA),
                 )
         self._tf_written = False
+        self.surfaces = header_extra.get("surfaces")  # kinfuse.surfaces: drawn in the scene
+        self._surfaces_drawn = False
 
     def _stamp_usec(self, t_usec: int) -> int:
         """Device time -> the time the Foxglove messages carry (UTC when the clock is known)."""
@@ -608,7 +675,10 @@ class FusedMcapWriter:
                                                       self._stamp_usec(t)))
             self._tf_written = True
         self._add(self.ch_bodies, t, frame_line(frame)[:-1])  # the JSONL line's object
-        self._add(self.ch_scene, t, fused_scene(frame, self.js, self._stamp_usec(t)))
+        outline = not self._surfaces_drawn  # the surfaces' outlines stay: drawn once
+        self._surfaces_drawn = True
+        self._add(self.ch_scene, t, fused_scene(frame, self.js, self._stamp_usec(t),
+                                                self.surfaces, outline))
         if self.with_inputs and inputs:
             for k, s in enumerate(self.sensors):
                 f = inputs.get(s)

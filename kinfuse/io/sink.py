@@ -42,9 +42,10 @@ class SinkTee:
             sink, self.sink = self.sink, None
             sink.close()
 
-    def commit(self) -> None:
+    def commit(self):
+        """The writer's commit (its warnings, for an annotating writer: kinfuse.surfaces)."""
         try:
-            self.writer.commit()
+            return self.writer.commit()
         finally:
             self._close_sink()
 

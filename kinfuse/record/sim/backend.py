@@ -141,8 +141,11 @@ class SimBackend(Backend):
         for k in range(self.n_frames):
             if stop():
                 return
-            state = crowd.step()
+            script = setup.script  # the display scene: scripted people, their truth kept
+            state = crowd.step() if script is None else script.state(k, shapes)
             joints = pose(state, shapes)
+            if script is not None:
+                joints = script.pose(k, joints, shapes)
             vel = np.zeros_like(joints) if prev is None else (joints - prev) * FPS
             prev = joints
             rot_w = joint_frames(joints, state.heading_rad)
@@ -211,7 +214,12 @@ class SimBackend(Backend):
                 for _ in range(self._truth_frames):
                     writer.write(pickle.load(tmp))
                 tmp.close()
-        return {"extrinsics": "truth/extrinsics.json", "people": "truth/people.jsonl"}
+        written = {"extrinsics": "truth/extrinsics.json", "people": "truth/people.jsonl"}
+        script = self.setup.script
+        if script is not None:  # the display scene: the display and what the person did
+            written.update(script.write_truth(out, [frame_time_usec(k) + self.clock_base_usec
+                                                    for k in range(len(script.truth))]))
+        return written
 
     def extrinsics(self) -> Extrinsics:
         return Extrinsics(self.sensor_to_world, dict(WORLD),

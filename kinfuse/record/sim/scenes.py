@@ -16,6 +16,11 @@
           sensor0 only.
 - stepback:  the same rig, 2 people side by side who walk backwards and forwards and turn in
           place (seen from behind), 40 s.
+- display: a wall display, 2 sensors beside it and 1 behind the people; one scripted person
+          walks, looks, points with either hand, gestures without pointing and touches it
+          (display.py; its truth in the script), ~60 s. display-touch / display-point: the
+          same room, the person touches 4 known pixel points, or points at them from two places
+          (what `kinfuse surfaces fit --touch / --point` calibrates from).
 Every scene uses the basic tracking and depth models unless `tracking="realistic"` /
 `depth_model="realistic"` (tracking.py, depth.py: what real k4abt and ToF depth add); the
 exercise rig's room has non-planar objects (a chair, a bin, an ottoman). `sensors`, `people` and `seconds` override a scene's defaults: a count (the scene places them)
@@ -30,6 +35,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from kinfuse.errors import UsageError
+from kinfuse.record.sim import display as _display
 from kinfuse.record.sim.rig import look_at, wall_mounts
 from kinfuse.record.sim.scene import Box, Chair, Cylinder, Room, RoundedBox
 from kinfuse.record.sim.walkers import PersonSpec, Waypoint
@@ -44,6 +50,7 @@ class SceneSetup:
     seconds: float
     tracking: str = "basic"  # the scene's body tracking model (tracking.TrackingModel.preset)
     depth: str = "basic"  # and depth model (depth.DepthModel.preset)
+    script: object | None = None  # display.DisplayScript: scripted people instead of walkers
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,7 @@ class _Scene:
     mount: Callable[[Room, int, np.random.Generator], list[np.ndarray]] | None = None
     tracking: str = "basic"
     depth: str = "basic"
+    script: Callable | None = None  # rng -> a scripted person (display.DisplayScript)
 
 
 def _wanderers(room, n, seconds, rng, region=None, avoid=()) -> list[PersonSpec]:
@@ -273,6 +281,36 @@ SCENES: dict[str, _Scene] = {
     "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
                        mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
                                                            distance=(2200.0, 2500.0))),
+    # a wall display (kinfuse.record.sim.display): one person walks, looks, points, touches
+    "display": _Scene(_display.ROOM, (3000.0, 4000.0), None, 3, 1, 0.0,
+                      lambda room, n, seconds, rng, poses: [PersonSpec(start_xy=(3000.0, 1500.0),
+                                                                       wander_s=0.0)],
+                      mount=lambda room, n, rng: _display.sensor_poses(n),
+                      script=_display.DisplayScript),
+    # the same room: the person touches, or points at from two places, 4 known pixel points
+    "display-touch": _Scene(_display.ROOM, (3000.0, 4000.0), None, 3, 1, 0.0,
+                            lambda room, n, seconds, rng, poses: [PersonSpec((3000.0, 3000.0),
+                                                                             wander_s=0.0)],
+                            mount=lambda room, n, rng: _display.sensor_poses(n),
+                            script=lambda rng, s: _display.DisplayScript(rng, s, "touch")),
+    "display-point": _Scene(_display.ROOM, (3000.0, 4000.0), None, 3, 1, 0.0,
+                            lambda room, n, seconds, rng, poses: [PersonSpec((3000.0, 2500.0),
+                                                                             wander_s=0.0)],
+                            mount=lambda room, n, rng: _display.sensor_poses(n),
+                            script=lambda rng, s: _display.DisplayScript(rng, s, "point")),
+    # the same two with a person who points 1.5 degrees low and 2 to one side, every time
+    "display-biased": _Scene(_display.ROOM, (3000.0, 4000.0), None, 3, 1, 0.0,
+                             lambda room, n, seconds, rng, poses: [PersonSpec((3000.0, 1500.0),
+                                                                              wander_s=0.0)],
+                             mount=lambda room, n, rng: _display.sensor_poses(n),
+                             script=lambda rng, s: _display.DisplayScript(
+                                 rng, s, "show", _display.AIM_BIAS_DEG)),
+    "display-point-biased": _Scene(_display.ROOM, (3000.0, 4000.0), None, 3, 1, 0.0,
+                                   lambda room, n, seconds, rng, poses: [
+                                       PersonSpec((3000.0, 2500.0), wander_s=0.0)],
+                                   mount=lambda room, n, rng: _display.sensor_poses(n),
+                                   script=lambda rng, s: _display.DisplayScript(
+                                       rng, s, "point", _display.AIM_BIAS_DEG)),
 }
 
 
@@ -287,6 +325,9 @@ def build_scene(name: str, rng: np.random.Generator,
     sc = SCENES[name]
     if room is not None:
         sc = replace(sc, room=room)
+    script = sc.script(rng, seconds) if sc.script is not None else None
+    if script is not None and seconds is None:
+        seconds = script.seconds
     seconds = float(sc.seconds if seconds is None else seconds)
     if seconds <= 0:
         raise UsageError(f"seconds must be positive, got {seconds}")
@@ -310,4 +351,4 @@ def build_scene(name: str, rng: np.random.Generator,
         specs = sc.people(sc.room, n, seconds, rng, poses) if n else []
     else:
         specs = list(people)
-    return SceneSetup(name, sc.room, poses, specs, seconds, sc.tracking, sc.depth)
+    return SceneSetup(name, sc.room, poses, specs, seconds, sc.tracking, sc.depth, script)
