@@ -20,13 +20,15 @@ import numpy as np
 
 from kinfuse.errors import UsageError
 from kinfuse.fuse.limbs import hold_limb_lengths
+from kinfuse.fuse.noise import JitterTable
 from kinfuse.fuse.world import Observations
 from kinfuse.skeleton import DEFAULT_WEIGHTS
 
 
 class Merger:
     def __init__(self, weights=None, sigma_mm: float = 80.0, ref_weight: float = 2.0,
-                 iterations: int = 1, chains: list[np.ndarray] | None = None):
+                 iterations: int = 1, chains: list[np.ndarray] | None = None,
+                 observed_noise: bool = True):
         w = DEFAULT_WEIGHTS if weights is None else np.asarray(weights, dtype=float)
         if w.shape != (4,) or (w < 0).any():
             raise UsageError("merge weights must be 4 non-negative numbers for NONE, LOW, MEDIUM, HIGH")
@@ -38,25 +40,36 @@ class Merger:
         # Limb chains (kinfuse.fuse.limbs) whose joints share each source's weight; None: per
         # joint, as the paper does.
         self.chains = chains or None
+        # Each sensor's observed jitter per body and joint scales its weights (kinfuse.fuse.
+        # noise: real sensors are not equally noisy at one confidence); off: the paper's weights.
+        self.noise = None
+        self.observed_noise = observed_noise
 
     def merge(self, obs: Observations, members: np.ndarray, ref_mm: np.ndarray | None = None,
               has_ref: np.ndarray | None = None):
         """members (P, S) padded with -1 on the right -> positions (P, J, 3), quat_wxyz
         (P, J, 4), confidence (P, J) uint8. ref_mm (P, J, 3): each person's predicted skeleton,
         part of the consensus where has_ref (P,)."""
+        P, J = len(members), obs.positions_mm.shape[1]
+        rows = None
+        if self.observed_noise:  # every instant's bodies, merged alone or not
+            if self.noise is None:
+                self.noise = JitterTable(J)
+            rows = self.noise.observe(obs.sensor, obs.body_id, obs.positions_mm,
+                                      obs.confidence, obs.relabelled)
         if members.shape[1] == 1:
             idx = members[:, 0]
             return obs.positions_mm[idx], obs.quat_wxyz[idx], obs.confidence[idx]
-        P, J = len(members), obs.positions_mm.shape[1]
         if has_ref is None:
             ref_mm, has_ref = np.zeros((P, J, 3)), np.zeros(P, bool)
+        factors = None if rows is None else self.noise.factors(rows, members)
         return merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members,
                             self.weights, ref_mm, has_ref, self.ref_weight, self._inv_sigma2,
-                            self.iterations, self.chains)
+                            self.iterations, self.chains, factors)
 
 
 def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2, iterations,
-                 chains=None):
+                 chains=None, factors=None):
     """The merged skeleton of each group members[p] (indices into X (N, J, 3), Q (N, J, 4),
     C (N, J) uint8; padded with -1 on the right): positions (P, J, 3), orientations (P, J, 4),
     confidences (P, J).
@@ -80,6 +93,8 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
         valid, idx = None, members
         Cm = C.take(idx, 0)
         w0 = weights.take(Cm)  # (P, S, J)
+    if factors is not None:  # each member's observed steadiness (kinfuse.fuse.noise)
+        w0 = w0 * factors
     Xm = X.take(idx, 0)  # (P, S, J, 3)
     w = w0
     if iterations:

@@ -206,7 +206,7 @@ def build_fusion(extrinsics: Extrinsics, sensors: list[str], js, matcher: str, i
     # paper-exact: no flip repair; the paper's weighted mean (no consensus down-weighting,
     # no limb lengths held)
     flipper = None if paper_exact else FlipDetector(js, up=up_from_world(extrinsics.world))
-    merger = (Merger(weights, iterations=0, ref_weight=0.0) if paper_exact
+    merger = (Merger(weights, iterations=0, ref_weight=0.0, observed_noise=False) if paper_exact
               else Merger(weights, chains=limb_chains(js)))
     # the world and poses go along so that a reader (and scoring) knows the frame
     header = {"matcher": matcher, **({"paper_exact": True} if paper_exact else {}),

@@ -34,6 +34,7 @@ _STREAMS_PER_SENSOR = 3  # tracking, depth, imu
 _STREAMS_SHARED = 3  # scene, crowd, bodies
 _EXTRA_TRACKING_STREAM = 10_000  # + sensor index: the realistic tracking effects' draws
 _EXTRA_DEPTH_STREAM = 20_000  # + sensor index: the realistic depth effects' draws
+_NOISE_TRACKING_STREAM = 30_000  # + sensor index: the real-like tracking noise's draws
 
 
 class SimBackend(Backend):
@@ -129,7 +130,8 @@ class SimBackend(Backend):
         crowd = Crowd(setup.room, setup.people, self._rng(1), dt_s=1 / FPS,
                       stride_mm=shapes.stride_mm, seconds=setup.seconds)
         trackers = [SensorTracker(P, self._sensor_rng(i, 0), self.tracking, 1 / FPS,
-                                  self._rng(_EXTRA_TRACKING_STREAM + i))
+                                  self._rng(_EXTRA_TRACKING_STREAM + i),
+                                  self._rng(_NOISE_TRACKING_STREAM + i), i)
                     for i in range(len(rig))]
         depth_rngs = [self._sensor_rng(i, 1) for i in range(len(rig))]
         depth_extra = [self._rng(_EXTRA_DEPTH_STREAM + i) for i in range(len(rig))]

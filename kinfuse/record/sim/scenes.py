@@ -14,6 +14,8 @@
 - standing:  the same rig, the person standing almost still (natural sway) for 30 s.
 - exercise2: as exercise plus a second person standing and shifting ~2 m away, in the view of
           sensor0 only.
+- grazing:   the same rig with the stands 80 degrees apart, the person exercising facing
+          sensor0: sensor1 sees them side-on (a wrist at a grazing angle, issue 20).
 - stepback:  the same rig, 2 people side by side who walk backwards and forwards and turn in
           place (seen from behind), 40 s.
 - display: a wall display, 2 sensors beside it and 1 behind the people; one scripted person
@@ -243,6 +245,14 @@ def _tripods_one_view(room, n, rng):
     return poses
 
 
+def _grazing_people(room, n, seconds, rng, poses):
+    # Facing sensor0 squarely: sensor1, 80 degrees round, sees them side-on (their far arm
+    # behind the body, the near one at the silhouette's edge).
+    face = (float(poses[0][0, 3]), float(poses[0][1, 3]))
+    people = _exercise_people(room, n, seconds, rng, poses)
+    return [replace(p, face_xy=face) for p in people]
+
+
 _STEPBACK_HOME = np.array([3000.0, 3400.0])
 
 
@@ -278,6 +288,8 @@ SCENES: dict[str, _Scene] = {
                        mount=_tripods),
     "exercise2": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 2, 45.0, _exercise2_people,
                         mount=_tripods_one_view),
+    "grazing": _Scene(_EX_ROOM, tuple(_EX_HOME), None, 2, 1, 45.0, _grazing_people,
+                      mount=lambda room, n, rng: _tripods(room, n, rng, spacing_deg=80.0)),
     "stepback": _Scene(_EX_ROOM, tuple(_STEPBACK_HOME), None, 2, 2, 40.0, _stepback_people,
                        mount=lambda room, n, rng: _tripods(room, n, rng, _STEPBACK_HOME,
                                                            distance=(2200.0, 2500.0))),

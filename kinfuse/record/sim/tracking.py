@@ -30,6 +30,13 @@ effect is a parameter, 0 switches it off:
 - joint orientations: a per-track, per-joint bias on top of the jitter, and joint frames turned
   180 degrees about their bone for stretches (real streams: per-joint rotations scatter ~12
   degrees median between two sensors and 11.5 % are over 30 degrees off).
+`TrackingModel.preset(name)` for name in REAL_NOISE adds to the basic model the noise real
+two-Kinect recordings show (issue 20: there the fused wrists jittered more, and the fused limbs
+varied more, than the steadier sensor's): errors growing faster than linearly with depth and
+where the body is seen edge-on (`hetero`), a temporally correlated error with little white
+jitter (`correlated`), constant per-joint biases per track (`biased`), one sensor much noisier
+than the other (`noisy1`), a body side-on to one sensor (`grazing`, with the grazing scene), and
+all at once (`reallike`).
 All random draws have the same shapes every frame, so a stream depends only on the seed; the
 realistic effects draw from their own generator (`rng_extra`), so switching them on leaves the
 basic model's draws as they were.
@@ -97,6 +104,15 @@ class TrackingModel:
     orientation_bias_tau_s: float = 3.0
     twist_fraction: float = 0.0  # share of time a joint frame is turned 180 deg about its bone
     twist_mean_s: float = 0.8
+    # -- real-like noise (issue 20: two real Kinects on one person; module docstring). These
+    # draw from a third generator (`rng_noise`), so switching them on changes no other draw.
+    depth_power: float = 0.0  # errors x (depth / 2 m) ** depth_power: grow faster than linearly
+    grazing_gain: float = 0.0  # errors x (1 + grazing_gain * (1 - |facing cos|)): seen edge-on
+    correlated_mm: float = 0.0  # per axis, x EXTREMITY: a wandering (OU) error, smoothed ...
+    correlated_tau_s: float = 0.3  # ... once more (the tracker's filter), time constant
+    fixed_bias_mm: float = 0.0  # per axis, x EXTREMITY: per track and joint, constant
+    noisy_sensor: int = -1  # this sensor's (index) jitter, correlated error and biases ...
+    noisy_factor: float = 1.0  # ... are this many times the others'
 
     @classmethod
     def realistic(cls, **overrides) -> TrackingModel:
@@ -117,7 +133,10 @@ class TrackingModel:
             return cls()
         if name == "realistic":
             return cls.realistic()
-        raise ValueError(f"unknown tracking model {name!r} (known: basic, realistic)")
+        if name in REAL_NOISE:
+            return cls(**REAL_NOISE[name])
+        raise ValueError(f"unknown tracking model {name!r} (known: basic, realistic, "
+                         f"{', '.join(REAL_NOISE)})")
 
     def jitter_sigma_mm(self, depth_mm) -> np.ndarray:
         """(..., J) per-axis white jitter of joints at depths (..., J) mm (the depth axis gets
@@ -133,6 +152,30 @@ class TrackingModel:
                + (self.jitter_sigma_mm(depth_mm) * self.depth_axis_factor) ** 2)
         var = var + np.where(hidden, 1.25 * self.hidden_mm ** 2, 0.0)
         return 6.0 * np.sqrt(var)
+
+
+# The real-like noise conditions of issue 20 (basic model plus one effect each, "reallike" all of
+# them): what real two-Kinect recordings of one person show and the basic model (white jitter,
+# slowly drifting biases) lacks. Sizes are set so a sensor's wrist jitter and limb-length std are
+# of the real recordings' order (wrists 14-18 mm/frame^2, shins 9-16 mm std, issue 20).
+REAL_NOISE: dict[str, dict] = {
+    # ToF depth noise and the tracker's fit grow faster than linearly with distance and where
+    # the body is seen edge-on (sparse, mixed returns at grazing incidence)
+    "hetero": dict(depth_power=2.0, grazing_gain=2.0),
+    # the tracker smooths over frames: errors wander over a few frames, the white part is small
+    "correlated": dict(jitter_mm=1.5, correlated_mm=12.0, correlated_tau_s=0.3),
+    # each sensor places some joints consistently off (bone lengths differ between sensors:
+    # issue 10 saw one shin at 407 mm from one sensor and 389 mm from the other)
+    "biased": dict(fixed_bias_mm=10.0),
+    # one sensor much noisier than the other (farther, worse light, a worse unit)
+    "noisy1": dict(noisy_sensor=1, noisy_factor=2.5),
+    # a wrist seen at a grazing angle: the grazing scene turns the person side-on to sensor1,
+    # whose far arm is then behind the body and its near one at the silhouette edge
+    "grazing": dict(grazing_gain=3.0, occluded_medium=0.6),
+    "reallike": dict(depth_power=2.0, grazing_gain=2.0, jitter_mm=2.0, correlated_mm=10.0,
+                     correlated_tau_s=0.3, fixed_bias_mm=8.0, noisy_sensor=1,
+                     noisy_factor=2.0, occluded_medium=0.6),
+}
 
 
 def joint_visibility(scene, origin_mm: np.ndarray, joints_world: np.ndarray,
@@ -176,6 +219,8 @@ class SensorTracker:
     model: TrackingModel = field(default_factory=TrackingModel)
     dt_s: float = 1 / 30
     rng_extra: np.random.Generator | None = None  # the realistic effects' draws
+    rng_noise: np.random.Generator | None = None  # the real-like noise's draws
+    index: int = 0  # which sensor this is (TrackingModel.noisy_sensor)
 
     def __post_init__(self):
         P = self.n_people
@@ -200,8 +245,13 @@ class SensorTracker:
         self.ghost_of = 0
         self.ghost_offset = np.zeros(3)
         self.ghost_medium = np.zeros(J, bool)
+        self.bias_corr = np.zeros((P, J, 3))
+        self.corr_raw = np.zeros((P, J, 3))
+        self.bias_fixed = np.zeros((P, J, 3))
         if self.rng_extra is None:
             self.rng_extra = np.random.default_rng(0)
+        if self.rng_noise is None:
+            self.rng_noise = np.random.default_rng(1)
 
     def _ou(self, x: np.ndarray, sigma, tau_s: float, noise: np.ndarray) -> np.ndarray:
         a = np.exp(-self.dt_s / tau_s)
@@ -222,6 +272,8 @@ class SensorTracker:
         u_flip, u_dur = rng.random(P), rng.random(P)
         n_init = rng.standard_normal((P, 3)), rng.standard_normal((P, J, 3))
         x = self._extra_draws()
+        n_corr, n_fixed = (self.rng_noise.standard_normal((P, J, 3)),
+                           self.rng_noise.standard_normal((P, J, 3)))
 
         depth = joints[..., 2]
         in_range = (depth >= m.min_depth_mm) & (depth <= m.max_depth_mm)
@@ -249,6 +301,15 @@ class SensorTracker:
         self.bias_joint = self._ou(self.bias_joint, m.joint_bias_mm * EXTREMITY[:, None],
                                    m.joint_bias_tau_s, n_joint)
         self.bias_hidden = self._ou(self.bias_hidden, m.hidden_mm, m.hidden_tau_s, n_hidden)
+        if m.correlated_mm > 0:  # a wandering error, smoothed once more (the tracker's filter)
+            scale = m.correlated_mm * EXTREMITY[:, None]
+            self.corr_raw[new] = scale * n_corr[new]
+            self.bias_corr[new] = self.corr_raw[new]
+            self.corr_raw = self._ou(self.corr_raw, scale, m.correlated_tau_s, n_corr)
+            a = np.exp(-self.dt_s / m.correlated_tau_s)
+            self.bias_corr = a * self.bias_corr + (1.0 - a) * self.corr_raw
+        if m.fixed_bias_mm > 0:
+            self.bias_fixed[new] = (m.fixed_bias_mm * EXTREMITY[:, None]) * n_fixed[new]
 
         self._flip(new, facing_cos, u_flip, u_dur, x["persist"], lost)
         self._orientation_state(new, x)
@@ -266,6 +327,7 @@ class SensorTracker:
         sigma = m.jitter_sigma_mm(depth_lab)[..., None] * np.array([1.0, 1.0,
                                                                     m.depth_axis_factor])
         err = self.bias_body[idx][:, None] + self.bias_joint[idx] + sigma * n_jitter[idx]
+        err = self._real_like(err, idx, depth_lab, facing_cos, sigma * n_jitter[idx])
         err += np.where(vis_lab[..., None], 0.0,
                         self.bias_hidden[idx] + 0.5 * m.hidden_mm * n_hidden_white[idx])
         says = vis_lab
@@ -284,6 +346,27 @@ class SensorTracker:
                                                          quat, conf, joints, frames, x)
         frame = BodyFrame(int(timestamp_usec), int(frame_id), ids, pos, quat, conf)
         return Report(frame, idx, flip.copy(), n_ghost)
+
+    def _real_like(self, err, idx, depth_mm, facing_cos, white):
+        """err (N, J, 3) of the tracked people idx with the real-like noise (REAL_NOISE): the
+        correlated error and fixed biases added, the per-frame parts (white jitter `white`,
+        correlated error) grown with depth and grazing view, all of it x noisy_factor on the
+        noisy sensor."""
+        m = self.model
+        if not (m.depth_power or m.grazing_gain or m.correlated_mm or m.fixed_bias_mm
+                or (m.noisy_sensor == self.index and m.noisy_factor != 1.0)):
+            return err
+        grow = np.ones(depth_mm.shape)
+        if m.depth_power:
+            grow = grow * (np.maximum(depth_mm, 0.0) / 2000.0) ** m.depth_power
+        if m.grazing_gain:
+            edge_on = 1.0 - np.abs(np.clip(facing_cos[idx], -1.0, 1.0))
+            grow = grow * (1.0 + m.grazing_gain * edge_on)[:, None]
+        err = err + (grow - 1.0)[..., None] * white  # the white part grown
+        err = err + grow[..., None] * self.bias_corr[idx] + self.bias_fixed[idx]
+        if m.noisy_sensor == self.index:
+            err = err * m.noisy_factor
+        return err
 
     # -- realistic effects -----------------------------------------------------------------------
 
@@ -327,7 +410,8 @@ class SensorTracker:
                 continue
             taken[[i, j]] = True
             for arr in (self.body_id, self.bias_body, self.bias_joint, self.flipped,
-                        self.flip_sticky, self.flip_left_s):
+                        self.flip_sticky, self.flip_left_s, self.bias_corr, self.corr_raw,
+                        self.bias_fixed):
                 arr[[i, j]] = arr[[j, i]]
 
     def _orientation_state(self, new, x):
