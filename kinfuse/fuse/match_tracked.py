@@ -70,6 +70,10 @@ _WALKING = 5e-4  # mm per usec (0.5 m/s): faster, and for long enough, someone i
 _STRIDE_MM = 1200.0
 _SAME_WAY_COS = 0.7  # frame to frame, a walker's velocity turns less than 45 degrees
 _LOW = int(Confidence.LOW)
+# Frames a body's relabelling is remembered while it belongs to no track (held out of the merge
+# while its association is in doubt, then given to another or a new track): an id swap's
+# aftermath lasts a few frames (drop_after), well under a second.
+_CARRY = 30
 _ONES3 = np.ones(3)
 _sum = np.add.reduce  # what .sum() runs, without its Python wrapper
 
@@ -271,6 +275,9 @@ class TrackedMatcher:
         self.unsure_checks = unsure_checks  # face checks in a row that turn a track
         self.face_frames = face_frames  # frames in a row a body's face must disagree
         self._face_runs: dict = {}  # (sensor, body_id) -> frames in a row its face disagreed
+        # (sensor, body_id) -> the frame it was last relabelled in a track with a labelling
+        # (the tracker's mirror image sticks to its body id), while it stays so
+        self._was_relabelled: dict = {}
         self.mirror_cos = mirror_cos  # a mirror image faces its sensor at least this squarely
         self.segments = LabelSegments(joint_set)  # where each body track's labelling began
         self.turned_by_face = 0
@@ -698,6 +705,8 @@ class TrackedMatcher:
             vote = detector.detect(obs, members, np.zeros((len(members), self.js.n_joints, 3)),
                                    np.zeros(len(members), bool))
             flipped = np.where((~has_ref & ((members >= 0).sum(1) >= 2))[:, None], vote, flipped)
+        if self._was_relabelled and not has_ref.all():
+            flipped = self._carry_labels(members, has_ref, flipped)
         up = self.up.vector
         if up is None:
             return flipped
@@ -706,6 +715,24 @@ class TrackedMatcher:
                                            self._lasting_faces(obs, members, has_ref, up))
         if self._sensor_mm is not None:
             flipped = self._mirror_model(obs, members, up, flipped)
+        return flipped
+
+    def _carry_labels(self, members, has_ref, flipped):
+        """Members of groups without a reference (new or revived tracks) whose body was, last
+        frame, in a track with a labelling keep the labelling it had there: a body tracker's
+        left/right fit belongs to its body track, and an id swap (two people crossing in a
+        sensor's view, the tracker following the wrong one) moves the whole body track, mirror
+        image included, to the other person. Without this, a swapped mirror image starts a new
+        track as reported, and a second sensor mirrored alike (both seeing the person from
+        behind) then confirms it (issue 20's crowd: 5.5 s of one person mirrored where the paper
+        matcher, following the body, relabelled it)."""
+        keys = self._keys
+        was = self._was_relabelled
+        flipped = flipped.copy()
+        for p in np.nonzero(~has_ref)[0].tolist():
+            for s, n in enumerate(members[p].tolist()):
+                if n >= 0 and was.get(keys[n], -_CARRY - 1) >= self.frame - _CARRY:
+                    flipped[p, s] = True
         return flipped
 
     def sides_ahead(self, t: int, obs: Observations):
@@ -789,6 +816,7 @@ class TrackedMatcher:
         tracks nobody saw for too long; merge duplicates; check facing."""
         rows = self._rows if groups else np.zeros(0, np.int64)
         all_old = rows.min() >= 0 if len(rows) else True
+        self._remember_labels(groups, obs, rows)
         if len(rows):
             r = rows[rows >= 0]
             v_old = self._floor(self.vel.take(r, 0))
@@ -826,6 +854,25 @@ class TrackedMatcher:
         else:
             self.dup = {}
         self._end_tracks(t)
+
+    def _remember_labels(self, groups: list[Group], obs: Observations, rows: np.ndarray):
+        """Remember the bodies of established tracks (whose reference the flip repair used)
+        relabelled this frame, forget those merged as reported (_carry_labels)."""
+        was = self._was_relabelled
+        if not groups or not (was or np.count_nonzero(obs.relabelled)):
+            return
+        fresh = set(self._fresh)
+        keys = self._keys
+        rel = obs.relabelled.tolist()
+        for g, r in zip(groups, rows.tolist(), strict=True):
+            if r >= 0 and r not in fresh:
+                for n in g.members:
+                    if rel[n]:
+                        was[keys[n]] = self.frame
+                    else:
+                        was.pop(keys[n], None)
+        if len(was) > 4 * max(len(keys), 8):  # bodies gone for good
+            self._was_relabelled = {k: f for k, f in was.items() if f >= self.frame - _CARRY}
 
     def _check_faces(self, groups: list[Group], rows: np.ndarray, pos: np.ndarray,
                      conf: np.ndarray, relabelled: np.ndarray):

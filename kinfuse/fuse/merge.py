@@ -6,6 +6,10 @@ consensus (the weighted mean of the sources and the person's predicted skeleton)
 down-weighted by a Cauchy factor 1 / (1 + (r / sigma)^2), so one bad joint cannot drag
 the merge. Orientations are sign-aligned weighted quaternion means (always a valid rotation).
 Joints where every weight is 0 keep confidence NONE (their position is the plain mean).
+With `observed_noise` (the default; off for --paper-exact) each member's recent changes (its
+positions less their mean over the last few frames) are weighed by its observed jitter there
+(kinfuse.fuse.noise: real sensors are not equally noisy at one confidence), so a much noisier
+sensor cannot make the fused joint jitter more than the steadier one's (issue 20).
 Limb chains (knee-ankle-foot, elbow-wrist-hand) then keep the sensors' bone lengths: each bone
 along its merged direction, as long as the members' weighted mean length of it, so a LOW ankle
 from one sensor cannot pull the fused shin off its length (kinfuse.fuse.limbs).
@@ -62,14 +66,18 @@ class Merger:
             return obs.positions_mm[idx], obs.quat_wxyz[idx], obs.confidence[idx]
         if has_ref is None:
             ref_mm, has_ref = np.zeros((P, J, 3)), np.zeros(P, bool)
-        factors = None if rows is None else self.noise.factors(rows, members)
+        factors = high = None
+        if rows is not None:
+            factors = self.noise.factors(rows, members)
+            if factors is not None:
+                high = self.noise.high(rows, members, obs.positions_mm)
         return merge_groups(obs.positions_mm, obs.quat_wxyz, obs.confidence, members,
                             self.weights, ref_mm, has_ref, self.ref_weight, self._inv_sigma2,
-                            self.iterations, self.chains, factors)
+                            self.iterations, self.chains, factors, high)
 
 
 def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2, iterations,
-                 chains=None, factors=None):
+                 chains=None, factors=None, high=None):
     """The merged skeleton of each group members[p] (indices into X (N, J, 3), Q (N, J, 4),
     C (N, J) uint8; padded with -1 on the right): positions (P, J, 3), orientations (P, J, 4),
     confidences (P, J).
@@ -79,8 +87,11 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
     with weight ref_weight), `iterations` times; position = weighted mean (the plain mean, with
     confidence NONE, where every weight is 0); orientation = the weighted mean of the
     quaternions sign-aligned to the first member's, normalised (the first member's if that
-    vanishes); confidence = the members' highest. With `chains`, each chain bone then gets the
-    members' weighted mean length along its merged direction (kinfuse.fuse.limbs)."""
+    vanishes); confidence = the members' highest. With `factors` (P, S, J) and `high` (P, S, J,
+    3) (kinfuse.fuse.noise), the members' recent changes `high` are weighed by weights x factors
+    instead (the position moves by their weighted difference), and so are the limb lengths.
+    With `chains`, each chain bone then gets the members' weighted mean length along its
+    merged direction (kinfuse.fuse.limbs)."""
     # Small arrays: every numpy call costs about a microsecond whatever its size, so the steps
     # below are written to make few calls (take, not fancy indexing; sums over the last axis
     # as products with ones, which numpy does faster than .sum(-1)).
@@ -93,8 +104,6 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
         valid, idx = None, members
         Cm = C.take(idx, 0)
         w0 = weights.take(Cm)  # (P, S, J)
-    if factors is not None:  # each member's observed steadiness (kinfuse.fuse.noise)
-        w0 = w0 * factors
     Xm = X.take(idx, 0)  # (P, S, J, 3)
     w = w0
     if iterations:
@@ -123,6 +132,18 @@ def merge_groups(X, Q, C, members, weights, ref, has_ref, ref_weight, inv_sigma2
         mean = (Xm.sum(1) if valid is None else (valid[..., None, None] * Xm).sum(1)) / n
         pos = np.where(some[..., None], pos / np.where(some, wn, 1.0)[..., None], mean)
         conf[~some] = 0
+    if factors is not None:
+        # Each member's observed steadiness (kinfuse.fuse.noise) weighs what changed over the
+        # last few frames (`high`: the members' positions less their low-passed ones), the
+        # confidence weights the rest: a sensor's jitter says how much its frame-to-frame
+        # changes are noise, not how far off it is (body and joint biases, tens of mm in
+        # k4abt, are no smaller for the steadier sensor). The members' shared motion in `high`
+        # cancels (the two sets of weights each sum to 1).
+        wj = w * factors
+        dw = wj / np.maximum(_sum(wj, 1), 1e-12)[:, None]
+        dw -= w / np.maximum(wn, 1e-12)[:, None]
+        pos = pos + _sum(dw[..., None] * high, 1)
+        w = wj  # limb lengths vary as the sensors jitter: the steadier one's count more
     if chains:
         pos = hold_limb_lengths(pos, Xm, w, chains, ref, has_ref)
     Qm = Q.take(idx, 0)  # (P, S, J, 4)

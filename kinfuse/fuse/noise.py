@@ -20,9 +20,14 @@ white noise). What it relies on:
   dw times the sensors' disagreement, tens of millimetres);
 - a body's first frames, and frames after a gap or a relabelling, say nothing: a joint's
   weight factor is 1 until every member of its group has `mature` samples.
-`factors(rows, members)` gives, per group member and joint, 1/(variance + the members' mean
-variance) normalised to mean 1 over the group's members (the confidence weights keep their
-scale).
+`factors(rows, members)` gives, per group member and joint, 1/(variance + `shrink` x the
+members' mean variance), normalised to mean 1 over the group's members; `high(...)` the members'
+positions less their exponential mean over `low_frames` frames. The merge weighs only these
+recent changes by the factors (kinfuse.fuse.merge): a sensor's jitter says how much of its frame-
+to-frame change is noise, not how far off it is (its body and joint biases, tens of mm in k4abt,
+are no smaller for the steadier sensor), so where each joint is on average stays the confidence
+weights' (measured on the simulator's scenes of issue 10, whose sensors differ in jitter with
+distance but not in bias: weighing whole positions by jitter cost 0.05-0.3 mm of MPJPE there).
 """
 
 from __future__ import annotations
@@ -34,14 +39,15 @@ _ONES3 = np.ones(3)
 
 class JitterTable:
     def __init__(self, n_joints: int, window: float = 45.0, mature: int = 15,
-                 floor_mm: float = 3.0, clip: float = 9.0, shrink: float = 1.0,
-                 capacity: int = 64):
+                 floor_mm: float = 3.0, clip: float = 9.0, shrink: float = 0.5,
+                 low_frames: float = 5.0, capacity: int = 64):
         self.J = n_joints
         self.alpha = 1.0 / window
         self.mature = mature
         self.floor2 = floor_mm * floor_mm  # no sensor is steadier than this (mm, second difference)
         self.clip = clip  # one frame counts at most this many times the current mean
         self.shrink = shrink  # 1/(variance + shrink x the group's mean variance)
+        self.low_alpha = 1.0 / low_frames
         self.rows: dict[tuple[int, int], int] = {}
         self.call = 0
         self._alloc(capacity)
@@ -55,11 +61,12 @@ class JitterTable:
         self.flip = np.zeros(n, bool)  # relabelled when last seen
         self.var = np.zeros((n, J))
         self.n = np.zeros(n, np.int64)
+        self.low = np.zeros((n, J, 3))  # the positions' exponential mean (low-passed)
 
     def _grow(self, wanted: int):
         """Room for `wanted` more rows: the rows of bodies not seen for 10 s are dropped (their
         ids are gone: a tracker never reuses one soon), or the arrays doubled."""
-        names = ("prev1", "prev2", "last1", "last2", "flip", "var", "n")
+        names = ("prev1", "prev2", "last1", "last2", "flip", "var", "n", "low")
         stale = self.last1 < self.call - 300
         keep = {k: r for k, r in self.rows.items() if not stale[r]}
         order = sorted(keep.values())
@@ -107,6 +114,11 @@ class JitterTable:
             self.var[g] = v
             self.n[g] += 1
         changed = self.flip.take(rows) != fl
+        # the low-passed positions: from here after a gap or a relabelling
+        cont = (self.last1.take(rows) == self.call - 1) & ~changed
+        low = self.low.take(rows, 0)
+        low += self.low_alpha * (X - low)
+        self.low[rows] = np.where(cont[:, None, None], low, X)
         self.prev2[rows] = self.prev1.take(rows, 0)
         self.prev1[rows] = X
         # a relabelled body's earlier positions carry the other labels: start again
@@ -114,6 +126,12 @@ class JitterTable:
         self.last1[rows] = self.call
         self.flip[rows] = fl
         return rows
+
+    def high(self, rows: np.ndarray, members: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """(P, S, J, 3) the members' positions less their low-passed ones: what changed over
+        the last few frames (their jitter, and the motion all of them share)."""
+        idx = np.where(members >= 0, members, members[:, :1])
+        return X.take(idx, 0) - self.low.take(rows.take(idx), 0)
 
     def factors(self, rows: np.ndarray, members: np.ndarray) -> np.ndarray | None:
         """(P, S, J) weight factors of the group members (indices into the instant's bodies,
@@ -130,13 +148,9 @@ class JitterTable:
         v = np.maximum(self.var.take(r, 0), self.floor2)  # (P, S, J)
         v *= valid[..., None]
         n = np.count_nonzero(valid, 1)[:, None]
-        # Shrunk towards equal by the members' mean: the jitter is what differs between them,
-        # the rest of their error (body and joint biases, tens of mm in k4abt) is not seen here
-        # and is no smaller for the steadier one. Measured on the simulator's exercise scene
-        # (20 s, seed 1): the shrink keeps equal sensors' MPJPE (26.07 mm, 26.02 with the
-        # confidence weights alone, 26.30 unshrunk) and helps an unequal pair (one sensor 2.5x
-        # noisier: 35.4 mm, unshrunk 36.8, confidence weights alone 45.8).
+        # Shrunk towards equal by the members' mean: an estimate over ~1.5 s is itself noisy
+        # (and the motion's share is in it), so equally steady sensors keep nearly equal weights.
         v += self.shrink * (v.sum(1) / n)[:, None]
         inv = np.where(valid[..., None], 1.0 / v, 0.0)
         f = inv / (inv.sum(1) / n)[:, None]
-        return np.where(ready[:, None, None], f, 1.0)
+        return np.where(ready[:, None, None] & valid[..., None], f, 1.0)  # padding: no weight anyway
