@@ -312,3 +312,29 @@ def test_a_tracker_swapping_only_the_labels_mid_track_is_repaired_after_a_few_fr
     out = _run(m, frames)
     assert all(_left_hip_x(f) < 0 for f in out[30 + m.face_frames:] if f)
     assert all(_left_hip_x(f) < 0 for f in out[:30] if f)
+
+
+def test_a_mirrored_body_handed_to_another_person_by_an_id_swap_stays_relabelled():
+    """Sensor 0 reports B mirrored (B seen from behind; sensor 1 sees B as they are, so the
+    repair relabels sensor 0's body). Then sensor 0's tracker follows the wrong person: its body
+    id 2, mirror image and all, now shows A, who just came into view (no track to compare
+    with), and B gets a new id. A body tracker's left/right fit belongs to its body track, so
+    body 2 is still mirrored: A's new track must start relabelled (issue 20's crowd: tracked
+    kept such a person mirrored for 5.5 s where the paper matcher, following the body, did
+    not)."""
+    rng = np.random.default_rng(7)
+    a_xy, b_xy = (0.0, 2000.0), (1500.0, 2000.0)
+    frames = [[(1, 5, _body(b_xy, rng))] for _ in range(15)]
+    frames += [[(0, 2, _body(b_xy, rng, mirrored=True)), (1, 5, _body(b_xy, rng))]
+               for _ in range(20)]
+    frames += [[(0, 2, _body(a_xy, rng, mirrored=True)), (0, 9, _body(b_xy, rng)),
+                (1, 5, _body(b_xy, rng))] for _ in range(20)]
+    out = _run(TrackedMatcher(K4ABT32, 2), frames)
+    truth = rest_pose()
+    right_way = np.sign(truth[HIP_LEFT, 0] - truth[K4ABT32.pelvis_index, 0])
+    assert right_way != 0
+    for frame in out[-10:]:
+        assert len(frame) == 2
+        for pos in frame.values():
+            side = np.sign(pos[HIP_LEFT, 0] - pos[K4ABT32.pelvis_index, 0])
+            assert side == right_way

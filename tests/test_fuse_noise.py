@@ -170,3 +170,21 @@ def test_real_like_presets_leave_the_other_draws_alone(name):
     assert not np.allclose(fa[-1].positions_mm, fb[-1].positions_mm)
     if name != "reallike":
         assert all((x.confidence == y.confidence).all() for x, y in zip(fa, fb, strict=True))
+
+
+def test_fused_wrists_no_jumpier_than_the_steadier_sensor_with_one_noisy_sensor(tmp_path):
+    """The exercise rig with sensor1 2.5x as noisy (tracking "noisy1"), fused as `fuse` does:
+    every wrist and ankle jitters no more than the steadier sensor's, every limb varies no
+    more than 1.1x (with the confidence weights alone the wrists jittered 1.05-1.12x, issue 20)."""
+    from benchmarks.bench_fuse import _write_sim_session
+    from benchmarks.fuse_steady import steadiness
+    from kinfuse.fuse import fuse_streams
+
+    paths = _write_sim_session("exercise", 12.0, 1, tmp_path, tracking="noisy1")
+    out = tmp_path / "fused.jsonl"
+    fuse_streams(paths, tmp_path / "truth" / "extrinsics.json", out)
+    got = steadiness(out, tmp_path)
+    assert {k for k in got if k.startswith("jitter")} == {
+        "jitter_wrist_left", "jitter_wrist_right", "jitter_ankle_left", "jitter_ankle_right"}
+    for metric, v in got.items():
+        assert v["ratio"] <= (1.0 if metric.startswith("jitter") else 1.1), (metric, v)
