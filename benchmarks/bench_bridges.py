@@ -143,11 +143,11 @@ def _per_frame(work: Path, what: str, source: Path) -> list[dict]:
     streams = sorted(str(p) for p in source.glob("*.bodies.jsonl"))
     t0 = time.process_time()
     fuse_streams(streams, Path(streams[0]).parent / "truth" / "extrinsics.json",
-                 work / "inproc.jsonl", read_ahead=False)
+                 work / "inproc.jsonl")
     fuse_us = (time.process_time() - t0) / len(frames) * 1e6
     rx = _Receiver()
     rows = [{"name": f"{what}: fuse CPU per frame, in one process", "value": round(fuse_us),
-             "unit": "us CPU", "note": "fuse_streams in this process, read_ahead=False: the "
+             "unit": "us CPU", "note": "fuse_streams in this process: the "
              "time check, reading, fusing and writing, no start-up"}]
     try:
         for name, make in (("OSC", lambda: OscBridge("127.0.0.1", rx.port, K4ABT32,

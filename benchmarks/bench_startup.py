@@ -239,7 +239,7 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
                            str(tmp / "loop.jsonl")]
     cpus = sorted(os.sched_getaffinity(0))
     one_cpu = len(cpus) > 1 and shutil.which("taskset")
-    if one_cpu:  # where reading cannot run beside fusing (kinfuse.fuse.reading)
+    if one_cpu:  # what a machine busy with other work leaves fuse
         cmds["json.dumps, 1 CPU"] = ["taskset", "-c", str(cpus[-1]), *cmds["json.dumps"]]
     med = medians(cmds, repeats)
     frames = sum(1 for _ in open(fused, "rb")) - 1
@@ -250,8 +250,7 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
          "value": round(med["json.dumps"], 2), "unit": "s",
          "note": f"{label}: 2 sensors x 6 people, {frames} fused frames; kinfuse fuse "
                  f"{frames / med['json.dumps']:.0f} frames/s wall on json.dumps files, "
-                 f"{frames / med['own']:.0f} on kinfuse's own layout (with {len(cpus)} CPUs it "
-                 f"reads and writes in two more processes where the input has a few MB); the orjson "
+                 f"{frames / med['own']:.0f} on kinfuse's own layout; the orjson "
                  f"loop (fresh interpreter: parse every input line, write every fused record) "
                  f"{med['orjson loop']:.2f} s; medians of {repeats} interleaved runs"},
         {"name": f"{label}: fuse (json.dumps files) / orjson parse+write loop", "value":
@@ -262,7 +261,7 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
     if one_cpu:
         rows.append({"name": f"{label}: fuse (json.dumps files) on one CPU / orjson loop",
                      "value": round(med["json.dumps, 1 CPU"] / med["orjson loop"], 2),
-                     "unit": "x", "note": f"taskset to one CPU: no second process; "
+                     "unit": "x", "note": f"taskset to one CPU; "
                                           f"{med['json.dumps, 1 CPU']:.2f} s wall"})
     return rows
 
@@ -313,8 +312,8 @@ def memory_rows(session: Path, tmp: Path) -> list[dict]:
              "note": f"{k}: largest process {v[0]:.1f} MB"} for k, v in peaks.items()] + [
         {"name": "fuse peak RSS, 5 min / 1 min", "value": round(ratio, 3), "unit": "x",
          "target": "<= 1.2", "ok": ratio <= 1.2,
-         "note": "peak RSS: the sum of VmHWM of the fuse process and the reading and writing "
-                 "processes it forks (polled in /proc every 20 ms)"}]
+         "note": "peak RSS: the sum of VmHWM of the fuse process and any process it starts "
+                 "(polled in /proc every 20 ms)"}]
 
 
 def run(quick: bool = True) -> list[dict]:

@@ -25,7 +25,7 @@ class FormatError(KinfuseError):
         place = f"{self.path}:{where}" if where else self.path
         super().__init__(f"{place}: {expected}")
 
-    def __reduce__(self):  # pickled as its parts (the file pipeline's reading process sends it)
+    def __reduce__(self):  # its __init__ takes the parts, so it pickles as them
         return type(self), (self.path, self.where, self.expected)
 
 

@@ -250,7 +250,7 @@ def sample_fused(tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("sample") / "fused.jsonl"
     fuse_streams(sorted(str(p) for p in (ROOT / "sample_data").glob("*.bodies.jsonl")),
-                 ROOT / "sample_data" / "truth" / "extrinsics.json", out, read_ahead=False)
+                 ROOT / "sample_data" / "truth" / "extrinsics.json", out)
     return out
 
 

@@ -107,7 +107,7 @@ def test_every_bundle_equals_the_fused_frame(tmp_path, units, scale):
     bridges = Bridges(osc=f"127.0.0.1:{rx.port}", osc_units=units, speed=0,
                       up=np.array([0, 0, 1.0]))
     fuse_streams(_trimmed_sample(tmp_path), ROOT / "sample_data" / "truth" / "extrinsics.json",
-                 out, read_ahead=False, sink_factory=bridges.open, lookahead_s=0.5)
+                 out, sink_factory=bridges.open, lookahead_s=0.5)
     fused = _fused_frames(out)
     bundles = _bundles(rx.drain())
     assert len(bundles) == len(fused) + 1  # one per frame, then everyone left
@@ -278,7 +278,7 @@ def test_the_python_osc_server_dispatches_every_frame(tmp_path):
         out = tmp_path / "fused.jsonl"
         bridges = Bridges(osc=f"127.0.0.1:{server.server_address[1]}", speed=0)
         fuse_streams(_trimmed_sample(tmp_path), ROOT / "sample_data" / "truth" /
-                     "extrinsics.json", out, read_ahead=False, sink_factory=bridges.open)
+                     "extrinsics.json", out, sink_factory=bridges.open)
         expected = sum(f.n_people for f in _fused_frames(out).values())
         # wait for the server thread to have handled every datagram sent (an event, no sleep)
         done = threading.Event()

@@ -735,16 +735,6 @@ class TrackedMatcher:
                     flipped[p, s] = True
         return flipped
 
-    def sides_ahead(self, t: int, obs: Observations):
-        """(face_cos, right) of one instant's bodies (every instant in turn), what flips()
-        needs of them, where that depends on nothing the fuse learns (the world's up is the
-        extrinsics'): the file pipeline's reading process works them out ahead. None
-        otherwise."""
-        if not (self.up.known and self._sensor_mm is not None and obs.n):
-            return None
-        return self._sides(t, list(zip(obs.sensor.tolist(), obs.body_id.tolist(), strict=True)),
-                           obs)
-
     def _sides(self, t: int, keys: list, obs: Observations):
         """(face_cos (N,) or None without the face check, right (N,)) of the bodies as reported:
         the face against the torso (kinfuse.fuse.sides), and whether each body's label segment

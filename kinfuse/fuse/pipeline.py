@@ -1,15 +1,16 @@
 """fuse_streams: every sensor's body stream in, one list of people per instant out, streamed.
 
 time-align (sync) -> to world -> filter -> match (paper | tracked) -> flip repair -> merge ->
-write. Frames are written as they are fused; only the current and neighbouring frames of each
-stream are in memory. With two CPUs and inputs of a few MB, reading runs in a second process
-and formatting and writing in a third (kinfuse.fuse.reading, kinfuse.fuse.writebehind).
+write, in one process (benchmarks/DECISIONS.md: reading and writing processes beside it did not
+pay). Frames are written as they are fused; only the current and neighbouring frames of each
+stream are in memory.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,12 +26,9 @@ from kinfuse.fuse.match_paper import PaperMatcher
 from kinfuse.fuse.match_tracked import TrackedMatcher
 from kinfuse.fuse.merge import Merger
 from kinfuse.fuse.offsets import Lookahead, measure_offsets
-from kinfuse.fuse.readahead import worth_a_process
-from kinfuse.fuse.reading import file_instants, input_bytes, read_position
 from kinfuse.fuse.sync import Clock, SensorTimeline
 from kinfuse.fuse.up import up_from_world
 from kinfuse.fuse.world import Observations, RigPoses, member_matrix
-from kinfuse.fuse.writebehind import FusedWriterBehind
 from kinfuse.io import detect_kind, followed_as_jsonl, open_stream, stream_sensors
 from kinfuse.io.extrinsics import Extrinsics, read_extrinsics
 from kinfuse.io.fused import FusedFrame, FusedJsonlWriter, FusedMcapWriter, find_wall_clock
@@ -241,7 +239,6 @@ def fuse_streams(
     stop: Callable[[], bool] | None = None,
     paper_exact: bool = False,
     lookahead_s: float | None = None,
-    read_ahead: bool | None = None,
     sink_factory: Callable | None = None,
     annotate=None,
 ) -> FuseSummary:
@@ -261,12 +258,10 @@ def fuse_streams(
     as kinfuse.fuse.match_paper reads it: no flip repair, no facing check, isolated people
     included, the merge a plain confidence-weighted mean. lookahead_s (tracked): how long output
     frames wait for later evidence about a person's left/right labelling (kinfuse.fuse.lookahead;
-    default LOOKAHEAD_USEC, 0 with follow: frames go out at once). read_ahead: read the streams
-    in a second process and write in a third while this one fuses (kinfuse.fuse.reading,
-    writebehind; the same output); None: where it pays (two CPUs, files of a few MB, not
-    follow). sink_factory(sensor_to_world, joint_set), when given, makes a sink
-    (kinfuse.io.sink: the bridges) that gets every frame written, after the writer. annotate:
-    a hook adding per-body fields to the output (see open_writer)."""
+    default LOOKAHEAD_USEC, 0 with follow: frames go out at once). sink_factory(sensor_to_world,
+    joint_set), when given, makes a sink (kinfuse.io.sink: the bridges) that gets every frame
+    written, after the writer. annotate: a hook adding per-body fields to the output (see
+    open_writer)."""
     isolated = check_options(matcher, paper_exact, isolated, rate_hz, max_gap_ms, max_jump_s,
                              min_distance_mm, max_range_mm)
     if lookahead_s is not None and not 0 <= lookahead_s <= MAX_LOOKAHEAD_S:
@@ -334,30 +329,48 @@ def fuse_streams(
         if horizon > 0 and hasattr(fusion.matcher, "revisions"):
             ahead = RevisionBuffer(horizon, js.mirror)
             fusion.matcher.revisions = []
-        parallel = (read_ahead if read_ahead is not None
-                    else not follow and worth_a_process(input_bytes(opened)))
         position = None if follow or progress is None else read_position(opened)
         if position is not None:  # bytes of the inputs read / in all: done, total, time left
             report = progress
 
             def progress(_frames, _total, note, report=report):
                 report(*position(), note)
+        J = js.n_joints
+        instants = ((t, *_gather(t, timelines, fusion.poses, fusion.filt, J)) for t in clock)
         try:
-            if parallel:  # formatting and writing in a third process too (--surfaces' fields
-                # with them: the annotating writer runs where the writer runs)
-                writer = FusedWriterBehind(writer)
             if sink_factory is not None:  # made at the first frame, in this process
                 writer = SinkTee(writer, lambda: sink_factory(
                     {s: extrinsics.sensor_to_world[s] for s in sensors}, js))
-            with file_instants(timelines, clock, fusion, opened, parallel, with_inputs,
-                               _gather) as instants:
-                _run(instants, fusion, writer, summary, progress, with_inputs, stop, ahead)
+            _run(instants, fusion, writer, summary, progress, with_inputs, stop, ahead)
         except BaseException:
             writer.abandon()
             raise
         _finish(summary, timelines, opened, fusion.filt, sensors, fusion.matcher, clock)
         summary.warnings.extend(writer.commit() or ())  # an annotating writer's warnings
     return summary
+
+
+def read_position(opened):
+    """A callable giving (bytes read, bytes in all) of the streams' files, or None when no
+    stream has a file of known size (stdin): the progress display's done and total."""
+    files = []
+    for s in opened:
+        f = getattr(s, "file", None)
+        with contextlib.suppress(AttributeError, OSError, ValueError):
+            if s.info.path != "-" and os.path.isfile(s.info.path):
+                files.append((f.fileno(), os.path.getsize(s.info.path)))
+    total = sum(size for _, size in files)
+    if not total:
+        return None
+
+    def position() -> tuple[int, int]:
+        done = 0
+        for fd, size in files:
+            with contextlib.suppress(OSError):
+                done += min(os.lseek(fd, 0, os.SEEK_CUR), size)
+        return done, total
+
+    return position
 
 
 def _time_offsets(opened, extrinsics, requested: dict, reference: str, follow: bool,

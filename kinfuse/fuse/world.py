@@ -17,9 +17,8 @@ class Observations:
 
     face_cos, right (N,): the bodies' side evidence as reported (the tracked matcher's: the
     face against the torso, kinfuse.fuse.sides; whether the label segment began facing away
-    from the sensor, kinfuse.fuse.segments), once the matcher (or the file pipeline's reading
-    process, ahead) has worked it out; None before that, and once flip repair relabels any
-    body."""
+    from the sensor, kinfuse.fuse.segments), once the matcher has worked it out; None before
+    that, and once flip repair relabels any body."""
 
     sensor: np.ndarray
     body_id: np.ndarray
