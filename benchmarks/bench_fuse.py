@@ -22,8 +22,9 @@ bar.
 
 Speed, JSONL in and out, 2 sensors x 6 people (synthetic rig, tests/synthetic.py), pinned to
 one core: fused frames/s in process CPU time (the machine is shared, so wall time mostly measures
-the neighbours); the ratio to a loop that only parses the same inputs and writes the same outputs
-with orjson (interleaved in the same run, medians), with how much of fuse its own reading and
+the neighbours); the ratio to the tight floor (benchmarks/orjson_loop.py: every input line parsed
+with orjson, one line a frame written; interleaved in the same run, medians), with how much of
+fuse its own reading and
 writing take; the time check before fusing (kinfuse.fuse.offsets, a fixed cost per run: it reads
 the first 20 s of every stream, kept for fusing) is measured on its own and left out of the per-frame figures;
 peak memory (max RSS of a fresh process) for a 10-minute input against a 1-minute one (after a
@@ -55,13 +56,13 @@ QUALITY_BARS = [
 # --- speed -------------------------------------------------------------------------------------
 
 
-def _baseline(inputs: list[Path], fused: Path, out: Path) -> float:
-    """CPU seconds to parse every input line and write every output line with orjson only."""
-    from benchmarks.orjson_loop import load_fused, parse_and_write
+def _baseline(inputs: list[Path], out: Path) -> float:
+    """CPU seconds of the tight floor (benchmarks/orjson_loop.py): every input line parsed with
+    orjson, one line per frame of the first sensor written."""
+    from benchmarks.orjson_loop import parse_and_write
 
-    header, records = load_fused(fused)
     t0 = time.process_time()
-    parse_and_write(inputs, header, records, out)
+    parse_and_write(inputs, out)
     return time.process_time() - t0
 
 
@@ -142,7 +143,7 @@ def speed_rows(quick: bool) -> list[dict]:
             for _ in range(3 if quick else 5):
                 dt, frames = _fuse_once(inputs, ext, fused, matcher)
                 fuse_t.append(dt)
-                base_t.append(_baseline(inputs, fused, short / "baseline.jsonl"))
+                base_t.append(_baseline(inputs, short / "baseline.jsonl"))
                 read, write = _stages(inputs, fused, short / "rewritten.jsonl")
                 read_t.append(read)
                 write_t.append(write)
@@ -159,11 +160,11 @@ def speed_rows(quick: bool) -> list[dict]:
             rows.append({"name": f"{matcher}: fused frames/s (2 sensors x 6 people, JSONL)",
                          "value": round(fps), "unit": "frames/s", "target": ">= 3000",
                          "ok": fps >= 3000})
-            rows.append({"name": f"{matcher}: time vs orjson parse+write loop",
+            rows.append({"name": f"{matcher}: time vs the orjson floor (parse, one line a frame)",
                          "value": round(ratio, 2), "unit": "x", "target": "<= 2.0",
                          "ok": ratio <= 2.0,
                          "note": f"{matcher}: fuse {f_med * 1e6 / frames:.0f} us/frame, "
-                                 f"orjson loop {b_med * 1e6 / frames:.0f} us/frame; of fuse, "
+                                 f"orjson floor {b_med * 1e6 / frames:.0f} us/frame; of fuse, "
                                  f"reading the inputs {r_med * 1e6 / frames:.0f}, writing the "
                                  f"output {w_med * 1e6 / frames:.0f}, the rest (sync, world, "
                                  f"filters, matching, flips, merge) "

@@ -10,11 +10,14 @@
   dependency is used: every module compiles from source, as after an install that kept no
   caches. The first `fuse` (and `inspect`) against the second, warm one, in the same venv.
   The OS file cache is not emptied (that needs root and says nothing about kinfuse).
-- Files from another writer: a 2-sensor x 6-person crowd session (20 s; `make bench-full`:
-  5 minutes) re-written by Python's json.dumps (spaces after separators): wall clock of
-  `kinfuse fuse` on it against an orjson parse+write loop over the same files (a fresh
-  interpreter that parses every input line and writes every fused record) and against the
-  same content in kinfuse's own layout. Peak RSS of `fuse` on 1 minute vs 5 minutes (full).
+- Files from another writer: a 2-sensor x 6-person crowd session (12 s; `make bench-full`:
+  5 minutes too) re-written by Python's json.dumps (spaces after separators): wall clock of
+  `kinfuse fuse` on it against the tight floor (benchmarks/orjson_loop.py: a fresh interpreter
+  that parses every input line with orjson and writes one orjson line per frame of the first
+  sensor through a buffered file) and against the same content in kinfuse's own layout; on
+  every CPU and pinned to one (taskset), warm (medians after a warm-up round) and cold (each
+  command's first run with an empty bytecode prefix). Peak RSS of `fuse` on 1 minute vs
+  5 minutes (full).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ BASELINE = [sys.executable, "-c", "import numpy, typer, orjson"]
 STARTUP_TARGETS = {"--help": 2.0, "--version": 2.0, "fuse, 3 frames": 3.0,
                    "inspect, 3-frame body stream": 3.0}
 
-LOOP = ROOT / "benchmarks" / "orjson_loop.py"  # the orjson parse+write baseline
+LOOP = ROOT / "benchmarks" / "orjson_loop.py"  # the tight floor: parse every line, write a line a frame
 
 
 _PYCACHE = {"dir": None}  # where the warm runs keep bytecode (set by run)
@@ -142,7 +145,7 @@ def startup_rows(small: list[Path], extrinsics: Path, tmp: Path, repeats: int) -
 IMPORTS = {  # what each start-up decision weighed (benchmarks/DECISIONS.md)
     "numpy": "import numpy",
     "numpy + scipy.optimize (linear_sum_assignment)": "import numpy, scipy.optimize",
-    "numpy + kinfuse.fuse.assign (scipy's _lsap alone)":
+    "numpy + kinfuse.fuse.assign (the fuse package; scipy only for a real choice)":
         "import numpy, kinfuse.fuse.assign",
     "numpy + scipy.spatial.transform (Rotation)": "import numpy, scipy.spatial.transform",
     "numpy + numba": "import numpy, numba",
@@ -225,44 +228,70 @@ def fresh_install_rows(small: list[Path], extrinsics: Path, tmp: Path,
     return rows
 
 
+def _cold_env(prefix: Path) -> dict:
+    """A run's environment with its own empty bytecode prefix: every module it imports compiles
+    from source (the first run after an install that kept no caches)."""
+    return dict(_env(), PYTHONPYCACHEPREFIX=str(prefix))
+
+
 def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict]:
-    """fuse of json.dumps-written files vs the orjson loop and vs kinfuse's own layout."""
+    """fuse of json.dumps-written files against the tight orjson floor (benchmarks/orjson_loop.py)
+    and against the same content in kinfuse's own layout; on every CPU and on one; cold and
+    warm."""
     extrinsics = session / "truth" / "extrinsics.json"
     own = sorted(session.glob("*.bodies.jsonl"))
     dumps = rewrite_json_dumps(own, tmp / "dumps")
-    fused = tmp / "own.fused.jsonl"
-    cmds = {"json.dumps": kinfuse("--quiet", "fuse", *dumps, "-e", extrinsics, "-o",
-                                  tmp / "dumps.fused.jsonl"),
-            "own": kinfuse("--quiet", "fuse", *own, "-e", extrinsics, "-o", fused)}
-    wall(cmds["own"])  # the fused output the loop writes
-    cmds["orjson loop"] = [sys.executable, str(LOOP), *map(str, dumps), str(fused),
-                           str(tmp / "loop.jsonl")]
+
+    def fuse(paths, out):
+        return kinfuse("--quiet", "fuse", *paths, "-e", extrinsics, "-o", tmp / out)
+
+    cmds = {"fuse": fuse(dumps, "dumps.fused.jsonl"), "own": fuse(own, "own.fused.jsonl"),
+            "floor": [sys.executable, str(LOOP), *map(str, dumps), str(tmp / "floor.jsonl")]}
     cpus = sorted(os.sched_getaffinity(0))
     one_cpu = len(cpus) > 1 and shutil.which("taskset")
     if one_cpu:  # what a machine busy with other work leaves fuse
-        cmds["json.dumps, 1 CPU"] = ["taskset", "-c", str(cpus[-1]), *cmds["json.dumps"]]
+        for k in ("fuse", "floor"):
+            cmds[f"{k}, 1 CPU"] = ["taskset", "-c", str(cpus[-1]), *cmds[k]]
+    # cold first: each command's first run, with nothing compiled yet
+    cold = {k: wall(c, _cold_env(tmp / f"cold-pycache-{n}"))[0]
+            for n, (k, c) in enumerate(cmds.items()) if k != "own"}
     med = medians(cmds, repeats)
-    frames = sum(1 for _ in open(fused, "rb")) - 1
-    vs_loop = med["json.dumps"] / med["orjson loop"]
-    vs_own = med["json.dumps"] / med["own"]
+    frames = sum(1 for _ in open(tmp / "dumps.fused.jsonl", "rb")) - 1
+    where = "every CPU" if not one_cpu else f"{len(cpus)} CPUs"
     rows = [
-        {"name": f"{label}, json.dumps layout: kinfuse fuse (wall)",
-         "value": round(med["json.dumps"], 2), "unit": "s",
+        {"name": f"{label}, json.dumps layout: kinfuse fuse (wall, {where}, warm)",
+         "value": round(med["fuse"], 2), "unit": "s",
          "note": f"{label}: 2 sensors x 6 people, {frames} fused frames; kinfuse fuse "
-                 f"{frames / med['json.dumps']:.0f} frames/s wall on json.dumps files, "
-                 f"{frames / med['own']:.0f} on kinfuse's own layout; the orjson "
-                 f"loop (fresh interpreter: parse every input line, write every fused record) "
-                 f"{med['orjson loop']:.2f} s; medians of {repeats} interleaved runs"},
-        {"name": f"{label}: fuse (json.dumps files) / orjson parse+write loop", "value":
-         round(vs_loop, 2), "unit": "x", "target": "<= 2 (stretch 1.3)", "ok": vs_loop <= 2.0},
-        {"name": f"{label}: fuse of json.dumps files / of kinfuse's own layout",
-         "value": round(vs_own, 2), "unit": "x", "target": "<= 1.2", "ok": vs_own <= 1.2},
+                 f"{frames / med['fuse']:.0f} frames/s wall on json.dumps files, "
+                 f"{frames / med['own']:.0f} on kinfuse's own layout; the tight floor "
+                 f"(benchmarks/orjson_loop.py: a fresh interpreter parses every input line with "
+                 f"orjson and writes one orjson line per frame of the first sensor, buffered) "
+                 f"{med['floor']:.2f} s; warm: medians of {repeats} interleaved runs after a "
+                 f"warm-up round; cold: each command's first run with an empty bytecode prefix "
+                 f"(every module compiled from source; the OS file cache stays warm)"},
+        {"name": f"{label}, json.dumps layout: the orjson floor (wall, {where}, warm)",
+         "value": round(med["floor"], 2), "unit": "s"},
     ]
+
+    def ratio_row(name, a, b, target=None):
+        r = a / b
+        row = {"name": f"{label}: {name}", "value": round(r, 2), "unit": "x",
+               "note": f"{label}, {name}: fuse {a:.2f} s, floor {b:.2f} s wall"}
+        if target is not None:
+            row.update(target=f"<= {target:g}", ok=r <= target)
+        return row
+
+    rows.append(ratio_row(f"fuse / orjson floor ({where}, warm)", med["fuse"], med["floor"],
+                          2.0))
+    rows.append(ratio_row(f"fuse / orjson floor ({where}, cold)", cold["fuse"], cold["floor"]))
     if one_cpu:
-        rows.append({"name": f"{label}: fuse (json.dumps files) on one CPU / orjson loop",
-                     "value": round(med["json.dumps, 1 CPU"] / med["orjson loop"], 2),
-                     "unit": "x", "note": f"taskset to one CPU; "
-                                          f"{med['json.dumps, 1 CPU']:.2f} s wall"})
+        rows.append(ratio_row("fuse / orjson floor (1 CPU, warm)", med["fuse, 1 CPU"],
+                              med["floor, 1 CPU"]))
+        rows.append(ratio_row("fuse / orjson floor (1 CPU, cold)", cold["fuse, 1 CPU"],
+                              cold["floor, 1 CPU"]))
+    vs_own = med["fuse"] / med["own"]
+    rows.append({"name": f"{label}: fuse of json.dumps files / of kinfuse's own layout",
+                 "value": round(vs_own, 2), "unit": "x", "target": "<= 1.2", "ok": vs_own <= 1.2})
     return rows
 
 
