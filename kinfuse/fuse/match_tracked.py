@@ -48,7 +48,7 @@ import logging
 
 import numpy as np
 
-from kinfuse.fuse.assign import linear_sum_assignment
+from kinfuse.fuse.assign import feasible_assignment, linear_sum_assignment
 from kinfuse.fuse.flip import FacingCheck, face_flips, mirror_model
 from kinfuse.fuse.lookahead import Revision
 from kinfuse.fuse.reid import BoneLengths, DescriptorBank
@@ -439,9 +439,8 @@ class TrackedMatcher:
         A[~feasible] = _BIG
         got = {}
         if feasible.any():
-            rr, cc = linear_sum_assignment(A)
-            got = {c: self.tracks[r] for r, c in zip(rr.tolist(), cc.tolist(), strict=True)
-                   if feasible[r, c]}
+            rr, cc = feasible_assignment(A, feasible)
+            got = {c: self.tracks[r] for r, c in zip(rr.tolist(), cc.tolist(), strict=True)}
         for j in range(n):
             body = lo + j
             tr = got.get(j)
