@@ -289,3 +289,14 @@ def test_nan_joints_survive_as_dropped_joints(tmp_path):
         (back,) = list(r)
         assert r.dropped_joints == 1 and any("dropped 1 NaN" in x for x in r.warnings)
     assert back.confidence[1, 3] == 0 and np.isfinite(back.positions_mm).all()
+
+
+def test_an_mcap_file_is_a_context_manager_that_closes_it(capture):
+    """kinfuse.io.mcap.McapFile: the public reader the fused and inspect readers share."""
+    from kinfuse.io.mcap import McapFile
+
+    path = capture[0]
+    with McapFile(path) as f:
+        assert f.complete and f.sensors(kinds=("bodies",)) == list(OFFSETS)
+        handle = f.file
+    assert handle.closed

@@ -72,13 +72,10 @@ def summarize_batch(folder: Path) -> dict:
 
 
 def _is_fused_mcap(p: Path) -> bool:
-    from kinfuse.io.mcap import _McapFile
+    from kinfuse.io.mcap import McapFile
 
-    mcap = _McapFile(p)
-    try:
+    with McapFile(p) as mcap:
         return "/fused/bodies" in mcap.topics()
-    finally:
-        mcap.close()
 
 
 def session_tree_files(p: Path) -> list[Path]:

@@ -331,13 +331,10 @@ class FusedReader:
             raise
 
     def _mcap_header(self) -> FusedInfo:
-        from kinfuse.io.mcap import _McapFile
+        from kinfuse.io.mcap import McapFile
 
-        mcap = _McapFile(self.path)  # a cut or damaged file is read up to the damage
-        try:
+        with McapFile(self.path) as mcap:  # a cut or damaged file is read up to the damage
             channel = mcap.topics().get("/fused/bodies")
-        finally:
-            mcap.close()
         meta = dict(channel.metadata) if channel is not None else {}
         if "header" not in meta:
             raise FormatError(self.path, "/fused/bodies", "no fused bodies channel with a header")
@@ -357,10 +354,9 @@ class FusedReader:
     def __iter__(self):
         J = self.info.joint_set.n_joints
         if self.mcap:
-            from kinfuse.io.mcap import _McapFile
+            from kinfuse.io.mcap import McapFile
 
-            mcap = _McapFile(self.path)
-            try:
+            with McapFile(self.path) as mcap:
                 for n, (_, msg) in enumerate(mcap.messages("/fused/bodies")):
                     where = f"/fused/bodies message {n}"
                     try:
@@ -369,8 +365,6 @@ class FusedReader:
                         raise FormatError(self.path, where, "not valid JSON") from None
                     yield _frame_from_record(rec, J, self.path, where)
                 self.warnings.extend(mcap.warnings)
-            finally:
-                mcap.close()
             return
         lineno = 1
         while True:

@@ -330,8 +330,12 @@ def _damage_errors() -> tuple[type[BaseException], ...]:
     return tuple(errors)
 
 
-class _McapFile:
-    """An open MCAP file: its channels, and messages per topic that survive damage."""
+class McapFile:
+    """An open MCAP file, read with the mcap library's public readers: its channels
+    (`topics()`, `sensors()`), messages per topic (`messages()`) and metadata (`metadata()`),
+    all of which survive damage: a file cut short or corrupted is read up to the damage (with
+    a warning in `warnings`), as a recording interrupted by a crash leaves it. A context
+    manager; the readers of capture and fused MCAP files are built on it."""
 
     def __init__(self, path):
         self.path = str(path)
@@ -449,35 +453,36 @@ class _McapFile:
     def close(self):
         self.file.close()
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
 
 def capture_clock(path, sensor: str | None = None) -> tuple[int, int, str] | None:
     """(UTC ns, device usec at that instant, source) of a capture MCAP's sensor (default: its
     first sensor with a clock), from its kinfuse.clock metadata; None when its log times are
     device time or it says nothing (older files, a capture cut short)."""
-    f = _McapFile(path)
-    try:
-        meta = f.metadata("kinfuse.clock") or {}
-        anchors = {k.removeprefix("device_time_usec."): v for k, v in meta.items()
-                   if k.startswith("device_time_usec.")}
-        if meta.get("log_time") != "utc" or not anchors:
-            return None
-        device = anchors.get(sensor) if sensor else next(iter(anchors.values()))
-        if device is None:
-            return None  # that sensor is not in this capture
-        return utc_text_ns(meta["utc_at_device_time"]), int(device), str(path)
-    except (KeyError, ValueError):
-        return None  # not a clock this version wrote: log times are not trusted either way
-    finally:
-        f.close()
+    with McapFile(path) as f:
+        try:
+            meta = f.metadata("kinfuse.clock") or {}
+            anchors = {k.removeprefix("device_time_usec."): v for k, v in meta.items()
+                       if k.startswith("device_time_usec.")}
+            if meta.get("log_time") != "utc" or not anchors:
+                return None
+            device = anchors.get(sensor) if sensor else next(iter(anchors.values()))
+            if device is None:
+                return None  # that sensor is not in this capture
+            return utc_text_ns(meta["utc_at_device_time"]), int(device), str(path)
+        except (KeyError, ValueError):
+            return None  # not a clock this version wrote: log times are not trusted either way
 
 
 def mcap_sensors(path) -> list[str]:
     """The sensors of a capture MCAP that have a body stream, in the order they were added."""
-    f = _McapFile(path)
-    try:
+    with McapFile(path) as f:
         return f.sensors(kinds=("bodies",))
-    finally:
-        f.close()
 
 
 class McapBodyReader(BodyStream):
@@ -489,7 +494,7 @@ class McapBodyReader(BodyStream):
     def __init__(self, path, sensor: str | None = None):
         super().__init__()
         self.path = str(path)
-        self._file = _McapFile(self.path)
+        self._file = McapFile(self.path)
         try:
             sensors = self._file.sensors(kinds=("bodies",))
             if sensor is None:
@@ -549,7 +554,7 @@ class McapCaptureReader:
 
     def __init__(self, path):
         self.path = str(path)
-        self._file = _McapFile(self.path)
+        self._file = McapFile(self.path)
 
     @property
     def warnings(self) -> list[str]:
