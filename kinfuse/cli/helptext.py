@@ -5,7 +5,8 @@ Why this exists: typer's rich help panels (0.28 and 0.29, the versions measured)
 - with 0.29 (which vendors its own click, `typer._click`), every flag with its type as a metavar
   (`--quiet -q <bool>`): the rich panel asks each option's `display_type_rich()`, which only
   skips options with an explicit metavar, never flags (its plain-text `get_help_record` does
-  skip them); 0.28 does not, and pyproject.toml now pins typer < 0.29 for start-up time;
+  skip them); 0.28 does not, and pyproject.toml pins typer < 0.29 for start-up time (0.29's
+  pydantic layer costs +0.7-0.8 s a command, benchmarks/DECISIONS.md);
 - with both, usage lines that wrap required arguments in braces and repeat a list's ellipsis
   (`{streams}...`, `[[FILE.mkv]...]...`);
 - with both, paragraphs after the first with the docstring's own line breaks, so at any width
