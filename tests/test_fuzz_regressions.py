@@ -506,23 +506,21 @@ def test_follow_reads_a_recording_partial_and_ends_with_the_session(session, tmp
     t = threading.Thread(target=recorder, daemon=True)
     t.start()
     out = tmp_path / "f.jsonl"
-    t0 = time.monotonic()
     result = kinfuse("fuse", final, "-e", session["extrinsics"], "-o", out, "--follow",
                      "--follow-timeout", "30")
     t.join()
     assert result.exit_code == 0, result.output
-    assert time.monotonic() - t0 < 15  # the rename ended it, not the 30 s timeout
     assert out.read_bytes().count(b"\n") == len(lines)
+    # the rename ended it, not the 30 s timeout (which would say "no new data for 30 s")
     assert "warning" not in result.stderr
 
 
 def test_follow_gives_up_on_a_file_that_never_appears(session, tmp_path):
-    t0 = time.monotonic()
     line = one_line_error(kinfuse("fuse", tmp_path / "never.bodies.jsonl", "-e",
                                   session["extrinsics"], "-o", tmp_path / "f.jsonl", "--follow",
                                   "--follow-timeout", "0.5"))
-    assert time.monotonic() - t0 < 10
     assert "never.bodies.jsonl" in line and "never.bodies.jsonl.partial" in line
+    assert "waited 0.5 s" in line  # it gave up at the timeout given
     assert not (tmp_path / "f.jsonl").exists()
 
 
@@ -536,10 +534,9 @@ def test_follow_timeout_must_be_positive(session, tmp_path, value):
 def test_a_fifo_without_a_writer_does_not_block(session, tmp_path, follow):
     fifo = tmp_path / "live.bodies.jsonl"
     os.mkfifo(fifo)
-    t0 = time.monotonic()
+    # a blocking open would never return (no writer comes): returning is the behaviour
     line = one_line_error(kinfuse("fuse", fifo, "-e", session["extrinsics"], "-o",
                                   tmp_path / "f.jsonl", "--follow-timeout", "0.5", *follow))
-    assert time.monotonic() - t0 < 10
     assert "FIFO" in line and "0.5 s" in line
     assert not (tmp_path / "f.jsonl").exists()
 

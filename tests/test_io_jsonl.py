@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import io
 import sys
-import threading
-import time
 
 import numpy as np
 import orjson
@@ -237,25 +235,27 @@ def test_reads_stdin(monkeypatch):
 
 
 def test_follow_waits_for_a_growing_file(tmp_path):
+    """Each piece is appended when the reader waits at the end of the file (stop() is polled
+    only then): no timing, every wait is the reader's."""
     path = tmp_path / "live.bodies.jsonl"
     path.write_bytes(header_line())
+    pieces = []
+    for i in range(3):
+        line = frame_line([body()], ts=i)
+        pieces += [line[:20], line[20:]]  # a half-written line must wait for its end
+    waits = []
 
-    def append():
-        with open(path, "ab") as f:
-            for i in range(3):
-                time.sleep(0.05)
-                line = frame_line([body()], ts=i)
-                f.write(line[:20])  # a half-written line must wait for its end
-                f.flush()
-                time.sleep(0.05)
-                f.write(line[20:])
-                f.flush()
+    def waiting():
+        waits.append(len(pieces))
+        if pieces:
+            with open(path, "ab") as f:
+                f.write(pieces.pop(0))
+        return False
 
-    t = threading.Thread(target=append)
-    t.start()
-    reader, frames = read_all(path, follow=True, follow_timeout_s=0.5, poll_s=0.01)
-    t.join()
+    reader, frames = read_all(path, follow=True, follow_timeout_s=0.5, poll_s=0.01,
+                              stop=waiting)
     assert [f.timestamp_usec for f in frames] == [0, 1, 2]
+    assert waits[:6] == [6, 5, 4, 3, 2, 1]  # it waited for every piece, the half lines too
     assert len(reader.warnings) == 1 and "no new data for 0.5 s" in reader.warnings[0]
 
 
