@@ -193,7 +193,7 @@ class FacingCheck:
     against the direction they walk (`bad_checks` checks in a row, one every `every` frames,
     while faster than `min_speed_mm_s`) has their labelling turned around (`check` names them).
 
-    Walking direction is weak evidence (people step back, lunge and turn in place: issue 10),
+    Walking direction is weak evidence (people step back, lunge and turn in place),
     so it can never override the face: a person whose face agrees with their labelled torso is
     not turned. "Up" and "horizontal" come from the people (kinfuse.fuse.up) unless given."""
 

@@ -14,8 +14,8 @@ SAMPLE_USEC), and keeps those frames for fusing, so every input is parsed once.
 
 Real behaviour relied on: hardware-synchronised Azure Kinects share a clock up to a constant
 offset (the header's, or --time-offset), so one lag per sensor explains the whole recording; a
-wrong offset shows as the same motion arriving early or late (issue 10: 1 s wrong merged
-silently, 200 ms wrong put the fused wrist 43 mm off the master's).
+wrong offset shows as the same motion arriving early or late (1 s wrong merged silently,
+200 ms wrong put the fused wrist 43 mm off the master's).
 
 Hand-written: scipy.signal.correlate needs uniformly sampled, gap-free, single-channel series;
 body tracks have gaps, id restarts and 3-D multi-joint samples, so the cost is computed directly

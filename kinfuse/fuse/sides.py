@@ -13,8 +13,8 @@ Three kinds, each from a real property of body trackers and rigs:
   can all be wrong together (handled in flip.mirror_model).
 - History: a person's labelling carries over from frame to frame (the flip repair against the
   track's predicted skeleton).
-Walking direction alone is not evidence: people step back, lunge and turn in place (issue 10:
-people stepping back at 0.4-0.6 m/s were turned around by a facing-versus-walking rule); it may
+Walking direction alone is not evidence: people step back, lunge and turn in place (a
+facing-versus-walking rule turned people stepping back at 0.4-0.6 m/s around); it may
 only back up a face that disagrees (flip.FacingCheck, the tracked matcher's walking check).
 """
 
