@@ -3,7 +3,7 @@
 Two real properties of body trackers make this the unit of left/right evidence from sensor poses:
 - a body seen from behind is sometimes reported facing the camera, left and right swapped
   (DESIGN.md): a mirror image is born facing its sensor;
-- once mirrored, a track often stays so for its whole life (the tracker keeps the swap for the life of the track), also
+- once mirrored, a track often stays so for its whole life, also
   while the person turns round: the tracker fits each frame from the last, so a mirrored body
   turns with the person and may then face away from its sensor, mirrored.
 So "a body that faces away from its sensor as labelled is labelled right" holds where its
