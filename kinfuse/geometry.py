@@ -48,6 +48,8 @@ def is_rigid(T: np.ndarray, tol: float = 1e-4) -> bool:
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if q.dtype == np.float64 and (n > 0).all():  # the usual case: q / n as below, without
+        return np.divide(q, n)  # making the identity fill
     return np.divide(q, n, out=np.tile([1.0, 0, 0, 0], q.shape[:-1] + (1,)), where=n > 0)
 
 
@@ -115,8 +117,12 @@ def quat_slerp(a: np.ndarray, b: np.ndarray, t) -> np.ndarray:
     theta = np.arccos(np.clip(dot, -1, 1))
     sin = np.sin(theta)
     small = sin < 1e-6
-    wa = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, sin))
-    wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1, sin))
+    if not small.any():  # the usual case: the same numbers as the np.where below, fewer calls
+        wa = np.sin((1 - t) * theta) / sin
+        wb = np.sin(t * theta) / sin
+    else:
+        wa = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, sin))
+        wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1, sin))
     return quat_normalize(wa * a + wb * b)
 
 

@@ -341,3 +341,30 @@ def test_paper_matcher_handles_tiny_frames(n_bodies):
     obs = _obs(np.zeros((n_bodies, J, 3)) + 2000, sensor=[0] * n_bodies)
     groups = m.step(0, obs)
     assert len(groups) == n_bodies
+
+
+def test_interpolate_same_bodies_takes_the_short_way_to_the_same_numbers():
+    """Frames with the same bodies in the same order skip intersect1d and isin; the result is
+    bit for bit what the general path (the same bodies listed in another order) gives."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        n = int(rng.integers(1, 7))
+        ids = np.sort(rng.choice(50, n, replace=False))
+        a = BodyFrame(0, 0, ids, rng.normal(0, 500, (n, 32, 3)), _unit_quats(rng, n),
+                      rng.integers(0, 3, (n, 32)).astype(np.uint8))
+        b = BodyFrame(33_333, 1, ids.copy(), a.positions_mm + rng.normal(0, 5, (n, 32, 3)),
+                      _unit_quats(rng, n), rng.integers(0, 3, (n, 32)).astype(np.uint8))
+        perm = rng.permutation(n)[::-1] if n > 1 else np.arange(1)
+        shuffled = BodyFrame(b.timestamp_usec, 1, b.ids[perm], b.positions_mm[perm],
+                             b.quat_wxyz[perm], b.confidence[perm])
+        t = int(rng.integers(1, 33_333))
+        for hold in (5_000, 25_000):
+            fast, general = interpolate(a, b, t, hold), interpolate(a, shuffled, t, hold)
+            for name in ("ids", "positions_mm", "quat_wxyz", "confidence"):
+                x, y = getattr(fast, name), getattr(general, name)
+                assert x.dtype == y.dtype and np.array_equal(x, y), name
+
+
+def _unit_quats(rng, n):
+    q = rng.normal(size=(n, 32, 4))
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)

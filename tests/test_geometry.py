@@ -151,3 +151,24 @@ def test_is_rigid_rejects_what_is_not_a_pose():
     nan[0, 3] = np.nan
     assert not is_rigid(nan)
     assert not is_rigid(np.eye(3))
+
+
+def test_slerp_and_normalize_short_paths_give_the_general_numbers(rng):
+    """Without a small angle or a zero quaternion, quat_slerp and quat_normalize skip their
+    np.where branches: the same bits as the branches give (elementwise, the same operations)."""
+    a = quat_normalize(rng.normal(size=(6, 32, 4)))
+    b = quat_normalize(rng.normal(size=(6, 32, 4)))
+    t = np.asarray(0.37)[..., None]
+    dot = np.abs(np.sum(a * b, axis=-1, keepdims=True))
+    b_ = np.where(np.sum(a * b, axis=-1, keepdims=True) < 0, -b, b)
+    theta = np.arccos(np.clip(dot, -1, 1))
+    sin = np.sin(theta)
+    small = sin < 1e-6
+    wa = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, sin))
+    wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1, sin))
+    q = wa * a + wb * b_
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    general = np.divide(q, n, out=np.tile([1.0, 0, 0, 0], q.shape[:-1] + (1,)), where=n > 0)
+    assert np.array_equal(quat_slerp(a, b, 0.37), general)
+    zero = np.zeros((2, 4))
+    assert np.array_equal(quat_normalize(zero), [[1.0, 0, 0, 0]] * 2)  # the identity fill

@@ -104,19 +104,33 @@ def interpolate(a: BodyFrame, b: BodyFrame, t: int, hold_usec: int) -> BodyFrame
     """Bodies at time t between frames a and b, per body id: linear positions, slerped
     orientations; a body in only one of the two is kept if that frame is within hold_usec."""
     alpha = (t - a.timestamp_usec) / (b.timestamp_usec - a.timestamp_usec)
-    common, ia, ib = np.intersect1d(a.ids, b.ids, assume_unique=True, return_indices=True)
+    same = _same_sorted_ids(a.ids, b.ids)
+    if same:  # the usual case, the same bodies in both frames: what intersect1d would give
+        common = a.ids
+        ia = ib = np.arange(len(common))
+    else:
+        common, ia, ib = np.intersect1d(a.ids, b.ids, assume_unique=True, return_indices=True)
     pos = a.positions_mm[ia] + alpha * (b.positions_mm[ib] - a.positions_mm[ia])
     quat = quat_slerp(a.quat_wxyz[ia], b.quat_wxyz[ib], alpha)
     near, i_near = (a, ia) if alpha <= 0.5 else (b, ib)
     conf = near.confidence[i_near]
-    if (1 - alpha if alpha > 0.5 else alpha) * (b.timestamp_usec - a.timestamp_usec) <= hold_usec:
-        only = np.isin(near.ids, common, assume_unique=True, invert=True)
+    if not same and (1 - alpha if alpha > 0.5 else alpha) * (
+            b.timestamp_usec - a.timestamp_usec) <= hold_usec:
+        # ids of near not in common (a few ids: a comparison table beats np.isin's set-up)
+        only = ~(near.ids[:, None] == common[None, :]).any(1)
         if only.any():
             common = np.concatenate([common, near.ids[only]])
             pos = np.concatenate([pos, near.positions_mm[only]])
             quat = np.concatenate([quat, near.quat_wxyz[only]])
             conf = np.concatenate([conf, near.confidence[only]])
     return BodyFrame(int(t), near.frame_id, common, pos, quat, conf)
+
+
+def _same_sorted_ids(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two frames hold the same body ids in the same ascending order."""
+    n = len(a)
+    return n == len(b) and n > 0 and bool(np.array_equal(a, b)) and (
+        n == 1 or bool(np.all(a[1:] > a[:-1])))
 
 
 class Clock:
