@@ -80,10 +80,9 @@ def _calibrate(task: SessionTask, out: Path) -> dict:
 def _fuse(task: SessionTask, out: Path) -> dict:
     from kinfuse.fuse import fuse_streams
 
-    # read_ahead=False: the work stays in this process (a Dask worker's or a batch child's),
-    # which already is one of several running side by side; no more processes are forked.
+    # fuse runs in this process (a Dask worker's or a batch child's): it forks nothing
     s = fuse_streams(list(task.streams), out / EXTRINSICS, str(out / task.fused_name),
-                     read_ahead=False, **task.fuse_options)
+                     **task.fuse_options)
     return {"frames": s.frames, "people": s.people, "person_frames": s.person_frames,
             "duration_s": round(s.duration_s, 3),
             "multi_source_person_frames": s.multi_source_person_frames,
