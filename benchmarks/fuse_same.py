@@ -162,6 +162,19 @@ def _compare_mcap(a: Path, b: Path) -> str | None:
             return [(c.topic, m.log_time, m.data) for _, c, m in
                     make_reader(f).iter_messages(log_time_order=True)]
 
+    def described(path):  # schemas, channels and metadata: what a viewer reads beside them
+        with open(path, "rb") as f:
+            r = make_reader(f)
+            summary = r.get_summary()
+            return (sorted((s.name, s.encoding, s.data) for s in summary.schemas.values()),
+                    sorted((c.topic, c.message_encoding, sorted(c.metadata.items()))
+                           for c in summary.channels.values()),
+                    [(m.name, sorted(m.metadata.items())) for m in r.iter_metadata()])
+
+    for what, x, y in zip(("schemas", "channels", "metadata"), described(a), described(b),
+                          strict=True):
+        if x != y:
+            return f"the {what} differ"
     ma, mb = messages(a), messages(b)
     if len(ma) != len(mb):
         return f"{len(ma)} messages vs {len(mb)}"
