@@ -133,14 +133,14 @@ def compare_file(a: Path, b: Path) -> str | None:
 def compare_frame(x: dict, y: dict) -> str | None:
     if x.keys() != y.keys():
         return f"keys {sorted(x)} vs {sorted(y)}"
-    if len(x.get("people", [])) != len(y.get("people", [])):
+    if len(x.get("bodies", [])) != len(y.get("bodies", [])):
         return "a different number of people"
     for k in x:
-        if k == "people":
+        if k == "bodies":
             continue
         if x[k] != y[k]:
             return f"{k}: {x[k]!r} vs {y[k]!r}"
-    for p, q in zip(x.get("people", []), y.get("people", []), strict=True):
+    for p, q in zip(x.get("bodies", []), y.get("bodies", []), strict=True):
         if p.keys() != q.keys():
             return f"person keys {sorted(p)} vs {sorted(q)}"
         for k in p:
