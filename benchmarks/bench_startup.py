@@ -64,8 +64,9 @@ def kinfuse(*args) -> list[str]:
     return [sys.executable, "-m", "kinfuse", *map(str, args)]
 
 
-def wall(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
-    """(wall seconds, peak RSS MB) of one run of cmd; it must succeed."""
+def wall(cmd: list[str], env: dict | None = None) -> tuple[float, float, float]:
+    """(wall seconds, peak RSS MB, CPU seconds: user + system of the command and the processes
+    it waited for) of one run of cmd; it must succeed."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env or _env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, cwd=tempfile.gettempdir())
@@ -75,17 +76,25 @@ def wall(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {err.decode()[-2000:]}")
-    return seconds, usage.ru_maxrss / 1024.0
+    return seconds, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime
 
 
-def medians(cmds: dict[str, list[str]], repeats: int, env: dict | None = None) -> dict:
-    """Median wall seconds per command, the commands interleaved (the machine is shared)."""
+def medians(cmds: dict[str, list[str]], repeats: int, env: dict | None = None,
+            cpu: dict | None = None) -> dict:
+    """Median wall seconds per command, the commands interleaved (the machine is shared); the
+    median CPU seconds go into `cpu` if given (on a loaded machine the wall clock measures the
+    neighbours too, CPU time mostly the command)."""
     got: dict[str, list[float]] = {k: [] for k in cmds}
+    used: dict[str, list[float]] = {k: [] for k in cmds}
     for cmd in cmds.values():  # a warm-up round: file cache, caches of compiled code
         wall(cmd, env)
     for _ in range(repeats):
         for k, cmd in cmds.items():
-            got[k].append(wall(cmd, env)[0])
+            seconds, _, cpu_s = wall(cmd, env)
+            got[k].append(seconds)
+            used[k].append(cpu_s)
+    if cpu is not None:
+        cpu.update({k: float(np.median(v)) for k, v in used.items()})
     return {k: float(np.median(v)) for k, v in got.items()}
 
 
@@ -255,7 +264,8 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
     # cold first: each command's first run, with nothing compiled yet
     cold = {k: wall(c, _cold_env(tmp / f"cold-pycache-{n}"))[0]
             for n, (k, c) in enumerate(cmds.items()) if k != "own"}
-    med = medians(cmds, repeats)
+    cpu: dict = {}
+    med = medians(cmds, repeats, cpu=cpu)
     frames = sum(1 for _ in open(tmp / "dumps.fused.jsonl", "rb")) - 1
     where = "every CPU" if not one_cpu else f"{len(cpus)} CPUs"
     rows = [
@@ -289,6 +299,9 @@ def layout_rows(session: Path, tmp: Path, repeats: int, label: str) -> list[dict
                               med["floor, 1 CPU"]))
         rows.append(ratio_row("fuse / orjson floor (1 CPU, cold)", cold["fuse, 1 CPU"],
                               cold["floor, 1 CPU"]))
+    rows.append(ratio_row("fuse / orjson floor, CPU time (user + system, warm)", cpu["fuse"],
+                          cpu["floor"]))
+    rows[-1]["note"] = rows[-1]["note"].replace(" wall", " CPU")
     vs_own = med["fuse"] / med["own"]
     rows.append({"name": f"{label}: fuse of json.dumps files / of kinfuse's own layout",
                  "value": round(vs_own, 2), "unit": "x", "target": "<= 1.2", "ok": vs_own <= 1.2})
