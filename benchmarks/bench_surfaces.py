@@ -56,8 +56,7 @@ def _session(seed: int, d: Path, sensors: int = 3, scene: str = SCENE):
     return sim, paths, surf, truth
 
 
-def _fuse(paths, extrinsics, out: Path, surf=None, events=None, smoothing="live",
-          read_ahead=None):
+def _fuse(paths, extrinsics, out: Path, surf=None, events=None, smoothing="live"):
     from kinfuse.fuse import fuse_streams
     from kinfuse.surfaces.annotate import SurfacesHook
     from kinfuse.surfaces.fields import FieldOptions
@@ -65,8 +64,7 @@ def _fuse(paths, extrinsics, out: Path, surf=None, events=None, smoothing="live"
     hook = None if surf is None else SurfacesHook(str(surf), events,
                                                   FieldOptions(smoothing=smoothing))
     t = time.perf_counter()
-    fuse_streams([str(p) for p in paths], extrinsics, str(out), annotate=hook, check_time=False,
-                 read_ahead=read_ahead)
+    fuse_streams([str(p) for p in paths], extrinsics, str(out), annotate=hook, check_time=False)
     return time.perf_counter() - t
 
 
@@ -276,7 +274,7 @@ def run(quick: bool = False) -> list[dict]:
 
     seeds = [1] if quick else [1, 2, 3]
     pooled: dict[str, list] = {}
-    lags_point, lags_look, costs, costs1, cpu_share, per_body = [], [], [], [], [], []
+    lags_point, lags_look, costs, cpu_share, per_body = [], [], [], [], []
     rows = []
     for seed in seeds:
         with tempfile.TemporaryDirectory() as tmp:
@@ -305,20 +303,15 @@ def run(quick: bool = False) -> list[dict]:
                 [live[t]["looking"]["px"] if live[t]["looking"] else None for t in ts],
                 [raw[t]["looking"]["px"] if raw.get(t, {}).get("looking") else None
                  for t in ts]))
-            # cost: wall time with and without --surfaces, alternated, median of 3 each: as
-            # fuse runs them (--surfaces: the fields in the writing process) and all in one
-            # process (read_ahead=False: as --follow runs); and the fields' CPU over fuse's
-            plain, with_s, plain1, with1, fuse_cpu = [], [], [], [], []
+            # cost: wall time with and without --surfaces, alternated, median of 3 each (fuse
+            # runs in one process); and the fields' CPU over fuse's
+            plain, with_s, fuse_cpu = [], [], []
             for _ in range(1 if quick else 3):
-                plain.append(_fuse(paths, ext, d / "plain.jsonl"))
-                with_s.append(_fuse(paths, ext, d / "s.jsonl", surf_path, d / "e.jsonl"))
                 c = time.process_time()
-                plain1.append(_fuse(paths, ext, d / "plain.jsonl", read_ahead=False))
+                plain.append(_fuse(paths, ext, d / "plain.jsonl"))
                 fuse_cpu.append(time.process_time() - c)
-                with1.append(_fuse(paths, ext, d / "s.jsonl", surf_path, d / "e.jsonl",
-                                   read_ahead=False))
+                with_s.append(_fuse(paths, ext, d / "s.jsonl", surf_path, d / "e.jsonl"))
             costs.append(float(np.median(with_s) / np.median(plain)))
-            costs1.append(float(np.median(with1) / np.median(plain1)))
             cpu, n = _fields_cpu(d / "plain.jsonl", surf_path)
             cpu_share.append(cpu / float(np.median(fuse_cpu)))
             per_body.append(cpu / max(n, 1) * 1e6)
@@ -391,15 +384,8 @@ def run(quick: bool = False) -> list[dict]:
             note="Mayer et al. (CHI 2015): 37 % on people; here the offset is constant by "
                  "construction")
     cost = med(costs)
-    add("--surfaces --events: fuse wall time over plain (as fuse lays out the run)",
-        cost, "ratio", "<= 1.10", cost <= 1.10,
-        note="median over seeds of the median of alternated runs; for these small inputs fuse "
-             "runs in one process with and without --surfaces (the fields run where the writer "
-             "runs), so this and the next row measure the same: their difference is the "
-             "machine's noise")
-    cost1 = med(costs1)
-    add("--surfaces --events: fuse wall time over plain, one process (as --follow)", cost1,
-        "ratio", "<= 1.10", cost1 <= 1.10)
+    add("--surfaces --events: fuse wall time over plain", cost, "ratio", "<= 1.10",
+        cost <= 1.10, note="median over seeds of the median of alternated runs (in process)")
     share = med(cpu_share)
     add("surfaces fields CPU over fuse CPU (one process)", share, "ratio", "<= 0.10",
         share <= 0.10)

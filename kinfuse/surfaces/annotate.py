@@ -68,7 +68,7 @@ class SurfacesWriter:
         self.annotated = None  # the last frame written, with its fields (live: its sink's)
 
     @property
-    def out(self):  # the fused output (kinfuse.fuse.writebehind flushes it before its fork)
+    def out(self):  # the fused output (its Output: whether it is a stream)
         return self.inner.out
 
     @property
