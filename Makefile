@@ -37,7 +37,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check kinfuse tests benchmarks
 	$(VENV)/bin/lint-imports
 
-# `make bench`: the quick run, within 10 minutes on a 2-core machine; `make bench-full`: every
+# `make bench`: the quick run, within 12 minutes on a 2-core machine; `make bench-full`: every
 # figure the issues' "Done when" needs, however long. Both print measurements and write
 # benchmarks/RESULTS.md (targets there, each section saying which run it is from).
 bench: $(STAMP)

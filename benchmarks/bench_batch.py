@@ -3,7 +3,7 @@
 against local processes.
 
 Full run: 16 simulated sessions of 60 s (2 sensors, 2 people walking, body streams only,
-calibrated from the skeletons); the quick run 4 sessions of 20 s. Every figure is the wall clock
+calibrated from the skeletons); the quick run 2 sessions of 20 s. Every figure is the wall clock
 of real commands, start-up included, measured in this one run:
 - batch on 2 local workers / the sequential loop (target <= 0.6 on 2 CPUs);
 - the Dask path (a LocalCluster of 2 single-threaded worker processes on 127.0.0.1, started
@@ -65,7 +65,7 @@ def _dask_wall(sessions: list[Path], out: Path) -> float | None:
 
 
 def run(quick: bool = True) -> list[dict]:
-    n, seconds = (4, 20.0) if quick else (16, 60.0)
+    n, seconds = (2, 20.0) if quick else (16, 60.0)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         sessions = _sessions(tmp / "in", n, seconds)

@@ -6,7 +6,7 @@ measured in this one run.
 
 Two runs:
 - `make bench` (`python -m benchmarks.run`): the quick run, `run(quick=True)`, sized to finish
-  within 10 minutes on a 2-core machine like CI's.
+  within 12 minutes on a 2-core machine like CI's.
 - `make bench-full` (`python -m benchmarks.run --full`, or KINFUSE_BENCH_FULL=1): `run(quick=False)`,
   everything the issues' "Done when" figures need, however long it takes. A section can also ask
   `benchmarks.run.full_run()`, which reads KINFUSE_BENCH_FULL (set by --full for the sections).
@@ -16,7 +16,7 @@ latest figures of each run apart and says, per section, which run and when they 
 A missed target is a figure to read, not a failed command: the exit status is 0 unless a section
 raises.
 
-The quick run's 10 minutes are shared out in QUICK_BUDGET_S (CPU seconds per section, on an idle
+The quick run's 12 minutes are shared out in QUICK_BUDGET_S (CPU seconds per section, on an idle
 2-core machine); a section reads its quick sizes with `quick_size(section, key, default)` from
 QUICK, so that the run's whole budget is set here, in one place. A section not listed gets
 DEFAULT_BUDGET_S and a line saying so: give it its share here. Simulated scenes that several
@@ -39,14 +39,16 @@ RESULTS_DIR = HERE / "results"
 FULL_ENV = "KINFUSE_BENCH_FULL"
 RUNS = {  # results subfolder -> how the run is started and what it is for
     "full": ("`make bench-full`", "full run: every figure the issues' \"Done when\" lists"),
-    "quick": ("`make bench`", "quick run: sized for 10 minutes on a 2-core machine"),
+    "quick": ("`make bench`", "quick run: sized for 12 minutes on a 2-core machine"),
 }
 
 
-QUICK_TOTAL_S = 600  # `make bench`: 10 minutes on a 2-core machine like CI's
+# `make bench`: 12 minutes on a 2-core machine like CI's (10 until the batch, bridges, uncertainty
+# and surfaces sections came, ~120 s CPU more between them)
+QUICK_TOTAL_S = 720
 DEFAULT_BUDGET_S = 30
 QUICK_BUDGET_S = {  # CPU seconds per section in the quick run; they sum to under QUICK_TOTAL_S
-    "bench_batch": 40,
+    "bench_batch": 20,  # 2 sessions of 20 s (4 measured 39 s CPU at load 9.7)
     # 8 fuses of sample_data (~1 s CPU each), a paced replay, a BVH export read back (~20 s
     # CPU at load 12); its 20 s came from bench_fuse (150 -> 130: it measured 113)
     "bench_bridges": 20,
@@ -164,7 +166,7 @@ def write_results() -> Path:
              "compare ratios measured together. The target column is the issue's target; "
              "\"met\" says whether this run's figure meets it. The quick run is sized in "
              "benchmarks/run.py (QUICK: its sizes; QUICK_BUDGET_S: each section's share of its "
-             "10 minutes, in CPU seconds).", ""]
+             "12 minutes, in CPU seconds).", ""]
     decisions = HERE / "DECISIONS.md"  # decisions taken on these figures, kept across runs
     if decisions.exists():
         parts += [decisions.read_text().rstrip(), ""]

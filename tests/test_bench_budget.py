@@ -1,5 +1,5 @@
 """`make bench` is sized in one place: every benchmarks/bench_*.py section has a quick-run budget
-in benchmarks/run.py, the budgets fit the run's 10 minutes, and a simulated scene that several
+in benchmarks/run.py, the budgets fit the run's 12 minutes, and a simulated scene that several
 sections ask for is made once."""
 
 from __future__ import annotations
