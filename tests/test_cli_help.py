@@ -14,7 +14,7 @@ from kinfuse.cli import console
 from kinfuse.cli.app import app
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = (None, "record", "calibrate", "fuse", "inspect", "publish", "router", "export")
+COMMANDS = (None, "record", "calibrate", "fuse", "inspect", "publish", "router", "export", "batch")
 
 
 def render(command, columns=80) -> str:
