@@ -19,12 +19,16 @@ import numpy as np
 from kinfuse.calibrate.result import CalibrationResult
 from kinfuse.errors import FormatError, UsageError
 from kinfuse.geometry import is_rigid, make_transform
-from kinfuse.io.extrinsics import Extrinsics
+from kinfuse.io.base import read_bounded
+from kinfuse.io.extrinsics import MAX_SENSORS, Extrinsics
 
 # camera axes (x right, y down, z forward) -> the level world pose looking along +x
 R0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 ANGLE_KEYS = ("yaw_deg", "pitch_deg", "roll_deg")
 KNOWN_KEYS = {"position_mm", "sensor_to_world", *ANGLE_KEYS, "serial", "note"}
+# A poses file is typed by hand: a few lines per sensor. YAML is parsed in Python at about
+# 1 MB/s, so the limit also bounds the time a wrong file (a recording, /dev/zero) takes.
+MAX_POSES_BYTES = 1 << 20
 
 
 def _rot(axis: int, deg: float) -> np.ndarray:
@@ -48,15 +52,22 @@ def _number(path, where, v) -> float:
     return float(v)
 
 
+def _matrix(path, where, rows) -> np.ndarray:
+    """A 4x4 of numbers, its shape checked before numpy sees it: a YAML alias can make a nested
+    list that is small on disk and enormous to walk."""
+    if not (isinstance(rows, list) and len(rows) == 4
+            and all(isinstance(r, list) and len(r) == 4 for r in rows)):
+        raise FormatError(path, where, "expected a 4x4 matrix")
+    return np.array([[_number(path, where, v) for v in r] for r in rows])
+
+
 def read_poses(path) -> dict[str, np.ndarray]:
     """Read a measured-poses file; every problem is a FormatError naming the key."""
     path = str(path)
     try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise FormatError(path, None, "file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise FormatError(path, None, f"cannot read ({e})") from None
+        text = read_bounded(path, MAX_POSES_BYTES, "measured-poses file").decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FormatError(path, f"byte {e.start}", "not UTF-8 text") from None
     try:
         if path.lower().endswith((".yaml", ".yml")):
             import yaml
@@ -70,6 +81,9 @@ def read_poses(path) -> dict[str, np.ndarray]:
         raise FormatError(path, None, f"not valid JSON/YAML ({type(e).__name__}: {e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("sensors"), dict) or not doc["sensors"]:
         raise FormatError(path, "sensors", "expected a mapping of sensor id -> pose")
+    if len(doc["sensors"]) > MAX_SENSORS:
+        raise FormatError(path, "sensors", f"{len(doc['sensors'])} sensors: more than the "
+                          f"{MAX_SENSORS} a rig can have (docs/limits.md)")
     poses = {}
     for sensor, entry in doc["sensors"].items():
         where = f"sensors.{sensor}"
@@ -81,11 +95,8 @@ def read_poses(path) -> dict[str, np.ndarray]:
             raise FormatError(path, f"{where}.{sorted(unknown)[0]}",
                               f"unknown key (known: {', '.join(sorted(KNOWN_KEYS))})")
         if "sensor_to_world" in entry:
-            try:
-                T = np.array(entry["sensor_to_world"], dtype=float)
-            except (TypeError, ValueError):
-                raise FormatError(path, f"{where}.sensor_to_world", "expected a 4x4 matrix") from None
-            if T.shape != (4, 4) or not is_rigid(T):
+            T = _matrix(path, f"{where}.sensor_to_world", entry["sensor_to_world"])
+            if not is_rigid(T):
                 raise FormatError(path, f"{where}.sensor_to_world",
                                   "expected a rigid 4x4 (orthonormal rotation, det +1, last row "
                                   "0 0 0 1, translation in mm)")

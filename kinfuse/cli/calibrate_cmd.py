@@ -9,6 +9,7 @@ import typer
 
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
+from kinfuse.cli.paths import check_paths
 
 BOARD_PANEL = "Checkerboard (--method checkerboard)"
 
@@ -156,6 +157,7 @@ def register(app: typer.Typer) -> None:
           kinfuse calibrate sample_data/*.bodies.jsonl -o out/skel.json -m skeleton
           kinfuse calibrate examples/poses.yaml -o out/measured.json --method manual
         """
+        check_paths({"-o": output, "--report": report}, inputs)
         from kinfuse.calibrate import calibrate
 
         with console.progress("calibrating") as update:

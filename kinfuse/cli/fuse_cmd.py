@@ -12,6 +12,7 @@ from rich.table import Table
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
 from kinfuse.cli.live_options import connect_option, listen_option
+from kinfuse.cli.paths import check_paths
 from kinfuse.errors import UsageError
 
 PIPELINE_PANEL = "Pipeline"
@@ -245,6 +246,9 @@ def register(app: typer.Typer) -> None:
                 raise UsageError(f"{flag} is for a live rig (--subscribe RIG)")
         if not streams:
             raise UsageError("give body streams to fuse (or --subscribe RIG for a live rig)")
+        names = [str(s) for s in streams]
+        check_paths({"-o": output}, [*names, *(f"{n}.partial" for n in names if follow),
+                                     extrinsics, area], reads_stdin="-" in names)
         from kinfuse.fuse import fuse_streams
 
         if with_inputs and not output.lower().endswith(".mcap"):
@@ -403,6 +407,7 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
     for flag, value in given.items():
         if value is not None:
             raise UsageError(f"{flag} is for body stream files, not a live rig (--subscribe)")
+    check_paths({"-o": output, "--stats": stats}, [extrinsics, area])
     factories = []
     if foxglove is not None:
         from kinfuse.live.foxglove_live import FoxgloveLive, parse_address

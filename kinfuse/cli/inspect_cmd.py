@@ -11,6 +11,7 @@ from rich.table import Table
 
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
+from kinfuse.cli.paths import check_paths
 from kinfuse.errors import UsageError
 
 # Shown first, in this order; everything else follows alphabetically.
@@ -138,6 +139,7 @@ def register(app: typer.Typer) -> None:
           kinfuse inspect sample_data --plot out/top_view.png
           kinfuse inspect out/fused.jsonl --truth sample_data  # scored
         """
+        check_paths({"--plot": plot}, [*paths, truth, surfaces, extrinsics])
         from kinfuse.inspect import inspect_path, plot_inputs, plot_top_view
         from kinfuse.surfaces.report import is_surfaces_file
 

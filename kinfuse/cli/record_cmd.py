@@ -17,6 +17,7 @@ from rich.table import Table
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
 from kinfuse.cli.live_options import connect_option, listen_option
+from kinfuse.cli.paths import check_paths
 from kinfuse.errors import UsageError
 
 DEVICES = ("k4a", "playback", "sim")
@@ -284,6 +285,7 @@ def register(app: typer.Typer) -> None:
             if value is not None and not 0 <= value <= 1e7:  # NaN and infinity fail this
                 raise UsageError(f"{name} must be a number from 0 to 1e7, got {value}")
         recordings = list(from_) + list(recordings or [])
+        check_paths({"-o": out}, recordings, directory_output="-o")
         if device is None:
             device = "playback" if recordings else ("sim" if scene else "k4a")
         device = device.lower()

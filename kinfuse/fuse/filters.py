@@ -3,6 +3,7 @@ tracking area on the floor, with enough confident joints. Also reads the area fi
 
 area.json: {"kinfuse": "area", "version": 1, "polygon_mm": [[x, y], ...]}, a polygon on the
 floor in world x, y (the calibrated world has z up); a bare list of [x, y] points also works.
+At most MAX_AREA_POINTS corners, each within WORLD_POSITION_LIMIT_MM (docs/limits.md).
 """
 
 from __future__ import annotations
@@ -11,23 +12,37 @@ import numpy as np
 
 from kinfuse.errors import FormatError
 from kinfuse.io.base import read_json
+from kinfuse.io.values import WORLD_POSITION_LIMIT_MM
+
+# A floor outline drawn by hand or traced from a plan has tens of corners; every body is tested
+# against every edge, so the count is also the filter's cost per body.
+MAX_AREA_POINTS = 10_000
 
 
 def read_area(path) -> np.ndarray:
     """The tracking-area polygon (K, 2) in world mm from an area JSON file."""
     path = str(path)
-    doc = read_json(path)
+    doc = read_json(path, what="tracking area")
     points = doc.get("polygon_mm") if isinstance(doc, dict) else doc
     return as_polygon(points, path)
 
 
 def as_polygon(points, path="<area>") -> np.ndarray:
+    if isinstance(points, (list, tuple)) and len(points) > MAX_AREA_POINTS:
+        raise FormatError(path, "polygon_mm", f"{len(points)} points: more than "
+                          f"{MAX_AREA_POINTS} (docs/limits.md)")
     try:
         poly = np.array(points, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         poly = np.zeros((0,))
     if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 3 or not np.isfinite(poly).all():
         raise FormatError(path, "polygon_mm", "expected at least 3 [x, y] points in mm")
+    if len(poly) > MAX_AREA_POINTS:
+        raise FormatError(path, "polygon_mm", f"{len(poly)} points: more than "
+                          f"{MAX_AREA_POINTS} (docs/limits.md)")
+    if not np.abs(poly).max() <= WORLD_POSITION_LIMIT_MM:  # beyond, the edge tests overflow
+        raise FormatError(path, "polygon_mm", f"a corner is {np.abs(poly).max():g} mm out, beyond "
+                          f"{WORLD_POSITION_LIMIT_MM:g} mm (1000 km): not a floor in mm")
     return poly
 
 

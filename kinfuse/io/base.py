@@ -161,18 +161,56 @@ def frame_to_record(frame: BodyFrame, extra: dict | None = None) -> dict:
     return record
 
 
-def read_json(path):
-    """A whole JSON file, with a FormatError naming the file (and byte) when it is missing or bad."""
-    import orjson
+# Whole-file documents (extrinsics, areas, session.json, measured poses) are small: a rig's
+# extrinsics are a few kB. A limit makes `-e /dev/zero` (or a multi-GB file given by mistake) one
+# line at once instead of memory growing until the kernel kills the process. docs/limits.md.
+MAX_DOC_BYTES = 16 << 20
 
+
+def read_bounded(path, max_bytes: int = MAX_DOC_BYTES, what: str = "document") -> bytes:
+    """A whole file of at most `max_bytes` (a FormatError naming the file beyond: not read
+    further), with one-line errors for a missing file, a directory or an unreadable one."""
     path = str(path)
     try:
         with open(path, "rb") as f:
-            return orjson.loads(f.read())
+            data = f.read(max_bytes + 1)
     except FileNotFoundError:
         raise FormatError(path, None, "file not found") from None
+    except IsADirectoryError:
+        raise FormatError(path, None, "is a directory, expected a file") from None
+    except PermissionError:
+        raise FormatError(path, None, "cannot be read (permission denied)") from None
+    except OSError as e:
+        raise FormatError(path, None, f"cannot be read ({e.strerror or type(e).__name__})") from None
+    if len(data) > max_bytes:
+        raise FormatError(path, None, f"is larger than {max_bytes >> 20} MiB: too large for a {what} "
+                          "(see docs/limits.md)")
+    return data
+
+
+def read_json(path, max_bytes: int = MAX_DOC_BYTES, what: str = "JSON document"):
+    """A whole JSON file (at most `max_bytes`), with a FormatError naming the file (and byte)
+    when it is missing, too large or bad."""
+    import orjson
+
+    path = str(path)
+    data = read_bounded(path, max_bytes, what)
+    try:
+        return orjson.loads(data)
     except orjson.JSONDecodeError as e:
         raise FormatError(path, f"byte {e.pos}", f"not valid JSON ({e.msg})") from None
+
+
+def bounded_lines(file, path: str, max_bytes: int, first: int = 1):
+    """(line number, line) of a binary file, each line at most `max_bytes` (a FormatError naming
+    the line beyond it: an endless line is not read into memory)."""
+    readline = file.readline
+    lineno = first
+    while line := readline(max_bytes + 1):
+        if len(line) > max_bytes and not line.endswith(b"\n"):
+            raise FormatError(path, f"line {lineno}", f"longer than {max_bytes} bytes")
+        yield lineno, line
+        lineno += 1
 
 
 # Kept for the writers that import it from here; the implementation is kinfuse.io.output.

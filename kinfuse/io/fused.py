@@ -31,6 +31,7 @@ import orjson
 
 from kinfuse.errors import FormatError, UsageError
 from kinfuse.geometry import matrix_to_quat
+from kinfuse.io.base import read_bounded
 from kinfuse.io.output import Output
 from kinfuse.io.values import (
     ORIENTATION_LIMIT,
@@ -78,9 +79,10 @@ def _utc_ns(text: str) -> int:
 def _session_clock(directory: Path, sensor: str | None) -> WallClock | None:
     path = directory / "session.json"
     try:
-        doc = orjson.loads(path.read_bytes())
+        doc = orjson.loads(read_bounded(path))
         utc = _utc_ns(doc["start_time_utc"])
-    except (OSError, ValueError, TypeError, KeyError, AttributeError, orjson.JSONDecodeError):
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, orjson.JSONDecodeError,
+            FormatError):
         return None  # no session, or not one that says when it started
     starts = {s.get("id"): s.get("first_timestamp_usec", s.get("start_offset_usec"))
               for s in doc.get("sensors", []) if isinstance(s, dict)}

@@ -17,6 +17,7 @@ import numpy as np
 import orjson
 
 from kinfuse.errors import FormatError
+from kinfuse.io.base import bounded_lines
 from kinfuse.io.output import Output
 from kinfuse.io.values import (
     WORLD_POSITION_LIMIT_MM,
@@ -30,6 +31,9 @@ from kinfuse.io.values import (
 from kinfuse.skeleton import K4ABT32, JointSet, joint_set
 
 VERSION = 1
+# A truth frame is about 2 kB a person; a line past this is not one (an endless line would
+# otherwise be read into memory whole).
+MAX_LINE_BYTES = 16 << 20
 
 
 @dataclass
@@ -52,7 +56,7 @@ class TruthReader:
             raise FormatError(self.path, None, "file not found") from None
         try:
             try:
-                self.header = orjson.loads(self.file.readline())
+                self.header = orjson.loads(self.file.readline(MAX_LINE_BYTES))
             except orjson.JSONDecodeError as e:
                 raise FormatError(self.path, "line 1", f"header is not JSON ({e})") from None
             if not isinstance(self.header, dict) or self.header.get("kinfuse") != "truth":
@@ -76,7 +80,7 @@ class TruthReader:
 
     def __iter__(self):
         J = self.joint_set.n_joints
-        for lineno, line in enumerate(self.file, start=2):
+        for lineno, line in bounded_lines(self.file, self.path, MAX_LINE_BYTES, first=2):
             if not line.strip():
                 continue
             where = f"line {lineno}"

@@ -161,12 +161,13 @@ class PlaybackBackend(Backend):
 
 def _session_ids(directory: Path) -> dict[str, str]:
     """MKV file name -> sensor id, from a kinfuse session.json in `directory` (if any)."""
-    import json
+    from kinfuse.errors import FormatError
+    from kinfuse.io.base import read_json
 
     try:
-        doc = json.loads((directory / "session.json").read_text())
+        doc = read_json(directory / "session.json")
         return {s["mkv"]: s["id"] for s in doc.get("sensors", []) if s.get("mkv") and s.get("id")}
-    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, FormatError):
         return {}  # not a kinfuse session (or not one we can read): names come from the files
 
 

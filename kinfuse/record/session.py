@@ -247,9 +247,9 @@ def _reason(e: BaseException) -> str:
     return str(e)
 
 
-def prepare_session_dir(out_dir: Path, force: bool) -> None:
+def prepare_session_dir(out_dir: Path, force: bool) -> list[Path]:
     """Refuse a directory that already holds files unless `force`, which removes the files of an
-    earlier session (and only those)."""
+    earlier session (and only those). Returns the directories it created (outermost first)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"{out_dir}: exists and is not a directory")
     if out_dir.is_dir() and any(out_dir.iterdir()):
@@ -264,7 +264,18 @@ def prepare_session_dir(out_dir: Path, force: bool) -> None:
                                   or name.endswith((".mkv", ".partial"))
                                   or name.endswith(".bodies.jsonl")):
                 p.unlink()
+    created = [p for p in (*reversed(out_dir.parents), out_dir) if not p.exists()]
     out_dir.mkdir(parents=True, exist_ok=True)
+    return created
+
+
+def _remove_empty(created: list[Path]) -> None:
+    """Undo prepare_session_dir's directories when a recording failed before writing anything."""
+    for d in reversed(created):
+        try:
+            d.rmdir()
+        except OSError:  # not empty (or gone): it holds what was recorded
+            return
 
 
 def _check_sensors(sensors: list[SensorSpec]) -> None:
@@ -354,10 +365,14 @@ def record_session(
     RecordError when recording fails; the files written until then are closed and kept.
     """
     out = Path(out_dir)
-    prepare_session_dir(out, force)
+    created = prepare_session_dir(out, force)
     run = _Run(backend, out, seconds, stop or (lambda: False), progress, monitor, monitor_interval_s,
                mcap)
-    backend.__enter__()
+    try:
+        backend.__enter__()
+    except BaseException:
+        _remove_empty(created)
+        raise
     try:
         sensors = list(backend.sensors)
         _check_sensors(sensors)
@@ -365,6 +380,7 @@ def record_session(
             run.on_bodies = publish.declare(sensors)
     except BaseException:
         backend.__exit__(None, None, None)
+        _remove_empty(created)
         raise
     run.record(sensors)  # closes the backend
     return run.conclude()

@@ -156,7 +156,7 @@ class Crowd:
         """Advance one frame and return the new state."""
         dt = self.dt_s
         self._update_goals()
-        targets = np.array([g.target for g in self._goals])
+        targets = np.array([g.target for g in self._goals], float).reshape(-1, 2)  # 0 people too
         moving = np.array([not g.arrived for g in self._goals])
         to_goal = targets - self.xy
         dist = np.linalg.norm(to_goal, axis=1)
