@@ -2,6 +2,27 @@
 
 __version__ = "0.1.0"
 
+import os as _os  # noqa: E402
+import sys as _sys  # noqa: E402
+
+if _os.path.basename(_sys.argv[0]) == "kinfuse" or _sys.argv[0].endswith(
+        _os.path.join("kinfuse", "__main__.py")):
+    # Run as the program: until kinfuse.cli.signals takes over (its imports take a few tenths
+    # of a second), a signal ends the process with its exit status and one line, not a
+    # traceback from inside an import. Nothing is open yet. Library users are left alone.
+    import select as _select
+    import signal as _signal
+
+    def _early_signal(signum, frame):
+        try:
+            if _select.select([], [2], [], 0)[1]:
+                _os.write(2, f"error: interrupted ({_signal.Signals(signum).name})\n".encode())
+        finally:
+            _os._exit(128 + signum)
+
+    for _s in (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP):
+        _signal.signal(_s, _early_signal)
+
 from kinfuse.errors import CalibrationError, FormatError, KinfuseError  # noqa: E402
 
 # The skeleton types load numpy: imported on first use (PEP 562), so that `kinfuse --help`

@@ -55,13 +55,19 @@ def test_device_list_parsing():
 
 
 def test_signal_handler_sets_the_flag_then_aborts():
-    with _Signals() as s:
-        assert signal.getsignal(signal.SIGTERM) == s._handle
-        s._handle(signal.SIGTERM, None)
-        assert s.event.is_set()
-        with pytest.raises(KeyboardInterrupt):
-            s._handle(signal.SIGINT, None)
-    assert signal.getsignal(signal.SIGTERM) != s._handle
+    from kinfuse.cli import signals
+
+    signals.state.signum, signals.state.count, signals.state.raised = None, 0, False
+    try:
+        with _Signals() as s:
+            assert not s.event.is_set()
+            signals._handle(signal.SIGTERM, None)
+            assert s.event.is_set()
+            with pytest.raises(KeyboardInterrupt):
+                signals._handle(signal.SIGINT, None)
+            signals._handle(signal.SIGINT, None)  # a third: the unwinding is not cut short
+    finally:
+        signals.state.signum, signals.state.count, signals.state.raised = None, 0, False
 
 
 def _sim_available():

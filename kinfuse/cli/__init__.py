@@ -1,1 +1,2 @@
-"""The command line: typer app, one module per subcommand; nothing else prints or exits."""
+"""The kinfuse command (typer): app (the entry point), one module per subcommand, signals, paths
+(the outputs' checks), console."""

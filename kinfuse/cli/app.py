@@ -52,6 +52,34 @@ class KinfuseGroup(HelpMixin, TyperGroup):
             signum = getattr(e, "signum", None) or signals.state.signum
             console.error(f"interrupted ({signals.name(signum)})")
             ctx.exit(signals.exit_code(signum))
+        except typer.Exit:
+            raise
+        except Exception as e:
+            if signals.requested():  # what an interrupt became on its way (open3d's import
+                # turns it into "ImportError: initialization failed"): still an interrupt
+                console.error(f"interrupted ({signals.name(signals.state.signum)})")
+                ctx.exit(signals.exit_code(signals.state.signum))
+            hint = missing_system_library(e)
+            if hint is None:
+                raise
+            console.error(hint)
+            ctx.exit(1)
+
+
+# What a wheel needs of the system and does not bring (open3d links against libusb-1.0).
+SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0"}
+
+
+def missing_system_library(e: BaseException) -> str | None:
+    """One line saying what to install when an import failed for a missing system library."""
+    if not isinstance(e, (ImportError, OSError)):
+        return None
+    text = str(e)
+    for library, package in SYSTEM_LIBRARIES.items():
+        if library in text:
+            return (f"a library kinfuse uses needs the system library {library}, which is not "
+                    f"installed: install it (Debian/Ubuntu: apt-get install {package})")
+    return None
 
 
 def one_line(message: str) -> str:
@@ -133,9 +161,20 @@ _register()
 
 def main() -> None:
     signals.install()
+    code = 0
     try:
         app(prog_name="kinfuse")  # also under `python -m kinfuse`: completion keys on the name
-    except KeyboardInterrupt as e:  # a signal before or after a command ran
-        signum = getattr(e, "signum", None)
+    except SystemExit as e:
+        code = e.code
+    except BaseException as e:  # a signal before or after a command ran, however it came out
+        if not (isinstance(e, KeyboardInterrupt) or signals.requested()):
+            raise
+        signum = getattr(e, "signum", None) or signals.state.signum
         console.error(f"interrupted ({signals.name(signum)})")
-        sys.exit(signals.exit_code(signum))
+        code = signals.exit_code(signum)
+    signals.state.exiting = True  # from here a signal ends the process at once, quietly
+    if signals.requested():
+        if code != 0:  # (0: record's documented stop) typer makes any interrupt 130
+            code = signals.exit_code(signals.state.signum)
+        signals.finish(code)
+    sys.exit(code)

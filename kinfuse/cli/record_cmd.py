@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import contextlib
-import signal
-import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import typer
 from rich import box
@@ -81,29 +80,19 @@ def _role(mode: str, delay_usec: int) -> str:
 
 
 class _Signals:
-    """SIGINT/SIGTERM set a stop flag so that the recorder finishes its files; a second SIGINT
-    raises KeyboardInterrupt (the recorder still closes what it can)."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        self._old = {}
-
-    def _handle(self, signum, frame):
-        if self.event.is_set() and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.event.set()
-        console.console.print(f"[yellow]{signal.Signals(signum).name}: stopping, finishing the files "
-                      "(Ctrl-C again to abort)[/yellow]")
+    """SIGINT/SIGTERM/SIGHUP stop the recorder, which finishes its files (the first signal only
+    sets `event`: kinfuse.cli.signals.cooperative); a second one raises Interrupted (the
+    recorder still closes what it can), and the command ends within 2 s whatever it is doing."""
 
     def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM):
-                self._old[s] = signal.signal(s, self._handle)
+        from kinfuse.cli import signals
+
+        self._block = signals.cooperative("stopping, finishing the files (Ctrl-C again to abort)")
+        self.event = SimpleNamespace(is_set=self._block.__enter__())  # the signal state's flag
         return self
 
     def __exit__(self, *exc):
-        for s, handler in self._old.items():
-            signal.signal(s, handler)
+        return self._block.__exit__(*exc)
 
 
 def _parse_devices(text: str | None) -> list[int] | None:

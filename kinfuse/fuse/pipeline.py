@@ -321,32 +321,33 @@ def fuse_streams(
                 if str(output).lower().endswith(".mcap") else None)
         writer = open_writer(output, js, sensors, extrinsics, fusion.header, with_inputs, wall,
                              annotate)
-        clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
-        ahead = None
-        # A followed file is read as it grows: by default its frames go out at once.
-        horizon = (0 if follow else LOOKAHEAD_USEC) if lookahead_s is None else round(
-            lookahead_s * 1e6)
-        if horizon > 0 and hasattr(fusion.matcher, "revisions"):
-            ahead = RevisionBuffer(horizon, js.mirror)
-            fusion.matcher.revisions = []
-        position = None if follow or progress is None else read_position(opened)
-        if position is not None:  # bytes of the inputs read / in all: done, total, time left
-            report = progress
+        try:  # from here on, any exception (a signal's too) abandons the output
+            clock = Clock(timelines, sensors.index(reference) if reference else 0, rate_hz)
+            ahead = None
+            # A followed file is read as it grows: by default its frames go out at once.
+            horizon = (0 if follow else LOOKAHEAD_USEC) if lookahead_s is None else round(
+                lookahead_s * 1e6)
+            if horizon > 0 and hasattr(fusion.matcher, "revisions"):
+                ahead = RevisionBuffer(horizon, js.mirror)
+                fusion.matcher.revisions = []
+            position = None if follow or progress is None else read_position(opened)
+            if position is not None:  # bytes of the inputs read / in all: done, total, time left
+                report = progress
 
-            def progress(_frames, _total, note, report=report):
-                report(*position(), note)
-        J = js.n_joints
-        instants = ((t, *_gather(t, timelines, fusion.poses, fusion.filt, J)) for t in clock)
-        try:
+                def progress(_frames, _total, note, report=report):
+                    report(*position(), note)
+            J = js.n_joints
+            instants = ((t, *_gather(t, timelines, fusion.poses, fusion.filt, J)) for t in clock)
             if sink_factory is not None:  # made at the first frame, in this process
                 writer = SinkTee(writer, lambda: sink_factory(
                     {s: extrinsics.sensor_to_world[s] for s in sensors}, js))
             _run(instants, fusion, writer, summary, progress, with_inputs, stop, ahead)
+            _finish(summary, timelines, opened, fusion.filt, sensors, fusion.matcher, clock)
+            # (in the try: a commit cut short by a signal abandons the output)
+            summary.warnings.extend(writer.commit() or ())  # an annotating writer's warnings
         except BaseException:
             writer.abandon()
             raise
-        _finish(summary, timelines, opened, fusion.filt, sensors, fusion.matcher, clock)
-        summary.warnings.extend(writer.commit() or ())  # an annotating writer's warnings
     return summary
 
 

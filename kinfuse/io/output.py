@@ -25,6 +25,19 @@ import tempfile
 from kinfuse.errors import OutputError, UsageError
 
 PARTIAL = ".partial"
+# Temporary files being written (not the keep_partial ones, which hold a recording's frames):
+# what a process that must end at once (kinfuse.cli.signals.hard_exit) removes first.
+_LIVE: set[str] = set()
+
+
+def abandon_all() -> None:
+    """Remove every temporary output this process is writing (its last act before os._exit)."""
+    for path in list(_LIVE):
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+        _LIVE.discard(path)
 
 
 def check_target(path: str) -> tuple[str, bool]:
@@ -151,6 +164,7 @@ class Output:
         else:
             base = os.path.basename(self.path)
             fd, self.tmp_path = tempfile.mkstemp(prefix=f".{base}.", suffix=PARTIAL, dir=parent)
+            _LIVE.add(self.tmp_path)
             os.fchmod(fd, _umask_mode())  # mkstemp makes it 0600; outputs are for everyone
         # a large buffer: a fused crowd's frame is about 10 kB, past the default 8 kB, and a
         # write call per frame cost a few % of a fuse
@@ -184,6 +198,7 @@ class Output:
                 os.unlink(self.tmp_path)
             except FileNotFoundError:
                 pass
+            _LIVE.discard(self.tmp_path)
 
     def commit(self) -> None:
         if self.failed:
@@ -202,6 +217,7 @@ class Output:
             self._raw.close()
             if self.tmp_path is not None:
                 os.replace(self.tmp_path, self.path)
+                _LIVE.discard(self.tmp_path)
         except OSError as e:
             self._failed(e)
         self.done = True
@@ -220,6 +236,12 @@ class Output:
             pass
         finally:
             os.close(fd)
+
+    def disown(self) -> None:
+        """Another process (the fuse's writing child) finished this output: forget it here,
+        without touching the file."""
+        self.done = True
+        _LIVE.discard(self.tmp_path)
 
     def abandon(self) -> None:
         if self.done:
