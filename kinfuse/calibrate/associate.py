@@ -153,6 +153,11 @@ def associate(src: SensorBodies, dst: SensorBodies, src_body: int | None = None,
         raise CalibrationInputError(f"sensors {src.sensor} and {dst.sensor} use different joint "
                                     f"sets ({src.joint_set.name}, {js.name})")
     for s in (src, dst):
+        if s.n_rows == 0 and s.degenerate:
+            raise CalibrationInputError(
+                f"sensor {s.sensor}: every one of its {s.degenerate} body samples has all its "
+                "joints within a few cm of each other: not a person (a broken export?); "
+                "re-export the stream from the body tracker's output")
         if s.n_rows == 0:
             raise CalibrationInputError(
                 f"sensor {s.sensor}: no bodies in its body stream; record one person in the "

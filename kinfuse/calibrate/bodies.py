@@ -10,6 +10,11 @@ from kinfuse.geometry import quat_slerp
 from kinfuse.skeleton import JointSet
 
 MAX_GAP_USEC = 50_000  # farther than this from a sample of the other sensor: no interpolation
+# A tracked person's joints span well over a metre standing and over 40 cm curled up (the body
+# tracker fits a whole-body model with human bone lengths); a body whose joints all lie within
+# a few centimetres (every joint at the sensor's origin, as a broken export writes) is not a
+# person, and its zero-length spine would divide by zero in the fits.
+MIN_BODY_SPAN_MM = 50.0
 
 
 @dataclass
@@ -31,6 +36,7 @@ class SensorBodies:
     time_offset_usec: int = 0
     warnings: list = field(default_factory=list)
     non_finite: int = 0  # joints whose position was NaN or infinite (set to NONE confidence)
+    degenerate: int = 0  # body samples dropped: joints collapsed to a point (MIN_BODY_SPAN_MM)
 
     @property
     def n_rows(self) -> int:
@@ -76,10 +82,31 @@ class SensorBodies:
         bad = ~np.isfinite(P).all(axis=-1)
         C[bad] = 0
         P[bad] = 0.0
-        out = cls(sensor, joint_set, t[order], body_id[order], P, q, C, n_frames, has_q,
+        t, body_id = t[order], body_id[order]
+        keep = _spread_out(P, ~bad)
+        dropped = int(len(keep) - np.count_nonzero(keep))
+        if dropped:
+            t, body_id, P, q, C = t[keep], body_id[keep], P[keep], q[keep], C[keep]
+        out = cls(sensor, joint_set, t, body_id, P, q, C, n_frames, has_q,
                   int(time_offset_usec))
         out.non_finite = int(bad.sum())
+        out.degenerate = dropped
+        if dropped:
+            out.warnings.append(f"sensor {sensor}: dropped {dropped} body samples whose joints "
+                                f"all lie within {MIN_BODY_SPAN_MM:g} mm of each other (not a "
+                                "person: a broken export?)")
         return out
+
+
+def _spread_out(P: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Per body row: whether its finite joints span at least MIN_BODY_SPAN_MM (on some axis)."""
+    if not len(P):
+        return np.ones(0, bool)
+    inf = np.where(seen[..., None], P, np.inf).min(axis=1)
+    sup = np.where(seen[..., None], P, -np.inf).max(axis=1)
+    with np.errstate(invalid="ignore"):  # a row with no finite joint: inf - inf
+        span = (sup - inf).max(axis=1)
+    return span >= MIN_BODY_SPAN_MM
 
 
 def interpolate_track(bodies: SensorBodies, rows: slice, t_query: np.ndarray,

@@ -155,7 +155,7 @@ def _load_bodies(path: str, sensor: str | None = None) -> SensorBodies:
     with open_stream(path, sensor=sensor) as s:
         bodies = SensorBodies.from_frames(s.info.sensor, s.info.joint_set, iter(s),
                                           s.info.time_offset_usec)
-        bodies.warnings = list(s.warnings)
+        bodies.warnings = list(s.warnings) + bodies.warnings
     return bodies
 
 
