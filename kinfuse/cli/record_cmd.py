@@ -253,8 +253,6 @@ def register(app: typer.Typer) -> None:
           kinfuse record -o out/session -s 60       # needs a Kinect (all connected)
           kinfuse record -o out/live --publish lab  # needs a Kinect (all connected)
         """
-        from kinfuse.record.session import record_session
-
         if no_files and publish is None:
             raise UsageError("--no-files records nothing: it goes with --publish RIG")
         if (listen or connect) and publish is None:
@@ -275,6 +273,8 @@ def register(app: typer.Typer) -> None:
                 raise UsageError(f"{name} must be a number from 0 to 1e7, got {value}")
         recordings = list(from_) + list(recordings or [])
         check_paths({"-o": out}, recordings, directory_output="-o")
+        from kinfuse.record.session import record_session
+
         if device is None:
             device = "playback" if recordings else ("sim" if scene else "k4a")
         device = device.lower()
