@@ -5,8 +5,14 @@ __version__ = "0.1.0"
 import os as _os  # noqa: E402
 import sys as _sys  # noqa: E402
 
-if _os.path.basename(_sys.argv[0]) == "kinfuse" or _sys.argv[0].endswith(
-        _os.path.join("kinfuse", "__main__.py")):
+def _run_as_the_program() -> bool:
+    """`kinfuse ...` (the console script) or `python -m kinfuse ...`."""
+    argv = getattr(_sys, "orig_argv", [])
+    as_module = any(a == "-m" and b.split(".")[0] == "kinfuse" for a, b in zip(argv, argv[1:]))
+    return as_module or _os.path.basename(_sys.argv[0]) == "kinfuse"
+
+
+if _run_as_the_program():
     # Run as the program: until kinfuse.cli.signals takes over (its imports take a few tenths
     # of a second), a signal ends the process with its exit status and one line, not a
     # traceback from inside an import. Nothing is open yet. Library users are left alone.
