@@ -1,7 +1,10 @@
 """`python -m tests.fuzz.run [CASES_PER_TARGET] [TARGET...]`: the long fuzz run (`make fuzz`).
 
 Prints one line per failing case (target, seed, what went wrong) and a count per target;
-exits 1 when any case failed. The seed of a case reproduces it: `--seed TARGET:SEED`."""
+exits 1 when any case failed. The seed of a case reproduces it: `python -m tests.fuzz.run 1
+TARGET --first SEED`. In-process targets (tests.fuzz.targets, tests.fuzz.families.IN_PROCESS)
+run CASES_PER_TARGET cases each; process families (tests.fuzz.families.PROCESSES: a process
+each, seconds a case) a third of that."""
 
 from __future__ import annotations
 
@@ -13,31 +16,74 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from tests.fuzz.families import IN_PROCESS, PROCESSES
 from tests.fuzz.harness import check, clean_dir, environment_ok, run
+from tests.fuzz.process import check_process, digest, inputs_of, run_process, snapshot
 from tests.fuzz.targets import TARGETS, make_base
+
+ALL_IN_PROCESS = {**TARGETS, **IN_PROCESS}
+PROCESS_SHARE = 3  # a process family runs CASES_PER_TARGET // PROCESS_SHARE cases
 
 
 def run_case(name: str, seed: int, base: dict, work: Path, time_bound_s: float = 30.0):
     """One case, run from inside `work`: a relative name a case writes to (`record --out ''`
-    wrote a session into the repository) stays in it."""
+    wrote a session into the repository) stays in it. Returns (result, what is wrong)."""
     rng = random.Random(f"{name}:{seed}")
     clean_dir(work)
-    argv, outputs = TARGETS[name](rng, base, work)
+    if name in PROCESSES:
+        spec = PROCESSES[name](rng, base, work)
+        inputs = inputs_of(spec.argv, spec.outputs) + ([spec.stdin] if spec.stdin else [])
+        before, names = digest(inputs), snapshot(work)
+        result = run_process(spec, work)
+        new = sorted(snapshot(work) - names)
+        return result, check_process(result, spec, before, digest(inputs), new)
+    made = ALL_IN_PROCESS[name](rng, base, work)
+    argv, outputs = made[0], made[1]
+    expect = made[2] if len(made) > 2 else None
+    inputs = inputs_of(argv, outputs)
+    before, names = digest(inputs), snapshot(work)
     cwd = os.getcwd()
     os.chdir(work)
     try:
         result = run(argv, time_bound_s)
     finally:
         os.chdir(cwd)
-    return result, check(result, outputs)
+    bad = check(result, outputs)
+    if expect is not None and result.exit_code not in expect and result.exception is None:
+        bad.append(f"exit {result.exit_code}, expected {expect}: {result.output[-300:]!r}")
+    after = digest(inputs)
+    changed = [p for p in before if before[p] != after.get(p)]
+    if changed:
+        bad.append(f"inputs changed: {changed}")
+    new = sorted(snapshot(work) - names)
+    if [n for n in new if n.endswith(".partial")]:
+        bad.append(f"partial files left: {new}")
+    if result.exit_code not in (0, None) and [n for n in new if not n.startswith(".")]:
+        # (a failed run's files: what check() does not already name)
+        left = [n for n in new if Path(work / n).is_file()]
+        if left:
+            bad.append(f"failed run left {left}")
+    from kinfuse.fuse import readahead
+
+    if readahead.CHILDREN:
+        bad.append(f"child processes alive: {sorted(readahead.CHILDREN)}")
+        readahead.kill_children()
+    return result, bad
+
+
+def cases(name: str, n: int) -> int:
+    return max(1, n // PROCESS_SHARE) if name in PROCESSES else n
 
 
 def main(argv: list[str]) -> int:
     environment_ok()
     n = int(argv[0]) if argv and argv[0].isdigit() else 300
-    names = [a for a in argv if not a.isdigit()] or list(TARGETS)
+    first = int(argv[argv.index("--first") + 1]) if "--first" in argv else 0
+    names = [a for a in argv if not a.isdigit() and not a.startswith("--")] or \
+        [*ALL_IN_PROCESS, *PROCESSES]
     failures = Counter()
     total = 0
+    t_all = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
         base = make_base(Path(tmp) / "base")
         work = Path(tmp) / "work"
@@ -45,16 +91,16 @@ def main(argv: list[str]) -> int:
         for name in names:
             t0 = time.monotonic()
             codes = Counter()
-            for seed in range(n):
+            for seed in range(first, first + cases(name, n)):
                 result, bad = run_case(name, seed, base, work)
                 total += 1
                 codes[result.exit_code] += 1
                 if bad:
                     failures[name] += 1
                     print(f"FAIL {name}:{seed} {result.argv}\n  " + "\n  ".join(bad), flush=True)
-            print(f"{name}: {n} cases, exits {dict(codes)}, {failures[name]} failed, "
+            print(f"{name}: {cases(name, n)} cases, exits {dict(codes)}, {failures[name]} failed, "
                   f"{time.monotonic() - t0:.0f} s", flush=True)
-    print(f"{total} cases, {sum(failures.values())} failed")
+    print(f"{total} cases, {sum(failures.values())} failed, {time.monotonic() - t_all:.0f} s")
     return 1 if failures else 0
 
 

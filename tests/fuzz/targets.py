@@ -36,6 +36,9 @@ def make_base(d: Path) -> dict[str, Path]:
     base["manual"] = d / "poses.yaml"
     base["manual"].write_bytes(MANUAL_YAML)
     base["truth_people"] = SAMPLE / "truth" / "people.jsonl"
+    long = make_session(d / "long", frames=300)  # ~2 MB: a fuse's output fills a pipe
+    base["l0"], base["l1"] = long["s0"], long["s1"]
+    base["sample"] = SAMPLE
     return base
 
 
