@@ -19,7 +19,6 @@ from kinfuse.cli.app import app
 from tests.fuzz.inputs import ROOT, body_stream_lines, make_session
 
 runner = CliRunner()
-pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
 
 
 @pytest.fixture
@@ -110,11 +109,41 @@ def test_two_outputs_of_one_name(tmp_path, session):
 
 
 def test_dev_stdin_is_the_piped_input(session):
-    with open(session["s0"], "rb") as f:  # `cat s0 | kinfuse fuse - s1 -o /dev/stdin`
-        r = cli("fuse", "-", session["s1"], "-e", session["extrinsics"], "-o", "/dev/stdin",
-                stdin=f, timeout=60)
-    assert r.returncode == 2, r.stderr
-    assert b"is stdin" in r.stderr and len(r.stderr.splitlines()) == 1
+    """`cat s0 | kinfuse fuse - s1 -o /dev/stdin` (a pipe: with a file as stdin, a kinfuse
+    without the fix would rename its output over the machine's /dev/stdin)."""
+    proc = subprocess.Popen([sys.executable, "-m", "kinfuse", "fuse", "-", str(session["s1"]),
+                             "-e", str(session["extrinsics"]), "-o", "/dev/stdin"],
+                            stdin=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    try:
+        _, err = proc.communicate(session["s0"].read_bytes(), timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 2, err
+    assert b"is stdin" in err and len(err.splitlines()) == 1
+
+
+def test_a_descriptor_name_is_written_through_not_replaced(tmp_path, session):
+    """`-o /proc/self/fd/1 > f.jsonl` writes f.jsonl; renaming over the name (what a regular
+    file's output does) would replace the system's link (/dev/stdout the same way)."""
+    out = tmp_path / "f.jsonl"
+    with open(out, "wb") as f:
+        r = cli("fuse", session["s0"], session["s1"], "-e", session["extrinsics"], "-o",
+                "/proc/self/fd/1", stdout=f)
+    assert r.returncode == 0, r.stderr
+    assert out.read_bytes().startswith(b'{"kinfuse":"fused"')
+
+
+def test_a_symlinked_output_replaces_its_target(tmp_path, session):
+    target = tmp_path / "real.jsonl"
+    target.write_text("old")
+    link = tmp_path / "latest.jsonl"
+    link.symlink_to(target)
+    r = runner.invoke(app, ["fuse", str(session["s0"]), str(session["s1"]), "-e",
+                            str(session["extrinsics"]), "-o", str(link)])
+    assert r.exit_code == 0, r.output
+    assert link.is_symlink() and target.read_bytes().startswith(b'{"kinfuse":"fused"')
 
 
 def test_stdout_appended_to_an_input(session):

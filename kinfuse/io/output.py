@@ -6,6 +6,10 @@
 - A target that exists and is not a regular file (a device such as /dev/null, a FIFO,
   /dev/stdout) is written straight to: renaming over it would replace the device with a file.
 - "-" is stdout.
+- A symlink is followed: the file it names is the one replaced (the link stays). A name that
+  stands for a descriptor (/dev/stdout, /dev/stdin, /dev/fd/N, /proc/self/fd/N) is written
+  straight to, whatever it points at: renaming over it would replace the system's link (a
+  stdout redirected to a file made `-o /dev/stdout` replace /dev/stdout itself).
 - A directory, an empty name, a name ending in "/", a parent that is not a directory or does not
   exist: a UsageError in one line, before anything is written.
 - Any OSError while writing (ENOSPC, EFBIG, EIO, a closed pipe) is an OutputError in one line
@@ -40,6 +44,24 @@ def abandon_all() -> None:
         _LIVE.discard(path)
 
 
+_DESCRIPTOR_DIRS = ("/dev", "/dev/fd", "/proc/self/fd")
+
+
+def final_name(path: str) -> str:
+    """The name a finished output is renamed to: a symlink's target (see the module doc)."""
+    if not os.path.islink(path):
+        return path
+    return os.path.realpath(path)
+
+
+def _descriptor(path: str) -> bool:
+    """/dev/stdout, /dev/fd/1, /proc/self/fd/1 and the like: a link to a process's descriptor."""
+    if not os.path.islink(path):
+        return False
+    where = os.path.dirname(os.path.abspath(path))
+    return where in _DESCRIPTOR_DIRS or os.path.realpath(where).startswith("/proc/")
+
+
 def check_target(path: str) -> tuple[str, bool]:
     """(directory the temporary file goes in, whether `path` is written straight to) for an
     output name, or a UsageError saying why it cannot be one."""
@@ -59,9 +81,9 @@ def check_target(path: str) -> tuple[str, bool]:
         raise UsageError(f"{path}: cannot use as output ({e.strerror})") from None
     if st is not None and stat.S_ISDIR(st.st_mode):
         raise UsageError(f"{path}: is a directory; give a file name")
-    if st is not None and not stat.S_ISREG(st.st_mode):
+    if st is not None and not stat.S_ISREG(st.st_mode) or _descriptor(path):
         return os.path.dirname(path) or ".", True
-    parent = os.path.dirname(path) or "."
+    parent = os.path.dirname(final_name(path)) or "."
     if not os.path.isdir(parent):
         if os.path.exists(parent):
             raise UsageError(f"{path}: {parent} is not a directory")
@@ -162,7 +184,7 @@ class Output:
                 pass
             fd = os.open(self.tmp_path, flags, _umask_mode())
         else:
-            base = os.path.basename(self.path)
+            base = os.path.basename(final_name(self.path))
             fd, self.tmp_path = tempfile.mkstemp(prefix=f".{base}.", suffix=PARTIAL, dir=parent)
             _LIVE.add(self.tmp_path)
             os.fchmod(fd, _umask_mode())  # mkstemp makes it 0600; outputs are for everyone
@@ -216,7 +238,8 @@ class Output:
                 os.fsync(self._raw.fileno())
             self._raw.close()
             if self.tmp_path is not None:
-                os.replace(self.tmp_path, self.path)
+                os.replace(self.tmp_path,
+                           self.path if self.keep_partial else final_name(self.path))
                 _LIVE.discard(self.tmp_path)
         except OSError as e:
             self._failed(e)
@@ -227,7 +250,7 @@ class Output:
         if self.direct:
             return
         try:
-            fd = os.open(os.path.dirname(self.path) or ".", os.O_RDONLY)
+            fd = os.open(os.path.dirname(final_name(self.path)) or ".", os.O_RDONLY)
         except OSError:
             return
         try:

@@ -143,13 +143,14 @@ def run_process(spec: Spec, cwd: Path) -> ProcResult:
                 proc.send_signal(sig)
             except ProcessLookupError:
                 pass
-        if r is not None and to_read > 0:
-            try:
-                os.set_blocking(r, False)
-                to_read -= len(os.read(r, to_read))
-            except BlockingIOError:
-                pass
-            if to_read <= 0:
+        if r is not None and spec.stdout.startswith("close:"):
+            if to_read > 0:
+                try:
+                    os.set_blocking(r, False)
+                    to_read -= len(os.read(r, to_read))
+                except BlockingIOError:
+                    pass
+            if to_read <= 0:  # the reader goes away (`| head -c N`)
                 os.close(r)
                 r = None
         try:
