@@ -28,8 +28,10 @@ $(STAMP): pyproject.toml | system-deps
 test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider
 
-# The long fuzz run: 350 seeded cases per reader and per subcommand (15 targets, 5,250 cases)
-# through the CLI in process; `make test` runs a slice of it (tests/test_fuzz_cli.py).
+# The long fuzz run (docs/robustness.md): 350 seeded cases per in-process target (15 readers and
+# subcommands, and issue 26's outputs-naming-inputs, degenerate bodies and units: 6,300 cases)
+# and 116 per process family (signals at chosen moments, stalled and closed pipes, endless
+# inputs: 348 real processes); `make test` runs a slice of it (tests/test_fuzz_cli.py).
 fuzz: $(STAMP)
 	$(PY) -m tests.fuzz.run 350
 

@@ -5,10 +5,12 @@ __version__ = "0.1.0"
 import os as _os  # noqa: E402
 import sys as _sys  # noqa: E402
 
+
 def _run_as_the_program() -> bool:
     """`kinfuse ...` (the console script) or `python -m kinfuse ...`."""
     argv = getattr(_sys, "orig_argv", [])
-    as_module = any(a == "-m" and b.split(".")[0] == "kinfuse" for a, b in zip(argv, argv[1:]))
+    as_module = any(a == "-m" and b.split(".")[0] == "kinfuse"
+                    for a, b in zip(argv, argv[1:], strict=False))
     return as_module or _os.path.basename(_sys.argv[0]) == "kinfuse"
 
 

@@ -379,3 +379,17 @@ def test_other_units_are_refused(tmp_path, session, units):
     r = runner.invoke(app, ["fuse", str(session["s0"]), str(session["s1"]), "-e", str(ext),
                             "-o", str(tmp_path / "f.jsonl")])
     assert f"{ext}:world.units" in _one_line_2(r)
+
+
+def test_an_output_written_into_its_session_again_is_not_an_input(tmp_path, session):
+    """`calibrate session -o session/extrinsics.json --report session/c.png`, run twice: the
+    first run's outputs are not read from the session, so they may be replaced."""
+    from kinfuse.cli.paths import check_paths
+    from kinfuse.errors import UsageError
+
+    d = tmp_path / "s"
+    (d / "extrinsics.json").write_text("{}")
+    (d / "c.png").write_bytes(b"png")
+    check_paths({"-o": d / "extrinsics.json", "--report": d / "c.png"}, [d])
+    with pytest.raises(UsageError, match="is the input"):
+        check_paths({"-o": d / "truth" / "extrinsics.json"}, [d])  # truth/ is read whole

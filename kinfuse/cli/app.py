@@ -160,9 +160,9 @@ _register()
 
 
 def main() -> None:
-    signals.install()
     code = 0
     try:
+        signals.install()
         app(prog_name="kinfuse")  # also under `python -m kinfuse`: completion keys on the name
     except SystemExit as e:
         code = e.code

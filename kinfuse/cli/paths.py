@@ -48,6 +48,14 @@ def _is_device(st: os.stat_result) -> bool:
     return stat.S_ISCHR(st.st_mode)
 
 
+def _written_beside(name: str) -> bool:
+    """A file in a session directory that no command reads from it: what users write there
+    (`calibrate session -o session/extrinsics.json --report session/calibration.png`), so
+    that writing it again is not refused. (truth/ is read whole.)"""
+    lower = name.lower()
+    return lower.endswith(".png") or (lower.endswith(".json") and lower != "session.json")
+
+
 class _Inputs:
     """Identities (device, inode) and real paths of everything a command reads, with the name
     the user gave for each."""
@@ -94,7 +102,7 @@ class _Inputs:
                 if e.is_dir():
                     if subdirs:
                         self._walk_one(e.path, name)
-                elif e.is_file():
+                elif e.is_file() and not (subdirs and _written_beside(e.name)):
                     self.ids.setdefault(_identity(e.stat()), name)
             except OSError:
                 continue

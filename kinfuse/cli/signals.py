@@ -103,16 +103,17 @@ def install() -> None:
     state.signum, state.count, state.raised, state.exiting = None, 0, False, False
     if threading.current_thread() is not threading.main_thread():
         return
-    for s in SIGNALS:
-        signal.signal(s, _handle)
-    signal.signal(NUDGE, _nudged)
-    if "thread" not in _monitor:
+    if "thread" not in _monitor:  # first: a signal while a thread starts (it waits on an
+        # Event) must not raise there; until the handlers below, the early one ends the process
         r, w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
-        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
         _monitor.update(read=r, write=w, main=threading.main_thread().ident)
         _monitor["thread"] = threading.Thread(target=_watch, args=(r,), name="kinfuse-signals",
                                               daemon=True)
         _monitor["thread"].start()
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    signal.signal(NUDGE, _nudged)
+    for s in SIGNALS:
+        signal.signal(s, _handle)
 
 
 def _watch(fd: int) -> None:

@@ -191,7 +191,7 @@ def signal_moments(rng: random.Random, base: dict, work: Path) -> Spec:
     into the work; sometimes a second one soon after."""
     argv, outputs = _command(rng, base, work)
     sig = rng.choice(SIGNALS)
-    at = rng.choice([rng.uniform(0.0, 0.6), rng.uniform(0.0, 4.0)])
+    at = rng.choice([rng.uniform(0.0, 0.6), rng.uniform(0.0, 5.0)])  # (issue 21.5: 5 s)
     sigs = [(at, sig)]
     if rng.random() < 0.3:
         sigs.append((at + rng.uniform(0.05, 0.8), signal.SIGINT))

@@ -232,7 +232,9 @@ def check_process(result: ProcResult, spec: Spec, before: dict, after: dict,
         bad.append(f"exit {result.exit_code}")
     for marker in ("Traceback", "Fatal Python error", "Exception ignored"):
         if marker in result.stderr:
-            bad.append(f"{marker.lower()} on stderr: ...{result.stderr[-400:]!r}")
+            at = result.stderr.index(marker)
+            bad.append(f"{marker.lower()} on stderr: {result.stderr[at:at + 1500]!r} ... "
+                       f"{result.stderr[-300:]!r}")
     if result.peak_mb > MAX_TREE_MB:
         bad.append(f"peak memory {result.peak_mb:.0f} MB (process tree)")
     if result.left_alive:
