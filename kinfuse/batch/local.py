@@ -26,11 +26,26 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+class _Stopped(BaseException):
+    """The parent's SIGTERM: unwinds the task, so that its outputs' context managers remove
+    their temporary files (the default action killed the worker and left `.partial` files)."""
+
+
+def _stopped(signum, frame):
+    raise _Stopped()
+
+
 def _child(conn, task) -> None:
-    # Ctrl-C reaches the whole process group: the parent decides, and stops us with SIGTERM.
+    # Ctrl-C (and a terminal's SIGHUP) reach the whole process group: the parent decides, and
+    # stops us with SIGTERM.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    conn.send(run_task(task))
-    conn.close()
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stopped)
+    try:
+        conn.send(run_task(task))
+        conn.close()
+    except _Stopped:
+        os._exit(128 + signal.SIGTERM)
 
 
 def run_local(tasks, workers, retry, finished, running, stop) -> None:

@@ -13,6 +13,7 @@ from rich.table import Table
 
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
+from kinfuse.cli.paths import check_paths
 from kinfuse.errors import UsageError
 
 # fuse's options a batch passes through: what a file fuse takes, minus its inputs and output
@@ -158,12 +159,13 @@ def register(app: typer.Typer) -> None:
           kinfuse batch sample_data -o out/b2 --fuse-options=--rate=15
           kinfuse inspect out/study
         """
-        from kinfuse.batch import plan_batch, run_batch
-
         if method is not None and extrinsics is not None:
             raise UsageError("give --calibrate METHOD or -e FILE, not both")
         if dask is not None and workers is not None:
             raise UsageError("--workers is for local processes; a Dask cluster has its own")
+        check_paths({"-o": out_dir}, [*sessions, extrinsics], directory_output="-o")
+        from kinfuse.batch import plan_batch, run_batch
+
         plan = plan_batch(sessions, out_dir, method=method or "auto", extrinsics=extrinsics,
                           fuse_options=fuse_keywords(fuse_options), output_format=output_format)
         if plan.skipped:

@@ -213,5 +213,5 @@ def _check_directory(option: str, name: str, seen: _Inputs) -> None:
     root = _real(name)
     for real, given in list(seen.reals.items()):
         if real == root or real.startswith(root.rstrip("/") + "/"):
-            raise UsageError(f"{option} {name}: holds the input {given}; record into another "
+            raise UsageError(f"{option} {name}: holds the input {given}; write into another "
                              "directory")

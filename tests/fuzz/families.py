@@ -168,7 +168,9 @@ IN_PROCESS = {f.__name__: f for f in (same_file, degenerate_bodies, units)}
 
 def _command(rng: random.Random, base: dict, work: Path) -> tuple[list[str], list[Path]]:
     """A command that works for a few seconds: its outputs in `work`."""
-    how = rng.randrange(6)
+    how = rng.randrange(7)
+    if how == 6:
+        return _s("batch", base["sample"], "-o", work / "study", "--calibrate", "skeleton"), []
     if how == 0:
         out = work / rng.choice(["f.jsonl", "f.mcap"])
         return _s("fuse", base["l0"], base["l1"], "-e", base["extrinsics"], "-o", out), [out]
