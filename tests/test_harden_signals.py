@@ -200,3 +200,27 @@ def test_a_missing_libusb_says_what_to_install(tmp_path):
     err = r.stderr.decode().strip().splitlines()
     assert r.returncode == 1 and len(err) == 1, err
     assert "apt-get install libusb-1.0-0" in err[0]
+
+
+def test_an_interrupt_swallowed_by_a_callback_is_raised_again():
+    """A signal whose Interrupted is raised inside a weakref callback (the import machinery's
+    module locks have them) is printed as "Exception ignored" and lost by Python: the fuzz run
+    found one. It must come out again, from where it can propagate, and print nothing."""
+    code = (
+        "import os, signal, time, weakref\n"
+        "from kinfuse.cli import signals\n"
+        "signals.install()\n"
+        "class A: pass\n"
+        "a = A()\n"
+        "r = weakref.ref(a, lambda ref: os.kill(os.getpid(), signal.SIGINT))\n"
+        "try:\n"
+        "    del a\n"
+        "    t = time.monotonic()\n"
+        "    while time.monotonic() - t < 0.8: pass\n"
+        "    print('lost')\n"
+        "except KeyboardInterrupt:\n"
+        "    print('raised')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env=_env())
+    assert r.stdout.strip() == "raised", (r.stdout, r.stderr)
+    assert "Exception ignored" not in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -33,6 +33,7 @@ NUDGE = signal.SIGUSR2  # the monitor's "grace is over" to the main thread
 GRACE_S = 1.0  # a first signal's stop after the current frame: enough to end an output properly
 HARD_S = 1.7  # then the process ends whatever it is doing (the rule: within 2 s)
 COOPERATIVE_MESSAGE = "stopping after the current frame (again to abandon)"
+RAISE_AGAIN = b"\0"  # to the monitor: an Interrupted was swallowed, nudge again (not a signal)
 
 
 class Interrupted(KeyboardInterrupt):
@@ -111,9 +112,24 @@ def install() -> None:
                                               daemon=True)
         _monitor["thread"].start()
         signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    if not _monitor.get("hooked"):
+        _monitor.update(hooked=True, unraisable=sys.unraisablehook)
+        sys.unraisablehook = _unraisable
     signal.signal(NUDGE, _nudged)
     for s in SIGNALS:
         signal.signal(s, _handle)
+
+
+def _unraisable(args) -> None:
+    """An Interrupted raised where Python cannot propagate it (a weakref callback of the import
+    machinery, a __del__) is printed as "Exception ignored" and swallowed: not printed here, and
+    raised again at once, from where it can propagate (the NUDGE handler)."""
+    if isinstance(args.exc_value, Interrupted) and not state.exiting:
+        state.raised = False
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            os.write(_monitor["write"], RAISE_AGAIN)  # the monitor nudges the main thread
+        return
+    _monitor["unraisable"](args)
 
 
 def _watch(fd: int) -> None:
@@ -141,6 +157,10 @@ def _watch(fd: int) -> None:
             for b in data:
                 if b in wanted and first_at is None:
                     first, first_at = b, time.monotonic()
+            if RAISE_AGAIN[0] in data and not state.exiting:
+                time.sleep(0.01)  # the main thread has left the place that swallowed it
+                with contextlib.suppress(OSError, ValueError):
+                    signal.pthread_kill(_monitor["main"], NUDGE)
         if first_at is None:
             continue
         elapsed = time.monotonic() - first_at

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import orjson
 
+from kinfuse.errors import KinfuseError
 from tests.fuzz.process import Spec
 from tests.fuzz.targets import _copy, _s
 
@@ -269,3 +270,50 @@ def endless(rng: random.Random, base: dict, work: Path) -> Spec:
 
 
 PROCESSES = {f.__name__: f for f in (signal_moments, pipes, endless)}
+
+
+# --- the live wire's decoders (in process, no network) --------------------------------------------
+
+def wire(rng: random.Random, base: dict, work: Path) -> None:
+    """A header message and frame messages as a publisher sends them (kinfuse.transport.wire),
+    mutated, with and without every optional part (the attachment, a header's host/publisher/
+    start, a frame's orientations and confidences): every decoder either returns or raises a
+    KinfuseError (the live fuser counts it as a bad message). The live fuser's handling of a
+    frame without an attachment is the live tests' (tests/test_live*.py)."""
+    from kinfuse.transport import wire as w
+    from tests.fuzz.harness import mutate
+
+    lines = base["s0"].read_bytes().splitlines()
+    header = orjson.loads(lines[0])
+    if rng.random() < 0.5:
+        payload = w.header_payload(header, "pc1", "p" * rng.randrange(40), "2026-12-25T00:00:00Z")
+    else:  # another program's header: no host, publisher or start
+        payload = orjson.dumps(header)
+    if rng.random() < 0.5:
+        payload = mutate(rng, payload)
+    key = rng.choice(["kinfuse/lab/sensor0/header", "kinfuse/x/header", ""])
+    try:
+        _, info = w.parse_header(key, payload)
+    except KinfuseError:
+        return
+    decoder = w.FrameDecoder(info, key)
+    for line in rng.sample(lines[1:], min(6, len(lines) - 1)):
+        rec = orjson.loads(line)
+        if rng.random() < 0.3:
+            for b in rec.get("bodies", []):
+                for optional in ("joint_orientations", "joint_confidences"):
+                    if rng.random() < 0.5:
+                        b.pop(optional, None)
+        frame = orjson.dumps(rec)
+        if rng.random() < 0.5:
+            frame = mutate(rng, frame)
+        att = rng.choice([None, b"", w.attachment("p1", 123), b"{}", b"[]", b"\xff",
+                          b'{"publisher": 5, "sent_usec": "x"}', mutate(rng, w.attachment("p", 1))])
+        w.parse_attachment(att)
+        try:
+            decoder.decode(frame)
+        except KinfuseError:
+            continue
+
+
+FUNCTIONS = {f.__name__: f for f in (wire,)}

@@ -16,12 +16,12 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from tests.fuzz.families import IN_PROCESS, PROCESSES
+from tests.fuzz.families import FUNCTIONS, IN_PROCESS, PROCESSES
 from tests.fuzz.harness import check, clean_dir, environment_ok, run
 from tests.fuzz.process import check_process, digest, inputs_of, run_process, snapshot
 from tests.fuzz.targets import TARGETS, make_base
 
-ALL_IN_PROCESS = {**TARGETS, **IN_PROCESS}
+ALL_IN_PROCESS = {**TARGETS, **IN_PROCESS, **FUNCTIONS}
 PROCESS_SHARE = 3  # a process family runs CASES_PER_TARGET // PROCESS_SHARE cases
 
 
@@ -37,6 +37,8 @@ def run_case(name: str, seed: int, base: dict, work: Path, time_bound_s: float =
         result = run_process(spec, work)
         new = sorted(snapshot(work) - names)
         return result, check_process(result, spec, before, digest(inputs), new)
+    if name in FUNCTIONS:
+        return _function_case(name, rng, base, work)
     made = ALL_IN_PROCESS[name](rng, base, work)
     argv, outputs = made[0], made[1]
     expect = made[2] if len(made) > 2 else None
@@ -69,6 +71,27 @@ def run_case(name: str, seed: int, base: dict, work: Path, time_bound_s: float =
         bad.append(f"child processes alive: {sorted(readahead.CHILDREN)}")
         readahead.kill_children()
     return result, bad
+
+
+def _function_case(name, rng, base, work):
+    """A family that calls library decoders: any exception but a KinfuseError, or a numpy
+    RuntimeWarning, fails it."""
+    import warnings
+
+    from tests.fuzz.harness import Result
+
+    t0 = time.monotonic()
+    exc = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        try:
+            FUNCTIONS[name](rng, base, work)
+        except Exception as e:  # noqa: BLE001 - the case's finding
+            exc = e
+    seen = tuple(f"{w.category.__name__}: {w.message}" for w in caught
+                 if issubclass(w.category, RuntimeWarning))
+    result = Result([name], 0 if exc is None else None, "", exc, time.monotonic() - t0, seen)
+    return result, check(result, [])
 
 
 def cases(name: str, n: int) -> int:
