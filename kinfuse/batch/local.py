@@ -42,10 +42,14 @@ def _child(conn, task) -> None:
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _stopped)
     try:
-        conn.send(run_task(task))
-        conn.close()
+        result = run_task(task)
     except _Stopped:
         os._exit(128 + signal.SIGTERM)
+    try:
+        conn.send(result)
+        conn.close()
+    except (_Stopped, OSError):  # the parent stopped (a signal) and no longer listens
+        os._exit(1)
 
 
 def run_local(tasks, workers, retry, finished, running, stop) -> None:
