@@ -29,7 +29,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q -p no:cacheprovider
 
 # The long fuzz run (docs/robustness.md): 350 seeded cases per in-process target (15 readers and
-# subcommands, and issue 26's outputs-naming-inputs, degenerate bodies and units: 6,300 cases)
+# subcommands, and issue 26's outputs-naming-inputs, degenerate bodies, units and wire: 6,650)
 # and 116 per process family (signals at chosen moments, stalled and closed pipes, endless
 # inputs: 348 real processes); `make test` runs a slice of it (tests/test_fuzz_cli.py).
 fuzz: $(STAMP)
