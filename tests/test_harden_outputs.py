@@ -393,3 +393,16 @@ def test_an_output_written_into_its_session_again_is_not_an_input(tmp_path, sess
     check_paths({"-o": d / "extrinsics.json", "--report": d / "c.png"}, [d])
     with pytest.raises(UsageError, match="is the input"):
         check_paths({"-o": d / "truth" / "extrinsics.json"}, [d])  # truth/ is read whole
+
+
+def test_export_refuses_to_replace_the_fused_file(tmp_path, session):
+    fused = tmp_path / "f.jsonl"
+    r = runner.invoke(app, ["-q", "fuse", str(session["s0"]), str(session["s1"]), "-e",
+                            str(session["extrinsics"]), "-o", str(fused)])
+    assert r.exit_code == 0, r.output
+    before = _digest([fused])
+    link = tmp_path / "people.csv"
+    link.symlink_to(fused)
+    r = runner.invoke(app, ["export", str(fused), "--to", "csv", "-o", str(link)])
+    assert "is the input" in _one_line_2(r)
+    assert _digest([fused]) == before

@@ -8,6 +8,7 @@ import typer
 
 from kinfuse.cli import console
 from kinfuse.cli.helptext import KinfuseCommand
+from kinfuse.cli.paths import check_paths
 
 
 def register(app: typer.Typer) -> None:
@@ -42,6 +43,9 @@ def register(app: typer.Typer) -> None:
           kinfuse export out/fused.jsonl --to trc -o out/markers
           kinfuse export out/fused.jsonl --to bvh -o out/animation --person 1
         """
+        # trc and bvh write a directory of files, the others one file
+        check_paths({"-o": output}, [fused],
+                    directory_output="-o" if str(to).lower() in ("trc", "bvh") else None)
         from kinfuse.bridges.export import export as run
 
         summary = run(fused, to, output, persons=person or None, rate_hz=rate, wide=wide)

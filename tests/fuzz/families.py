@@ -59,7 +59,10 @@ def same_file(rng: random.Random, base: dict, work: Path):
     area.write_bytes(b'{"polygon_mm": [[-9000, -9000], [9000, -9000], [9000, 9000]]}')
     fused = _copy(base, "fused_jsonl", work)
     poses = _copy(base, "manual", work)
-    how = rng.randrange(7)
+    how = rng.randrange(8)
+    if how == 7:
+        return _s("export", fused, "--to", rng.choice(["csv", "c3d"]), "-o",
+                  _spelling(rng, fused, work)), [], (2,)
     if how == 0:
         target = rng.choice([s0, s1, ext, area])
         out = _spelling(rng, target, work)
