@@ -226,6 +226,10 @@ def register(app: typer.Typer) -> None:
         """
         from kinfuse.cli import signals
 
+        names = [str(s) for s in streams or []]
+        check_paths({"-o": output, "--events": events, "--stats": stats},
+                    [*names, *(f"{n}.partial" for n in names if follow), extrinsics, area,
+                     surfaces], reads_stdin="-" in names)  # before any work, live or files
         bridge_options = _bridge_options(osc, osc_units, lsl, lsl_slots, speed, extrinsics)
         annotate = _surfaces_hook(surfaces, events, zones, output)
         if subscribe is not None:
@@ -246,9 +250,6 @@ def register(app: typer.Typer) -> None:
                 raise UsageError(f"{flag} is for a live rig (--subscribe RIG)")
         if not streams:
             raise UsageError("give body streams to fuse (or --subscribe RIG for a live rig)")
-        names = [str(s) for s in streams]
-        check_paths({"-o": output}, [*names, *(f"{n}.partial" for n in names if follow),
-                                     extrinsics, area], reads_stdin="-" in names)
         from kinfuse.fuse import fuse_streams
 
         if with_inputs and not output.lower().endswith(".mcap"):
@@ -407,7 +408,6 @@ def _fuse_live(rig, streams, extrinsics, output, matcher, paper_exact, area, min
     for flag, value in given.items():
         if value is not None:
             raise UsageError(f"{flag} is for body stream files, not a live rig (--subscribe)")
-    check_paths({"-o": output, "--stats": stats}, [extrinsics, area])
     factories = []
     if foxglove is not None:
         from kinfuse.live.foxglove_live import FoxgloveLive, parse_address
