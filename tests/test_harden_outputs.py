@@ -406,3 +406,15 @@ def test_export_refuses_to_replace_the_fused_file(tmp_path, session):
     r = runner.invoke(app, ["export", str(fused), "--to", "csv", "-o", str(link)])
     assert "is the input" in _one_line_2(r)
     assert _digest([fused]) == before
+
+
+def test_fuse_events_must_not_be_the_surfaces_file(tmp_path, session):
+    surfaces = tmp_path / "surfaces.json"
+    surfaces.write_text('{"kinfuse": "surfaces"}')
+    before = _digest([surfaces])
+    r = runner.invoke(app, ["fuse", str(session["s0"]), str(session["s1"]), "-e",
+                            str(session["extrinsics"]), "-o", str(tmp_path / "f.jsonl"),
+                            "--surfaces", str(surfaces), "--events",
+                            str(tmp_path / "sub" / ".." / "surfaces.json")])
+    assert "--events" in _one_line_2(r) and "is the input" in r.output
+    assert _digest([surfaces]) == before
