@@ -112,12 +112,11 @@ def _wait_full(proc, fd: int) -> None:
         time.sleep(0.02)
 
 
-@pytest.mark.parametrize("parallel", [True, False], ids=["3-processes", "1-process"])
 @pytest.mark.parametrize("sigs", [[signal.SIGINT], [signal.SIGINT, signal.SIGINT],
                                   [signal.SIGTERM], [signal.SIGHUP]],
                          ids=["INT", "INT-INT", "TERM", "HUP"])
-def test_a_consumer_that_stopped_reading_cannot_hold_fuse(big, tmp_path, sigs, parallel):
-    streams = [big["s0"], big["s1"]] if parallel else [big["small0"], big["small1"]]
+def test_a_consumer_that_stopped_reading_cannot_hold_fuse(big, tmp_path, sigs):
+    streams = [big["s0"], big["s1"]]
     r, w = os.pipe()
     proc = subprocess.Popen([sys.executable, "-m", "kinfuse", "fuse", *map(str, streams),
                              "-e", str(big["extrinsics"]), "--lookahead", "0"], stdout=w,
@@ -126,8 +125,6 @@ def test_a_consumer_that_stopped_reading_cannot_hold_fuse(big, tmp_path, sigs, p
     try:
         _wait_full(proc, r)
         kids = _descendants(proc.pid)
-        if parallel:
-            assert kids, "the fuse should read and write in processes of its own here"
         for s in sigs:
             proc.send_signal(s)
         code = proc.wait(timeout=WAIT_S)

@@ -186,10 +186,9 @@ def hard_exit(signum: int) -> None:
 
 
 def cleanup() -> None:
-    """Child processes killed and unfinished outputs removed, from whichever modules are
-    loaded (nothing is imported here: this runs at the last moment)."""
-    for module, function in (("kinfuse.fuse.readahead", "kill_children"),
-                             ("kinfuse.io.output", "abandon_all")):
+    """Unfinished outputs removed, if kinfuse.io.output is loaded (nothing is imported here:
+    this runs at the last moment)."""
+    for module, function in (("kinfuse.io.output", "abandon_all"),):
         m = sys.modules.get(module)
         if m is not None:
             with contextlib.suppress(Exception):

@@ -65,11 +65,6 @@ def run_case(name: str, seed: int, base: dict, work: Path, time_bound_s: float =
         left = [n for n in new if Path(work / n).is_file()]
         if left:
             bad.append(f"failed run left {left}")
-    from kinfuse.fuse import readahead
-
-    if readahead.CHILDREN:
-        bad.append(f"child processes alive: {sorted(readahead.CHILDREN)}")
-        readahead.kill_children()
     return result, bad
 
 
