@@ -42,6 +42,7 @@ import time
 from pathlib import Path
 
 from benchmarks.run import quick_size
+from tests.support import write_body_streams
 
 QUALITY_BARS = [
     ("duplicate_rate", "<=", 0.005, "%"),
@@ -211,19 +212,13 @@ def score_session(paths, d: Path, matchers, scores: dict) -> None:
 
 def _write_sim_session(scene: str, seconds: float, seed: int, d: Path, **options) -> list[Path]:
     """A simulated session on disk: one body stream per sensor, truth and true extrinsics."""
-    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
     from kinfuse.io.extrinsics import write_extrinsics
     from kinfuse.io.truth import TruthWriter
     from kinfuse.record.sim import simulate
 
     sim = simulate(scene, seed=seed, seconds=seconds, depth=False, **options)
     (d / "truth").mkdir(parents=True, exist_ok=True)
-    paths = []
-    for s in sim.sensor_ids:
-        paths.append(d / f"{s}.bodies.jsonl")
-        with BodiesJsonlWriter(paths[-1], s) as w:
-            for f in sim.bodies(s):
-                w.write(f)
+    paths = write_body_streams(sim, d)
     people = [int(p) for p in sim.truth[0].person_ids]
     with TruthWriter(d / "truth" / "people.jsonl", sim.sensor_ids, people) as w:
         for f in sim.truth:

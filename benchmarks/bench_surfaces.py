@@ -30,24 +30,20 @@ from pathlib import Path
 import numpy as np
 import orjson
 
+from tests.support import write_body_streams
+
 SCENE = "display"
 SURFACE = "display"
 AIM_BIAS = "(pitch, yaw) = (-1.5, +2.0)"
 
 
 def _session(seed: int, d: Path, sensors: int = 3, scene: str = SCENE):
-    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
     from kinfuse.record.sim import display as disp
     from kinfuse.record.sim import simulate
     from kinfuse.surfaces.model import fit_rectangle, write_surfaces
 
     sim = simulate(scene, seed=seed, depth=False, sensors=sensors)
-    paths = []
-    for s in sim.sensor_ids:
-        paths.append(d / f"{s}.bodies.jsonl")
-        with BodiesJsonlWriter(paths[-1], s) as w:
-            for f in sim.bodies(s):
-                w.write(f)
+    paths = write_body_streams(sim, d)
     surf = d / "surfaces.json"
     write_surfaces(surf, {SURFACE: fit_rectangle(SURFACE, disp.DISPLAY_CORNERS,
                                                  list(disp.DISPLAY_PIXELS))})

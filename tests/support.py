@@ -41,3 +41,19 @@ def truth_in_sensor(sim, sensor: str, frame: int) -> tuple[np.ndarray, np.ndarra
     T = np.linalg.inv(sim.extrinsics.pose(sensor))
     t = sim.truth[frame]
     return t.person_ids, t.positions_mm @ T[:3, :3].T + T[:3, 3]
+
+
+def write_body_streams(sim, folder) -> list:
+    """Each sensor's body stream of a Simulation as `<sensor>.bodies.jsonl` in folder (paths in
+    the simulation's sensor order)."""
+    from pathlib import Path
+
+    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
+
+    paths = []
+    for s in sim.sensor_ids:
+        paths.append(Path(folder) / f"{s}.bodies.jsonl")
+        with BodiesJsonlWriter(paths[-1], s) as w:
+            for f in sim.bodies(s):
+                w.write(f)
+    return paths

@@ -16,6 +16,7 @@ import pytest
 
 from kinfuse.batch import plan_batch, run_batch
 from kinfuse.errors import UsageError
+from tests.fuzz.process import children
 
 KINFUSE = [sys.executable, "-m", "kinfuse"]
 WAIT_S = 120  # bound on waiting for an event from a batch running in another process
@@ -105,20 +106,12 @@ def test_dask_gives_the_same_bytes_as_local_processes(sessions, tmp_path):
             (tmp_path / "dask" / "alpha" / name).read_bytes()
 
 
-def _children(pid: int) -> list[int]:
-    try:
-        with open(f"/proc/{pid}/task/{pid}/children") as f:
-            return [int(x) for x in f.read().split()]
-    except OSError:
-        return []
-
-
 def _session_process(batch: subprocess.Popen) -> int:
     """The pid of a running session: a grandchild of the batch (its forkserver's child)."""
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline and batch.poll() is None:
-        for child in _children(batch.pid):
-            grandchildren = _children(child)
+        for child in children(batch.pid):
+            grandchildren = children(child)
             if grandchildren:
                 return grandchildren[0]
         time.sleep(0.05)

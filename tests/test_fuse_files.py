@@ -12,9 +12,9 @@ import pytest
 
 from kinfuse.errors import FormatError, OutputError
 from kinfuse.fuse import fuse_streams
-from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
 from kinfuse.io.extrinsics import write_extrinsics
 from kinfuse.record.sim import simulate
+from tests.support import write_body_streams
 
 
 @pytest.fixture(scope="module")
@@ -22,12 +22,7 @@ def session(tmp_path_factory):
     """Two sensors facing each other, three people, the simulator's realistic tracker."""
     d = tmp_path_factory.mktemp("files")
     sim = simulate("facing", seed=2, seconds=8.0, depth=False, people=3, tracking="realistic")
-    paths = []
-    for s in sim.sensor_ids:
-        paths.append(d / f"{s}.bodies.jsonl")
-        with BodiesJsonlWriter(paths[-1], s) as w:
-            for f in sim.bodies(s):
-                w.write(f)
+    paths = write_body_streams(sim, d)
     write_extrinsics(d / "floor.json", sim.extrinsics)
     return d, paths
 

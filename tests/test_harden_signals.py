@@ -18,6 +18,7 @@ import orjson
 import pytest
 
 from tests.fuzz.inputs import ROOT, SAMPLE, make_session
+from tests.fuzz.process import alive, tree
 
 CODES = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
 WAIT_S = 15  # far beyond the 2 s rule on a loaded machine; before the fix a stalled fuse never ended
@@ -54,34 +55,16 @@ def big(tmp_path_factory):
 
 
 def _descendants(pid: int) -> set[int]:
-    found, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            kids = Path(f"/proc/{p}/task/{p}/children").read_text().split()
-        except OSError:
-            continue
-        for k in map(int, kids):
-            found.add(k)
-            todo.append(k)
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
+    return set(tree(pid)) - {pid}
 
 
 def _gone(pids, within_s: float = 2.0) -> set[int]:
     """The pids still alive `within_s` after now (polled: their end is the event awaited)."""
     deadline = time.monotonic() + within_s
     while True:
-        alive = {p for p in pids if _alive(p)}
-        if not alive or time.monotonic() > deadline:
-            return alive
+        left = {p for p in pids if alive(p)}
+        if not left or time.monotonic() > deadline:
+            return left
         time.sleep(0.02)
 
 

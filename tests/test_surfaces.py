@@ -15,6 +15,7 @@ from kinfuse.errors import FormatError
 from kinfuse.surfaces.geometry import Planes
 from kinfuse.surfaces.model import fit_rectangle, read_surfaces, write_surfaces
 from kinfuse.surfaces.smoothing import OneEuro
+from tests.support import write_body_streams
 
 WALL = [[2000.0, 5950.0, 2025.0], [4000.0, 5950.0, 2025.0], [4000.0, 5950.0, 900.0],
         [2000.0, 5950.0, 900.0]]
@@ -120,19 +121,13 @@ def test_one_euro_is_causal_and_follows_a_move():
 
 @pytest.fixture(scope="module")
 def display(tmp_path_factory):
-    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
     from kinfuse.io.extrinsics import write_extrinsics
     from kinfuse.record.sim import display as disp
     from kinfuse.record.sim import simulate
 
     d = tmp_path_factory.mktemp("display")
     sim = simulate("display", seed=2, depth=False)
-    paths = []
-    for s in sim.sensor_ids:
-        paths.append(d / f"{s}.bodies.jsonl")
-        with BodiesJsonlWriter(paths[-1], s) as w:
-            for f in sim.bodies(s):
-                w.write(f)
+    paths = write_body_streams(sim, d)
     write_extrinsics(d / "extrinsics.json", sim.extrinsics)
     write_surfaces(d / "surfaces.json", {"display": fit_rectangle(
         "display", disp.DISPLAY_CORNERS, list(disp.DISPLAY_PIXELS))})

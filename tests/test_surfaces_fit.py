@@ -14,20 +14,15 @@ from kinfuse.geometry import invert_transform
 from kinfuse.record.sim import display as disp
 from kinfuse.surfaces.fit import fit_point, fit_points
 from kinfuse.surfaces.model import read_surfaces
+from tests.support import write_body_streams
 
 
 def _session(tmp_path, scene):
-    from kinfuse.io.bodies_jsonl import BodiesJsonlWriter
     from kinfuse.io.extrinsics import write_extrinsics
     from kinfuse.record.sim import simulate
 
     sim = simulate(scene, seed=1, depth=False)
-    paths = []
-    for s in sim.sensor_ids:
-        paths.append(tmp_path / f"{s}.bodies.jsonl")
-        with BodiesJsonlWriter(paths[-1], s) as w:
-            for f in sim.bodies(s):
-                w.write(f)
+    paths = write_body_streams(sim, tmp_path)
     write_extrinsics(tmp_path / "extrinsics.json", sim.extrinsics)
     return sim, paths
 

@@ -57,19 +57,21 @@ class ProcResult:
     hang: bool
 
 
-def _children(pid: int) -> list[int]:
+def children(pid: int) -> list[int]:
+    """The pids of a process's children (Linux /proc), [] once it is gone."""
     try:
         return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except OSError:
         return []
 
 
-def _tree(pid: int) -> list[int]:
+def tree(pid: int) -> list[int]:
+    """A process and all its descendants."""
     out, todo = [], [pid]
     while todo:
         p = todo.pop()
         out.append(p)
-        todo += _children(p)
+        todo += children(p)
     return out
 
 
@@ -92,7 +94,8 @@ def _handles_sighup(pid: int) -> bool:
     return False
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Running (not gone, not a zombie)."""
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except OSError:
@@ -131,7 +134,7 @@ def run_process(spec: Spec, cwd: Path) -> ProcResult:
         now = time.monotonic() - t0
         if code is not None:
             break
-        pids = _tree(proc.pid)
+        pids = tree(proc.pid)
         seen.update(pids[1:])
         peak = max(peak, sum(_rss_mb(p) for p in pids))
         if ready is None and pending and _handles_sighup(proc.pid):
@@ -176,9 +179,9 @@ def run_process(spec: Spec, cwd: Path) -> ProcResult:
     err += proc.stderr.read()
     proc.stderr.close()
     deadline = time.monotonic() + 2.0
-    while any(_alive(p) for p in seen) and time.monotonic() < deadline:
+    while any(alive(p) for p in seen) and time.monotonic() < deadline:
         time.sleep(POLL_S)
-    left = [p for p in seen if _alive(p)]
+    left = [p for p in seen if alive(p)]
     for p in left:  # (the case fails; the run goes on clean)
         try:
             os.kill(p, signal.SIGKILL)
