@@ -54,6 +54,7 @@ def test_interpolation_follows_a_linear_track_and_refuses_gaps():
     t = np.array([0, 33_000, 66_000, 300_000], dtype=np.int64)
     pos = np.zeros((4, J, 3))
     pos[:, :, 0] = t[:, None] / 1000.0  # x in mm = time in ms
+    pos[:, :, 1] = np.arange(J) * 20.0  # joints spread out as a body's are (not one point)
     b = _bodies("a", t, pos, np.tile([1.0, 0, 0, 0], (4, J, 1)), np.full((4, J), 2, np.uint8))
     valid, p, _, _ = interpolate_track(b, b.track(1), np.array([16_500, 49_500, 200_000]))
     assert valid.tolist() == [True, True, False]  # 66 ms -> 300 ms is a gap

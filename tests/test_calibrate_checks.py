@@ -197,7 +197,7 @@ def test_bad_input_constant_positions(tmp_path, walk):
     frozen = np.broadcast_to(p[0], p.shape).copy()
     assert "never move" in _cli(tmp_path, dict(session, k1=(t, frozen, q, c)))
     point = np.broadcast_to(p[:, :1], p.shape).copy()  # every joint at the pelvis
-    with pytest.raises(CalibrationInputError, match="unconstrained"):
+    with pytest.raises(CalibrationInputError, match="within a few cm of each other"):
         estimate_pair(_bodies("k1", t, point, q, c), _bodies("k0", *session["k0"]),
                       "skeleton", {})
 

@@ -99,14 +99,16 @@ class SensorBodies:
 
 
 def _spread_out(P: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """Per body row: whether its finite joints span at least MIN_BODY_SPAN_MM (on some axis)."""
+    """Per body row: whether its finite joints span at least MIN_BODY_SPAN_MM (on some axis). A
+    row with no finite joint is kept: it is not a collapsed body but one not seen, which the
+    readers of these rows count and refuse as NaN (calibrate/associate.py)."""
     if not len(P):
         return np.ones(0, bool)
     inf = np.where(seen[..., None], P, np.inf).min(axis=1)
     sup = np.where(seen[..., None], P, -np.inf).max(axis=1)
     with np.errstate(invalid="ignore"):  # a row with no finite joint: inf - inf
         span = (sup - inf).max(axis=1)
-    return span >= MIN_BODY_SPAN_MM
+    return (span >= MIN_BODY_SPAN_MM) | ~seen.any(axis=1)
 
 
 def interpolate_track(bodies: SensorBodies, rows: slice, t_query: np.ndarray,
