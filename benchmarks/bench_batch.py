@@ -29,6 +29,7 @@ def _wall(cmd: list[str]) -> float:
 
 
 def _sessions(root: Path, n: int, seconds: float) -> list[Path]:
+    root.mkdir(parents=True, exist_ok=True)  # record makes the session directory, not parents
     out = []
     for k in range(n):
         path = root / f"session{k:02d}"

@@ -2,7 +2,7 @@
 
 A process per session (not a pool) so that a session that kills its process (the kernel's OOM
 killer, a crash in a native library) is known by name and retried alone, while the others go
-on; forked from a forkserver that has imported numpy and kinfuse's calibrate and fuse once, so
+on; forked from a forkserver that has imported numpy, scipy, PyAV and kinfuse once, so
 a session starts in milliseconds instead of paying the imports again."""
 
 from __future__ import annotations
@@ -15,7 +15,11 @@ from multiprocessing.connection import wait
 
 from kinfuse.batch.task import run_task
 
-PRELOAD = ["numpy", "kinfuse.batch.task", "kinfuse.calibrate.api", "kinfuse.fuse.pipeline"]
+# What every session imports (calibrate's solver, the MKV and body stream readers): imported
+# once in the forkserver, not again in each session's process (about 1 s of a 2.4-s session)
+PRELOAD = ["numpy", "scipy.optimize", "av", "simdjson", "kinfuse.batch.task",
+           "kinfuse.calibrate.api", "kinfuse.fuse.pipeline", "kinfuse.io.bodies_jsonl",
+           "kinfuse.io.mkv"]
 POLL_S = 0.2  # how often stop() is asked while sessions run
 
 
