@@ -73,7 +73,7 @@ def test_duplicate_ids_and_size_limit(tmp_path):
     with pytest.raises(FormatError, match="'wall' appears twice"):
         read_surfaces(_write(tmp_path, text))
     big = _write(tmp_path, " " * (2 << 20), "big.json")
-    with pytest.raises(FormatError, match="larger than a surfaces file"):
+    with pytest.raises(FormatError, match="too large for a surfaces file"):
         read_surfaces(big)
 
 

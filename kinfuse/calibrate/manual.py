@@ -83,7 +83,7 @@ def read_poses(path) -> dict[str, np.ndarray]:
         raise FormatError(path, "sensors", "expected a mapping of sensor id -> pose")
     if len(doc["sensors"]) > MAX_SENSORS:
         raise FormatError(path, "sensors", f"{len(doc['sensors'])} sensors: more than the "
-                          f"{MAX_SENSORS} a rig can have (docs/limits.md)")
+                          f"{MAX_SENSORS} a rig can have (docs/robustness.md)")
     poses = {}
     for sensor, entry in doc["sensors"].items():
         where = f"sensors.{sensor}"

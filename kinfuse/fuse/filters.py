@@ -3,7 +3,7 @@ tracking area on the floor, with enough confident joints. Also reads the area fi
 
 area.json: {"kinfuse": "area", "version": 1, "polygon_mm": [[x, y], ...]}, a polygon on the
 floor in world x, y (the calibrated world has z up); a bare list of [x, y] points also works.
-At most MAX_AREA_POINTS corners, each within WORLD_POSITION_LIMIT_MM (docs/limits.md).
+At most MAX_AREA_POINTS corners, each within WORLD_POSITION_LIMIT_MM (docs/robustness.md).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def read_area(path) -> np.ndarray:
 def as_polygon(points, path="<area>") -> np.ndarray:
     if isinstance(points, (list, tuple)) and len(points) > MAX_AREA_POINTS:
         raise FormatError(path, "polygon_mm", f"{len(points)} points: more than "
-                          f"{MAX_AREA_POINTS} (docs/limits.md)")
+                          f"{MAX_AREA_POINTS} (docs/robustness.md)")
     try:
         poly = np.array(points, dtype=float)
     except (TypeError, ValueError, OverflowError):
@@ -39,7 +39,7 @@ def as_polygon(points, path="<area>") -> np.ndarray:
         raise FormatError(path, "polygon_mm", "expected at least 3 [x, y] points in mm")
     if len(poly) > MAX_AREA_POINTS:
         raise FormatError(path, "polygon_mm", f"{len(poly)} points: more than "
-                          f"{MAX_AREA_POINTS} (docs/limits.md)")
+                          f"{MAX_AREA_POINTS} (docs/robustness.md)")
     if not np.abs(poly).max() <= WORLD_POSITION_LIMIT_MM:  # beyond, the edge tests overflow
         raise FormatError(path, "polygon_mm", f"a corner is {np.abs(poly).max():g} mm out, beyond "
                           f"{WORLD_POSITION_LIMIT_MM:g} mm (1000 km): not a floor in mm")

@@ -163,7 +163,7 @@ def frame_to_record(frame: BodyFrame, extra: dict | None = None) -> dict:
 
 # Whole-file documents (extrinsics, areas, session.json, measured poses) are small: a rig's
 # extrinsics are a few kB. A limit makes `-e /dev/zero` (or a multi-GB file given by mistake) one
-# line at once instead of memory growing until the kernel kills the process. docs/limits.md.
+# line at once instead of memory growing until the kernel kills the process. docs/robustness.md.
 MAX_DOC_BYTES = 16 << 20
 
 
@@ -184,7 +184,7 @@ def read_bounded(path, max_bytes: int = MAX_DOC_BYTES, what: str = "document") -
         raise FormatError(path, None, f"cannot be read ({e.strerror or type(e).__name__})") from None
     if len(data) > max_bytes:
         raise FormatError(path, None, f"is larger than {max_bytes >> 20} MiB: too large for a {what} "
-                          "(see docs/limits.md)")
+                          "(see docs/robustness.md)")
     return data
 
 

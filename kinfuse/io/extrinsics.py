@@ -4,7 +4,7 @@
 is absent), "cm" or "m" (converted to mm on reading, and the world then says "mm"). Anything
 else (an empty string, null, a number, "in") is refused in one line naming the file and the
 field: a pose read in the wrong unit puts every sensor 10 or 1000 times too near. At most
-MAX_SENSORS sensors and MAX_DOC_BYTES bytes (docs/limits.md).
+MAX_SENSORS sensors and MAX_DOC_BYTES bytes (docs/robustness.md).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def read_extrinsics(path) -> Extrinsics:
         raise FormatError(path, "sensors", "expected an object of sensors")
     if len(sensors) > MAX_SENSORS:
         raise FormatError(path, "sensors", f"{len(sensors)} sensors: more than the {MAX_SENSORS} "
-                          "a rig can have (docs/limits.md)")
+                          "a rig can have (docs/robustness.md)")
     world, scale = _world(path, doc.get("world", {}))
     poses, diagnostics = {}, {}
     for sensor, entry in sensors.items():

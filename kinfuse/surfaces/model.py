@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinfuse.errors import FormatError, UsageError
+from kinfuse.io.base import read_bounded
 from kinfuse.io.output import Output
 
 VERSION = 1
@@ -143,19 +144,7 @@ def read_surfaces(path) -> dict[str, Surface]:
     """Every surface of a surfaces file, checked; one-line FormatError naming the file, the
     surface and the defect."""
     path = os.fspath(path)
-    try:
-        size = os.path.getsize(path)
-        if size > MAX_BYTES:
-            raise FormatError(path, None, f"{size} bytes: larger than a surfaces file "
-                              f"({MAX_BYTES} at most)")
-        with open(path, "rb") as f:
-            data = f.read(MAX_BYTES + 1)
-    except FileNotFoundError:
-        raise FormatError(path, None, "file not found") from None
-    except IsADirectoryError:
-        raise FormatError(path, None, "is a directory, expected a surfaces file") from None
-    except OSError as e:
-        raise FormatError(path, None, f"cannot read ({e.strerror})") from None
+    data = read_bounded(path, MAX_BYTES, "surfaces file")
     try:
         doc = json.loads(data, object_pairs_hook=_no_duplicates, parse_constant=_reject_constant)
     except _Duplicate as d:
